@@ -1,0 +1,326 @@
+"""One ring-truss section, batched over many environments (MODEL.md section 1).
+
+The reduced model has one degree of freedom, the fold angle phi of the top and bottom V
+(the diagonal V's angle psi follows from it). Lagrange's equation for it is
+
+    M(phi) phiddot + 1/2 M'(phi) phidot^2 = u (2 + psi') - c (2 + psi'^2) phidot
+
+with M(phi) the generalized inertia summed over the rods (uniform thin rods,
+T = m/6 (|vP|^2 + vP.vQ + |vQ|^2)), u >= 0 the equal torque at the three V hinges and c the
+viscous friction coefficient of each hinge. The hinges latch, perfectly plastic, when phi
+reaches phi_d = pi.
+
+In Newton's manner the data are plain: a `SectionModel` (constants and per-env friction), a
+`SectionState` (per-env phi, phidot, latch record), a `SectionControl` (per-env torque), and
+`step()` advances a state by one control period with `substeps` RK4 substeps. Every array is a
+Warp array: `wp.to_torch` views it with no copy. Everything runs in float32 or float64.
+"""
+
+
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from kernels.geometry import SectionGeometry
+
+# Newton iterations that place the latch inside a substep; each halves the digits' error
+# of the previous (quadratic convergence from a linear-interpolation start).
+LATCH_NEWTON_ITERATIONS = 4
+
+
+@functools.cache
+def _build(dtype):
+    """Warp struct, functions and kernels of the section for one scalar type."""
+
+    @wp.struct
+    class Params:
+        a: dtype  # horizontal half length [m]
+        h: dtype  # section height [m]
+        # g^2 = b^2 - d^2/4 = k_diag + a^2 cos^2(phi/2): k_diag = b^2 - h^2/4 - a^2 is precomputed
+        # in float64 so that the small g^2 near straight has no cancellation in float32.
+        k_diag: dtype
+        m_h: dtype  # horizontal half rod mass [kg]
+        m_d: dtype  # diagonal half rod mass [kg]
+        m_v: dtype  # vertical rod mass [kg]
+        phi_latch: dtype  # phi_d [rad]
+        dt_sub: dtype  # substep [s]
+        control_dt: dtype  # control period [s]
+        substeps: int
+
+    @wp.func
+    def inertia_terms(phi: dtype, p: Params):
+        """M(phi), dM/dphi and dpsi/dphi from the rod endpoint velocities (module docstring)."""
+        half = dtype(0.5)
+        s = wp.sin(half * phi)
+        c = wp.cos(half * phi)
+        w = dtype(2.0) * p.a * s  # width of the section
+        w1 = p.a * c  # dw/dphi
+        w2 = -half * p.a * s  # d2w/dphi2
+        g2 = p.k_diag + p.a * p.a * c * c  # (radial offset of the diagonal hinge)^2
+        d = wp.sqrt(w * w + p.h * p.h)  # diagonal chord
+        m = (dtype(2.0) * p.m_h / dtype(3.0)) * (half * p.a * p.a + dtype(1.5) * w1 * w1)
+        m = m + p.m_v * w1 * w1
+        m = m + (p.m_d / dtype(3.0)) * (dtype(2.0) * w1 * w1 + w * w * w1 * w1 / (dtype(8.0) * g2))
+        # derivative of w^2 w1^2 / g^2, with (g^2)' = -w w1 / 2
+        q1 = (dtype(2.0) * w * w1 * w1 * w1 + dtype(2.0) * w * w * w1 * w2) / g2
+        q1 = q1 + w * w * w * w1 * w1 * w1 / (dtype(2.0) * g2 * g2)
+        dm = dtype(2.0) * p.m_h * w1 * w2 + dtype(2.0) * p.m_v * w1 * w2
+        dm = dm + (p.m_d / dtype(3.0)) * (dtype(4.0) * w1 * w2 + q1 / dtype(8.0))
+        dpsi = w * w1 / (d * wp.sqrt(g2))
+        return m, dm, dpsi
+
+    @wp.func
+    def acceleration(phi: dtype, phidot: dtype, torque: dtype, friction: dtype, p: Params) -> dtype:
+        m, dm, dpsi = inertia_terms(phi, p)
+        q_u = torque * (dtype(2.0) + dpsi)
+        q_f = -friction * (dtype(2.0) + dpsi * dpsi) * phidot
+        return (q_u + q_f - dtype(0.5) * dm * phidot * phidot) / m
+
+    @wp.func
+    def rk4(phi: dtype, phidot: dtype, torque: dtype, friction: dtype, dt: dtype, p: Params):
+        k1x = phidot
+        k1v = acceleration(phi, phidot, torque, friction, p)
+        hdt = dtype(0.5) * dt
+        k2x = phidot + hdt * k1v
+        k2v = acceleration(phi + hdt * k1x, k2x, torque, friction, p)
+        k3x = phidot + hdt * k2v
+        k3v = acceleration(phi + hdt * k2x, k3x, torque, friction, p)
+        k4x = phidot + dt * k3v
+        k4v = acceleration(phi + dt * k3x, k4x, torque, friction, p)
+        sixth = dt / dtype(6.0)
+        return (
+            phi + sixth * (k1x + dtype(2.0) * k2x + dtype(2.0) * k3x + k4x),
+            phidot + sixth * (k1v + dtype(2.0) * k2v + dtype(2.0) * k3v + k4v),
+        )
+
+    @wp.kernel(module="unique")
+    def step_kernel(
+        p: Params,
+        friction_nms: wp.array(dtype=dtype),
+        torque_nm: wp.array(dtype=dtype),
+        phi_rad: wp.array(dtype=dtype),
+        phidot_rad_s: wp.array(dtype=dtype),
+        latched: wp.array(dtype=wp.int32),
+        step_count: wp.array(dtype=wp.int32),
+        t_latch_s: wp.array(dtype=dtype),
+        phidot_latch_rad_s: wp.array(dtype=dtype),
+    ):
+        i = wp.tid()
+        k = step_count[i]
+        step_count[i] = k + 1
+        if latched[i] != 0:
+            return
+        u = wp.max(torque_nm[i], dtype(0.0))  # a cable can only pull
+        c = friction_nms[i]
+        x = phi_rad[i]
+        v = phidot_rad_s[i]
+        t0 = dtype(k) * p.control_dt
+        for s in range(p.substeps):
+            xn, vn = rk4(x, v, u, c, p.dt_sub, p)
+            if xn >= p.phi_latch:
+                # The crossing lies inside this substep: Newton on the substep length tau,
+                # phi(tau) - phi_d = 0 with dphi/dtau = phidot(tau), from a linear guess.
+                tau = p.dt_sub * (p.phi_latch - x) / (xn - x)
+                vt = vn
+                for it in range(LATCH_NEWTON_ITERATIONS):
+                    xt, vt = rk4(x, v, u, c, tau, p)
+                    tau = wp.clamp(tau - (xt - p.phi_latch) / vt, dtype(0.0), p.dt_sub)
+                xt, vt = rk4(x, v, u, c, tau, p)
+                latched[i] = 1
+                t_latch_s[i] = t0 + dtype(s) * p.dt_sub + tau
+                phidot_latch_rad_s[i] = vt
+                phi_rad[i] = p.phi_latch
+                phidot_rad_s[i] = dtype(0.0)
+                return
+            x = xn
+            v = vn
+        phi_rad[i] = x
+        phidot_rad_s[i] = v
+
+    @wp.kernel(module="unique")
+    def reset_kernel(
+        mask: wp.array(dtype=wp.int32),
+        phi0_rad: wp.array(dtype=dtype),
+        phi_rad: wp.array(dtype=dtype),
+        phidot_rad_s: wp.array(dtype=dtype),
+        latched: wp.array(dtype=wp.int32),
+        step_count: wp.array(dtype=wp.int32),
+        t_latch_s: wp.array(dtype=dtype),
+        phidot_latch_rad_s: wp.array(dtype=dtype),
+    ):
+        i = wp.tid()
+        if mask[i] == 0:
+            return
+        phi_rad[i] = phi0_rad[i]
+        phidot_rad_s[i] = dtype(0.0)
+        latched[i] = 0
+        step_count[i] = 0
+        t_latch_s[i] = dtype(-1.0)
+        phidot_latch_rad_s[i] = dtype(0.0)
+
+    @wp.kernel(module="unique")
+    def inertia_kernel(p: Params, phi: wp.array(dtype=dtype), out: wp.array2d(dtype=dtype)):
+        i = wp.tid()
+        m, dm, dpsi = inertia_terms(phi[i], p)
+        out[i, 0] = m
+        out[i, 1] = dm
+        out[i, 2] = dpsi
+
+    return Params, step_kernel, reset_kernel, inertia_kernel
+
+
+@dataclass
+class SectionModel:
+    """Constants of the section and the per-env friction coefficients [N m s]."""
+
+    geometry: SectionGeometry
+    friction_nms: wp.array
+    dtype: type
+    device: str
+
+    @property
+    def num_envs(self) -> int:
+        return self.friction_nms.shape[0]
+
+    def params(self):
+        g = self.geometry
+        Params = _build(self.dtype)[0]
+        p = Params()
+        p.a = g.horizontal_half_m
+        p.h = g.height_m
+        p.k_diag = g.diagonal_half_m**2 - g.height_m**2 / 4.0 - g.horizontal_half_m**2
+        p.m_h = g.horizontal_half_mass_kg
+        p.m_d = g.diagonal_half_mass_kg
+        p.m_v = g.vertical_mass_kg
+        p.phi_latch = g.phi_latch_rad
+        p.dt_sub = g.control_dt_s / g.substeps
+        p.control_dt = g.control_dt_s
+        p.substeps = g.substeps
+        return p
+
+
+@dataclass
+class SectionState:
+    """Per-env state. `t_latch_s` is -1 until the env latches; `step_count` counts control steps."""
+
+    phi_rad: wp.array
+    phidot_rad_s: wp.array
+    latched: wp.array
+    step_count: wp.array
+    t_latch_s: wp.array
+    phidot_latch_rad_s: wp.array
+
+    def arrays(self):
+        return [self.phi_rad, self.phidot_rad_s, self.latched, self.step_count,
+                self.t_latch_s, self.phidot_latch_rad_s]
+
+
+@dataclass
+class SectionControl:
+    """Per-env torque at each of the three V hinges [N m]; negative values act as zero."""
+
+    torque_nm: wp.array
+
+
+def _as_array(values, n, dtype, device, name):
+    arr = np.broadcast_to(np.asarray(values, dtype=np.float64), (n,))
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr[~np.isfinite(arr)][0]}")
+    return wp.array(arr.astype(wp.dtype_to_numpy(dtype)), dtype=dtype, device=device)
+
+
+def make_model(geometry: SectionGeometry, num_envs: int, friction_nms=0.001,
+               dtype=wp.float32, device: str = "cpu") -> SectionModel:
+    """A model of `num_envs` sections; `friction_nms` is a scalar or one value per env."""
+    if int(num_envs) < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    friction = np.broadcast_to(np.asarray(friction_nms, dtype=np.float64), (num_envs,))
+    bad = ~np.isfinite(friction) | (friction < 0.0)
+    if bad.any():
+        raise ValueError(f"friction_nms must be finite and >= 0, got {friction[bad][0]}")
+    return SectionModel(geometry, _as_array(friction, num_envs, dtype, device, "friction_nms"),
+                        dtype, device)
+
+
+def make_state(model: SectionModel, phi0_rad=None) -> SectionState:
+    """A state at rest at `phi0_rad` (scalar or per env; default: the geometry's phi0)."""
+    n, dtype, device = model.num_envs, model.dtype, model.device
+    phi0 = model.geometry.phi0_rad if phi0_rad is None else phi0_rad
+    check_phi0(phi0)
+    z = lambda dt: wp.zeros(n, dtype=dt, device=device)  # noqa: E731
+    state = SectionState(_as_array(phi0, n, dtype, device, "phi0_rad"), z(dtype), z(wp.int32),
+                         z(wp.int32), z(dtype), z(dtype))
+    state.t_latch_s.fill_(-1.0)
+    return state
+
+
+def make_control(model: SectionModel) -> SectionControl:
+    return SectionControl(wp.zeros(model.num_envs, dtype=model.dtype, device=model.device))
+
+
+def check_phi0(phi0_rad) -> None:
+    phi0 = np.asarray(phi0_rad, dtype=np.float64)
+    bad = ~np.isfinite(phi0) | (phi0 <= 0.0) | (phi0 >= math.pi)
+    if bad.any():
+        raise ValueError(f"phi0 must lie in (0, 180) deg, got {math.degrees(phi0[bad].flat[0]):g} deg")
+
+
+def step(model: SectionModel, state: SectionState, control: SectionControl) -> None:
+    """Advance every env by one control period, in place (capturable in a CUDA graph)."""
+    kernel = _build(model.dtype)[1]
+    wp.launch(kernel, dim=model.num_envs,
+              inputs=[model.params(), model.friction_nms, control.torque_nm, *state.arrays()],
+              device=model.device)
+
+
+def reset(model: SectionModel, state: SectionState, mask: wp.array, phi0_rad: wp.array) -> None:
+    """Put the envs where `mask` (int32) is nonzero back at rest at `phi0_rad` (per env)."""
+    kernel = _build(model.dtype)[2]
+    wp.launch(kernel, dim=model.num_envs, inputs=[mask, phi0_rad, *state.arrays()],
+              device=model.device)
+
+
+def inertia_terms(model: SectionModel, phi_rad) -> np.ndarray:
+    """[M, dM/dphi, dpsi/dphi] at each angle of `phi_rad`, shape (n, 3) (for checks and plots)."""
+    kernel = _build(model.dtype)[3]
+    phi = wp.array(np.asarray(phi_rad, dtype=wp.dtype_to_numpy(model.dtype)).ravel(),
+                   dtype=model.dtype, device=model.device)
+    out = wp.zeros((phi.shape[0], 3), dtype=model.dtype, device=model.device)
+    wp.launch(kernel, dim=phi.shape[0], inputs=[model.params(), phi, out], device=model.device)
+    return out.numpy()
+
+
+def psi_rad(geometry: SectionGeometry, phi_rad):
+    """Interior angle of the diagonal V, psi = 2 asin(d / 2b) (numpy, for work and plots)."""
+    w = 2.0 * geometry.horizontal_half_m * np.sin(0.5 * np.asarray(phi_rad, dtype=np.float64))
+    d = np.sqrt(w * w + geometry.height_m**2)
+    return 2.0 * np.arcsin(d / (2.0 * geometry.diagonal_half_m))
+
+
+ROD_NAMES = ("vertical_left", "vertical_right", "top_left", "top_right",
+             "bottom_left", "bottom_right", "diagonal_lower", "diagonal_upper")
+
+
+def rod_endpoints(geometry: SectionGeometry, phi_rad) -> np.ndarray:
+    """Rod endpoints of the section at fold angle(s) phi: shape (..., 8, 2, 3) [m], rods in ROD_NAMES order.
+
+    Frame of MODEL.md: x along the bay, z along the height, y radial toward the ring axis; the V
+    hinges fold outward (-y). The left vertical stands at x = 0.
+    """
+    a, b, h = geometry.horizontal_half_m, geometry.diagonal_half_m, geometry.height_m
+    phi = np.asarray(phi_rad, dtype=np.float64)
+    w = 2.0 * a * np.sin(0.5 * phi)
+    zero = np.zeros_like(phi)
+    hinge_y = -a * np.cos(0.5 * phi)
+    diag_y = -np.sqrt(np.maximum(b * b - (w * w + h * h) / 4.0, 0.0))
+    p = lambda x, y, z: np.stack(np.broadcast_arrays(x, y, z), axis=-1)  # noqa: E731
+    a0, b0 = p(zero, zero, zero), p(zero, zero, zero + h)
+    a1, b1 = p(w, zero, zero), p(w, zero, zero + h)
+    ht, hb = p(w / 2, hinge_y, zero + h), p(w / 2, hinge_y, zero)
+    hd = p(w / 2, diag_y, zero + h / 2)
+    rods = [(a0, b0), (a1, b1), (b0, ht), (ht, b1), (a0, hb), (hb, a1), (a0, hd), (hd, b1)]
+    return np.stack([np.stack(r, axis=-2) for r in rods], axis=-3)
