@@ -50,6 +50,9 @@ def _build(dtype):
         dt_sub: dtype  # substep [s]
         control_dt: dtype  # control period [s]
         substeps: int
+        max_dphi: dtype  # largest fold angle change of one RK4 step [rad] ...
+        latch_zone: dtype  # ... and within this of phi_d [rad] ...
+        fine_dphi: dtype  # ... at most this one [rad]
 
     @wp.func
     def inertia_terms(phi: dtype, p: Params):
@@ -120,24 +123,32 @@ def _build(dtype):
         v = phidot_rad_s[i]
         t0 = dtype(k) * p.control_dt
         for s in range(p.substeps):
-            xn, vn = rk4(x, v, u, c, p.dt_sub, p)
-            if xn >= p.phi_latch:
-                # The crossing lies inside this substep: Newton on the substep length tau,
-                # phi(tau) - phi_d = 0 with dphi/dtau = phidot(tau), from a linear guess.
-                tau = p.dt_sub * (p.phi_latch - x) / (xn - x)
-                vt = vn
-                for it in range(LATCH_NEWTON_ITERATIONS):
+            # A fast substep is split so that no RK4 step turns the fold by more than max_dphi; near
+            # straight the diagonal V's geometry changes over ~sqrt(k_diag)/a = 0.03 rad, so there
+            # the steps are finer still. Slow deployments (the controlled ones) take one step.
+            max_dphi = p.max_dphi
+            if x + wp.abs(v) * p.dt_sub >= p.phi_latch - p.latch_zone:
+                max_dphi = p.fine_dphi
+            n_fine = wp.clamp(int(wp.ceil(wp.abs(v) * p.dt_sub / max_dphi)), 1, 256)
+            h = p.dt_sub / dtype(n_fine)
+            for j in range(n_fine):
+                xn, vn = rk4(x, v, u, c, h, p)
+                if xn >= p.phi_latch:
+                    # The crossing lies inside this step: Newton on the step length tau,
+                    # phi(tau) - phi_d = 0 with dphi/dtau = phidot(tau), from a linear guess.
+                    tau = h * (p.phi_latch - x) / (xn - x)
+                    for it in range(LATCH_NEWTON_ITERATIONS):
+                        xt, vt = rk4(x, v, u, c, tau, p)
+                        tau = wp.clamp(tau - (xt - p.phi_latch) / vt, dtype(0.0), h)
                     xt, vt = rk4(x, v, u, c, tau, p)
-                    tau = wp.clamp(tau - (xt - p.phi_latch) / vt, dtype(0.0), p.dt_sub)
-                xt, vt = rk4(x, v, u, c, tau, p)
-                latched[i] = 1
-                t_latch_s[i] = t0 + dtype(s) * p.dt_sub + tau
-                phidot_latch_rad_s[i] = vt
-                phi_rad[i] = p.phi_latch
-                phidot_rad_s[i] = dtype(0.0)
-                return
-            x = xn
-            v = vn
+                    latched[i] = 1
+                    t_latch_s[i] = t0 + dtype(s) * p.dt_sub + dtype(j) * h + tau
+                    phidot_latch_rad_s[i] = vt
+                    phi_rad[i] = p.phi_latch
+                    phidot_rad_s[i] = dtype(0.0)
+                    return
+                x = xn
+                v = vn
         phi_rad[i] = x
         phidot_rad_s[i] = v
 
@@ -200,6 +211,9 @@ class SectionModel:
         p.dt_sub = g.control_dt_s / g.substeps
         p.control_dt = g.control_dt_s
         p.substeps = g.substeps
+        p.max_dphi = 0.02
+        p.latch_zone = 0.2
+        p.fine_dphi = 0.03 * math.sqrt(p.k_diag) / g.horizontal_half_m
         return p
 
 

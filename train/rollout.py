@@ -1,0 +1,175 @@
+"""truss-rollout: an open-loop deployment of one section (or the ring) from a torque table.
+
+    truss-rollout --torque-csv IN.csv --friction-nms C --out OUT.csv [--phi0-deg D] [--device cpu]
+
+IN.csv has the columns t_s,torque_nm: the torque at each V hinge, held from each row's time to
+the next row's; the first row is at t = 0 and the last row's time ends the rollout. A control
+step takes the torque in force at its start. OUT.csv has t_s,phi_rad,phidot_rad_s,latched, one
+row per control step (0.05 s) from t = 0 to the last input time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from kernels.configfile import ConfigError
+from train.cli import UsageError, atomic_write, check_writable, run_main
+
+
+def read_schedule(path: str | Path, columns: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"input CSV not found: {path}")
+    try:
+        with path.open(newline="") as f:
+            rows = [r for r in csv.reader(f) if any(cell.strip() for cell in r)]
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ConfigError(f"{path}: not a readable CSV ({err})") from None
+    if not rows:
+        raise ConfigError(f"{path}: empty CSV (expected the header {','.join(columns)})")
+    header = [c.strip() for c in rows[0]]
+    if header != list(columns):
+        raise ConfigError(f"{path}: header must be {','.join(columns)}, got {','.join(header)!r}")
+    if len(rows) < 2:
+        raise ConfigError(f"{path}: no data rows after the header")
+    times, values = [], []
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != 2:
+            raise ConfigError(f"{path}: line {line}: expected 2 values, got {len(row)}: {','.join(row)!r}")
+        try:
+            t, v = float(row[0]), float(row[1])
+        except ValueError:
+            raise ConfigError(f"{path}: line {line}: not a number in {','.join(row)!r}") from None
+        if not math.isfinite(t) or not math.isfinite(v):
+            raise ConfigError(f"{path}: line {line}: values must be finite, got {','.join(row)!r}")
+        if v < 0.0:
+            raise ConfigError(f"{path}: line {line}: {columns[1]} must be >= 0 (a cable can only pull), got {v!r}")
+        if times and t <= times[-1]:
+            raise ConfigError(f"{path}: line {line}: {columns[0]} must increase, got {t!r} after {times[-1]!r}")
+        times.append(t)
+        values.append(v)
+    if times[0] != 0.0:
+        raise ConfigError(f"{path}: the first row must be at {columns[0]} = 0, got {times[0]!r}")
+    return np.asarray(times), np.asarray(values)
+
+
+def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) -> np.ndarray:
+    """The value in force at the start of every control step from t = 0 to the last time."""
+    n_steps = int(math.floor(times[-1] / control_dt_s + 1e-9))
+    starts = np.arange(n_steps) * control_dt_s
+    return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]
+
+
+def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | None = None,
+                    device: str = "cpu", dtype=None, geometry=None) -> dict:
+    """Run one section open loop; one torque per control step [N m].
+
+    Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
+    (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
+    """
+    import warp as wp
+
+    from kernels import section
+    from kernels.geometry import load_section
+
+    geometry = geometry or load_section()
+    torque = np.asarray(torque_nm_per_step, dtype=np.float64)
+    if torque.ndim != 1 or np.any(~np.isfinite(torque)) or np.any(torque < 0):
+        bad = torque[~np.isfinite(torque) | (torque < 0)]
+        raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
+    model = section.make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
+    state = section.make_state(model, phi0_rad)
+    control = section.make_control(model)
+    n = torque.shape[0]
+    phi, phidot, latched = np.empty(n + 1), np.empty(n + 1), np.zeros(n + 1, dtype=bool)
+    phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
+    for k in range(n):
+        control.torque_nm.fill_(float(torque[k]))
+        section.step(model, state, control)
+        phi[k + 1] = state.phi_rad.numpy()[0]
+        phidot[k + 1] = state.phidot_rad_s.numpy()[0]
+        latched[k + 1] = bool(state.latched.numpy()[0])
+    done = bool(state.latched.numpy()[0])
+    return {
+        "t_s": np.arange(n + 1) * geometry.control_dt_s,
+        "phi_rad": phi, "phidot_rad_s": phidot, "latched": latched,
+        "t_latch_s": float(state.t_latch_s.numpy()[0]) if done else None,
+        "phidot_latch_rad_s": float(state.phidot_latch_rad_s.numpy()[0]) if done else None,
+    }
+
+
+def write_csv(path: Path, columns: dict) -> None:
+    names = list(columns)
+    data = [np.asarray(columns[k]) for k in names]
+    with atomic_write(path) as f:
+        f.write(",".join(names) + "\n")
+        for row in zip(*data):
+            f.write(",".join(f"{int(v)}" if isinstance(v, (bool, np.bool_)) else f"{float(v):.9g}"
+                             for v in row) + "\n")
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser(prog="truss-rollout", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--structure", choices=("section", "ring"), default="section")
+    p.add_argument("--torque-csv", help="section: t_s,torque_nm table (torque at each V hinge)")
+    p.add_argument("--tension-csv", help="ring: t_s,tension_n table (motor tension)")
+    p.add_argument("--friction-nms", type=float, default=None,
+                   help="viscous friction at each V hinge [N m s] (section default 0.001)")
+    p.add_argument("--phi0-deg", type=float, default=None, help="initial fold angle [deg], in (0, 180)")
+    p.add_argument("--sections", type=int, default=None, help="ring: number of sections (>= 3)")
+    p.add_argument("--out", required=True, help="output CSV")
+    p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda[:N]")
+    p.add_argument("--mcap", default=None, help="also log the rollout to this MCAP file")
+    p.add_argument("--mcap-envs", default="0", help="env indices to log (a rollout has env 0 only)")
+    return p.parse_args(argv)
+
+
+def _body(argv):
+    args = _parse(argv)
+    out = check_writable(args.out, "--out")
+    if args.mcap:
+        check_writable(args.mcap, "--mcap")
+    if args.friction_nms is not None and not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
+        raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
+    if args.phi0_deg is not None and not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
+        raise UsageError(f"--phi0-deg must lie in (0, 180), got {args.phi0_deg!r}")
+    if args.structure == "ring":
+        from train.rollout_ring import main_ring
+
+        return main_ring(args, out)
+    if not args.torque_csv:
+        raise UsageError("--torque-csv is required for --structure section")
+    from kernels.geometry import load_section
+
+    geometry = load_section()
+    times, torque = read_schedule(args.torque_csv, ("t_s", "torque_nm"))
+    per_step = sample_per_step(times, torque, geometry.control_dt_s)
+    friction = 0.001 if args.friction_nms is None else args.friction_nms
+    phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+    result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry)
+    write_csv(out, {k: result[k] for k in ("t_s", "phi_rad", "phidot_rad_s", "latched")})
+    if args.mcap:
+        from train.mcap_log import log_section_rollout
+
+        log_section_rollout(args.mcap, geometry, result, torque_nm=per_step, friction_nms=friction,
+                            metadata={"command": "truss-rollout", "torque_csv": str(args.torque_csv)})
+    if result["t_latch_s"] is None:
+        print(f"not latched by t = {result['t_s'][-1]:.2f} s (phi = {result['phi_rad'][-1]:.6f} rad); wrote {out}")
+    else:
+        print(f"latch time {result['t_latch_s']:.4f} s, latch velocity "
+              f"{result['phidot_latch_rad_s']:.5f} rad/s; wrote {out}")
+
+
+def main(argv=None) -> int:
+    return run_main(_body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
