@@ -32,6 +32,11 @@ from kernels.geometry import SectionGeometry
 LATCH_NEWTON_ITERATIONS = 4
 
 
+# fast_math (CUDA only) turns sin, cos, sqrt and division into the hardware approximations;
+# tests/test_section_cuda.py checks the float32 trajectories against float64 on the CPU.
+_KERNEL_OPTIONS = {"enable_backward": False, "fast_math": True}
+
+
 @functools.cache
 def _build(dtype):
     """Warp struct, functions and kernels of the section for one scalar type."""
@@ -100,7 +105,7 @@ def _build(dtype):
             phidot + sixth * (k1v + dtype(2.0) * k2v + dtype(2.0) * k3v + k4v),
         )
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def step_kernel(
         p: Params,
         friction_nms: wp.array(dtype=dtype),
@@ -152,7 +157,7 @@ def _build(dtype):
         phi_rad[i] = x
         phidot_rad_s[i] = v
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def reset_kernel(
         mask: wp.array(dtype=wp.int32),
         phi0_rad: wp.array(dtype=dtype),
@@ -173,7 +178,7 @@ def _build(dtype):
         t_latch_s[i] = dtype(-1.0)
         phidot_latch_rad_s[i] = dtype(0.0)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def inertia_kernel(p: Params, phi: wp.array(dtype=dtype), out: wp.array2d(dtype=dtype)):
         i = wp.tid()
         m, dm, dpsi = inertia_terms(phi[i], p)
