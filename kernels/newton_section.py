@@ -20,21 +20,23 @@ section opens: the top V's middle hinge reads phi - phi0.
 
 The latch is the middle hinges' upper joint limit (phi = phi_d, psi = psi(phi_d)), enforced by
 Steel's unilateral limit rows: the hinge stops dead, as the reduced model's plastic latch.
-Steel integrates in float32 with a first-order scheme: phi agrees with the reduced model to
-about 3e-4 to 6e-4 rad at dt = 5e-4 s.
+Steel integrates in float32 with symplectic Euler, first order: its phi leads the reduced
+model's by about dt/2 * phidot (3e-4 to 9e-4 rad at dt = 5e-4 s on tests/test_section_newton.py's
+schedule), its latch time agrees to about 1 ms and the loops stay closed to 2e-6 m.
 """
 
 from __future__ import annotations
 
 import math
 
+import newton
 import numpy as np
 import warp as wp
 
 from kernels.geometry import SectionGeometry
 
 # Spin inertia of every rod about its own axis [kg m^2]: the thin-rod model has none, but Newton's
-# finalize raises inertias below about 1e-10 to 1e-6 on all axes; 1e-8 changes M by < 1e-4.
+# finalize raises inertias below about 1e-10 to 1e-6 on all axes; 1e-8 changes M by < 1e-5 of it.
 SPIN_INERTIA_KG_M2 = 1.0e-8
 
 # Tolerance [rad] below phi_d at which the limit row counts as engaged (latched).
@@ -86,8 +88,6 @@ def add_section(builder, geometry: SectionGeometry, phi0_rad: float, friction_nm
     Keys "top", "bottom", "diagonal": joint index of each V's middle hinge, whose coordinate is
     phi - phi0 (top, bottom) or psi - psi0 (diagonal).
     """
-    import newton
-
     g = geometry
     P = section_points(g, phi0_rad)
     m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
@@ -126,7 +126,7 @@ def add_section(builder, geometry: SectionGeometry, phi0_rad: float, friction_nm
                                                   child_xform=rel(hinge_pt, rc), axis=wp.vec3(*-z_axis),
                                                   limit_upper=q_latch_phi, **hinge)
         tree.append(middle[name])
-        closures.append((right, rc, p1, "revolute"))
+        closures.append((right, rc, p1))
 
     # Diagonal V: its plane is spanned by the chord A0-B1 and y; the fold axis is its normal.
     chord = P["B1"] - P["A0"]
@@ -139,7 +139,7 @@ def add_section(builder, geometry: SectionGeometry, phi0_rad: float, friction_nm
     tree.append(builder.add_joint_d6(-1, lower, parent_xform=_tf(P["A0"]), child_xform=rel("A0", loc),
                                      angular_axes=[dof(axis=wp.vec3(*y_axis), **free),
                                                    dof(axis=wp.vec3(*fold), **free)]))
-    # Rotating the lower half toward the upper one about y x chord opens psi: q = psi - psi0.
+    # The relative rotation of the halves about chord x y is pi - psi: the axis y x chord gives q = psi - psi0.
     middle["diagonal"] = builder.add_joint_revolute(lower, upper, parent_xform=rel("Hd", loc),
                                                     child_xform=rel("Hd", upc), axis=wp.vec3(*fold),
                                                     limit_upper=q_latch_psi, **hinge)
@@ -147,7 +147,7 @@ def add_section(builder, geometry: SectionGeometry, phi0_rad: float, friction_nm
     builder.add_articulation(tree, label="section")
 
     # Loop closures at the right vertical (outside the articulation).
-    for body, centre, point, kind in closures:
+    for body, centre, point in closures:
         kw = dict(parent_xform=_tf(P[point] - vr_c), child_xform=rel(point, centre))
         builder.add_joint_revolute(vr, body, axis=wp.vec3(*z_axis), **kw)
     builder.add_joint_ball(vr, upper, parent_xform=_tf(P["B1"] - vr_c), child_xform=rel("B1", upc))
@@ -195,14 +195,12 @@ def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, frict
         - phi_rad, phidot_rad_s (worlds, steps + 1): phi and its rate at those instants, read from
           the top V's middle hinge;
         - t_latch_s (worlds,): latch time (-1 if none), the crossing of phi_d placed on the free
-          trajectory of the last step before the limit row stopped the hinge;
+          motion of the step in which the top or bottom V's limit row stopped its hinge;
         - phi_early_rad, phidot_early_rad_s (worlds,): the last substep's phi and rate with
           phi_d - phi >= EARLY_LATCH_RAD, the multibody's reliable latch-velocity reading;
         - closure_gap_m (worlds,): the largest anchor gap of the loop-closing joints, sampled at
           the control instants.
     """
-    import newton
-
     g = geometry
     torque = np.atleast_2d(np.asarray(torque_nm_per_step, dtype=np.float64))
     num_worlds, num_steps = torque.shape
@@ -227,6 +225,11 @@ def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, frict
     hinges = np.asarray(hinges)
     q_start, qd_start = model.joint_q_start.numpy(), model.joint_qd_start.numpy()
     top_q, top_qd, hinge_dofs = q_start[hinges[:, 0]], qd_start[hinges[:, 0]], qd_start[hinges]
+    # The latch is the top or bottom V reaching its limit. The diagonal's own limit engages a few
+    # ms early: near straight psi is 78 rad per metre of width, and Steel's 12 PGS iterations leave
+    # the loops ~1e-5 m of give under the latch impulse (48 iterations halve the lead).
+    phi_q = q_start[hinges[:, :2]]
+    phi_upper = model.joint_limit_upper.numpy()[hinge_dofs[:, :2]]
 
     solver = newton.solvers.SolverSteel(model, **{**solver_kwargs, "enable_joint_limits": True})
     s0, s1 = model.state(), model.state()
@@ -252,7 +255,8 @@ def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, frict
             qd = s0.joint_qd.numpy()[top_qd]
             early = (t_latch < 0.0) & (q <= phi_d - EARLY_LATCH_RAD)
             phi_early[early], phidot_early[early] = q[early], qd[early]
-            newly = (t_latch < 0.0) & (q >= phi_d - LATCH_TOL_RAD)
+            at_limit = (s0.joint_q.numpy()[phi_q] >= phi_upper - LATCH_TOL_RAD).any(axis=1)
+            newly = (t_latch < 0.0) & at_limit
             if newly.any():
                 # The limit row stops the hinge inside this step: place the crossing on the
                 # free motion from the previous state.
