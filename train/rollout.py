@@ -67,8 +67,12 @@ def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) 
 
 
 def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | None = None,
-                    device: str = "cpu", dtype=None, geometry=None) -> dict:
+                    device: str = "cpu", dtype=None, geometry=None, on_step=None) -> dict:
     """Run one section open loop; one torque per control step [N m].
+
+    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
+    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
+    a logger that writes as it is called keeps everything up to an interruption.
 
     Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
     (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
@@ -89,12 +93,18 @@ def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | N
     n = torque.shape[0]
     phi, phidot, latched = np.empty(n + 1), np.empty(n + 1), np.zeros(n + 1, dtype=bool)
     phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
+    dt = geometry.control_dt_s
+    if on_step:
+        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
     for k in range(n):
         control.torque_nm.fill_(float(torque[k]))
         section.step(model, state, control)
         phi[k + 1] = state.phi_rad.numpy()[0]
         phidot[k + 1] = state.phidot_rad_s.numpy()[0]
         latched[k + 1] = bool(state.latched.numpy()[0])
+        if on_step:
+            on_step(k + 1, (k + 1) * dt, phi[k + 1:k + 2], phidot[k + 1:k + 2], torque[k:k + 1],
+                    latched[k + 1:k + 2])
     done = bool(state.latched.numpy()[0])
     return {
         "t_s": np.arange(n + 1) * geometry.control_dt_s,

@@ -1,0 +1,92 @@
+"""The paper's actor (Tables 2-4) as an rsl-rl model.
+
+    obs -> Linear(n, 32) -> act -> { mean path: Linear(32, 16) -> act -> Linear(16, 1) -> mean output
+                                   { std path:  Linear(32, 16) -> act -> Linear(16, 1) -> std output
+
+Output activations (Table 4), with the scaling layer read as y = s (tanh(z) + 1), so that the
+output spans (0, 2 s) and stays positive:
+- "tanh_scaled" with scale 0.5: the mean command lies in (0, 1), inside the feasible torque
+  range u = u_max a; with scale 0.1 (0.05) the std lies in (0, 0.2) ((0, 0.1), the paper's
+  "[0...0.1]" for case 6);
+- "softplus": log(1 + e^z), positive and unbounded (the env clips a to [0, 1]).
+
+The network returns [..., 2, 1] (mean, std), the layout of rsl-rl's
+HeteroscedasticGaussianDistribution with std_type "scalar"; the exported policy returns the mean.
+"""
+
+from __future__ import annotations
+
+import torch
+from rsl_rl.models import MLPModel
+from rsl_rl.utils import resolve_nn_activation
+from torch import nn
+
+OUTPUTS = ("tanh_scaled", "softplus")
+
+
+class ScaledTanh(nn.Module):
+    def __init__(self, scale: float):
+        super().__init__()
+        self.scale = float(scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.scale * (torch.tanh(x) + 1.0)
+
+
+def output_activation(kind: str, scale: float) -> nn.Module:
+    if kind == "tanh_scaled":
+        return ScaledTanh(scale)
+    if kind == "softplus":
+        return nn.Softplus()
+    raise ValueError(f"unknown actor output activation {kind!r} (known: {', '.join(OUTPUTS)})")
+
+
+class TwoHeadNet(nn.Module):
+    """A shared layer and two heads, output stacked as [..., 2, 1]."""
+
+    def __init__(self, input_dim, shared_dim, head_dim, activation, mean_output, mean_scale,
+                 std_output, std_scale, init_std):
+        super().__init__()
+        self.shared = nn.Sequential(nn.Linear(input_dim, shared_dim), resolve_nn_activation(activation))
+        self.mean_head = nn.Sequential(nn.Linear(shared_dim, head_dim), resolve_nn_activation(activation),
+                                       nn.Linear(head_dim, 1), output_activation(mean_output, mean_scale))
+        self.std_head = nn.Sequential(nn.Linear(shared_dim, head_dim), resolve_nn_activation(activation),
+                                      nn.Linear(head_dim, 1), output_activation(std_output, std_scale))
+        # Start from a mid-range command and the requested spread, whatever the state: the mean
+        # head's last layer is shrunk, the std head's last layer is set to give init_std.
+        with torch.no_grad():
+            self.mean_head[2].weight.mul_(0.1)
+            self.mean_head[2].bias.fill_(_inverse(mean_output, mean_scale, 0.5 if mean_output == "tanh_scaled"
+                                                  else 0.3))
+            self.std_head[2].weight.zero_()
+            self.std_head[2].bias.fill_(_inverse(std_output, std_scale, init_std))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.shared(x)
+        return torch.stack((self.mean_head(z), self.std_head(z)), dim=-2)
+
+
+def _inverse(kind: str, scale: float, y: float) -> float:
+    """The pre-activation that gives output y (clamped into the output's open range)."""
+    if kind == "tanh_scaled":
+        r = min(max(y / scale - 1.0, -0.999), 0.999)
+        return float(torch.atanh(torch.tensor(r)))
+    return float(torch.log(torch.expm1(torch.tensor(max(y, 1e-4)))))
+
+
+class PaperActor(MLPModel):
+    """rsl-rl actor with the paper's two-head network (select it as "envs.actor:PaperActor")."""
+
+    def __init__(self, obs, obs_groups, obs_set, output_dim, shared_dim: int = 32, head_dim: int = 16,
+                 activation: str = "tanh", mean_output: str = "tanh_scaled", mean_scale: float = 0.5,
+                 std_output: str = "tanh_scaled", std_scale: float = 0.1, init_std: float = 0.1,
+                 obs_normalization: bool = True, distribution_cfg: dict | None = None):
+        if output_dim != 1:
+            raise ValueError(f"the paper's actor commands one torque, got output_dim = {output_dim}")
+        distribution_cfg = distribution_cfg or {
+            "class_name": "HeteroscedasticGaussianDistribution", "std_type": "scalar", "init_std": init_std}
+        super().__init__(obs, obs_groups, obs_set, output_dim, hidden_dims=(shared_dim,),
+                         activation=activation, obs_normalization=obs_normalization,
+                         distribution_cfg=distribution_cfg)
+        self.mlp = TwoHeadNet(self.obs_dim, shared_dim, head_dim, activation, mean_output, mean_scale,
+                              std_output, std_scale, init_std)

@@ -1,0 +1,99 @@
+"""Deterministic evaluation of a policy on the section: one env per friction, one full episode.
+
+`policy` maps the actor observation [n, obs_dim] to the normalized command a [n, 1] (a trained
+actor's mean, a TorchScript file, or any controller); u = u_max clip(a, 0, 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from envs.cases import Case
+from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, SectionDeployEnv
+from kernels.section import psi_rad
+
+
+@dataclass
+class Deployment:
+    """One evaluated episode at one friction."""
+
+    friction_nms: float
+    latched: bool
+    t_latch_s: float  # nan if it never latched
+    latch_velocity_rad_s: float  # nan if it never latched
+    peak_torque_nm: float
+    control_energy_j: float  # work of the three hinge torques, sum u (2 dphi + dpsi)
+    episode_return: float  # unscaled reward sum
+    success: bool
+    t_s: np.ndarray
+    phi_rad: np.ndarray
+    phidot_rad_s: np.ndarray
+    torque_nm: np.ndarray  # applied in the step that ends at t_s[k + 1]
+    reward: np.ndarray
+
+    def summary(self) -> dict:
+        return {k: getattr(self, k) for k in ("friction_nms", "latched", "t_latch_s", "latch_velocity_rad_s",
+                                              "peak_torque_nm", "control_energy_j", "episode_return", "success")}
+
+
+def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
+    """<= 1 exactly when the success criterion holds; lower is better (used to keep the best policy).
+
+    The larger of |t_latch - t_d| / 0.5 s and (cost 3 only) v_latch / 0.1 rad/s; an env that never
+    latches scores 10 plus how far it stopped short of straight.
+    """
+    if not d.latched:
+        return 10.0 + float(math.pi - d.phi_rad[-1])
+    timing = abs(d.t_latch_s - deploy_time_s) / SUCCESS_TIME_TOL_S
+    return max(timing, d.latch_velocity_rad_s / SUCCESS_VELOCITY_RAD_S) if cost == 3 else timing
+
+
+@torch.no_grad()
+def evaluate(policy, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None,
+             on_step=None) -> list[Deployment]:
+    """One deterministic episode per friction. `on_step(k, t_s, phi, phidot, torque_nm, reward,
+    latched)` (arrays over the envs) is called at t = 0 and after every control step, as it runs."""
+    frictions = [float(c) for c in frictions_nms]
+    env = SectionDeployEnv(case, len(frictions), device=device, geometry=geometry, friction_nms=frictions,
+                           phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+                           auto_reset=False)
+    g = env.geometry
+    steps = env.max_episode_length
+    n = len(frictions)
+    phi = np.empty((steps + 1, n))
+    phidot = np.empty((steps + 1, n))
+    torque = np.empty((steps, n))
+    reward = np.empty((steps, n))
+    obs = env.get_observations()
+    phi[0], phidot[0] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
+    t_latch = np.full(n, math.nan)
+    v_latch = np.full(n, math.nan)
+    if on_step:
+        on_step(0, 0.0, phi[0], phidot[0], np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
+    for k in range(steps):
+        action = policy(obs["policy"])
+        obs, r, done, _ = env.step(action.reshape(n, 1))
+        torque[k] = env.torque.cpu().numpy()
+        reward[k] = r.cpu().numpy() / env.reward_scale
+        phi[k + 1], phidot[k + 1] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
+        latched_now = env.latched_i32.cpu().numpy() != 0
+        newly = latched_now & np.isnan(t_latch)
+        t_latch[newly] = env.t_latch.cpu().numpy()[newly]
+        v_latch[newly] = env.v_latch.cpu().numpy()[newly]
+        if on_step:
+            on_step(k + 1, (k + 1) * env.dt, phi[k + 1], phidot[k + 1], torque[k], reward[k], latched_now)
+    t = np.arange(steps + 1) * env.dt
+    out = []
+    for i, c in enumerate(frictions):
+        psi = psi_rad(g, phi[:, i])
+        energy = float(np.sum(torque[:, i] * (2 * np.diff(phi[:, i]) + np.diff(psi))))
+        d = Deployment(c, not math.isnan(t_latch[i]), float(t_latch[i]), float(v_latch[i]),
+                       float(torque[:, i].max()), energy, float(reward[:, i].sum()), False, t,
+                       phi[:, i].copy(), phidot[:, i].copy(), torque[:, i].copy(), reward[:, i].copy())
+        d.success = deployment_score(d, case.cost, g.deploy_time_s) <= 1.0
+        out.append(d)
+    return out

@@ -1,0 +1,174 @@
+"""rsl-rl VecEnv over the batched Warp section kernel.
+
+Observations (a TensorDict of groups):
+- "policy": [phi_rad, phidot_rad_s] as in the paper (with t_s appended if the case asks for it);
+- "critic": [phi_rad, phidot_rad_s, t_s / episode_s]: the value of a fixed-deadline task depends
+  on time, which the actor need not see.
+Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1).
+Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`); finished
+envs are reset inside `step`, and their latch time, latch velocity and success are logged.
+
+The kernel's state arrays are Warp arrays viewed by torch with no copy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+from tensordict import TensorDict
+
+import kernels  # noqa: F401  (quiet Warp)
+from envs.cases import Case
+from envs.rewards import COSTS
+from kernels import section
+from kernels.geometry import SectionGeometry, load_section
+
+# Success, for the cost-3 cases: latch within t_d +- 0.5 s at no more than 0.1 rad/s.
+SUCCESS_TIME_TOL_S = 0.5
+SUCCESS_VELOCITY_RAD_S = 0.1
+
+
+def warp_device(torch_device) -> str:
+    dev = torch.device(torch_device)
+    if dev.type == "cuda":
+        return f"cuda:{dev.index if dev.index is not None else torch.cuda.current_device()}"
+    if dev.type != "cpu":
+        raise ValueError(f"unsupported device {torch_device!r} (cpu or cuda[:N])")
+    return "cpu"
+
+
+class SectionDeployEnv:
+    """N sections deployed in parallel under one case's reward (an rsl_rl.env.VecEnv)."""
+
+    num_actions = 1
+
+    def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
+                 geometry: SectionGeometry | None = None, friction_nms=None, phi0_range_rad=None,
+                 auto_reset: bool = True):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.case = case
+        self.geometry = geometry or load_section()
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.wp_device = warp_device(device)
+        if self.device.type == "cuda":  # Warp launches on torch's stream: no sync between them
+            wp.set_stream(wp.stream_from_torch(torch.cuda.current_stream(self.device)), device=self.wp_device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        g = self.geometry
+        self.max_episode_length = g.episode_steps
+        self.dt = g.control_dt_s
+        self.cfg = {"case": case.raw, "num_envs": num_envs}
+
+        friction = case.friction_nms if friction_nms is None else friction_nms
+        self.model = section.make_model(g, num_envs, friction, device=self.wp_device)
+        self.state = section.make_state(self.model)
+        self.control = section.make_control(self.model)
+        self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
+        self.friction_range_nms = None  # (low, high) while a curriculum draws frictions
+
+        t = wp.to_torch
+        self.phi, self.phidot = t(self.state.phi_rad), t(self.state.phidot_rad_s)
+        self.latched_i32, self.step_count = t(self.state.latched), t(self.state.step_count)
+        self.t_latch, self.v_latch = t(self.state.t_latch_s), t(self.state.phidot_latch_rad_s)
+        self.torque, self.friction = t(self.control.torque_nm), t(self.model.friction_nms)
+        self.phi0 = torch.full((num_envs,), g.phi0_rad, device=self.device)
+        self.phi0_wp = wp.from_torch(self.phi0)
+        self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
+        self.reset_mask_wp = wp.from_torch(self.reset_mask)
+        self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self.last_u_n = torch.zeros(num_envs, device=self.device)
+
+        r = case.reward
+        f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
+        self.reward_fn = COSTS[case.cost]
+        self.reward_args = dict(deploy_time_s=g.deploy_time_s, phi_d_rad=g.phi_latch_rad, q1=f(r["q1"]),
+                                q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]), t_switch_s=r["t_switch_s"],
+                                constant=r["constant"])
+        self.reward_scale = r["scale"]
+        self.actor_time = bool(case.observation.get("actor_time"))
+        self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
+        self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
+
+    # --- curriculum and resets ---------------------------------------------------------------
+    def set_friction_range(self, low_nms: float, high_nms: float) -> None:
+        """Draw each env's friction uniformly from [low, high] at its next reset."""
+        if not (0.0 <= low_nms <= high_nms) or not math.isfinite(high_nms):
+            raise ValueError(f"friction range must satisfy 0 <= low <= high, got [{low_nms}, {high_nms}]")
+        self.friction_range_nms = (float(low_nms), float(high_nms))
+
+    def _uniform(self, n, low, high):
+        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+
+    def _reset(self, done: torch.Tensor) -> None:
+        n = int(done.sum())
+        if n == 0:
+            return
+        lo, hi = self.phi0_range_rad
+        self.phi0[done] = self._uniform(n, lo, hi) if hi > lo else lo
+        if self.friction_range_nms is not None:
+            self.friction[done] = self._uniform(n, *self.friction_range_nms)
+        self.reset_mask.copy_(done.to(torch.int32))
+        section.reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
+        self.episode_length_buf[done] = 0
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue these envs exactly (checkpoints, resume)."""
+        names = ("phi", "phidot", "latched_i32", "step_count", "t_latch", "v_latch", "friction", "phi0",
+                 "episode_length_buf")
+        out = {n: getattr(self, n).clone() for n in names}
+        out["generator"] = self.generator.get_state()
+        out["friction_range_nms"] = self.friction_range_nms
+        return out
+
+    def load_state_dict(self, saved: dict) -> None:
+        for name, value in saved.items():
+            if name == "generator":
+                self.generator.set_state(value)
+            elif name == "friction_range_nms":
+                self.friction_range_nms = value
+            else:
+                getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
+
+    # --- the VecEnv interface ----------------------------------------------------------------
+    @property
+    def t_s(self) -> torch.Tensor:
+        return self.episode_length_buf.to(torch.float32) * self.dt
+
+    def get_observations(self) -> TensorDict:
+        t = self.t_s
+        policy = torch.stack([self.phi, self.phidot, t] if self.actor_time else [self.phi, self.phidot], dim=-1)
+        critic = torch.stack([self.phi, self.phidot, t / self.geometry.episode_s], dim=-1)
+        return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
+
+    def step(self, actions: torch.Tensor):
+        u_n = torch.clamp(actions[:, 0], 0.0, 1.0)
+        self.torque.copy_(u_n * self.geometry.u_max_nm)
+        section.step(self.model, self.state, self.control)
+        self.episode_length_buf += 1
+        latched = self.latched_i32 != 0
+        t = self.t_s
+        reward = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=self.phi, phidot=self.phidot,
+                                phi0_rad=self.phi0, **self.reward_args) * self.reward_scale
+        self.last_u_n = u_n
+        time_outs = self.episode_length_buf >= self.max_episode_length
+        extras = {"time_outs": time_outs, "log": {}}
+        if bool(time_outs.any()):
+            extras["log"] = self.episode_statistics(time_outs)
+        if self.auto_reset:
+            self._reset(time_outs)
+        return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def episode_statistics(self, done: torch.Tensor) -> dict:
+        """Latch time, latch velocity and success over the envs that finish now."""
+        latched = self.latched_i32[done] != 0
+        t_latch, v_latch = self.t_latch[done], self.v_latch[done]
+        timing_ok = latched & ((t_latch - self.geometry.deploy_time_s).abs() <= SUCCESS_TIME_TOL_S)
+        success = timing_ok & (v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
+        log = {"/deploy/latched": latched.float().mean(), "/deploy/success": success.float().mean()}
+        if bool(latched.any()):
+            log["/deploy/latch_time_s"] = t_latch[latched].mean()
+            log["/deploy/latch_velocity_rad_s"] = v_latch[latched].mean()
+        return log

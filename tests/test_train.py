@@ -1,0 +1,151 @@
+"""truss-train end to end on the CPU: a real short run, the best-policy rule, the exports, the cases."""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file
+from train import evaluate as truss_eval
+from train import train as truss_train
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """Case 3 (the working form), 256 envs, a few dozen iterations: about half a minute here."""
+    out = tmp_path_factory.mktemp("run") / "case3"
+    argv = ["--case", "3", "--num-envs", "256", "--iterations", "40", "--seed", "1", "--out", str(out), "--quiet"]
+    assert truss_train.main(argv) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def history(out):
+    data = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
+    return data
+
+
+def test_short_training_improves_reward_and_latch_timing(short_run):
+    out, summary = short_run
+    h = history(out)
+    returns = h["mean_return"][~np.isnan(h["mean_return"])]
+    assert returns[-5:].mean() > returns[:5].mean() + 50, "the mean episode return must rise"
+    before = summary["initial_evaluation"]["deployments"][0]
+    after = summary["best"]["deployments"][0]
+    # the untrained actor (mid-range command) latches far too early; training moves it toward 10 s
+    assert before["latched"] and before["t_latch_s"] < 5.0
+    assert after["latched"] and abs(after["t_latch_s"] - 10.0) < abs(before["t_latch_s"] - 10.0) - 2.0
+    assert after["latch_velocity_rad_s"] < before["latch_velocity_rad_s"]
+
+
+def test_best_policy_is_kept_by_deterministic_evaluation(short_run):
+    out, summary = short_run
+    h = history(out)
+    best_row = int(np.nanargmin(h["eval_score"]))
+    assert summary["best"]["iteration"] == int(h["iteration"][best_row])
+    assert summary["best"]["score"] == pytest.approx(h["eval_score"][best_row], rel=1e-5)
+    # the exported policy, run by truss-eval, deploys exactly as the evaluation that chose it
+    policy, _ = truss_eval.load_policy(out / "exported" / "policy.pt")
+    from envs.evaluate import evaluate
+
+    d = evaluate(lambda obs: policy(obs), load_case(3), [0.001])[0]
+    assert d.t_latch_s == pytest.approx(summary["best"]["deployments"][0]["t_latch_s"], abs=1e-5)
+
+
+def test_exported_torchscript_and_onnx_match_the_runner_policy(short_run):
+    import onnx
+    from onnx.reference import ReferenceEvaluator
+
+    out, _ = short_run
+    meta = json.loads((out / "exported" / "policy.json").read_text())
+    assert meta["inputs"] == ["phi_rad", "phidot_rad_s"] and meta["u_max_nm"] == 0.002
+    best = torch.load(out / "model_best.pt", weights_only=False)
+    from envs.actor import PaperActor
+    from tensordict import TensorDict
+
+    obs = torch.stack([torch.linspace(0.17, math.pi, 64), torch.linspace(0.0, 0.8, 64)], dim=-1)
+    td = TensorDict({"policy": obs}, batch_size=[64])
+    case = load_case(3)
+    actor = PaperActor(td, {"actor": ["policy"]}, "actor", 1, **{k: v for k, v in case.actor.items() if v is not None})
+    actor.load_state_dict(best["actor_state_dict"])
+    actor.eval()
+    expected = actor(td).detach().numpy()
+    scripted = torch.jit.load(str(out / "exported" / "policy.pt"))(obs).detach().numpy()
+    np.testing.assert_allclose(scripted, expected, rtol=1e-6, atol=1e-7)
+    session = ReferenceEvaluator(onnx.load(str(out / "exported" / "policy.onnx")))
+    (onnx_out,) = session.run(None, {"obs": obs.numpy()})
+    np.testing.assert_allclose(onnx_out, expected, rtol=1e-5, atol=1e-6)
+    assert np.all((expected > 0) & (expected < 1)), "tanh + scaling(0.5) keeps the command in (0, 1)"
+
+
+def test_truss_eval_reports_and_plots(short_run, tmp_path, capsys):
+    out, _ = short_run
+    js, plots = tmp_path / "eval.json", tmp_path / "plots"
+    argv = ["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.0005,0.001,0.0015",
+            "--json", str(js), "--plots", str(plots)]
+    assert truss_eval.main(argv) == 0
+    result = json.loads(js.read_text())
+    assert [d["friction_nms"] for d in result["deployments"]] == [0.0005, 0.001, 0.0015]
+    text = capsys.readouterr().out
+    assert "latch s" in text and "peak torque" in text
+    assert sorted(p.name for p in plots.iterdir()) == ["case3_state_torque.png", "reward_vs_episode.png"]
+    # less friction deploys faster: the paper's case 4 against case 5
+    t = [d["t_latch_s"] for d in result["deployments"] if d["latched"]]
+    assert t == sorted(t)
+
+
+@pytest.mark.parametrize("paper_form", [False, True])
+@pytest.mark.parametrize("number", CASE_NUMBERS)
+def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form):
+    case = load_case(number, paper_form=paper_form)
+    assert case.number == number and case.paper_form == (paper_form or case.variant_note is None)
+    trainer = truss_train.Trainer(truss_train.build_parser().parse_args(
+        ["--case", str(number), "--num-envs", "8", "--iterations", "1", "--steps-per-env", "4",
+         "--out", str(tmp_path / "run"), "--quiet"] + (["--paper-form"] if paper_form else [])))
+    trainer.runner.learn(1)
+    assert trainer.runner.current_learning_iteration == 1
+    assert (tmp_path / "run" / "model_best.pt").is_file()
+
+
+def test_paper_form_and_variant_differ_only_where_documented():
+    paper, variant = load_case(3, paper_form=True), load_case(3)
+    assert paper.reward["constant"] == "one" and variant.reward["constant"] == "indicator"
+    assert variant.variant_note and "indicator" in variant.variant_note
+    assert {k: v for k, v in paper.reward.items() if k != "constant"} == \
+           {k: v for k, v in variant.reward.items() if k != "constant"}
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--case", "12", "--num-envs", "8"], "unknown case 12"),
+    (["--num-envs", "8"], "--case is required"),
+    (["--case", "3", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+    (["--case", "3", "--num-envs", "-5"], "--num-envs must be >= 1, got -5"),
+    (["--case", "3", "--num-envs", "8", "--init-from", "nope.pt"], "--init-from checkpoint not found: nope.pt"),
+    (["--case", "3", "--num-envs", "8", "--set", "ppo.learning_rat=0.1"], "unknown key ppo.learning_rat"),
+    (["--case", "3", "--num-envs", "8", "--set", "ppo.gamma=2"], "ppo.gamma must be <= 1"),
+    (["--case", "3", "--num-envs", "8", "--friction-curriculum", "0.002,0.001"], "--friction-curriculum"),
+    (["--case", "3", "--num-envs", "8", "--friction-nms", "-1"], "--friction-nms must be finite and >= 0"),
+])
+def test_bad_input_fails_before_any_work(tmp_path, capsys, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    assert truss_train.main(argv + ["--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
+
+
+def test_case_file_with_unknown_key_is_refused(tmp_path, capsys):
+    src = load_case(3).source
+    bad = tmp_path / "mycase.toml"
+    bad.write_text(open(src).read().replace("[reward]", "[reward]\nq3 = [1.0, 1.0]"))
+    with pytest.raises(ConfigError, match=r"unknown key reward.q3"):
+        load_case_file(bad)
+    assert truss_train.main(["--case-file", str(bad), "--num-envs", "8", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown key reward.q3" in capsys.readouterr().err
+    typo = tmp_path / "typo.toml"
+    typo.write_text(open(src).read().replace("cost = 3", "cost = 4"))
+    with pytest.raises(ConfigError, match=r"case.cost must be one of 1, 2, 3, got 4"):
+        load_case_file(typo)
+    shutil.rmtree(tmp_path)

@@ -1,0 +1,55 @@
+"""PNG plots of what the paper plots: state and torque against time, reward against episode."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_section_deployments(deployments, out_dir: Path, case) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, (ax_phi, ax_v, ax_u) = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for d in deployments:
+        label = f"c = {d.friction_nms:g} N m s" + (f", latch {d.t_latch_s:.2f} s @ {d.latch_velocity_rad_s:.3f} rad/s"
+                                                  if d.latched else ", no latch")
+        ax_phi.plot(d.t_s, np.degrees(d.phi_rad), label=label)
+        ax_v.plot(d.t_s, d.phidot_rad_s)
+        ax_u.step(d.t_s[:-1], d.torque_nm * 1e3, where="post")
+    ax_phi.axvline(10.0, color="k", lw=0.8, ls="--")
+    ax_phi.set_ylabel("phi [deg]")
+    ax_phi.legend(fontsize=8)
+    ax_phi.set_title(f"case {case.number}{' (paper form)' if case.paper_form else ''}: state and torque")
+    ax_v.set_ylabel("phidot [rad/s]")
+    ax_u.set_ylabel("torque u [mN m]")
+    ax_u.set_xlabel("t [s]")
+    for ax in (ax_phi, ax_v, ax_u):
+        ax.grid(alpha=0.3)
+    path = out_dir / f"case{case.number}_state_torque.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
+
+
+def plot_training_history(history_csv: Path, out_dir: Path) -> Path:
+    with history_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    episodes = np.array([float(r["episodes"]) for r in rows])
+    ret = np.array([float(r["mean_return"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(episodes, ret)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("mean episode return")
+    ax.set_title("reward against episode")
+    ax.grid(alpha=0.3)
+    path = out_dir / "reward_vs_episode.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

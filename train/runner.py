@@ -1,0 +1,114 @@
+"""rsl-rl's on-policy loop with what a deployment study needs around each iteration.
+
+`TrussRunner.learn` is rsl-rl's `OnPolicyRunner.learn` loop (rollout, returns, PPO update,
+TensorBoard scalars) with three additions: every value from the env is checked to be finite
+(a NaN stops the run naming env, step and value), `hooks.before_iteration` /
+`hooks.after_iteration` run around each iteration (curriculum, deterministic evaluation,
+checkpoints, the progress line), and a SIGINT or SIGTERM ends the run cleanly after the
+iteration in progress.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import signal
+import time
+
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN or inf in the state, action or reward."""
+
+
+class Interrupted(Exception):
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def check_finite(name: str, tensor: torch.Tensor, it: int, step: int) -> None:
+    bad = ~torch.isfinite(tensor)
+    if bool(bad.any()):
+        index = bad.nonzero()[0]
+        env = int(index[0])
+        value = tensor[tuple(index.tolist())].item()
+        raise NonFiniteError(f"non-finite {name} {value} in env {env} at iteration {it}, step {step}")
+
+
+class TrussRunner(OnPolicyRunner):
+    def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, hooks):
+        with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the run.json has them
+            super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        self.hooks = hooks
+        self.stop_signal: int | None = None
+
+    def _on_signal(self, signum, _frame):
+        if self.stop_signal is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.stop_signal = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after the current iteration", flush=True)
+
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self._learn(num_learning_iterations)
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            if self.logger.writer is not None:
+                self.logger.writer.flush()
+                self.logger.writer.close()
+                self.logger.writer = None
+
+    def _learn(self, num_learning_iterations: int) -> None:
+        obs = self.env.get_observations().to(self.device)
+        self.alg.train_mode()
+        self.logger.init_logging_writer()
+        start_it = self.current_learning_iteration
+        total_it = start_it + num_learning_iterations
+        steps = self.cfg["num_steps_per_env"]
+        for it in range(start_it, total_it):
+            self.hooks.before_iteration(it)
+            start = time.time()
+            episode_logs = []
+            with torch.inference_mode():
+                for step in range(steps):
+                    actions = self.alg.act(obs)
+                    check_finite("action", actions, it, step)
+                    obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
+                    check_finite("reward", rewards, it, step)
+                    for group in obs.keys():
+                        check_finite(f"observation '{group}'", obs[group], it, step)
+                    obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+                    self.alg.process_env_step(obs, rewards, dones, extras)
+                    self.logger.process_env_step(rewards, dones, extras, None)
+                    if extras.get("log"):
+                        episode_logs.append({k: float(v) for k, v in extras["log"].items()})
+                collect_time = time.time() - start
+                start = time.time()
+                self.alg.compute_returns(obs)
+            loss_dict = self.alg.update()
+            learn_time = time.time() - start
+            self.current_learning_iteration = it + 1  # a checkpoint saved now resumes at it + 1
+            with contextlib.redirect_stdout(io.StringIO()):  # our progress line replaces its block
+                self.logger.log(it=it, start_it=start_it, total_it=total_it, collect_time=collect_time,
+                                learn_time=learn_time, loss_dict=loss_dict, learning_rate=self.alg.learning_rate,
+                                action_std=self.alg.get_policy().output_std, rnd_weight=None)
+            stop = self.hooks.after_iteration(it, total_it, collect_time + learn_time, episode_logs)
+            if self.stop_signal is not None:
+                raise Interrupted(self.stop_signal)
+            if stop:
+                break
+
+    # --- whole-run state: model, optimizer, normalizers, env and RNGs -------------------------
+    def save(self, path: str, infos: dict | None = None) -> None:
+        saved = self.alg.save()
+        saved["iter"] = self.current_learning_iteration
+        saved["infos"] = infos
+        tmp = f"{path}.tmp{os.getpid()}"
+        torch.save(saved, tmp)
+        os.replace(tmp, path)  # a crash while saving never leaves a corrupt checkpoint
