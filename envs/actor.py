@@ -11,17 +11,55 @@ output spans (0, 2 s) and stays positive:
 - "softplus": log(1 + e^z), positive and unbounded (the env clips a to [0, 1]).
 
 The network returns [..., 2, 1] (mean, std), the layout of rsl-rl's
-HeteroscedasticGaussianDistribution with std_type "scalar"; the exported policy returns the mean.
+HeteroscedasticGaussianDistribution with std_type "scalar".
+
+The deterministic command (evaluation, export) is the expected applied command E[clip(a, 0, 1)]
+for a ~ N(mean, std), not the bare mean. The env can only apply clip(a, 0, 1): near straight the
+trained command is small (about u/c = 0.05), the same size as the exploration noise, and the
+stochastic policy that PPO improves gets its push from the noise's clipped positive half. Its
+bare mean there is near zero and stalls the deterministic deployment short of the latch; the
+expected clipped command is what the stochastic policy applies on average, and equals the mean
+wherever the mean is well inside (0, 1) with small std.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from rsl_rl.models import MLPModel
+from rsl_rl.modules.distribution import HeteroscedasticGaussianDistribution
 from rsl_rl.utils import resolve_nn_activation
 from torch import nn
 
 OUTPUTS = ("tanh_scaled", "softplus")
+
+
+def expected_clipped(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """E[clip(X, 0, 1)] for X ~ N(mean, std), in closed form (exportable: erf and exp only)."""
+    std = torch.clamp(std, min=1e-6)
+    alpha, beta = -mean / std, (1.0 - mean) / std
+    cdf = lambda x: 0.5 * (1.0 + torch.erf(x / math.sqrt(2.0)))  # noqa: E731
+    pdf = lambda x: torch.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)  # noqa: E731
+    return mean * (cdf(beta) - cdf(alpha)) + std * (pdf(alpha) - pdf(beta)) + (1.0 - cdf(beta))
+
+
+class ExpectedClippedCommand(nn.Module):
+    """From the network's [..., 2, 1] (mean, std) to the expected applied command [..., 1]."""
+
+    def forward(self, mlp_output: torch.Tensor) -> torch.Tensor:
+        return expected_clipped(mlp_output[..., 0, :], mlp_output[..., 1, :])
+
+
+class ClippedCommandGaussian(HeteroscedasticGaussianDistribution):
+    """rsl-rl's state-dependent Gaussian whose deterministic output is E[clip(a, 0, 1)]."""
+
+    def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
+        std = torch.clamp(mlp_output[..., 1, :], self.std_range[0], self.std_range[1])
+        return expected_clipped(mlp_output[..., 0, :], std)
+
+    def as_deterministic_output_module(self) -> nn.Module:
+        return ExpectedClippedCommand()
 
 
 class ScaledTanh(nn.Module):
@@ -84,7 +122,7 @@ class PaperActor(MLPModel):
         if output_dim != 1:
             raise ValueError(f"the paper's actor commands one torque, got output_dim = {output_dim}")
         distribution_cfg = distribution_cfg or {
-            "class_name": "HeteroscedasticGaussianDistribution", "std_type": "scalar", "init_std": init_std}
+            "class_name": "envs.actor:ClippedCommandGaussian", "std_type": "scalar", "init_std": init_std}
         super().__init__(obs, obs_groups, obs_set, output_dim, hidden_dims=(shared_dim,),
                          activation=activation, obs_normalization=obs_normalization,
                          distribution_cfg=distribution_cfg)

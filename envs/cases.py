@@ -37,6 +37,7 @@ CASE_SCHEMA = {
         "r2": Field(float, low=0.0, **_OPT, default=0.0),
         "t_switch_s": Field(float, low=0.0, **_OPT, default=1e9),
         "constant": Field(str, choices=("one", "indicator"), **_OPT, default="one"),
+        "latch_velocity_weight": Field(float, low=0.0, **_OPT, default=0.0),
         "scale": _POS,
     },
     "actor": {

@@ -52,4 +52,9 @@ def cost3(t_s, latched, u_n, deploy_time_s, phi, phidot, phi0_rad, phi_d_rad, q1
     return base - q_phi * e_phi * e_phi - q_phidot * e_phidot * e_phidot - r * u_n * u_n
 
 
+def latch_penalty(just_latched, latch_velocity_rad_s, weight):
+    """A one-off -w v_latch^2 at the step that latches (a documented variant, not in the paper)."""
+    return -weight * just_latched.float() * latch_velocity_rad_s * latch_velocity_rad_s
+
+
 COSTS = {1: cost1, 2: cost2, 3: cost3}

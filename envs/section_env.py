@@ -8,6 +8,10 @@ Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1).
 Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`); finished
 envs are reset inside `step`, and their latch time, latch velocity and success are logged.
 
+With `desync=True` (training) each env's first episode is cut short at a random length (a
+time-out, so PPO bootstraps it): afterwards the envs are spread over the episode's phases, and
+each PPO update sees every phase of the deployment, not one 1.2 s window shared by all envs.
+
 The kernel's state arrays are Warp arrays viewed by torch with no copy.
 """
 
@@ -21,7 +25,7 @@ from tensordict import TensorDict
 
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
-from envs.rewards import COSTS
+from envs.rewards import COSTS, latch_penalty
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 
@@ -46,7 +50,7 @@ class SectionDeployEnv:
 
     def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
                  geometry: SectionGeometry | None = None, friction_nms=None, phi0_range_rad=None,
-                 auto_reset: bool = True):
+                 auto_reset: bool = True, desync: bool = False):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.case = case
@@ -79,6 +83,7 @@ class SectionDeployEnv:
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
         self.reset_mask_wp = wp.from_torch(self.reset_mask)
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
         self.last_u_n = torch.zeros(num_envs, device=self.device)
 
         r = case.reward
@@ -88,9 +93,13 @@ class SectionDeployEnv:
                                 q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]), t_switch_s=r["t_switch_s"],
                                 constant=r["constant"])
         self.reward_scale = r["scale"]
+        self.latch_velocity_weight = r["latch_velocity_weight"]
         self.actor_time = bool(case.observation.get("actor_time"))
         self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
+        if desync:
+            self.episode_limit.copy_(torch.randint(1, self.max_episode_length + 1, (num_envs,),
+                                                   generator=self.generator, device=self.device))
 
     # --- curriculum and resets ---------------------------------------------------------------
     def set_friction_range(self, low_nms: float, high_nms: float) -> None:
@@ -113,11 +122,12 @@ class SectionDeployEnv:
         self.reset_mask.copy_(done.to(torch.int32))
         section.reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
         self.episode_length_buf[done] = 0
+        self.episode_limit[done] = self.max_episode_length
 
     def state_dict(self) -> dict:
         """Everything needed to continue these envs exactly (checkpoints, resume)."""
         names = ("phi", "phidot", "latched_i32", "step_count", "t_latch", "v_latch", "friction", "phi0",
-                 "episode_length_buf")
+                 "episode_length_buf", "episode_limit")
         out = {n: getattr(self, n).clone() for n in names}
         out["generator"] = self.generator.get_state()
         out["friction_range_nms"] = self.friction_range_nms
@@ -146,17 +156,22 @@ class SectionDeployEnv:
     def step(self, actions: torch.Tensor):
         u_n = torch.clamp(actions[:, 0], 0.0, 1.0)
         self.torque.copy_(u_n * self.geometry.u_max_nm)
+        was_latched = self.latched_i32 != 0
         section.step(self.model, self.state, self.control)
         self.episode_length_buf += 1
         latched = self.latched_i32 != 0
         t = self.t_s
         reward = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=self.phi, phidot=self.phidot,
-                                phi0_rad=self.phi0, **self.reward_args) * self.reward_scale
+                                phi0_rad=self.phi0, **self.reward_args)
+        if self.latch_velocity_weight:
+            reward = reward + latch_penalty(latched & ~was_latched, self.v_latch, self.latch_velocity_weight)
+        reward = reward * self.reward_scale
         self.last_u_n = u_n
-        time_outs = self.episode_length_buf >= self.max_episode_length
+        time_outs = self.episode_length_buf >= self.episode_limit
         extras = {"time_outs": time_outs, "log": {}}
-        if bool(time_outs.any()):
-            extras["log"] = self.episode_statistics(time_outs)
+        full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
+        if bool(full.any()):
+            extras["log"] = self.episode_statistics(full)
         if self.auto_reset:
             self._reset(time_outs)
         return self.get_observations(), reward, time_outs.to(torch.float32), extras

@@ -141,6 +141,57 @@ def bench_torch_section(n, device, steps, repeats, geometry):
     return n * steps / statistics.median(times[1:]), int(latched.sum())
 
 
+class ZeroCostEnv:
+    """The cheapest possible VecEnv with the section env's shapes: rsl-rl's own ceiling."""
+
+    num_actions = 1
+
+    def __init__(self, num_envs, device, max_episode_length=300):
+        import torch
+        from tensordict import TensorDict
+
+        self.num_envs, self.device, self.cfg = num_envs, torch.device(device), {}
+        self.max_episode_length = max_episode_length
+        self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self._obs = TensorDict({"policy": torch.zeros(num_envs, 2, device=device),
+                                "critic": torch.zeros(num_envs, 3, device=device)}, batch_size=[num_envs])
+        self._zeros = torch.zeros(num_envs, device=device)
+        self._extras = {"time_outs": torch.zeros(num_envs, dtype=torch.bool, device=device)}
+
+    def get_observations(self):
+        return self._obs
+
+    def step(self, actions):
+        return self._obs, self._zeros, self._zeros, self._extras
+
+
+def bench_training(n, device, iterations, env_kind="section"):
+    """env-steps/s of rsl-rl's OnPolicyRunner (collection + update) on the section env or a zero-cost one."""
+    import torch
+    from rsl_rl.runners import OnPolicyRunner
+
+    from envs.cases import load_case, load_train_settings
+    from envs.section_env import SectionDeployEnv
+    from train.train import rsl_rl_config
+
+    torch.manual_seed(0)
+    case = load_case(3)
+    env = (SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section"
+           else ZeroCostEnv(n, device))
+    cfg = rsl_rl_config(case, load_train_settings(), None)
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(env, cfg, log_dir=None, device=device)
+        runner.learn(2)  # warm-up: compile, allocate
+        _sync(device)
+        t0 = time.perf_counter()
+        runner.learn(iterations)
+        _sync(device)
+    return n * cfg["num_steps_per_env"] * iterations / (time.perf_counter() - t0)
+
+
 def _device_name(device):
     if device.startswith("cuda"):
         import torch
@@ -152,7 +203,9 @@ def _device_name(device):
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--structure", choices=("section", "ring"), default="section")
+    p.add_argument("--structure", choices=("section", "ring", "training"), default="section",
+                   help="section kernel, ring kernel, or end-to-end PPO training throughput")
+    p.add_argument("--iterations", type=int, default=10, help="training: timed PPO iterations")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--sizes", default=None, help="comma-separated env (or ring) counts")
     p.add_argument("--sections", type=int, default=24, help="ring: sections per ring")
@@ -183,7 +236,19 @@ def _body(argv):
     geometry = load_section()
     rows = []
     header = f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, median of {args.repeats}"
-    if args.structure == "ring":
+    if args.structure == "training":
+        for n in sizes or [4096, 65536]:
+            real = bench_training(n, device, args.iterations, "section")
+            zero = bench_training(n, device, args.iterations, "zero")
+            rows.append({"envs": n, "section_env_steps_per_s": real, "zero_cost_env_steps_per_s": zero,
+                         "fraction": real / zero})
+            print(f"  {n} envs done", flush=True)
+        print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
+        print(f"{'envs':>10} {'section env steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
+        for r in rows:
+            print(f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "
+                  f"{r['fraction']:>9.2f}")
+    elif args.structure == "ring":
         from train.bench_ring import bench_ring
 
         if args.sections < 3:

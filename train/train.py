@@ -202,7 +202,7 @@ class Trainer:
         self.rundir = Path(args.out or f"runs/case{args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
         self.rundir.mkdir(parents=True, exist_ok=True)
         self.env = SectionDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed,
-                                    friction_nms=self.train_friction)
+                                    friction_nms=self.train_friction, desync=True)
         self.cfg = rsl_rl_config(self.case, self.settings, args.steps_per_env)
         from train.runner import TrussRunner
 
@@ -224,16 +224,17 @@ class Trainer:
 
     # evaluation ------------------------------------------------------------------------------
     def policy_fn(self):
+        """The deterministic policy (the exports' output) as a CPU copy: the evaluation is a few
+        envs stepped 300 times, where a GPU would only add launch latency."""
         policy = self.runner.alg.get_policy()
-        return lambda obs: policy.mlp(policy.obs_normalizer(obs))[..., 0, :]
+        mlp, normalizer = copy.deepcopy(policy.mlp).cpu().eval(), copy.deepcopy(policy.obs_normalizer).cpu().eval()
+        return lambda obs: policy.distribution.deterministic_output(mlp(normalizer(obs)))
 
     def evaluate_current(self, frictions=None) -> dict:
         from envs.evaluate import deployment_score, evaluate
 
-        self.runner.alg.eval_mode()
-        deployments = evaluate(self.policy_fn(), self.case, frictions or self.eval_frictions, device=self.args.device,
+        deployments = evaluate(self.policy_fn(), self.case, frictions or self.eval_frictions, device="cpu",
                                geometry=self.env.geometry)
-        self.runner.alg.train_mode()
         scores = [deployment_score(d, self.case.cost, self.env.geometry.deploy_time_s) for d in deployments]
         return {"score": max(scores), "success": all(d.success for d in deployments),
                 "deployments": [d.summary() for d in deployments]}
