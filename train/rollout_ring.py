@@ -1,0 +1,64 @@
+"""truss-rollout --structure ring: an open-loop deployment of the full ring from a tension table.
+
+    truss-rollout --structure ring --tension-csv IN.csv --out OUT.csv [--sections N]
+                  [--friction-nms C] [--phi0-deg D] [--device cpu]
+
+IN.csv has the columns t_s,tension_n: the motor tension [N] (both motors alike with the two-motor
+layout), held from each row's time to the next; the first row is at t = 0 and the last row's
+time ends the rollout. OUT.csv has t_s, then phi_<k>_rad, phidot_<k>_rad_s and tension_<k>_n for
+every section k (the cable tension arriving at the section), one row per control step (0.05 s).
+The ring's other parameters come from assets/ring.toml.
+"""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from train.cli import UsageError, atomic_write
+
+
+def ring_csv_columns(num_sections: int) -> list[str]:
+    n = range(num_sections)
+    return (["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n]
+            + [f"tension_{k}_n" for k in n])
+
+
+def write_ring_rollout_csv(path, result: dict) -> None:
+    """Write ring_rollout's result: t_s, phi_<k>_rad, phidot_<k>_rad_s, tension_<k>_n."""
+    phi = np.asarray(result["phi_rad"])
+    table = np.column_stack([np.asarray(result["t_s"]), phi, np.asarray(result["phidot_rad_s"]),
+                             np.asarray(result["tension_n"])])
+    with atomic_write(Path(path)) as f:
+        f.write(",".join(ring_csv_columns(phi.shape[1])) + "\n")
+        for row in table:
+            f.write(",".join(f"{v:.9g}" for v in row) + "\n")
+
+
+def main_ring(args, out: Path) -> None:
+    """The ring branch of truss-rollout (args as train.rollout parses them)."""
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring, ring_rollout
+    from train.rollout import read_schedule
+
+    if not args.tension_csv:
+        raise UsageError("--tension-csv is required for --structure ring")
+    if args.mcap:
+        raise UsageError("--mcap is not available for --structure ring")
+    geometry = load_section()
+    params = load_ring()
+    if args.sections is not None:
+        params = dataclasses.replace(params, sections=args.sections)
+    times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"))
+    phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+    result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
+                          phi0_rad=phi0, device=args.device)
+    write_ring_rollout_csv(out, result)
+    latched = np.isfinite(result["t_latch_s"])
+    if latched.all():
+        print(f"all {params.sections} sections latched, the last at t = {np.max(result['t_latch_s']):.4f} s "
+              f"(fastest latch {np.max(np.abs(result['phidot_latch_rad_s'])):.4f} rad/s); wrote {out}")
+    else:
+        print(f"{int(latched.sum())} of {params.sections} sections latched by t = {result['t_s'][-1]:.2f} s; "
+              f"wrote {out}")
