@@ -70,20 +70,39 @@ def _body(argv):
         check_writable(args.mcap, "--mcap")
     if args.plots:
         Path(args.plots).mkdir(parents=True, exist_ok=True)
-    mcap_envs = [int(v) for v in parse_float_list(args.mcap_envs, "--mcap-envs")]
+    mcap_envs = [0]
+    if args.mcap:
+        from train.mcap_log import parse_env_ids
+
+        mcap_envs = parse_env_ids(args.mcap_envs, len(frictions), "--mcap-envs",
+                                   what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}")
     if args.structure == "ring":
         from train.evaluate_ring import main_ring
 
         return main_ring(args, frictions, mcap_envs)
-    bad = [i for i in mcap_envs if not 0 <= i < len(frictions)]
-    if args.mcap and bad:
-        raise UsageError(f"--mcap-envs index {bad[0]} out of range: {len(frictions)} env(s), one per friction")
     policy, meta = load_policy(args.policy, args.device)
     from envs.cases import load_case
     from envs.evaluate import evaluate
 
     case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
-    deployments = evaluate(lambda obs: policy(obs), case, frictions, device=args.device)
+    logger = None
+    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+        from envs.section_env import warp_device
+        from kernels.geometry import load_section
+        from train.mcap_log import SectionLogger
+
+        logger = SectionLogger(args.mcap, load_section(), mcap_envs, frictions,
+                               {"command": "truss-eval", "case_number": case.number, "paper_form": case.paper_form,
+                                "seed": 0, "case": {k: v for k, v in case.raw.items()},
+                                "policy": {"path": str(args.policy), "sha256": file_sha256(args.policy),
+                                           "policy.json": json.dumps(meta)}},
+                               sim_dtype="float32", sim_device=warp_device(args.device))
+    try:
+        deployments = evaluate(lambda obs: policy(obs), case, frictions, device=args.device,
+                               on_step=logger.on_eval_step if logger else None)
+    finally:
+        if logger:
+            logger.close()
     print(f"policy {args.policy} (case {case.number}{', paper form' if case.paper_form else ''})")
     print(f"{'friction N m s':>15} {'latch s':>8} {'v_latch rad/s':>14} {'peak torque N m':>16} "
           f"{'energy J':>10} {'success':>8}")
@@ -103,11 +122,6 @@ def _body(argv):
             written.append(plot_training_history(history, Path(args.plots)))
         print("plots: " + ", ".join(str(p) for p in written))
     if args.mcap:
-        from train.mcap_log import log_section_evaluation
-
-        log_section_evaluation(args.mcap, deployments, [i for i in mcap_envs], case=case,
-                               metadata={"command": "truss-eval", "policy": str(args.policy),
-                                         "policy_sha256": file_sha256(args.policy)})
         print(f"mcap: {args.mcap}")
 
 

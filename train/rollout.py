@@ -144,8 +144,12 @@ def _parse(argv):
 def _body(argv):
     args = _parse(argv)
     out = check_writable(args.out, "--out")
+    mcap_envs = None
     if args.mcap:
+        from train.mcap_log import parse_env_ids
+
         check_writable(args.mcap, "--mcap")
+        mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
     if args.friction_nms is not None and not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
         raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
     if args.phi0_deg is not None and not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
@@ -163,13 +167,21 @@ def _body(argv):
     per_step = sample_per_step(times, torque, geometry.control_dt_s)
     friction = 0.001 if args.friction_nms is None else args.friction_nms
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
-    result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry)
-    write_csv(out, {k: result[k] for k in ("t_s", "phi_rad", "phidot_rad_s", "latched")})
-    if args.mcap:
-        from train.mcap_log import log_section_rollout
+    logger = None
+    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+        from train.mcap_log import SectionLogger
 
-        log_section_rollout(args.mcap, geometry, result, torque_nm=per_step, friction_nms=friction,
-                            metadata={"command": "truss-rollout", "torque_csv": str(args.torque_csv)})
+        logger = SectionLogger(args.mcap, geometry, mcap_envs, [friction],
+                               {"command": "truss-rollout", "torque_csv": str(args.torque_csv),
+                                "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
+                               sim_dtype="float64", sim_device=args.device)
+    try:
+        result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry,
+                                 on_step=logger.on_step if logger else None)
+    finally:
+        if logger:
+            logger.close()
+    write_csv(out, {k: result[k] for k in ("t_s", "phi_rad", "phidot_rad_s", "latched")})
     if result["t_latch_s"] is None:
         print(f"not latched by t = {result['t_s'][-1]:.2f} s (phi = {result['phi_rad'][-1]:.6f} rad); wrote {out}")
     else:
