@@ -35,13 +35,21 @@ from torch import nn
 OUTPUTS = ("tanh_scaled", "softplus")
 
 
+def _normal_cdf(x: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (1.0 + torch.erf(x * (1.0 / math.sqrt(2.0))))
+
+
+def _normal_pdf(x: torch.Tensor) -> torch.Tensor:
+    return torch.exp(-0.5 * x * x) * (1.0 / math.sqrt(2.0 * math.pi))
+
+
 def expected_clipped(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """E[clip(X, 0, 1)] for X ~ N(mean, std), in closed form (exportable: erf and exp only)."""
+    """E[clip(X, 0, 1)] for X ~ N(mean, std), in closed form (TorchScript and ONNX: erf and exp only)."""
     std = torch.clamp(std, min=1e-6)
-    alpha, beta = -mean / std, (1.0 - mean) / std
-    cdf = lambda x: 0.5 * (1.0 + torch.erf(x / math.sqrt(2.0)))  # noqa: E731
-    pdf = lambda x: torch.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)  # noqa: E731
-    return mean * (cdf(beta) - cdf(alpha)) + std * (pdf(alpha) - pdf(beta)) + (1.0 - cdf(beta))
+    alpha = -mean / std
+    beta = (1.0 - mean) / std
+    return (mean * (_normal_cdf(beta) - _normal_cdf(alpha)) + std * (_normal_pdf(alpha) - _normal_pdf(beta))
+            + (1.0 - _normal_cdf(beta)))
 
 
 class ExpectedClippedCommand(nn.Module):

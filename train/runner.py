@@ -20,8 +20,8 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 
-class NonFiniteError(RuntimeError):
-    """A NaN or inf in the state, action or reward."""
+class NonFiniteError(ValueError):
+    """A NaN or inf in the state, action or reward: the run stops before it reaches the optimizer."""
 
 
 class Interrupted(Exception):
@@ -45,6 +45,9 @@ class TrussRunner(OnPolicyRunner):
             super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.hooks = hooks
         self.stop_signal: int | None = None
+        # rsl-rl stores `git diff` of the repositories listed here in the run dir: this project's
+        # own checkout, not the one that rsl-rl happens to be installed in
+        self.logger.git_status_repos = [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
 
     def _on_signal(self, signum, _frame):
         if self.stop_signal is not None:  # a second signal: stop now
@@ -67,7 +70,8 @@ class TrussRunner(OnPolicyRunner):
     def _learn(self, num_learning_iterations: int) -> None:
         obs = self.env.get_observations().to(self.device)
         self.alg.train_mode()
-        self.logger.init_logging_writer()
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.logger.init_logging_writer()
         start_it = self.current_learning_iteration
         total_it = start_it + num_learning_iterations
         steps = self.cfg["num_steps_per_env"]
@@ -100,6 +104,7 @@ class TrussRunner(OnPolicyRunner):
                                 action_std=self.alg.get_policy().output_std, rnd_weight=None)
             stop = self.hooks.after_iteration(it, total_it, collect_time + learn_time, episode_logs)
             if self.stop_signal is not None:
+                self.hooks.checkpoint()  # the last finished iteration
                 raise Interrupted(self.stop_signal)
             if stop:
                 break

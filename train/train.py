@@ -149,6 +149,9 @@ class TrainingHooks:
             center = min(max(t.train_friction, low), high)
             t.env.set_friction_range(center - w * (center - low), center + w * (high - center))
 
+    def checkpoint(self) -> None:
+        self.t.save_latest()
+
     def after_iteration(self, it: int, total_it: int, iteration_time: float, episode_logs: list) -> bool:
         t = self.t
         t.env_steps += t.cfg["num_steps_per_env"] * t.env.num_envs
@@ -161,14 +164,16 @@ class TrainingHooks:
             if score < t.best["score"]:
                 t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
                 t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos())
+            mark = {"iteration": it + 1, "wall_clock_s": time.time() - T_START, "train_time_s": t.run_time,
+                    "env_steps": t.env_steps, "episodes": t.env_steps / t.env.max_episode_length,
+                    "deployments": evaluated["deployments"]}
+            if evaluated["deadline_met"] and t.first_deadline is None:
+                t.first_deadline = mark
             if evaluated["success"] and t.first_success is None:
-                t.first_success = {"iteration": it + 1, "wall_clock_s": time.time() - T_START,
-                                   "train_time_s": t.run_time, "env_steps": t.env_steps,
-                                   "episodes": t.env_steps / t.env.max_episode_length,
-                                   "deployments": evaluated["deployments"]}
+                t.first_success = mark
                 stop = t.args.until_success
         t.append_history(it, episode_logs, evaluated)
-        if (it + 1) % t.args.checkpoint_interval == 0 or it + 1 == total_it or stop or t.runner.stop_signal:
+        if (it + 1) % t.args.checkpoint_interval == 0 or it + 1 == total_it or stop:
             t.save_latest()
         if not t.args.quiet:
             print(t.progress_line(it, total_it, episode_logs, evaluated), flush=True)
@@ -211,7 +216,8 @@ class Trainer:
         self.env_steps = 0
         self.run_time = 0.0
         self.best = {"score": math.inf, "iteration": None, "deployments": None}
-        self.first_success = None
+        self.first_success = None  # the first evaluation that met the success criterion
+        self.first_deadline = None  # the first that latched within t_d +- 0.5 s at every friction
         self.initial_evaluation = None
         if args.init_from:
             loaded = torch.load(args.init_from, weights_only=False, map_location=args.device)
@@ -236,7 +242,8 @@ class Trainer:
         deployments = evaluate(self.policy_fn(), self.case, frictions or self.eval_frictions, device="cpu",
                                geometry=self.env.geometry)
         scores = [deployment_score(d, self.case.cost, self.env.geometry.deploy_time_s) for d in deployments]
-        return {"score": max(scores), "success": all(d.success for d in deployments),
+        deadline = all(d.latched and abs(d.t_latch_s - self.env.geometry.deploy_time_s) <= 0.5 for d in deployments)
+        return {"score": max(scores), "success": all(d.success for d in deployments), "deadline_met": deadline,
                 "deployments": [d.summary() for d in deployments]}
 
     # state -----------------------------------------------------------------------------------
@@ -246,7 +253,8 @@ class Trainer:
         return {"env_state": self.env.state_dict(), "torch_rng": torch.get_rng_state(),
                 "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                 "env_steps": self.env_steps, "run_time": self.run_time, "best": self.best,
-                "first_success": self.first_success, "initial_evaluation": self.initial_evaluation,
+                "first_success": self.first_success, "first_deadline": self.first_deadline,
+                "initial_evaluation": self.initial_evaluation,
                 "logger_sums": (self.runner.logger.cur_reward_sum.clone(), self.runner.logger.cur_episode_length.clone())}
 
     def save_latest(self) -> None:
@@ -264,10 +272,15 @@ class Trainer:
         if info["cuda_rng"] is not None:
             torch.cuda.set_rng_state_all(info["cuda_rng"])
         self.env_steps, self.run_time = info["env_steps"], info["run_time"]
-        self.best, self.first_success = info["best"], info["first_success"]
+        self.best, self.first_success, self.first_deadline = info["best"], info["first_success"], info["first_deadline"]
         self.initial_evaluation = info["initial_evaluation"]
         self.runner.logger.cur_reward_sum.copy_(info["logger_sums"][0])
         self.runner.logger.cur_episode_length.copy_(info["logger_sums"][1])
+        history = self.rundir / "history.csv"  # rows after the checkpoint (a kill -9) are redone
+        if history.is_file():
+            lines = history.read_text().splitlines(keepends=True)
+            keep = [lines[0]] + [ln for ln in lines[1:] if int(ln.split(",")[0]) <= loaded["iter"]]
+            history.write_text("".join(keep))
 
     HISTORY_COLUMNS = ("iteration", "episodes", "env_steps", "train_time_s", "mean_return", "eval_score",
                        "eval_t_latch_s", "eval_latch_velocity_rad_s", "eval_success")
@@ -345,7 +358,8 @@ class Trainer:
         summary = {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
                    "device": self.args.device, "seed": self.args.seed, "iterations": self.runner.current_learning_iteration,
                    "env_steps": self.env_steps, "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START,
-                   "best": self.best, "first_success": self.first_success, "initial_evaluation": self.initial_evaluation,
+                   "best": self.best, "first_success": self.first_success, "first_deadline": self.first_deadline,
+                   "initial_evaluation": self.initial_evaluation,
                    "variant_note": self.case.variant_note, "train_friction_nms": self.train_friction}
         if best_path.is_file():
             import torch
@@ -363,7 +377,9 @@ class Trainer:
         return summary
 
     def print_summary(self, s: dict) -> None:
-        fs = s["first_success"]
+        fd, fs = s["first_deadline"], s["first_success"]
+        if fd:
+            print(f"deadline first met at iteration {fd['iteration']} ({fd['episodes']:.0f} episodes)")
         if fs:
             print(f"first success at iteration {fs['iteration']} ({fs['episodes']:.0f} episodes, "
                   f"{fs['wall_clock_s']:.1f} s wall-clock)")
