@@ -112,9 +112,12 @@ def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form)
 def test_paper_form_and_variant_differ_only_where_documented():
     paper, variant = load_case(3, paper_form=True), load_case(3)
     assert paper.reward["constant"] == "one" and variant.reward["constant"] == "indicator"
-    assert variant.variant_note and "indicator" in variant.variant_note
-    assert {k: v for k, v in paper.reward.items() if k != "constant"} == \
-           {k: v for k, v in variant.reward.items() if k != "constant"}
+    assert paper.reward["latch_velocity_weight"] == 0 and variant.reward["latch_velocity_weight"] == 200
+    assert variant.variant_note and "indicator" in variant.variant_note and "v_latch" in variant.variant_note
+    changed = ("constant", "latch_velocity_weight")
+    assert {k: v for k, v in paper.reward.items() if k not in changed} == \
+           {k: v for k, v in variant.reward.items() if k not in changed}
+    assert paper.actor == variant.actor and paper.friction_nms == variant.friction_nms
 
 
 @pytest.mark.parametrize("argv,message", [

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The GPU measurements recorded in docs/benchmarks.md, in two self-contained parts (each under
+# 10 minutes on one H100/H200). Run from the repository root with the packages installed;
+# results land in $OUT (default ./out).
+#   bash docs/gpu_session.sh bench   # kernel and training throughput, case 3 time to success
+#   bash docs/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
+set -uo pipefail
+export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
+OUT=${OUT:-out}
+mkdir -p "$OUT"
+part=${1:-bench}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+
+if [ "$part" = bench ]; then
+  python3 -m pytest -q -p no:cacheprovider tests/test_section_cuda.py 2>&1 | tail -3
+  python3 -m train.bench --device cuda --repeats 7 --json "$OUT/bench_section.json" > "$OUT/bench_section.txt" 2>&1
+  python3 -m train.bench --device cuda --structure training --sizes 4096,65536 --iterations 10 \
+      --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
+  if [ -f train/bench_ring.py ]; then
+    python3 -m train.bench --device cuda --structure ring --sizes 4096,65536 --json "$OUT/bench_ring.json" \
+        > "$OUT/bench_ring.txt" 2>&1
+  fi
+  python3 -m train.train --case 3 --num-envs 65536 --device cuda --iterations 300 --until-success \
+      --quiet --out runs/gpu-case3 > "$OUT/case3_until_success.txt" 2>&1
+  tar -cf "$OUT/case3.tar" runs/gpu-case3/summary.json runs/gpu-case3/history.csv runs/gpu-case3/exported \
+      runs/gpu-case3/model_best.pt
+  tail -n 12 "$OUT"/bench_*.txt "$OUT/case3_until_success.txt"
+fi
+
+if [ "$part" = cases ]; then
+  run() {  # name, then truss-train arguments
+    local name=$1; shift
+    python3 -m train.train "$@" --quiet --out "runs/$name" > "runs/$name.log" 2>&1 &
+  }
+  mkdir -p runs
+  for c in 1 2 3 6 7 8 9; do run "case$c" --case $c --num-envs 4096 --device cuda --iterations 400 --seed 0; done
+  for c in 3 6 7 8 9; do run "case$c-paper" --case $c --paper-form --num-envs 4096 --device cuda --iterations 400; done
+  run curriculum --case 3 --num-envs 16384 --device cuda --iterations 800 --friction-curriculum 0.0005,0.0015,300
+  wait
+  best=runs/case3/model_best.pt
+  for f in 0.0005 0.0015; do
+    run "finetune-$f" --case 3 --init-from $best --friction-nms $f --control-weight 0.5 --num-envs 16 \
+        --iterations 150 --until-success --device cpu
+  done
+  wait
+  tar -cf "$OUT/cases.tar" runs/*.log runs/*/summary.json runs/*/history.csv runs/*/exported
+  for d in runs/*/; do python3 - "$d" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1] + "summary.json"))
+fs, t = s["first_success"], s.get("test", {}).get("deployments", [])
+print(sys.argv[1], "first success:", fs and (fs["iteration"], round(fs["episodes"]), round(fs["wall_clock_s"], 1)),
+      [(d["friction_nms"], round(d["t_latch_s"], 3), round(d["latch_velocity_rad_s"], 4)) for d in t])
+PY
+  done
+fi
