@@ -90,6 +90,10 @@ MAX_PIECES = 128
 # symmetric ring's hinges cross together up to rounding).
 _EVENT_WINDOW = {wp.float32: 1e-3, wp.float64: 1e-6}
 
+# One thread per ring does much serial work: small blocks spread a few thousand rings over all
+# of a GPU's multiprocessors.
+CUDA_BLOCK_DIM = 32
+
 _KERNEL_OPTIONS = {"enable_backward": False, "fast_math": True}
 
 _POSITIVE = Field(float, low=0.0, low_open=True)
@@ -126,7 +130,7 @@ class RingParams:
     tension_max_n: float = 5.0
     friction_nms: float = 0.001
     phi_min_rad: float = math.radians(5.0)
-    substeps: int = 8
+    substeps: int = 4
 
     def __post_init__(self):
         n = self.sections
@@ -560,50 +564,52 @@ def _build(dtype, n: int):
 
     @wp.func
     def project(phi: vec, phid: vec, lock: ivec, lock_v: ivec, passes: int, p: Params):
-        """Gauss-Newton onto sum_k w_k e_k = 0 over the phi_k free in `lock`, then the velocity
-        rows over those free in `lock_v` (least-norm corrections)."""
+        """Gauss-Newton onto sum_k w_k e_k = 0 over the phi_k free in `lock`; with the last pass,
+        the least-norm correction of the velocity rows over those free in `lock_v` (at that
+        pass's angles: the last correction is far below the next piece's drift)."""
         x = phi
+        v = phid
         for it in range(passes):
+            last = it == passes - 1
             gx = zero
             gy = zero
             sxx = zero
             sxy = zero
             syy = zero
+            hx = zero
+            hy = zero
+            txx = zero
+            txy = zero
+            tyy = zero
+            sw = vec()
             for k in range(n):
-                s = wp.sin(half * x[k])
-                w = dtype(2.0) * p.a * s
-                gx = gx + w * p.ex[k]
-                gy = gy + w * p.ey[k]
-                if lock[k] == 0:
-                    w1 = p.a * wp.cos(half * x[k])
-                    sxx = sxx + w1 * w1 * p.ex[k] * p.ex[k]
-                    sxy = sxy + w1 * w1 * p.ex[k] * p.ey[k]
-                    syy = syy + w1 * w1 * p.ey[k] * p.ey[k]
-            lam = pinv_solve(sxx, sxy, syy, vec2(gx, gy), p.eigen_cut, p.floor_g)
-            for k in range(n):
-                if lock[k] == 0:
-                    w1 = p.a * wp.cos(half * x[k])
-                    x[k] = x[k] - w1 * (p.ex[k] * lam[0] + p.ey[k] * lam[1])
-        gx = zero
-        gy = zero
-        sxx = zero
-        sxy = zero
-        syy = zero
-        sw = vec()
-        for k in range(n):
-            if lock_v[k] == 0:
                 w1 = p.a * wp.cos(half * x[k])
                 sw[k] = w1
-                gx = gx + w1 * p.ex[k] * phid[k]
-                gy = gy + w1 * p.ey[k] * phid[k]
-                sxx = sxx + w1 * w1 * p.ex[k] * p.ex[k]
-                sxy = sxy + w1 * w1 * p.ex[k] * p.ey[k]
-                syy = syy + w1 * w1 * p.ey[k] * p.ey[k]
-        lam = pinv_solve(sxx, sxy, syy, vec2(gx, gy), p.eigen_cut, p.floor_g)
-        v = phid
-        for k in range(n):
-            if lock_v[k] == 0:
-                v[k] = v[k] - sw[k] * (p.ex[k] * lam[0] + p.ey[k] * lam[1])
+                w = dtype(2.0) * p.a * wp.sin(half * x[k])
+                ex = p.ex[k]
+                ey = p.ey[k]
+                gx = gx + w * ex
+                gy = gy + w * ey
+                ww = w1 * w1
+                if lock[k] == 0:
+                    sxx = sxx + ww * ex * ex
+                    sxy = sxy + ww * ex * ey
+                    syy = syy + ww * ey * ey
+                if last and lock_v[k] == 0:
+                    hx = hx + w1 * ex * v[k]
+                    hy = hy + w1 * ey * v[k]
+                    txx = txx + ww * ex * ex
+                    txy = txy + ww * ex * ey
+                    tyy = tyy + ww * ey * ey
+            lam = pinv_solve(sxx, sxy, syy, vec2(gx, gy), p.eigen_cut, p.floor_g)
+            lamv = vec2(zero, zero)
+            if last:
+                lamv = pinv_solve(txx, txy, tyy, vec2(hx, hy), p.eigen_cut, p.floor_g)
+            for k in range(n):
+                if lock[k] == 0:
+                    x[k] = x[k] - sw[k] * (p.ex[k] * lam[0] + p.ey[k] * lam[1])
+                if last and lock_v[k] == 0:
+                    v[k] = v[k] - sw[k] * (p.ex[k] * lamv[0] + p.ey[k] * lamv[1])
         return x, v
 
     @wp.func
@@ -1197,7 +1203,7 @@ def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
     kernel = _build(model.dtype, model.num_sections)[1]
     wp.launch(kernel, dim=model.num_rings,
               inputs=[model.kernel_params, model.friction_nms, control.command, *state.arrays()],
-              device=model.device)
+              device=model.device, block_dim=CUDA_BLOCK_DIM)
 
 
 def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.array) -> None:
