@@ -765,8 +765,7 @@ def _build(dtype, n: int):
         no_force = vec2(zero, zero)
         t0 = dtype(steps_done) * p.control_dt
         for sub in range(p.substeps):
-            # Shorter pieces while a fast hinge nears straight: there the diagonal V's hinge
-            # offset g = sqrt(k_diag + a^2 cos^2(phi/2)) turns over within ~0.06 rad.
+            # shorter pieces while a hinge turns fast (PIECE_TURN_RAD)
             done = zero
             pieces = int(0)
             last = int(0)
@@ -802,8 +801,8 @@ def _build(dtype, n: int):
                         if mode[k] == 2 and acc[k] > zero:
                             mode[k] = 0
                 lock = locks_of(mode)
-                # Segment 0 spans the substep; at an event it is redone up to the first event and
-                # segment 1 finishes the substep (its own events are placed by interpolation only).
+                # Segment 0 spans the piece; at an event it is redone up to the first event and
+                # segment 1 finishes the piece (its own events are placed by interpolation only).
                 rem = h_piece
                 t_in = zero
                 for seg in range(2):
@@ -889,13 +888,16 @@ def _build(dtype, n: int):
                             mode[k] = 2
                             x[k] = p.phi_min
                     if first_k >= 0:
+                        kind0, ai, aj = half_plane(old)
                         kind, bi, bj = half_plane(mode)
                         if kind != 0:
                             for k in range(n):
                                 if mode[k] != 1 and (kind == 1 or (k != bi and k != bj)):
                                     mode[k] = 1
                                     x[k] = p.phi_latch
-                            # one latch for the group: the first hinge's time and rate
+                        if kind != 0 or kind0 != 0:
+                            # one latch for the group (an antipodal pair that crossed together is
+                            # one too): the first hinge's time and rate
                             for k in range(n):
                                 if old[k] != 1 and mode[k] == 1:
                                     t_latch_s[i, k] = t_sub + t_in + taus[first_k]
