@@ -28,19 +28,20 @@ if [ "$part" = bench ]; then
 fi
 
 if [ "$part" = cases ]; then
-  run() {  # name, then truss-train arguments
-    local name=$1; shift
-    python3 -m train.train "$@" --quiet --out "runs/$name" > "runs/$name.log" 2>&1 &
-  }
+  # DEVICE=cpu ENVS=1024 JOBS=2 bash docs/gpu_session.sh cases   reproduces the table on a 2-core CPU
+  DEVICE=${DEVICE:-cuda} ENVS=${ENVS:-4096} JOBS=${JOBS:-12} ITERS=${ITERS:-400}
   mkdir -p runs
-  for c in 1 2 3 6 7 8 9; do run "case$c" --case $c --num-envs 4096 --device cuda --iterations 400 --seed 0; done
-  for c in 3 6 7 8 9; do run "case$c-paper" --case $c --paper-form --num-envs 4096 --device cuda --iterations 400; done
-  run curriculum --case 3 --num-envs 16384 --device cuda --iterations 800 --friction-curriculum 0.0005,0.0015,300
-  wait
-  best=runs/case3/model_best.pt
+  {
+    for c in 1 2 3 6 7 8 9; do echo "case$c --case $c"; done
+    for c in 3 6 7 8 9; do echo "case$c-paper --case $c --paper-form"; done
+  } | xargs -P "$JOBS" -L 1 sh -c 'n=$0; python3 -m train.train "$@" --num-envs '"$ENVS"' --device '"$DEVICE"' \
+        --iterations '"$ITERS"' --quiet --out runs/$n > runs/$n.log 2>&1'
+  python3 -m train.train --case 3 --num-envs "${CURR_ENVS:-$((ENVS * 4))}" --device "$DEVICE" --iterations 800 --quiet \
+      --friction-curriculum 0.0005,0.0015,300 --out runs/curriculum > runs/curriculum.log 2>&1
   for f in 0.0005 0.0015; do
-    run "finetune-$f" --case 3 --init-from $best --friction-nms $f --control-weight 0.5 --num-envs 16 \
-        --iterations 150 --until-success --device cpu
+    python3 -m train.train --case 3 --init-from runs/case3/model_best.pt --friction-nms $f --control-weight 0.5 \
+        --num-envs 16 --iterations 150 --until-success --device cpu --quiet --out runs/finetune-$f \
+        > runs/finetune-$f.log 2>&1 &
   done
   wait
   tar -cf "$OUT/cases.tar" runs/*.log runs/*/summary.json runs/*/history.csv runs/*/exported
