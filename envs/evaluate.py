@@ -43,13 +43,17 @@ class Deployment:
 def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
     """<= 1 exactly when the success criterion holds; lower is better (used to keep the best policy).
 
-    The larger of |t_latch - t_d| / 0.5 s and (cost 3 only) v_latch / 0.1 rad/s; an env that never
+    Cost 3: the larger of |t_latch - t_d| / 0.5 s and v_latch / 0.1 rad/s. Costs 1 and 2 (no
+    velocity limit): |t_latch - t_d| / 0.5 s while that misses the deadline; once it is met, the
+    gentler latch is the better one: v_latch / (v_latch + 1 rad/s), below 1. An env that never
     latches scores 10 plus how far it stopped short of straight.
     """
     if not d.latched:
         return 10.0 + float(math.pi - d.phi_rad[-1])
     timing = abs(d.t_latch_s - deploy_time_s) / SUCCESS_TIME_TOL_S
-    return max(timing, d.latch_velocity_rad_s / SUCCESS_VELOCITY_RAD_S) if cost == 3 else timing
+    if cost == 3:
+        return max(timing, d.latch_velocity_rad_s / SUCCESS_VELOCITY_RAD_S)
+    return timing if timing > 1.0 else d.latch_velocity_rad_s / (d.latch_velocity_rad_s + 1.0)
 
 
 @torch.no_grad()
