@@ -67,9 +67,35 @@ class TrussRunner(OnPolicyRunner):
                 self.logger.writer.close()
                 self.logger.writer = None
 
+    def _configure_multi_gpu(self) -> None:
+        """rsl-rl's multi-GPU setup (NCCL, one GPU per rank), plus gloo when the device is the CPU."""
+        world = int(os.getenv("WORLD_SIZE", "1"))
+        if world > 1 and torch.device(self.device).type == "cpu":
+            self.gpu_world_size, self.is_distributed = world, True
+            self.gpu_local_rank = int(os.getenv("LOCAL_RANK", "0"))
+            self.gpu_global_rank = int(os.getenv("RANK", "0"))
+            self.cfg["multi_gpu"] = {"global_rank": self.gpu_global_rank, "local_rank": self.gpu_local_rank,
+                                     "world_size": world}
+            if not torch.distributed.is_initialized():
+                torch.distributed.init_process_group(backend="gloo", rank=self.gpu_global_rank, world_size=world)
+            return
+        super()._configure_multi_gpu()
+
+    def parameter_digest(self) -> str:
+        """A short hash of the actor and critic parameters (to compare ranks)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for model in (self.alg.actor, self.alg.critic):
+            for t in model.state_dict().values():
+                h.update(t.detach().cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
+
     def _learn(self, num_learning_iterations: int) -> None:
         obs = self.env.get_observations().to(self.device)
         self.alg.train_mode()
+        if self.is_distributed:  # every rank starts from rank 0's parameters
+            self.alg.broadcast_parameters()
         with contextlib.redirect_stdout(io.StringIO()):
             self.logger.init_logging_writer()
         start_it = self.current_learning_iteration

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--case", type=int, help="training case of Table 4 (1-9; 4 and 5 train as case 3)")
     p.add_argument("--case-file", default=None, help="a case TOML of one's own (in the format of assets/cases)")
     p.add_argument("--paper-form", action="store_true", help="train the case exactly as printed (no variant)")
-    p.add_argument("--num-envs", type=int, help="parallel environments (per process under torchrun)")
+    p.add_argument("--num-envs", type=int, help="parallel environments; under torchrun, per process (per GPU)")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--iterations", type=int, default=600, help="PPO iterations (default 600)")
     p.add_argument("--steps-per-env", type=int, default=None, help="rollout length per iteration (default: assets/train.toml)")
@@ -143,6 +143,8 @@ class TrainingHooks:
 
     def before_iteration(self, it: int) -> None:
         t = self.t
+        if t.world > 1 and it == t.start_iteration:  # after rank 0's parameters were broadcast
+            print(f"rank {t.rank}/{t.world}: parameters {t.runner.parameter_digest()} at the start", flush=True)
         if t.curriculum is not None:
             low, high, iters = t.curriculum
             w = min(1.0, (it + 1) / iters)
@@ -150,12 +152,15 @@ class TrainingHooks:
             t.env.set_friction_range(center - w * (center - low), center + w * (high - center))
 
     def checkpoint(self) -> None:
-        self.t.save_latest()
+        if self.t.is_main:
+            self.t.save_latest()
 
     def after_iteration(self, it: int, total_it: int, iteration_time: float, episode_logs: list) -> bool:
         t = self.t
-        t.env_steps += t.cfg["num_steps_per_env"] * t.env.num_envs
+        t.env_steps += t.cfg["num_steps_per_env"] * t.env.num_envs * t.world
         t.run_time += iteration_time
+        if not t.is_main:  # only rank 0 evaluates, writes and prints; it decides when to stop
+            return t.agree_on_stop(False)
         stop = False
         evaluated = None
         if (it + 1) % t.settings["runner"]["eval_interval"] == 0 or it + 1 == total_it:
@@ -177,7 +182,7 @@ class TrainingHooks:
             t.save_latest()
         if not t.args.quiet:
             print(t.progress_line(it, total_it, episode_logs, evaluated), flush=True)
-        return stop
+        return t.agree_on_stop(stop)
 
 
 class Trainer:
@@ -189,8 +194,14 @@ class Trainer:
         from envs.section_env import SectionDeployEnv
 
         self.args = args
+        # under torchrun: one process per GPU (or per CPU process over gloo), each with its own
+        # envs and seed; rank 0 alone evaluates, logs and saves
+        self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+        self.is_main = self.rank == 0
+        if self.world > 1 and args.device.startswith("cuda"):
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         torch.set_num_threads(1) if args.device == "cpu" else None  # tiny networks: threads only cost
-        torch.manual_seed(args.seed)
+        torch.manual_seed(args.seed + self.rank)
         self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
                      else load_case(args.case, paper_form=args.paper_form))
         if args.control_weight is not None:
@@ -205,13 +216,14 @@ class Trainer:
         self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
                                 self.curriculum[1]] if self.curriculum else [self.train_friction])
         self.rundir = Path(args.out or f"runs/case{args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
-        self.rundir.mkdir(parents=True, exist_ok=True)
-        self.env = SectionDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed,
+        if self.is_main:
+            self.rundir.mkdir(parents=True, exist_ok=True)
+        self.env = SectionDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed + self.rank,
                                     friction_nms=self.train_friction, desync=True)
         self.cfg = rsl_rl_config(self.case, self.settings, args.steps_per_env)
         from train.runner import TrussRunner
 
-        self.runner = TrussRunner(self.env, copy.deepcopy(self.cfg), log_dir=str(self.rundir),
+        self.runner = TrussRunner(self.env, copy.deepcopy(self.cfg), log_dir=str(self.rundir) if self.is_main else None,
                                   device=args.device, hooks=TrainingHooks(self))
         self.env_steps = 0
         self.run_time = 0.0
@@ -223,6 +235,8 @@ class Trainer:
             loaded = torch.load(args.init_from, weights_only=False, map_location=args.device)
             self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
             self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        if not self.is_main:
+            return
         with (self.rundir / "run.json").open("w") as f:
             json.dump(run_settings or {"args": vars(args), "case": self.case.raw, "variant_note": self.case.variant_note,
                                        "paper_form": self.case.paper_form, "settings": self.settings,
@@ -245,6 +259,16 @@ class Trainer:
         deadline = all(d.latched and abs(d.t_latch_s - self.env.geometry.deploy_time_s) <= 0.5 for d in deployments)
         return {"score": max(scores), "success": all(d.success for d in deployments), "deadline_met": deadline,
                 "deployments": [d.summary() for d in deployments]}
+
+    def agree_on_stop(self, stop: bool) -> bool:
+        """Rank 0's decision, on every rank (they must leave the loop together)."""
+        if self.world == 1:
+            return stop
+        import torch
+
+        flag = torch.tensor([1 if stop else 0])
+        torch.distributed.broadcast(flag, src=0)
+        return bool(flag.item())
 
     # state -----------------------------------------------------------------------------------
     def infos(self) -> dict:
@@ -333,12 +357,13 @@ class Trainer:
     def run(self, iterations_total: int) -> dict:
         from train.runner import Interrupted
 
-        if self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
+        if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
             self.initial_evaluation = self.evaluate_current()
         self.start_iteration = self.runner.current_learning_iteration
         self.resume_time = time.time()
         remaining = iterations_total - self.start_iteration
-        print(f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs on "
+        print(f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
+              f"{f' per process x {self.world}' if self.world > 1 else ''} on "
               f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
               flush=True)
         try:
@@ -354,6 +379,10 @@ class Trainer:
     def finish(self) -> dict:
         from train.export import export_policy
 
+        if self.world > 1:
+            print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
+        if not self.is_main:
+            return {}
         best_path = self.rundir / "model_best.pt"
         summary = {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
                    "device": self.args.device, "seed": self.args.seed, "iterations": self.runner.current_learning_iteration,
