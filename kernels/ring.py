@@ -24,15 +24,17 @@ PIECE_TURN_RAD).
 Events, found at the end of a piece and then placed: the piece is redone up to the first
 crossing (quintic Hermite through both ends' phi, phidot, phiddot, then one Newton step from the
 redone state), the event applied, and the piece finished from there.
-- latch: a hinge reaching phi_d locks there for good; its latch time and rate are recorded. If
+- latch: a hinge reaching phi_d (within LATCH_ZONE_RAD) locks there for good; its latch time and
+  rate are recorded. If
   the sections still free then lie in a closed half-plane of directions, the closure holds them
   straight: they latch with it as one group (same time, same rate, same `latch_group`), except
   an antipodal pair on the half-plane's edge, which keeps one degree of freedom.
 - fold stop: a hinge reaching phi_min stops there (hard, plastic contact); it is released at the
   start of a piece when, freed, it would accelerate open.
-Every lock is a perfectly plastic impact: the velocities jump to the momentum-consistent ones
-(the generalized momenta of the free coordinates are kept, the closure holds); the kinetic
-energy the event takes is accumulated in `impact_loss_j`.
+Every lock is a perfectly plastic impact, where the hinges are: the velocities jump to the
+momentum-consistent ones (the generalized momenta of the free coordinates are kept, the closure
+holds; a floating ring keeps its linear momentum), then the locked hinge, at rest, is set onto
+straight or the stop; the kinetic energy the event takes is accumulated in `impact_loss_j`.
 
 The cable: three pulleys per section (top, diagonal, bottom), tension falling by exp(-mu_p beta)
 at each. The hinge torque at a pulley is r_p times the tension arriving there (motor side), so
@@ -70,11 +72,15 @@ MODE_FREE, MODE_LATCHED, MODE_STOPPED = 0, 1, 2
 PROJECTION_PASSES_SMOOTH = 1
 PROJECTION_PASSES_EVENT = 4
 
-# Eigenvalue cut-off of the 2 x 2 closure solves, relative to the largest eigenvalue and to the
-# matrix's scale far from straight: a rounding-size velocity asymmetry of nearly straight
-# sections would otherwise demand accelerations ~ w'' phidot dv / w'. It drops a row only within
-# ~3e-5 rad (float64) or ~1e-3 rad (float32) of straight: closure error < 1e-10 m or 1e-7 m.
-_EIGEN_CUT = {wp.float32: 1e-5, wp.float64: 1e-8}
+# Near straight the closure cannot tell where a hinge is: its width moves by a (pi - phi)^2 / 4
+# only, under the rounding of sum_k w_k e_k within ~1e-3 rad (float32) or ~1e-7 rad (float64).
+# So a hinge within LATCH_ZONE_RAD of straight latches (its record is extrapolated to straight),
+# and the 2 x 2 closure solves drop an eigenvalue below CLOSURE_CUT's (relative, absolute) pairs
+# for the solve and the projection: times the largest one, or times the matrix's scale far from
+# straight (a rounding-size velocity asymmetry of nearly straight sections would otherwise demand
+# accelerations ~ w'' phidot dv / w'). The cut-offs only act within the zone.
+LATCH_ZONE_RAD = {wp.float32: 3e-3, wp.float64: 5e-6}
+CLOSURE_CUT = {wp.float32: (1e-6, 1e-6, 1e-6, 1e-6), wp.float64: (1e-12, 1e-11, 1e-13, 1e-13)}
 
 # A substep is cut into pieces in which no free hinge turns more than PIECE_TURN_RAD, or
 # REFINE_STEP_RAD within REFINE_ZONE_RAD of straight, where the diagonal V's hinge offset turns
@@ -287,9 +293,11 @@ def _build(dtype, n: int):
         control_dt: dtype
         substeps: int
         clamped: int
-        eigen_cut: dtype
-        floor_w: dtype  # eigen_cut at the closure solve's physical scale a^2 / m_body [1/kg]
-        floor_g: dtype  # eigen_cut at the projection's scale a^2 [m^2]
+        latch_at: dtype  # phi_latch - LATCH_ZONE_RAD: a hinge this straight latches [rad]
+        cut_w: dtype  # eigenvalue cut-offs (CLOSURE_CUT) of the closure solve: relative
+        floor_w: dtype  # and absolute, at its scale far from straight a^2 / m_body [1/kg]
+        cut_g: dtype  # of the closure projection: relative
+        floor_g: dtype  # and absolute, at its scale a^2 [m^2]
         event_window: dtype  # crossings this close after the first one happen with it [s]
         refine_zone: dtype  # pi - phi below which a substep may be cut finer [rad]
         refine_step: dtype  # largest angle a hinge may turn in one piece there [rad]
@@ -509,7 +517,7 @@ def _build(dtype, n: int):
             ry_[k] = yy
         # closure: a_N - a_0 = (ax - a0x, ay - a0y) + W Lambda = 0; -W is positive semi-definite
         sxy = -half * (wxy + wyx)
-        lam = pinv_solve(-wxx, sxy, -wyy, vec2(ax - a0x, ay - a0y), p.eigen_cut, p.floor_w)
+        lam = pinv_solve(-wxx, sxy, -wyy, vec2(ax - a0x, ay - a0y), p.cut_w, p.floor_w)
         out = vec()
         for k in range(n):
             out[k] = u0[k] + rx_[k] * lam[0] + ry_[k] * lam[1]
@@ -601,10 +609,10 @@ def _build(dtype, n: int):
                     txx = txx + ww * ex * ex
                     txy = txy + ww * ex * ey
                     tyy = tyy + ww * ey * ey
-            lam = pinv_solve(sxx, sxy, syy, vec2(gx, gy), p.eigen_cut, p.floor_g)
+            lam = pinv_solve(sxx, sxy, syy, vec2(gx, gy), p.cut_g, p.floor_g)
             lamv = vec2(zero, zero)
             if last:
-                lamv = pinv_solve(txx, txy, tyy, vec2(hx, hy), p.eigen_cut, p.floor_g)
+                lamv = pinv_solve(txx, txy, tyy, vec2(hx, hy), p.cut_g, p.floor_g)
             for k in range(n):
                 if lock[k] == 0:
                     x[k] = x[k] - sw[k] * (p.ex[k] * lam[0] + p.ey[k] * lam[1])
@@ -809,7 +817,7 @@ def _build(dtype, n: int):
                     xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, tension, ch, cd, p)
                     n_event = int(0)
                     for k in range(n):
-                        if mode[k] == 0 and (xn[k] >= p.phi_latch or xn[k] < p.phi_min):
+                        if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                             n_event = n_event + 1
                     if n_event == 0:
                         x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
@@ -823,10 +831,10 @@ def _build(dtype, n: int):
                     vels = vec()
                     first_tau = rem
                     for k in range(n):
-                        if mode[k] == 0 and (xn[k] >= p.phi_latch or xn[k] < p.phi_min):
+                        if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                             target = p.phi_min
-                            if xn[k] >= p.phi_latch:
-                                target = p.phi_latch
+                            if xn[k] >= p.latch_at:
+                                target = p.latch_at
                             tau, vel = crossing(x[k], v[k], k1a[k], xn[k], vn[k], k5a[k], rem, target)
                             taus[k] = tau
                             vels[k] = vel
@@ -836,11 +844,11 @@ def _build(dtype, n: int):
                     if seg == 0:
                         xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, tension, ch, cd, p)
                         for k in range(n):
-                            if mode[k] == 0 and (xn[k] >= p.phi_latch or xn[k] < p.phi_min):
+                            if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
                                 kind_k = int(2)
-                                if xn[k] >= p.phi_latch:
-                                    target = p.phi_latch
+                                if xn[k] >= p.latch_at:
+                                    target = p.latch_at
                                     kind_k = int(1)
                                 # one Newton step from the re-integrated state for the time; its
                                 # rate is that state's (the accelerations right at straight are
@@ -859,24 +867,25 @@ def _build(dtype, n: int):
                         work = work + wks
                     else:
                         for k in range(n):
-                            if mode[k] == 0 and (xn[k] >= p.phi_latch or xn[k] < p.phi_min):
+                            if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 hit[k] = 2
-                                if xn[k] >= p.phi_latch:
+                                if xn[k] >= p.latch_at:
                                     hit[k] = 1
                         x = xn
                         v = vn
                         pb = pbn
                         vb = vbn
                         work = work + wk
-                    # apply the events; the kinetic energy they take (plastic impact and the
-                    # snap onto the stop or latch) is booked as impact loss
+                    # apply the events; the kinetic energy they take (the plastic impact, then
+                    # the snap onto the stop or straight) is booked as impact loss
                     pmq, momq, ke_before = momenta(x, v, vb, p)
                     old = mode
                     first_k = int(-1)
                     for k in range(n):
                         if hit[k] == 1:
                             mode[k] = 1
-                            x[k] = p.phi_latch
+                            if vels[k] > zero:  # from the zone's edge on to straight
+                                taus[k] = taus[k] + (p.phi_latch - p.latch_at) / vels[k]
                             t_latch_s[i, k] = t_sub + t_in + taus[k]
                             phidot_latch_rad_s[i, k] = vels[k]
                             latch_group[i, k] = k
@@ -886,7 +895,6 @@ def _build(dtype, n: int):
                                 first_k = k
                         elif hit[k] == 2:
                             mode[k] = 2
-                            x[k] = p.phi_min
                     if first_k >= 0:
                         kind0, ai, aj = half_plane(old)
                         kind, bi, bj = half_plane(mode)
@@ -894,7 +902,6 @@ def _build(dtype, n: int):
                             for k in range(n):
                                 if mode[k] != 1 and (kind == 1 or (k != bi and k != bj)):
                                     mode[k] = 1
-                                    x[k] = p.phi_latch
                         if kind != 0 or kind0 != 0:
                             # one latch for the group (an antipodal pair that crossed together is
                             # one too): the first hinge's time and rate
@@ -903,13 +910,22 @@ def _build(dtype, n: int):
                                     t_latch_s[i, k] = t_sub + t_in + taus[first_k]
                                     phidot_latch_rad_s[i, k] = vels[first_k]
                                     latch_group[i, k] = first_k
-                    # close the ring with the new locks; keep the velocities on it as they came (old
-                    # locks): the plastic impact below is then independent of where the chain is cut
+                    # The impact where the hinges are: velocities on the closure as they came (old
+                    # locks, so that the impact does not depend on where the chain is cut), then
+                    # the generalized momenta of the free coordinates kept under the new locks.
                     lock_before = lock
                     lock = locks_of(mode)
-                    x, v = project(x, v, lock, lock_before, PROJECTION_PASSES_EVENT, p)
+                    x, v = project(x, v, lock_before, lock_before, 1, p)
                     pm, mom, ke_unused = momenta(x, v, vb, p)
                     v, vb, pw, lam = solve(x, v, lock, 1, pm, tension, ch, cd, mom, p)
+                    # then, at rest, onto straight or the stop, the free angles closing the ring
+                    for k in range(n):
+                        if old[k] != mode[k]:
+                            if mode[k] == 1:
+                                x[k] = p.phi_latch
+                            else:
+                                x[k] = p.phi_min
+                    x, v = project(x, v, lock, lock, PROJECTION_PASSES_EVENT, p)
                     pm2, mom2, ke_after = momenta(x, v, vb, p)
                     impact = impact + ke_before - ke_after
                     t_in = t_in + first_tau
@@ -1139,9 +1155,12 @@ def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: in
     p.control_dt = g.control_dt_s
     p.substeps = params.substeps
     p.clamped = int(params.clamped)
-    p.eigen_cut = _EIGEN_CUT[dtype]
-    p.floor_w = _EIGEN_CUT[dtype] * g.horizontal_half_m**2 / p.m_body
-    p.floor_g = _EIGEN_CUT[dtype] * g.horizontal_half_m**2
+    p.latch_at = g.phi_latch_rad - LATCH_ZONE_RAD[dtype]
+    cut_w, floor_w, cut_g, floor_g = CLOSURE_CUT[dtype]
+    p.cut_w = cut_w
+    p.floor_w = floor_w * g.horizontal_half_m**2 / p.m_body
+    p.cut_g = cut_g
+    p.floor_g = floor_g * g.horizontal_half_m**2
     p.event_window = _EVENT_WINDOW[dtype] * p.dt_sub
     p.refine_zone = REFINE_ZONE_RAD
     p.refine_step = REFINE_STEP_RAD

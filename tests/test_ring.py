@@ -332,7 +332,7 @@ def test_group_latch_near_full_deployment():
     for s in range(0, 41, 5):
         mom = linear_momentum(p, run["phi_rad"][s], run["phidot_rad_s"][s], run["base_pos_m"][s],
                               run["base_vel_m_s"][s])
-        assert np.linalg.norm(mom) < 1e-6
+        assert np.linalg.norm(mom) < 1e-7
 
 
 @pytest.mark.parametrize("dtype", [wp.float64, wp.float32])
@@ -348,7 +348,8 @@ def test_no_multiplier_blow_up_at_full_deployment(dtype):
     np_dtype = wp.dtype_to_numpy(dtype)
     for gap in 10.0 ** -np.arange(1, 11):
         state.phi_rad.assign(np.full((1, 6), math.pi - gap, dtype=np_dtype))
-        state.phidot_rad_s.assign((7.0 + 1e-9 * rng.standard_normal((1, 6))).astype(np_dtype))
+        noise = 1e-13 if dtype == wp.float64 else 1e-6  # a few rounding units of 7 rad/s
+        state.phidot_rad_s.assign((7.0 + noise * rng.standard_normal((1, 6))).astype(np_dtype))
         d = ring.ring_diagnostics(model, state, control)
         assert math.hypot(d["closure_force_x_n"][0], d["closure_force_y_n"][0]) < 5.0
         acc = d["phiddot_rad_s2"][0]
