@@ -25,10 +25,10 @@ Events, found at the end of a piece and then placed: the piece is redone up to t
 crossing (quintic Hermite through both ends' phi, phidot, phiddot, then one Newton step from the
 redone state), the event applied, and the piece finished from there.
 - latch: a hinge reaching phi_d (within LATCH_ZONE_RAD) locks there for good; its latch time and
-  rate are recorded. If
-  the sections still free then lie in a closed half-plane of directions, the closure holds them
-  straight: they latch with it as one group (same time, same rate, same `latch_group`), except
-  an antipodal pair on the half-plane's edge, which keeps one degree of freedom.
+  rate are recorded. If the sections still free then lie in a closed half-plane of directions,
+  the closure holds them straight: they latch with it as one group (same time, same rate, same
+  `latch_group`), except an antipodal pair on the half-plane's edge, which keeps one degree of
+  freedom.
 - fold stop: a hinge reaching phi_min stops there (hard, plastic contact); it is released at the
   start of a piece when, freed, it would accelerate open.
 Every lock is a perfectly plastic impact, where the hinges are: the velocities jump to the
