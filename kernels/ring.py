@@ -136,7 +136,7 @@ class RingParams:
     tension_max_n: float = 5.0
     friction_nms: float = 0.001
     phi_min_rad: float = math.radians(5.0)
-    substeps: int = 4
+    substeps: int = 2
 
     def __post_init__(self):
         n = self.sections
@@ -841,8 +841,10 @@ def _build(dtype, n: int):
                             if tau < first_tau:
                                 first_tau = tau
                     hit = ivec()  # 1: latches now, 2: stops now
+                    accs = vec()  # a hit's acceleration at the event, where known
                     if seg == 0:
                         xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, tension, ch, cd, p)
+                        acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd, no_force, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
@@ -860,6 +862,7 @@ def _build(dtype, n: int):
                                     hit[k] = kind_k
                                     taus[k] = first_tau + dtau
                                     vels[k] = vs[k]
+                                    accs[k] = acc_s[k]
                         x = xs
                         v = vs
                         pb = pbs
@@ -884,8 +887,12 @@ def _build(dtype, n: int):
                     for k in range(n):
                         if hit[k] == 1:
                             mode[k] = 1
-                            if vels[k] > zero:  # from the zone's edge on to straight
-                                taus[k] = taus[k] + (p.phi_latch - p.latch_at) / vels[k]
+                            if vels[k] > zero:  # from the zone's edge on to straight, uniformly accelerated
+                                zone = p.phi_latch - p.latch_at
+                                v_pi = wp.sqrt(wp.max(vels[k] * vels[k] + dtype(2.0) * accs[k] * zone, zero))
+                                if v_pi > zero:
+                                    taus[k] = taus[k] + dtype(2.0) * zone / (vels[k] + v_pi)
+                                    vels[k] = v_pi
                             t_latch_s[i, k] = t_sub + t_in + taus[k]
                             phidot_latch_rad_s[i, k] = vels[k]
                             latch_group[i, k] = k

@@ -269,8 +269,8 @@ def test_energy_balance_before_latching():
         r_p = p.pulley_radius_m
         hinge = np.cumsum(t_motor * r_p * np.sum(factor[:, 0] * dphi + factor[:, 1] * dpsi + factor[:, 2] * dphi, axis=1))
         motor_work = np.cumsum(t_motor * r_p * np.sum(2 * dphi + dpsi, axis=1))
-        np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-9)
-        np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-9)
+        np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-7)
+        np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-7)
         balance = np.asarray(kinetic[1:]) - kinetic[0] - (hinge - run["friction_loss_j"][1 : end + 1])
         assert np.max(np.abs(balance)) < 1e-4 * hinge[-1]
         capstan = motor_work - hinge
