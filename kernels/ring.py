@@ -844,7 +844,13 @@ def _build(dtype, n: int):
                     accs = vec()  # a hit's acceleration at the event, where known
                     if seg == 0:
                         xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, tension, ch, cd, p)
-                        acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd, no_force, p)
+                        acc_s = vec()  # the accelerations there, for latch records only
+                        n_latching = int(0)
+                        for k in range(n):
+                            if mode[k] == 0 and xn[k] >= p.latch_at:
+                                n_latching = n_latching + 1
+                        if n_latching > 0:
+                            acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd, no_force, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
