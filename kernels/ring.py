@@ -160,7 +160,8 @@ class RingParams:
                 raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 < self.phi_min_rad < math.pi / 2):
             raise ConfigError(f"phi_min must lie in (0, 90) deg, got {math.degrees(self.phi_min_rad):g} deg")
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer)) or self.substeps < 1:
+        m = self.substeps
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
             raise ConfigError(f"substeps must be an integer >= 1, got {self.substeps!r}")
 
     @property
@@ -642,7 +643,8 @@ def _build(dtype, n: int):
 
     @wp.func
     def crossing(x0: dtype, v0: dtype, a0: dtype, x1: dtype, v1: dtype, a1: dtype, h: dtype, target: dtype):
-        """Time into the substep at which the quintic Hermite through both ends meets target, and the rate there."""
+        """Time into the step of length h at which the quintic Hermite through both ends meets
+        target, and the rate there."""
         th = wp.clamp((target - x0) / (x1 - x0), zero, one)
         hv0 = h * v0
         hv1 = h * v1
@@ -850,7 +852,8 @@ def _build(dtype, n: int):
                             if mode[k] == 0 and xn[k] >= p.latch_at:
                                 n_latching = n_latching + 1
                         if n_latching > 0:
-                            acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd, no_force, p)
+                            acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd,
+                                                             no_force, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
@@ -1298,13 +1301,14 @@ def tension_per_step(times_s, tension_n, control_dt_s: float, tension_max_n: flo
 
 
 def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension_n, friction_nms=None,
-                 phi0_rad=None, device: str = "cpu", dtype=wp.float64) -> dict:
+                 phi0_rad=None, device: str = "cpu", dtype=wp.float64, on_state=None) -> dict:
     """One ring, open loop, under a motor-tension schedule (see tension_per_step).
 
     Returns, one row per control step boundary from t = 0 (steps + 1 rows): t_s, phi_rad,
     phidot_rad_s, hinge_mode (rows, N), tension_n (rows, N: the cable tension at each section in
     force from that row's time; the last row repeats the one before); per section t_latch_s,
     phidot_latch_rad_s (NaN if unlatched) and latch_group (-1); the works at the end [J].
+    `on_state(step, state, control)`, if given, is called at t = 0 and after every step (logging).
     """
     per_step = tension_per_step(times_s, tension_n, geometry.control_dt_s, params.tension_max_n,
                                 params.num_motors)
@@ -1320,6 +1324,8 @@ def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension
     rows["phi_rad"][0] = state.phi_rad.numpy()[0]
     rows["phidot_rad_s"][0] = 0.0
     np_dtype = wp.dtype_to_numpy(dtype)
+    if on_state is not None:
+        on_state(0, state, control)
     for s in range(steps):
         control.command.assign((per_step[s] / params.tension_max_n).astype(np_dtype).reshape(1, -1))
         ring_step(model, state, control)
@@ -1327,6 +1333,8 @@ def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension
         rows["phi_rad"][s + 1] = state.phi_rad.numpy()[0]
         rows["phidot_rad_s"][s + 1] = state.phidot_rad_s.numpy()[0]
         rows["hinge_mode"][s + 1] = state.hinge_mode.numpy()[0]
+        if on_state is not None:
+            on_state(s + 1, state, control)
     rows["tension_n"][steps] = rows["tension_n"][steps - 1] if steps else 0.0
     latched = state.hinge_mode.numpy()[0] == MODE_LATCHED
     t_latch = np.where(latched, state.t_latch_s.numpy()[0], np.nan)

@@ -170,7 +170,8 @@ def test_ring_file_holds_the_model_defaults():
     assert np.linalg.norm(verts[:-1] - centre, axis=1) == pytest.approx(2.21, abs=0.005)
     # 72 pulleys leave 32% of the motor's tension at the far end
     motor, factor = ring.cable_layout(RING)
-    assert np.all(motor == 0) and factor[-1, -1] * math.exp(-RING.capstan_mu * RING.wrap_angle_rad) == pytest.approx(0.32, abs=0.005)
+    far_end = factor[-1, -1] * math.exp(-RING.capstan_mu * RING.wrap_angle_rad)
+    assert np.all(motor == 0) and far_end == pytest.approx(0.32, abs=0.005)
 
 
 def test_rod_endpoints_form_the_closed_ring_with_outward_hinges():
@@ -191,11 +192,11 @@ def test_rod_endpoints_form_the_closed_ring_with_outward_hinges():
     np.testing.assert_allclose(per[:, 5, 0], per[:, 0, 0], atol=1e-12)
     np.testing.assert_allclose(per[:, 6, 1], np.roll(per[:, 0, 1], -1, axis=0), atol=1e-12)
     assert ring.ring_rod_masses(G, p).sum() == pytest.approx(8 * (MV + 4 * MH + 2 * MD))
-    np.testing.assert_allclose(
-        [symmetric_inertia(x, 8) for x in (0.3, 1.5)],
-        [kinetic_energy(p, np.full(8, x), np.ones(8), ring.regular_base_m(G, p, x),
-                        (ring.regular_base_m(G, p, x + 1e-7) - ring.regular_base_m(G, p, x - 1e-7)) / 2e-7) * 2
-         for x in (0.3, 1.5)], rtol=1e-7)
+    # T = 1/2 M phidot^2 of the symmetric ring, from these endpoints and from the reference's
+    for x in (0.3, 1.5):
+        base_rate = (ring.regular_base_m(G, p, x + 1e-7) - ring.regular_base_m(G, p, x - 1e-7)) / 2e-7
+        kinetic = kinetic_energy(p, np.full(8, x), np.ones(8), ring.regular_base_m(G, p, x), base_rate)
+        assert 2 * kinetic == pytest.approx(symmetric_inertia(x, 8), rel=1e-7)
 
 
 @pytest.mark.parametrize("n", [6, 24])
@@ -233,7 +234,7 @@ def test_clamped_ring_keeps_its_mirror_symmetry_and_opens_next_to_the_clamp():
     assert early[0] >= early.max() - 1e-12 and early[0] - np.sort(early)[-3] > 0.03
     first = np.argsort(run["t_latch_s"])[:2]
     assert set(first.tolist()) == {0, 7}
-    assert np.any(run["hinge_mode"] == ring.MODE_STOPPED), "the clamp's neighbours' neighbours fold to the stop"
+    assert np.any(run["hinge_mode"] == ring.MODE_STOPPED), "the sections beside them fold to the stop"
     assert phi.min() >= p.phi_min_rad - 1e-12
     assert np.all(run["base_pos_m"] == run["base_pos_m"][0]) and np.all(run["base_vel_m_s"] == 0.0)
 
@@ -267,7 +268,8 @@ def test_energy_balance_before_latching():
         dphi = np.diff(phi[: end + 1], axis=0)
         dpsi = np.diff(psi_of(phi[: end + 1]), axis=0)
         r_p = p.pulley_radius_m
-        hinge = np.cumsum(t_motor * r_p * np.sum(factor[:, 0] * dphi + factor[:, 1] * dpsi + factor[:, 2] * dphi, axis=1))
+        pulleys = factor[:, 0] * dphi + factor[:, 1] * dpsi + factor[:, 2] * dphi  # top, diagonal, bottom
+        hinge = np.cumsum(t_motor * r_p * np.sum(pulleys, axis=1))
         motor_work = np.cumsum(t_motor * r_p * np.sum(2 * dphi + dpsi, axis=1))
         np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-7)
         np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-7)
@@ -360,7 +362,7 @@ def test_float32_tracks_float64():
     command = varying(60, 0.3)
     r64 = rollout(RING, command, dtype=wp.float64)
     r32 = rollout(RING, command, dtype=wp.float32)
-    free = np.all(r64["hinge_mode"] != ring.MODE_LATCHED, axis=1) & np.all(r32["hinge_mode"] != ring.MODE_LATCHED, axis=1)
+    free = np.all((r64["hinge_mode"] != ring.MODE_LATCHED) & (r32["hinge_mode"] != ring.MODE_LATCHED), axis=1)
     assert free.sum() > 20
     assert np.max(np.abs(r32["phi_rad"][free] - r64["phi_rad"][free])) < 1e-3
     assert np.max(closure_gap_m(RING, r32["phi_rad"])) < 2e-5
@@ -378,7 +380,8 @@ def test_batch_and_reset():
     for _ in range(10):
         ring.ring_step(model, state, control)
     for i in range(3):
-        alone = rollout(p, np.tile(commands[i], (10, 1)), friction=friction[i : i + 1], phi0=[0.2, 0.3, 0.4][i])
+        alone = rollout(p, np.tile(commands[i], (10, 1)), friction=friction[i : i + 1],
+                        phi0=[0.2, 0.3, 0.4][i])
         np.testing.assert_array_equal(state.phi_rad.numpy()[i], alone["phi_rad"][-1])
     before = state.phi_rad.numpy().copy()
     mask = wp.array([0, 1, 0], dtype=wp.int32)
