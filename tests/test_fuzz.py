@@ -158,3 +158,33 @@ def test_the_fuzzers_can_fail():
         assert_clean_refusal(2, "error: one\nerror: two\n")
     with pytest.raises(AssertionError):
         assert_clean_refusal(1, "Traceback (most recent call last):\n")
+
+
+@FAST
+@given(pairs=st.lists(st.tuples(st.sampled_from(["--sizes", "--steps", "--repeats", "--sections", "--structure",
+                                                 "--device", "--iterations"]), flag_values), min_size=1, max_size=3))
+def test_bench_flags_are_validated(monkeypatch, pairs):
+    from train import bench
+
+    ran = []
+    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: ran.append(1) or (1.0, 0))
+    monkeypatch.setattr(bench, "bench_torch_section", lambda *a, **k: (1.0, 0))
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: ran.append(1) or 1.0)
+    import train.bench_ring
+
+    monkeypatch.setattr(train.bench_ring, "bench_ring", lambda *a, **k: ran.append(1) or 1.0)
+    code, _, err = run_cli(bench.main, [x for p in pairs for x in p])
+    assert_clean_refusal(code, err)
+
+
+@FAST
+@given(body=rows, pairs=st.lists(st.tuples(st.sampled_from(["--sections", "--friction-nms", "--phi0-deg"]),
+                                           flag_values), max_size=2))
+def test_ring_rollout_survives_any_tension_csv_and_flags(tmp_path_factory, body, pairs):
+    d = tmp_path_factory.mktemp("ring")
+    (d / "in.csv").write_text("\n".join(["t_s,tension_n", *body]) + "\n")
+    argv = ["--structure", "ring", "--tension-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
+            *[x for p in pairs for x in p]]
+    code, _, err = run_cli(truss_rollout.main, argv)
+    assert_clean_refusal(code, err)
+    assert (d / "o.csv").exists() == (code == 0)

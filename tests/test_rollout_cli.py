@@ -47,6 +47,7 @@ BAD = {
     "malformed row": ("t_s,torque_nm\n0,0.001,7\n", [], "line 2: expected 2 values"),
     "not a number": ("t_s,torque_nm\n0,abc\n", [], "line 2: not a number"),
     "time not increasing": ("t_s,torque_nm\n0,0.001\n2,0\n1,0\n", [], "t_s must increase"),
+    "an hour and more": ("t_s,torque_nm\n0,0.001\n4000,0\n", [], "must be at t_s <= 3600"),
     "first row not at zero": ("t_s,torque_nm\n0.5,0.001\n1,0\n", [], "first row must be at t_s = 0"),
     "phi0 zero": ("t_s,torque_nm\n0,0.001\n1,0\n", ["--phi0-deg", "0"], "--phi0-deg must lie in (0, 180)"),
     "phi0 180": ("t_s,torque_nm\n0,0.001\n1,0\n", ["--phi0-deg", "180"], "--phi0-deg must lie in (0, 180)"),

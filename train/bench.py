@@ -24,6 +24,7 @@ import numpy as np
 
 from train.cli import UsageError, parse_float_list, run_main
 
+MAX_ENVS = 1 << 26  # 67M envs: 2 GB of state, the most one GPU is asked to hold here
 DEFAULT_SIZES = {"cuda": [4096, 65536, 1 << 20, 1 << 24], "cpu": [4096, 65536, 1 << 20]}
 
 
@@ -231,8 +232,9 @@ def _body(argv):
     if steps < 1 or args.repeats < 1:
         raise UsageError(f"--steps and --repeats must be >= 1, got {steps}, {args.repeats}")
     sizes = [int(v) for v in parse_float_list(args.sizes, "--sizes")] if args.sizes else None
-    if sizes and min(sizes) < 1:
-        raise UsageError(f"--sizes must be >= 1, got {min(sizes)}")
+    if sizes and (min(sizes) < 1 or max(sizes) > MAX_ENVS):
+        bad = min(sizes) if min(sizes) < 1 else max(sizes)
+        raise UsageError(f"--sizes must lie in [1, {MAX_ENVS}], got {bad}")
     geometry = load_section()
     rows = []
     header = f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, median of {args.repeats}"
@@ -251,8 +253,8 @@ def _body(argv):
     elif args.structure == "ring":
         from train.bench_ring import bench_ring
 
-        if args.sections < 3:
-            raise UsageError(f"--sections must be >= 3, got {args.sections}")
+        if not 3 <= args.sections <= 256:
+            raise UsageError(f"--sections must lie in [3, 256], got {args.sections}")
         for n in sizes or [4096, 65536]:
             rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
             rows.append({"rings": n, "sections": args.sections, "section_steps_per_s": rate})

@@ -20,6 +20,9 @@ import numpy as np
 from kernels.configfile import ConfigError
 from train.cli import UsageError, atomic_write, check_writable, run_main
 
+MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)
+MAX_SECTIONS = 256  # each ring size compiles its own kernel
+
 
 def read_schedule(path: str | Path, columns: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
     """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value."""
@@ -56,6 +59,9 @@ def read_schedule(path: str | Path, columns: tuple[str, str]) -> tuple[np.ndarra
         values.append(v)
     if times[0] != 0.0:
         raise ConfigError(f"{path}: the first row must be at {columns[0]} = 0, got {times[0]!r}")
+    if times[-1] > MAX_ROLLOUT_S:
+        raise ConfigError(f"{path}: the last row ends the rollout and must be at {columns[0]} <= "
+                          f"{MAX_ROLLOUT_S:g}, got {times[-1]!r}")
     return np.asarray(times), np.asarray(values)
 
 
@@ -154,6 +160,8 @@ def _body(argv):
         raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
     if args.phi0_deg is not None and not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
         raise UsageError(f"--phi0-deg must lie in (0, 180), got {args.phi0_deg!r}")
+    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
+        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
     if args.structure == "ring":
         from train.rollout_ring import main_ring
 
