@@ -291,9 +291,9 @@ def test_logger_refuses_bad_envs_without_creating_the_file(tmp_path, geometry):
 
 # --- interrupted runs ----------------------------------------------------------------------
 def start_long_rollout(tmp_path):
-    """truss-rollout over 5000 s of torque table (100k control steps, far longer than the test waits)."""
+    """truss-rollout over an hour of torque table (72k control steps, far longer than the test waits)."""
     inp = tmp_path / "long.csv"
-    inp.write_text("t_s,torque_nm\n0,0.0001\n5000,0\n")
+    inp.write_text("t_s,torque_nm\n0,0.0001\n3600,0\n")
     log = tmp_path / "long.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "train.rollout", "--torque-csv", str(inp), "--out",
                              str(tmp_path / "long.csv.out"), "--mcap", str(log)], cwd=REPO,

@@ -5,7 +5,9 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import tempfile
 from pathlib import Path
 
@@ -18,6 +20,9 @@ class UsageError(ConfigError):
 
 def run_main(body, argv=None) -> int:
     """Run a command's body; bad input ends it with 'error: ...' on stderr and exit status 2."""
+    if threading.current_thread() is threading.main_thread():
+        # a process started in the background inherits SIGINT ignored; Ctrl-C must still stop it
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         body(argv)
     except (ConfigError, ValueError, FileNotFoundError) as err:
