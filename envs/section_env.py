@@ -84,7 +84,6 @@ class SectionDeployEnv:
         self.reset_mask_wp = wp.from_torch(self.reset_mask)
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
-        self.last_u_n = torch.zeros(num_envs, device=self.device)
 
         r = case.reward
         f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
@@ -166,7 +165,6 @@ class SectionDeployEnv:
         if self.latch_velocity_weight:
             reward = reward + latch_penalty(latched & ~was_latched, self.v_latch, self.latch_velocity_weight)
         reward = reward * self.reward_scale
-        self.last_u_n = u_n
         time_outs = self.episode_length_buf >= self.episode_limit
         extras = {"time_outs": time_outs, "log": {}}
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
