@@ -1,13 +1,15 @@
 """truss-rollout --structure ring: an open-loop deployment of the full ring from a tension table.
 
     truss-rollout --structure ring --tension-csv IN.csv --out OUT.csv [--sections N]
-                  [--friction-nms C] [--phi0-deg D] [--device cpu]
+                  [--friction-nms C] [--phi0-deg D] [--device cpu] [--mcap FILE]
 
 IN.csv has the columns t_s,tension_n: the motor tension [N] (both motors alike with the two-motor
 layout), held from each row's time to the next; the first row is at t = 0 and the last row's
 time ends the rollout. OUT.csv has t_s, then phi_<k>_rad, phidot_<k>_rad_s and tension_<k>_n for
 every section k (the cable tension arriving at the section), one row per control step (0.05 s).
-The ring's other parameters come from assets/ring.toml.
+The ring's other parameters come from assets/ring.toml. --mcap streams the rollout (ring 0) to
+an MCAP file as it runs (train.mcap_log.RingLogger: the kernels.ring state after every control
+step, rods, latch events); the CSV is the same with or without it.
 """
 
 import dataclasses
@@ -44,16 +46,33 @@ def main_ring(args, out: Path) -> None:
 
     if not args.tension_csv:
         raise UsageError("--tension-csv is required for --structure ring")
-    if args.mcap:
-        raise UsageError("--mcap is not available for --structure ring")
     geometry = load_section()
     params = load_ring()
     if args.sections is not None:
         params = dataclasses.replace(params, sections=args.sections)
     times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"))
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
-    result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
-                          phi0_rad=phi0, device=args.device)
+    logger = None
+    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+        from kernels.ring import check_phi0, tension_per_step
+        from train.mcap_log import RingLogger, parse_env_ids
+
+        mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
+        # what ring_rollout would refuse is refused before the file exists: no partial log
+        tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
+        if phi0 is not None:
+            check_phi0(params, geometry, phi0)
+        friction = params.friction_nms if args.friction_nms is None else args.friction_nms
+        logger = RingLogger(args.mcap, geometry, params, mcap_envs, [friction],
+                            {"command": "truss-rollout --structure ring", "tension_csv": str(args.tension_csv),
+                             "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
+                            num_envs=1, sim_dtype="float64", sim_device=args.device)
+    try:
+        result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
+                              phi0_rad=phi0, device=args.device, on_state=logger.on_state if logger else None)
+    finally:
+        if logger:
+            logger.close()
     write_ring_rollout_csv(out, result)
     latched = np.isfinite(result["t_latch_s"])
     if latched.all():
@@ -62,3 +81,5 @@ def main_ring(args, out: Path) -> None:
     else:
         print(f"{int(latched.sum())} of {params.sections} sections latched by t = {result['t_s'][-1]:.2f} s; "
               f"wrote {out}")
+    if args.mcap:
+        print(f"mcap: {args.mcap}")

@@ -3,6 +3,8 @@
     truss-train --case 3 --num-envs 1024 [--device cuda] [--iterations 600] [--seed 0] [--out RUNDIR]
                 [--paper-form] [--friction-curriculum LOW,HIGH[,ITERS]] [--init-from CKPT]
                 [--friction-nms C] [--control-weight R] [--until-success] [--resume RUNDIR]
+    truss-train --structure ring --sections 24 --case 3 --num-envs 512 --init-from RUNDIR/model_best.pt ...
+                                                                    (the full ring: train/train_ring.py)
 
 RUNDIR gets TensorBoard logs, `checkpoint_latest.pt` (every --checkpoint-interval iterations and
 on SIGINT/SIGTERM), `model_best.pt` (the best policy by a deterministic evaluation after each
@@ -51,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RUNDIR", help="continue an interrupted run from its checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a setting of assets/train.toml (TOML value), e.g. --set ppo.entropy_coef=0")
+    p.add_argument("--structure", default="section", help="section (default) or ring: the full ring (train.train_ring)")
+    p.add_argument("--sections", type=int, default=None, help="ring: number of sections (default: assets/ring.toml)")
+    p.add_argument("--motor-layout", default=None, help="ring: one or two motors (default: assets/ring.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     return p
 
@@ -423,6 +428,10 @@ class Trainer:
 
 
 def _body(argv):
+    from train.train_ring import main_ring, wants_ring
+
+    if wants_ring(args):
+        return main_ring(args)
     args = build_parser().parse_args(argv)
     validate_args(args)
     if args.resume is not None:

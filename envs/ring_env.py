@@ -1,0 +1,562 @@
+"""rsl-rl VecEnv over the batched Warp ring kernel, and the ring actor-critic fine-tuned from a section.
+
+The env (`RingDeployEnv`), many N-section rings in parallel:
+- "policy" observation: per ring, every section's [phi_k, phidot_k], interleaved and flattened,
+  [phi_0, phidot_0, phi_1, phidot_1, ..] (2 N values; t_s appended if the case gives the actor
+  time); "critic": the same pairs and t / episode_s.
+- action: the motor command a_m in [0, 1] per motor (1, or 2 with the two-motor layout); the
+  motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring).
+- reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
+  phidot_k, latch flag and u_n,k = r_p T_k / u_max (the torque of the tension T_k arriving at its
+  top pulley, in units of the section's u_max), then averaged over the sections (`reduce="mean"`,
+  the default) or the worst section taken (`reduce="min"`). The mean is the default: every
+  section's tracking error and latch velocity then counts in every step, while the minimum gives
+  the gradient of one section at a time and hides improvements of the others; with the variant's
+  latch-velocity penalty, the mean charges -w v_k^2 / N at each section's latch, so a ring's
+  episode carries the same -w mean(v_k^2) as a section's; a section still unlatched when a full
+  episode ends is charged as a latch at UNLATCHED_VELOCITY_RAD_S (see there).
+- episodes of 15 s end by time only (`extras["time_outs"]`), finished rings are reset inside
+  `step`; `desync=True` cuts each ring's first episode at a random length, as the section env.
+- per finished episode, `extras["log"]` holds the section env's /deploy/* keys (over all sections)
+  and /ring/*: the fraction of sections latched, the spread (max - min) of the latch times and
+  velocities, the worst section's latch velocity and timing error, and the section that was worst
+  most often.
+
+The kernel's state and control arrays are viewed by torch with no copy (`wp.to_torch`).
+
+The observed section (`ring_features`): of each motor's sections still free (phi_k below
+straight: a latched hinge sits at phi_latch exactly), the slowest one, with the smallest phi_k.
+The deployment is over only when the last section latches, so a controller that follows the
+slowest section keeps pulling until then; one that follows the mean, the fastest or the section
+at the motor lets the ring stall: on 24 sections the case-3 section policy so mapped latches 2
+of 24 sections (mean, with or without the latched ones) or none (fastest, the motor's) in 15 s,
+and all 24 when it follows the slowest. Beside it, the mean and the fastest free section give a
+ring-trained policy the spread of the ring.
+
+The ring actor (`RingSectionActor`) is the section's two-head network applied to the observed
+section: its command a (section units, u = u_max a) is the hinge torque the observed section
+should get, so the motor tension is T = u / (r_p f_j), f_j the mean capstan factor of section j's
+three pulleys (the tension arriving there over the motor's): section j's three V hinges then get
+the section policy's torque u, the sections nearer the motor more. Its first layer also takes the
+mean and fastest free sections' pairs, with zero weights to start: loaded from a section
+checkpoint (`load_section_checkpoint`), it commands exactly what truss-eval's mapping of that
+section policy commands, and fine-tuning may then use the spread.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import warp as wp
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+from torch import nn
+
+import kernels  # noqa: F401  (quiet Warp)
+from envs.actor import PaperActor, expected_clipped
+from envs.cases import Case
+from envs.rewards import COSTS, latch_penalty
+from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
+from kernels import ring
+from kernels.configfile import ConfigError
+from kernels.geometry import SectionGeometry, load_section
+
+REDUCTIONS = ("mean", "min")
+
+# With the case's latch-velocity penalty -w v^2, a section that never latches pays only the
+# indicator's -2 per step from t_d to the episode's end (-200), less than a latch at 1 rad/s,
+# a speed the ring's last sections exceed under the section policy (their closure whips them
+# straight together): the ring would learn to leave them folded. So a section still unlatched
+# when a full episode ends pays -w v^2 at this speed, as if it had latched hard.
+UNLATCHED_VELOCITY_RAD_S = 10.0
+
+# A latched hinge sits at phi_latch exactly; a free one stops at least ~1e-5 rad short of it
+# (kernels.ring.LATCH_ZONE_RAD). The tolerance also covers phi_latch rounded to float32.
+LATCHED_TOL_RAD = 1e-6
+
+# features per motor: the observed (slowest free) section's pair, then the mean and fastest free
+# sections' pairs
+FEATURES = 6
+
+
+# --- the observed section -------------------------------------------------------------------
+def motor_groups(params: ring.RingParams) -> np.ndarray:
+    """(motors, N) bool: the sections each motor's cable drives."""
+    motor, _ = ring.cable_layout(params)
+    return np.stack([motor == m for m in range(params.num_motors)])
+
+
+def section_factors(params: ring.RingParams) -> np.ndarray:
+    """(N,) the mean capstan factor of each section's three pulleys (tension there / motor's)."""
+    return ring.cable_layout(params)[1].mean(axis=1)
+
+
+def ring_features(phi: torch.Tensor, phidot: torch.Tensor, groups: torch.Tensor, factors: torch.Tensor,
+                  phi_latch_rad: float, latched_tol_rad: float = LATCHED_TOL_RAD):
+    """Per ring and motor, from the sections' phi, phidot (B, N); a section is free below
+    phi_latch - latched_tol:
+
+    features (B, M, 6): the slowest free section's (phi, phidot), the mean (phi, phidot) of the
+    free sections, the fastest free section's (phi, phidot); a motor whose sections have all
+    latched reads straight and at rest. factor (B, M): the observed section's capstan factor f_j.
+    index (B, M): the observed section j.
+    """
+    b, n = phi.shape
+    m = groups.shape[0]
+    free = phi < phi_latch_rad - latched_tol_rad
+    valid = free.unsqueeze(1) & groups.unsqueeze(0)  # (B, M, N)
+    phi3 = phi.unsqueeze(1).expand(b, m, n)
+    phidot3 = phidot.unsqueeze(1).expand(b, m, n)
+    slow_phi, slow = torch.min(torch.where(valid, phi3, torch.full_like(phi3, 1e9)), dim=-1)
+    fast_phi, fast = torch.max(torch.where(valid, phi3, torch.full_like(phi3, -1e9)), dim=-1)
+    slow_phidot = torch.gather(phidot3, 2, slow.unsqueeze(-1)).squeeze(-1)
+    fast_phidot = torch.gather(phidot3, 2, fast.unsqueeze(-1)).squeeze(-1)
+    count = valid.sum(dim=-1)
+    denom = torch.clamp(count, min=1).to(phi.dtype)
+    zero3 = torch.zeros_like(phi3)
+    mean_phi = torch.where(valid, phi3, zero3).sum(dim=-1) / denom
+    mean_phidot = torch.where(valid, phidot3, zero3).sum(dim=-1) / denom
+    feats = torch.stack([slow_phi, slow_phidot, mean_phi, mean_phidot, fast_phi, fast_phidot], dim=-1)
+    done = (count == 0).unsqueeze(-1)
+    rest = torch.tensor([phi_latch_rad, 0.0, phi_latch_rad, 0.0, phi_latch_rad, 0.0], dtype=phi.dtype,
+                        device=phi.device)
+    feats = torch.where(done, rest.expand_as(feats), feats)
+    return feats, factors[slow], slow
+
+
+def motor_command(a: torch.Tensor, factor: torch.Tensor, u_max_nm: float, pulley_radius_m: float,
+                  tension_max_n: float) -> torch.Tensor:
+    """From a section command a (u = u_max clip(a, 0, 1)) at a section of capstan factor f to the
+    motor command: T = clip(u / (r_p f), 0, T_max), returned as T / T_max."""
+    u = u_max_nm * torch.clamp(a, 0.0, 1.0)
+    tension = torch.clamp(u / (pulley_radius_m * factor), 0.0, tension_max_n)
+    return tension / tension_max_n
+
+
+# --- the env ----------------------------------------------------------------------------------
+class RingDeployEnv:
+    """Many rings deployed in parallel under one case's reward (an rsl_rl.env.VecEnv)."""
+
+    def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
+                 geometry: SectionGeometry | None = None, params: ring.RingParams | None = None,
+                 friction_nms=None, phi0_range_rad=None, auto_reset: bool = True, desync: bool = False,
+                 reduce: str = "mean", unlatched_velocity_rad_s: float = UNLATCHED_VELOCITY_RAD_S,
+                 dtype=wp.float32):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if reduce not in REDUCTIONS:
+            raise ValueError(f"reduce must be one of {', '.join(REDUCTIONS)}, got {reduce!r}")
+        self.case = case
+        self.geometry = g = geometry or load_section()
+        self.params = params or ring.load_ring()
+        if not isinstance(self.params, ring.RingParams):
+            raise ConfigError(f"params must be a kernels.ring.RingParams, got {type(self.params).__name__}")
+        self.num_envs = num_envs
+        self.num_sections = n = self.params.sections
+        self.num_actions = self.params.num_motors
+        self.device = torch.device(device)
+        self.wp_device = warp_device(device)
+        if self.device.type == "cuda":  # Warp launches on torch's stream: no sync between them
+            wp.set_stream(wp.stream_from_torch(torch.cuda.current_stream(self.device)), device=self.wp_device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.max_episode_length = g.episode_steps
+        self.dt = g.control_dt_s
+        self.reduce = reduce
+        self.cfg = {"case": case.raw, "num_envs": num_envs, "structure": "ring", "sections": n,
+                    "motor_layout": self.params.motor_layout, "reduce": reduce}
+
+        friction = case.friction_nms if friction_nms is None else friction_nms
+        self.model = ring.make_ring_model(g, self.params, num_envs, friction, dtype=dtype, device=self.wp_device)
+        self.state = ring.make_ring_state(self.model)
+        self.control = ring.make_ring_control(self.model)
+        self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
+        ring.check_phi0(self.params, g, np.asarray(self.phi0_range_rad))
+        self.friction_range_nms = None
+
+        t, s = wp.to_torch, self.state
+        self.phi, self.phidot, self.hinge_mode = t(s.phi_rad), t(s.phidot_rad_s), t(s.hinge_mode)
+        self.t_latch, self.v_latch, self.latch_group = t(s.t_latch_s), t(s.phidot_latch_rad_s), t(s.latch_group)
+        self.tension, self.step_count = t(s.tension_n), t(s.step_count)
+        self.base_pos, self.base_vel = t(s.base_pos_m), t(s.base_vel_m_s)
+        self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
+        self.command, self.friction = t(self.control.command), t(self.model.friction_nms)
+        self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
+        self.phi0_wp = wp.from_torch(self.phi0)
+        self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
+        self.reset_mask_wp = wp.from_torch(self.reset_mask)
+        self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
+        self.torque_scale = self.params.pulley_radius_m / g.u_max_nm  # u_n,k = r_p T_k / u_max
+
+        r = case.reward
+        f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
+        self.reward_fn = COSTS[case.cost]
+        self.reward_args = dict(deploy_time_s=g.deploy_time_s, phi_d_rad=g.phi_latch_rad, q1=f(r["q1"]),
+                                q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]), t_switch_s=r["t_switch_s"],
+                                constant=r["constant"])
+        self.reward_scale = r["scale"]
+        self.latch_velocity_weight = r["latch_velocity_weight"]
+        if not (math.isfinite(unlatched_velocity_rad_s) and unlatched_velocity_rad_s >= 0):
+            raise ValueError(f"unlatched_velocity_rad_s must be finite and >= 0, got {unlatched_velocity_rad_s!r}")
+        self.unlatched_velocity_rad_s = float(unlatched_velocity_rad_s)
+        self.actor_time = bool(case.observation.get("actor_time"))
+        self.auto_reset = auto_reset
+        self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
+        if desync:
+            self.episode_limit.copy_(torch.randint(1, self.max_episode_length + 1, (num_envs,),
+                                                   generator=self.generator, device=self.device))
+
+    # --- curriculum and resets -----------------------------------------------------------------
+    def set_friction_range(self, low_nms: float, high_nms: float) -> None:
+        """Draw each ring's friction (all its hinges alike) uniformly from [low, high] at its next reset."""
+        if not (0.0 <= low_nms <= high_nms) or not math.isfinite(high_nms):
+            raise ValueError(f"friction range must satisfy 0 <= low <= high, got [{low_nms}, {high_nms}]")
+        self.friction_range_nms = (float(low_nms), float(high_nms))
+
+    def _uniform(self, n, low, high):
+        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+
+    def _reset(self, done: torch.Tensor) -> None:
+        n = int(done.sum())
+        if n == 0:
+            return
+        lo, hi = self.phi0_range_rad
+        self.phi0[done] = (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device)
+                           ).to(self.phi0.dtype).unsqueeze(-1)
+        if self.friction_range_nms is not None:
+            self.friction[done] = self._uniform(n, *self.friction_range_nms).to(self.friction.dtype)[:, None, None]
+        self.reset_mask.copy_(done.to(torch.int32))
+        ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
+        self.episode_length_buf[done] = 0
+        self.episode_limit[done] = self.max_episode_length
+
+    _STATE_NAMES = ("phi", "phidot", "hinge_mode", "t_latch", "v_latch", "latch_group", "tension", "step_count",
+                    "base_pos", "base_vel", "command", "friction", "phi0", "episode_length_buf", "episode_limit")
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue these rings exactly (checkpoints, resume)."""
+        out = {n: getattr(self, n).clone() for n in self._STATE_NAMES}
+        out["accumulators"] = [a.clone() for a in self.accumulators]
+        out["generator"] = self.generator.get_state()
+        out["friction_range_nms"] = self.friction_range_nms
+        return out
+
+    def load_state_dict(self, saved: dict) -> None:
+        for name, value in saved.items():
+            if name == "generator":
+                self.generator.set_state(value)
+            elif name == "friction_range_nms":
+                self.friction_range_nms = value
+            elif name == "accumulators":
+                for a, v in zip(self.accumulators, value):
+                    a.copy_(v)
+            else:
+                getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
+
+    # --- the VecEnv interface -------------------------------------------------------------------
+    @property
+    def t_s(self) -> torch.Tensor:
+        return self.episode_length_buf.to(torch.float32) * self.dt
+
+    def get_observations(self) -> TensorDict:
+        pairs = torch.stack([self.phi, self.phidot], dim=-1).reshape(self.num_envs, -1).to(torch.float32)
+        t = self.t_s.unsqueeze(-1)
+        policy = torch.cat([pairs, t], dim=-1) if self.actor_time else pairs
+        critic = torch.cat([pairs, t / self.geometry.episode_s], dim=-1)
+        return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
+
+    def step(self, actions: torch.Tensor):
+        a = torch.clamp(actions.reshape(self.num_envs, self.num_actions), 0.0, 1.0)
+        self.command.copy_(a.to(self.command.dtype))
+        was_latched = self.hinge_mode == ring.MODE_LATCHED
+        ring.ring_step(self.model, self.state, self.control)
+        self.episode_length_buf += 1
+        latched = self.hinge_mode == ring.MODE_LATCHED
+        t = self.t_s.unsqueeze(-1)
+        phi, phidot = self.phi.to(torch.float32), self.phidot.to(torch.float32)
+        u_n = self.tension.to(torch.float32) * self.torque_scale
+        per_section = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=phi, phidot=phidot,
+                                     phi0_rad=self.phi0.to(torch.float32), **self.reward_args)
+        time_outs = self.episode_length_buf >= self.episode_limit
+        full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
+        if self.latch_velocity_weight:
+            per_section = per_section + latch_penalty(latched & ~was_latched, self.v_latch.to(torch.float32),
+                                                      self.latch_velocity_weight)
+            if self.unlatched_velocity_rad_s and bool(full.any()):
+                per_section = per_section + latch_penalty(full.unsqueeze(-1) & ~latched, torch.full_like(
+                    per_section, self.unlatched_velocity_rad_s), self.latch_velocity_weight)
+        reward = per_section.mean(dim=-1) if self.reduce == "mean" else per_section.min(dim=-1).values
+        reward = reward * self.reward_scale
+        extras = {"time_outs": time_outs, "log": {}}
+        if bool(full.any()):
+            extras["log"] = self.episode_statistics(full)
+        if self.auto_reset:
+            self._reset(time_outs)
+        return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def episode_statistics(self, done: torch.Tensor) -> dict:
+        """Latch times and velocities of the rings that finish now: over all their sections (the
+        /deploy/* keys of the section env), their spread and the worst section (/ring/*)."""
+        latched = self.hinge_mode[done] == ring.MODE_LATCHED
+        t_latch, v_latch = self.t_latch[done].float(), self.v_latch[done].float()
+        t_d = self.geometry.deploy_time_s
+        timing_ok = latched & ((t_latch - t_d).abs() <= SUCCESS_TIME_TOL_S)
+        ok = timing_ok & (v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
+        log = {"/deploy/latched": latched.all(dim=-1).float().mean(),
+               "/deploy/success": ok.all(dim=-1).float().mean(),
+               "/ring/sections_latched": latched.float().mean()}
+        if bool(latched.any()):
+            log["/deploy/latch_time_s"] = t_latch[latched].mean()
+            log["/deploy/latch_velocity_rad_s"] = v_latch[latched].mean()
+            inf = torch.full_like(t_latch, math.inf)
+            t_hi = torch.where(latched, t_latch, -inf).max(dim=-1).values
+            t_lo = torch.where(latched, t_latch, inf).min(dim=-1).values
+            v_hi, worst = torch.where(latched, v_latch, -inf).max(dim=-1)
+            v_lo = torch.where(latched, v_latch, inf).min(dim=-1).values
+            some = latched.any(dim=-1)
+            log["/ring/latch_time_spread_s"] = (t_hi - t_lo)[some].mean()
+            log["/ring/latch_velocity_spread_rad_s"] = (v_hi - v_lo)[some].mean()
+            log["/ring/worst_latch_velocity_rad_s"] = v_hi[some].mean()
+            log["/ring/worst_timing_error_s"] = torch.where(latched, (t_latch - t_d).abs(), -inf).max(
+                dim=-1).values[some].mean()
+            log["/ring/worst_section"] = torch.mode(worst[some]).values.float()
+        return log
+
+
+# --- the ring actor-critic -------------------------------------------------------------------
+def _ring_buffers(module: nn.Module, sections: int, motor_of_section, pulley_factor) -> None:
+    motor = torch.as_tensor(motor_of_section, dtype=torch.long)
+    factor = torch.as_tensor(pulley_factor, dtype=torch.float32)
+    if motor.shape != (sections,) or factor.shape != (sections,):
+        raise ValueError(f"motor_of_section and pulley_factor need {sections} values, got "
+                         f"{tuple(motor.shape)} and {tuple(factor.shape)}")
+    motors = int(motor.max()) + 1
+    module.register_buffer("groups", torch.stack([motor == m for m in range(motors)]), persistent=False)
+    module.register_buffer("factors", factor, persistent=False)
+
+
+def ring_actor_kwargs(geometry: SectionGeometry, params: ring.RingParams) -> dict:
+    """What RingSectionActor and RingCritic need to know of the ring (plain data, for a config)."""
+    motor, _ = ring.cable_layout(params)
+    return {"sections": params.sections, "motor_of_section": motor.tolist(),
+            "pulley_factor": section_factors(params).tolist(), "u_max_nm": geometry.u_max_nm,
+            "pulley_radius_m": params.pulley_radius_m, "tension_max_n": params.tension_max_n,
+            "phi_latch_rad": geometry.phi_latch_rad}
+
+
+class RingSectionActor(PaperActor):
+    """The paper's two-head actor applied to each motor's observed section (module docstring).
+
+    Input: the ring's "policy" observation (2 N pairs, t_s last if actor_time); output per motor:
+    the motor command a_m = u_max / (r_p f_j T_max) a, a the section network's command (a
+    Gaussian in the motor's command units: mean and std both scaled). Deterministic output
+    (evaluation, exports): `motor_command` of the section's expected clipped command
+    E[clip(a, 0, 1)], the very operations truss-eval applies to an exported section policy.
+    """
+
+    def __init__(self, obs, obs_groups, obs_set, output_dim, sections: int = 24, motor_of_section=None,
+                 pulley_factor=None, u_max_nm: float = 2e-3, pulley_radius_m: float = 0.01,
+                 tension_max_n: float = 5.0, phi_latch_rad: float = math.pi, actor_time: bool = False, **kwargs):
+        self.sections, self.actor_time = int(sections), bool(actor_time)
+        super().__init__(obs, obs_groups, obs_set, 1, **kwargs)
+        _ring_buffers(self, self.sections, motor_of_section or [0] * self.sections,
+                      pulley_factor or [1.0] * self.sections)
+        if self.groups.shape[0] != output_dim:
+            raise ValueError(f"the ring has {self.groups.shape[0]} motor(s), the actor {output_dim} output(s)")
+        self.u_max_nm, self.pulley_radius_m = float(u_max_nm), float(pulley_radius_m)
+        self.tension_max_n, self.phi_latch_rad = float(tension_max_n), float(phi_latch_rad)
+        shared = self.mlp.shared[0].out_features
+        self.context = nn.Linear(FEATURES - 2, shared, bias=False)  # the spread, zero to start
+        nn.init.zeros_(self.context.weight)
+
+    def _get_obs_dim(self, obs, obs_groups, obs_set):
+        groups = obs_groups[obs_set]
+        total = sum(obs[g].shape[-1] for g in groups)
+        expected = 2 * self.sections + int(self.actor_time)
+        if total != expected:
+            raise ValueError(f"a {self.sections}-section ring's observation has {expected} values, got {total}")
+        return groups, 2 + int(self.actor_time)  # the section network's input
+
+    def _features(self, obs: TensorDict):
+        x = torch.cat([obs[g] for g in self.obs_groups], dim=-1)
+        n = self.sections
+        pairs = x[:, :2 * n].reshape(-1, n, 2)
+        feats, factor, _ = ring_features(pairs[..., 0], pairs[..., 1], self.groups, self.factors, self.phi_latch_rad)
+        main = feats[..., :2]
+        if self.actor_time:
+            main = torch.cat([main, x[:, 2 * n:].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
+        return main, feats[..., 2:], factor
+
+    def _normalize_context(self, ctx: torch.Tensor) -> torch.Tensor:
+        norm = self.obs_normalizer
+        if not self.obs_normalization:
+            return ctx
+        mean, std = norm._mean[0, :2].repeat(2), norm._std[0, :2].repeat(2)
+        return (ctx - mean) / (std + norm.eps)
+
+    def section_output(self, obs: TensorDict):
+        """(section (mean, std) (B, M, 2), the observed section's capstan factor f_j (B, M))."""
+        main, ctx, factor = self._features(obs)
+        net = self.mlp
+        z = net.shared[1](net.shared[0](self.obs_normalizer(main)) + self.context(self._normalize_context(ctx)))
+        out = torch.cat([net.mean_head(z), net.std_head(z)], dim=-1)
+        return out, factor
+
+    def forward(self, obs, masks=None, hidden_state=None, stochastic_output: bool = False):
+        out, factor = self.section_output(obs)
+        if stochastic_output:
+            scale = self.u_max_nm / (self.pulley_radius_m * factor) / self.tension_max_n
+            ring_out = (out * scale.unsqueeze(-1)).transpose(-1, -2)  # (B, 2, M): rsl-rl's layout
+            self.distribution.update(ring_out)
+            return self.distribution.sample()
+        std = torch.clamp(out[..., 1], self.distribution.std_range[0], self.distribution.std_range[1])
+        return motor_command(expected_clipped(out[..., 0], std), factor, self.u_max_nm, self.pulley_radius_m,
+                             self.tension_max_n)
+
+    def update_normalization(self, obs) -> None:
+        if self.obs_normalization:
+            main, _, _ = self._features(obs)
+            self.obs_normalizer.update(main.reshape(-1, main.shape[-1]))
+
+    def as_jit(self) -> nn.Module:
+        return RingPolicyExport(self)
+
+    def as_onnx(self, verbose: bool) -> nn.Module:
+        return RingPolicyOnnx(self)
+
+
+class RingPolicyExport(nn.Module):
+    """The ring actor's deterministic command as plain tensor code (TorchScript, ONNX):
+    flat ring observation (B, 2 N [+ 1]) -> motor commands (B, M) in [0, 1]."""
+
+    def __init__(self, actor: RingSectionActor):
+        super().__init__()
+        import copy
+
+        self.sections, self.actor_time = actor.sections, actor.actor_time
+        self.u_max_nm, self.pulley_radius_m = actor.u_max_nm, actor.pulley_radius_m
+        self.tension_max_n, self.phi_latch_rad = actor.tension_max_n, actor.phi_latch_rad
+        self.register_buffer("groups", actor.groups.detach().clone().cpu())
+        self.register_buffer("factors", actor.factors.detach().clone().cpu())
+        d = 2 + int(actor.actor_time)
+        if actor.obs_normalization:
+            norm = actor.obs_normalizer
+            mean, std, eps = norm._mean[0].detach().cpu().clone(), norm._std[0].detach().cpu().clone(), norm.eps
+        else:
+            mean, std, eps = torch.zeros(d), torch.ones(d), 0.0
+        self.register_buffer("in_mean", mean)
+        self.register_buffer("in_div", std + eps)  # rsl-rl's EmpiricalNormalization, same operations
+        self.mlp = copy.deepcopy(actor.mlp).cpu()
+        self.context = copy.deepcopy(actor.context).cpu()
+        self.std_min, self.std_max = float(actor.distribution.std_range[0]), float(actor.distribution.std_range[1])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.sections
+        pairs = x[:, :2 * n].reshape(-1, n, 2)
+        feats, factor, _ = ring_features(pairs[:, :, 0], pairs[:, :, 1], self.groups, self.factors,
+                                         self.phi_latch_rad)
+        main = feats[:, :, :2]
+        if self.actor_time:
+            main = torch.cat([main, x[:, 2 * n:].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
+        b, m = factor.shape[0], factor.shape[1]
+        # one row per (ring, motor), as a section policy is evaluated (identical rounding)
+        main = ((main - self.in_mean) / self.in_div).reshape(b * m, -1)
+        ctx = ((feats[:, :, 2:] - self.in_mean[:2].repeat(2)) / self.in_div[:2].repeat(2)).reshape(b * m, -1)
+        z = self.mlp.shared[1](self.mlp.shared[0](main) + self.context(ctx))
+        mean = self.mlp.mean_head(z)[:, 0]
+        std = torch.clamp(self.mlp.std_head(z)[:, 0], self.std_min, self.std_max)
+        a = expected_clipped(mean, std).reshape(b, m)
+        return motor_command(a, factor, self.u_max_nm, self.pulley_radius_m, self.tension_max_n)
+
+    @torch.jit.export
+    def reset(self) -> None:
+        pass
+
+
+class RingPolicyOnnx(RingPolicyExport):
+    is_recurrent = False
+
+    def get_dummy_inputs(self):
+        x = torch.stack([torch.full((self.sections,), 1.0), torch.zeros(self.sections)], dim=-1).reshape(1, -1)
+        return (torch.cat([x, torch.zeros(1, 1)], dim=-1) if self.actor_time else x,)
+
+    @property
+    def input_names(self):
+        return ["obs"]
+
+    @property
+    def output_names(self):
+        return ["actions"]
+
+
+class RingCritic(MLPModel):
+    """The section's critic on [phi, phidot, t/15] of the observed section (motor 0's), its first
+    layer widened to every motor's features with zero weights to start (so a section critic
+    loads into it and values the ring as it valued that section)."""
+
+    def __init__(self, obs, obs_groups, obs_set, output_dim, sections: int = 24, motor_of_section=None,
+                 pulley_factor=None, u_max_nm: float = 2e-3, pulley_radius_m: float = 0.01,
+                 tension_max_n: float = 5.0, phi_latch_rad: float = math.pi, **kwargs):
+        self.sections = int(sections)
+        super().__init__(obs, obs_groups, obs_set, output_dim, **kwargs)
+        _ring_buffers(self, self.sections, motor_of_section or [0] * self.sections,
+                      pulley_factor or [1.0] * self.sections)
+        self.phi_latch_rad = float(phi_latch_rad)
+        motors = self.groups.shape[0]
+        self.context = nn.Linear(FEATURES * motors - 2, self.mlp[0].out_features, bias=False)
+        nn.init.zeros_(self.context.weight)
+
+    def _get_obs_dim(self, obs, obs_groups, obs_set):
+        groups = obs_groups[obs_set]
+        total = sum(obs[g].shape[-1] for g in groups)
+        if total != 2 * self.sections + 1:
+            raise ValueError(f"a {self.sections}-section ring's critic observation has {2 * self.sections + 1} "
+                             f"values, got {total}")
+        return groups, 3
+
+    def _features(self, obs: TensorDict):
+        x = torch.cat([obs[g] for g in self.obs_groups], dim=-1)
+        n = self.sections
+        pairs = x[:, :2 * n].reshape(-1, n, 2)
+        feats, _, _ = ring_features(pairs[..., 0], pairs[..., 1], self.groups, self.factors, self.phi_latch_rad)
+        main = torch.cat([feats[:, 0, :2], x[:, -1:]], dim=-1)
+        rest = feats.reshape(feats.shape[0], -1)[:, 2:]
+        return main, rest
+
+    def forward(self, obs, masks=None, hidden_state=None, stochastic_output: bool = False):
+        main, rest = self._features(obs)
+        norm = self.obs_normalizer
+        if self.obs_normalization:
+            mean, std = norm._mean[0, :2], norm._std[0, :2]
+            k = rest.shape[-1] // 2
+            rest = (rest - mean.repeat(k)) / (std.repeat(k) + norm.eps)
+        h = self.mlp[0](norm(main)) + self.context(rest)
+        for j in range(1, len(self.mlp)):
+            h = self.mlp[j](h)
+        return h
+
+    def update_normalization(self, obs) -> None:
+        if self.obs_normalization:
+            self.obs_normalizer.update(self._features(obs)[0])
+
+
+def load_section_checkpoint(actor: RingSectionActor, critic: RingCritic, checkpoint: dict) -> str:
+    """Load a checkpoint into the ring actor-critic: a ring run's as it is, a section run's into
+    the section networks (the context weights stay zero). Returns "ring" or "section"."""
+    a, c = checkpoint["actor_state_dict"], checkpoint["critic_state_dict"]
+    if "context.weight" in a:
+        actor.load_state_dict(a)
+        critic.load_state_dict(c)
+        return "ring"
+    want = actor.mlp.shared[0].in_features
+    got = a["mlp.shared.0.weight"].shape[1] if "mlp.shared.0.weight" in a else None
+    if got != want:
+        raise ConfigError(f"--init-from: a section actor with {want} inputs expected, got {got}")
+    missing = set(actor.load_state_dict(a, strict=False).missing_keys)
+    if missing - {"context.weight"}:
+        raise ConfigError(f"--init-from: the section actor lacks {sorted(missing - {'context.weight'})}")
+    if "mlp.0.weight" in c and c["mlp.0.weight"].shape[1] == critic.mlp[0].in_features:
+        critic.load_state_dict(c, strict=False)
+    return "section"

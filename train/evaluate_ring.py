@@ -1,0 +1,384 @@
+"""truss-eval --structure ring: a policy on the full ring, with every section's latch reported.
+
+    truss-eval --structure ring --sections 24 --policy P [--friction-nms 0.0005,0.001,0.0015]
+               [--plots DIR] [--json FILE] [--mcap FILE [--mcap-envs 0,1]] [--ring-policy P2]
+
+One deterministic 15 s episode per friction, one ring each (float32, the training precision;
+friction alike at every hinge). Per friction: every section's latch time and velocity, their
+spread (max - min over the latched sections), the worst section (the fastest latch) and the
+ring's deployment time (the last latch). --plots writes phi_k(t) of every section and the
+per-section latch times and velocities (PNG); --mcap streams the evaluated rings of --policy
+(kernels.ring state after every control step, train.mcap_log.RingLogger); --ring-policy
+evaluates a second policy, normally the ring-trained one, beside the first and prints the
+change of the worst latch velocity and of the latch-time spread.
+
+P is an exported TorchScript policy with its policy.json, of one of two kinds:
+
+- ring-trained (policy.json "structure": "ring"): input the ring's observation, every section's
+  [phi_k, phidot_k] interleaved (t_s appended if it lists t_s), output the motor commands a_m in
+  [0, 1], T_m = T_max a_m. Its sections and motor layout come from policy.json.
+- section-trained (inputs ["phi_rad", "phidot_rad_s"] or those and "t_s"): its normalized
+  hinge-torque command a (u = u_max clip(a, 0, 1), u_max from policy.json) is applied per motor:
+  1. observation: of the motor's sections still free (phi_k below phi_latch - 1e-6 rad; latched
+     hinges sit at phi_latch exactly), the slowest one j (smallest phi_k), [phi_j, phidot_j]
+     (and t_s, the time since the deployment started). A motor whose sections have all latched
+     observes [phi_latch, 0].
+  2. command: the tension that gives section j's three V hinges the torque u,
+     T = clip(u / (r_p f_j), 0, T_max), f_j the mean capstan factor of section j's three pulleys
+     (tension there over the motor's, exp(-mu_p beta i) at the cable's i-th pulley); the motor
+     command is T / T_max. Sections nearer the motor get more torque (f_k > f_j), farther ones less.
+  Why the slowest section: the ring is deployed when its last section latches, and the section
+  policy's deadline logic (push, then brake to a gentle latch at 10 s) is meant for the section
+  that still has to get there; following the mean, the fastest section or the section at the
+  motor, the case-3 policy lets a 24-section ring stall short of straight (2 of 24 latch or none)
+  once the leading sections are nearly straight. Why u / (r_p f_j): the cable's torque at a hinge
+  is r_p times the tension arriving there, so this is the one tension that gives the observed
+  section exactly the policy's torque; the section's u_max maps to at most u_max / (r_p f_j)
+  (0.2 N at the motor, about 0.6 N at the far end of 24 sections), well inside T_max.
+  envs.ring_env.RingSectionActor applies the same map, so a ring actor initialized from a
+  section checkpoint commands exactly this before fine-tuning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from train.cli import UsageError, atomic_write
+
+SECTION_INPUTS = (["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"])
+
+
+# --- controllers: (RingDeployEnv observation, t_s) -> motor commands (R, M) ------------------
+def section_controller(module, meta: dict, geometry, params):
+    """A section-trained policy driving the ring as the module docstring describes."""
+    import torch
+
+    from envs.ring_env import motor_command, motor_groups, ring_features, section_factors
+
+    n = params.sections
+    groups = torch.as_tensor(motor_groups(params))
+    factors = torch.as_tensor(section_factors(params), dtype=torch.float32)
+    uses_time = "t_s" in meta["inputs"]
+    u_max = float(meta["u_max_nm"])
+
+    def control(obs, t_s):
+        pairs = obs["policy"][:, :2 * n].reshape(-1, n, 2)
+        feats, f_j, _ = ring_features(pairs[..., 0], pairs[..., 1], groups, factors, geometry.phi_latch_rad)
+        x = feats[..., :2]
+        if uses_time:
+            x = torch.cat([x, t_s.reshape(-1, 1, 1).expand(-1, x.shape[1], 1).to(x.dtype)], dim=-1)
+        a = module(x.reshape(-1, x.shape[-1])).reshape(f_j.shape)
+        return motor_command(a, f_j, u_max, params.pulley_radius_m, params.tension_max_n)
+
+    return control
+
+
+def ring_controller(module):
+    """A ring-trained policy: the ring observation in, the motor commands out."""
+    return lambda obs, t_s: module(obs["policy"])
+
+
+# --- one evaluated episode per friction ----------------------------------------------------------
+@dataclass
+class RingDeployment:
+    """One evaluated ring at one friction; per-section arrays (N,), NaN where unlatched."""
+
+    friction_nms: float
+    t_latch_s: np.ndarray
+    latch_velocity_rad_s: np.ndarray
+    latch_group: np.ndarray
+    episode_return: float  # unscaled reward sum (the env's per-section mean)
+    t_s: np.ndarray  # (steps + 1,)
+    phi_rad: np.ndarray  # (steps + 1, N)
+    phidot_rad_s: np.ndarray
+    command: np.ndarray  # (steps, motors), applied over the step ending at t_s[k + 1]
+    tension_n: np.ndarray  # (steps, N), arriving at each section's top pulley
+    success: bool = False
+
+    @property
+    def latched(self) -> np.ndarray:
+        return np.isfinite(self.t_latch_s)
+
+    def figures(self) -> dict:
+        """The ring's figures: deployment time (last latch), spreads and the worst section."""
+        lat = self.latched
+        out = {"friction_nms": self.friction_nms, "sections": int(lat.size), "sections_latched": int(lat.sum()),
+               "latched": bool(lat.all()), "t_latch_s": math.nan, "first_latch_s": math.nan,
+               "latch_time_spread_s": math.nan, "latch_velocity_rad_s": math.nan, "worst_section": None,
+               "mean_latch_velocity_rad_s": math.nan, "latch_velocity_spread_rad_s": math.nan,
+               "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
+               "episode_return": self.episode_return, "success": self.success}
+        if lat.any():
+            t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
+            worst = int(np.flatnonzero(lat)[np.argmax(v)])
+            out.update(t_latch_s=float(t.max()), first_latch_s=float(t.min()), latch_time_spread_s=float(np.ptp(t)),
+                       latch_velocity_rad_s=float(v.max()), worst_section=worst, mean_latch_velocity_rad_s=float(v.mean()),
+                       latch_velocity_spread_rad_s=float(np.ptp(v)))
+        return out
+
+    def summary(self) -> dict:
+        """figures() and the per-section record (None where a section did not latch)."""
+        col = lambda a: [None if not math.isfinite(x) else float(x) for x in a]  # noqa: E731
+        return {**self.figures(), "per_section": {
+            "t_latch_s": col(self.t_latch_s), "latch_velocity_rad_s": col(self.latch_velocity_rad_s),
+            "latch_group": [int(g) for g in self.latch_group],
+            "final_phi_rad": [float(x) for x in self.phi_rad[-1]]}}
+
+
+UNLATCHED_SCORE = 1000.0
+
+
+def ring_score(d: RingDeployment, cost: int, deploy_time_s: float) -> float:
+    """Lower is better, <= 1 exactly when every section meets the success criterion (used to keep
+    the best ring policy). With every section latched: the worst section's
+    envs.evaluate.deployment_score (cost 3: max(|t - t_d| / 0.5 s, v / 0.1 rad/s)). Otherwise
+    1000 plus how far the unlatched sections stopped short of straight in total [rad]: a ring
+    that does not deploy is worse than any that does (its latch velocities reach ~40 rad/s, 400)."""
+    from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
+
+    if not d.latched.all():
+        return UNLATCHED_SCORE + float(np.sum(math.pi - d.phi_rad[-1][~d.latched]))
+    timing = np.abs(d.t_latch_s - deploy_time_s) / SUCCESS_TIME_TOL_S
+    v = d.latch_velocity_rad_s
+    if cost == 3:
+        return float(np.max(np.maximum(timing, v / SUCCESS_VELOCITY_RAD_S)))
+    return float(np.max(np.where(timing > 1.0, timing, v / (v + 1.0))))
+
+
+def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, device: str = "cpu",
+                  phi0_rad=None, on_state=None) -> list[RingDeployment]:
+    """One deterministic episode per friction, one ring each. `on_state(k, env, reward)` is
+    called at t = 0 and after every control step (reward: unscaled, None at t = 0)."""
+    import torch
+
+    from envs.ring_env import RingDeployEnv
+    from kernels import ring
+
+    frictions = [float(c) for c in frictions_nms]
+    env = RingDeployEnv(case, len(frictions), device=device, geometry=geometry, params=params,
+                        friction_nms=frictions, phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+                        auto_reset=False)
+    g, r, n, steps = env.geometry, env.num_envs, env.num_sections, env.max_episode_length
+    phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
+    command, tension = np.empty((steps, r, env.num_actions)), np.empty((steps, r, n))
+    reward = np.empty((steps, r))
+    phi[0], phidot[0] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
+    obs = env.get_observations()
+    if on_state:
+        on_state(0, env, None)
+    with torch.no_grad():
+        for k in range(steps):
+            action = controller(obs, env.t_s)
+            obs, rew, _, _ = env.step(action.reshape(r, env.num_actions))
+            reward[k] = rew.cpu().numpy() / env.reward_scale
+            command[k] = env.command.cpu().numpy()
+            tension[k] = env.tension.cpu().numpy()
+            phi[k + 1], phidot[k + 1] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
+            if on_state:
+                on_state(k + 1, env, reward[k])
+    latched = env.hinge_mode.cpu().numpy() == ring.MODE_LATCHED
+    t_latch = np.where(latched, env.t_latch.cpu().numpy(), np.nan).astype(np.float64)
+    v_latch = np.where(latched, env.v_latch.cpu().numpy(), np.nan).astype(np.float64)
+    group = env.latch_group.cpu().numpy()
+    t = np.arange(steps + 1) * env.dt
+    out = []
+    for i, c in enumerate(frictions):
+        d = RingDeployment(c, t_latch[i], v_latch[i], group[i].copy(), float(reward[:, i].sum()), t,
+                           phi[:, i].copy(), phidot[:, i].copy(), command[:, i].copy(), tension[:, i].copy())
+        d.success = ring_score(d, case.cost, g.deploy_time_s) <= 1.0
+        out.append(d)
+    return out
+
+
+# --- plots -----------------------------------------------------------------------------------
+def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
+    """results: {label: [RingDeployment per friction]} -> phi_k(t) of every section, and the
+    per-section latch times and velocities."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    labels = list(results)
+    rows = len(next(iter(results.values())))
+    fig, axes = plt.subplots(rows, len(labels), figsize=(7 * len(labels), 3.6 * rows), squeeze=False,
+                             sharex=True, sharey=True)
+    for col, label in enumerate(labels):
+        for row, d in enumerate(results[label]):
+            ax = axes[row, col]
+            n = d.phi_rad.shape[1]
+            colors = plt.cm.viridis(np.linspace(0, 1, n))
+            for k in range(n):
+                ax.plot(d.t_s, np.degrees(d.phi_rad[:, k]), color=colors[k], lw=0.9)
+                if d.latched[k]:
+                    ax.plot(d.t_latch_s[k], 180.0, "o", color=colors[k], ms=3)
+            ax.axvline(deploy_time_s, color="k", lw=0.8, ls="--")
+            f = d.figures()
+            worst = (f"worst v {f['latch_velocity_rad_s']:.3f} rad/s (section {f['worst_section']}), "
+                     f"spread {f['latch_time_spread_s']:.2f} s" if f["worst_section"] is not None else "no latch")
+            ax.set_title(f"{label}, c = {d.friction_nms:g} N m s: {f['sections_latched']}/{n} latched, {worst}",
+                         fontsize=8)
+            ax.set_ylabel("phi_k [deg]")
+            ax.grid(alpha=0.3)
+        axes[-1, col].set_xlabel("t [s] (colour: section 0 dark .. N-1 light)")
+    fig.tight_layout()
+    phi_path = out_dir / "ring_phi_sections.png"
+    fig.savefig(phi_path, dpi=100)
+    plt.close(fig)
+
+    fig, (ax_t, ax_v) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    for label in labels:
+        for d in results[label]:
+            k = np.arange(d.t_latch_s.size)
+            name = f"{label}, c = {d.friction_nms:g}"
+            ax_t.plot(k, d.t_latch_s, "o-", ms=3, label=name)
+            ax_v.plot(k, d.latch_velocity_rad_s, "o-", ms=3, label=name)
+    ax_t.axhline(deploy_time_s, color="k", lw=0.8, ls="--")
+    ax_t.set_ylabel("latch time [s]")
+    ax_v.set_ylabel("latch velocity [rad/s]")
+    ax_v.set_xlabel("section k")
+    ax_t.legend(fontsize=7)
+    for ax in (ax_t, ax_v):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    latch_path = out_dir / "ring_latch_per_section.png"
+    fig.savefig(latch_path, dpi=100)
+    plt.close(fig)
+    return [phi_path, latch_path]
+
+
+# --- the command -------------------------------------------------------------------------------
+def _ring_params(sections):
+    from kernels.ring import load_ring
+
+    from train.rollout import MAX_SECTIONS
+
+    if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
+        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {sections!r}")
+    return dataclasses.replace(load_ring(), sections=sections)
+
+
+def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
+    """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
+    before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
+    from kernels.ring import MOTOR_LAYOUTS
+    from train.evaluate import load_policy
+
+    try:
+        module, meta = load_policy(path, device)
+    except UsageError as err:
+        raise UsageError(str(err).replace("--policy", flag, 1)) from None
+    if meta.get("structure") == "ring":
+        layout = meta.get("motor_layout", "one")
+        if layout not in MOTOR_LAYOUTS:
+            raise UsageError(f"{flag}: unknown motor layout {layout!r} in policy.json (known: {', '.join(MOTOR_LAYOUTS)})")
+        if meta.get("sections") != params.sections:
+            raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
+                             f"sections ({path})")
+        return module, meta, "ring", dataclasses.replace(params, motor_layout=layout)
+    if meta.get("inputs") not in SECTION_INPUTS:
+        raise UsageError(f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
+                         f"section policy, got {meta.get('inputs')!r}")
+    u_max = meta.get("u_max_nm")
+    if not isinstance(u_max, (int, float)) or isinstance(u_max, bool) or not (math.isfinite(u_max) and u_max > 0):
+        raise UsageError(f"{flag}: policy.json u_max_nm must be a number > 0, got {u_max!r}")
+    return module, meta, "section", params
+
+
+def _print_results(label, path, kind, meta, params, deployments) -> None:
+    print(f"{label} {path} ({kind}-trained, case {meta.get('case', 3)}) on a {params.sections}-section ring "
+          f"({params.support}, motor layout {params.motor_layout})"
+          + ("; observes each motor's slowest free section" if kind == "section" else ""))
+    print(f"{'friction N m s':>15} {'latched':>8} {'first s':>8} {'last s':>8} {'spread s':>9} "
+          f"{'worst v rad/s':>14} {'section':>8} {'mean v':>8} {'v spread':>9} {'ok':>3}")
+    for d in deployments:
+        f = d.figures()
+        print(f"{f['friction_nms']:>15.5f} {f['sections_latched']:>4}/{f['sections']:<3} {f['first_latch_s']:>8.3f} "
+              f"{f['t_latch_s']:>8.3f} {f['latch_time_spread_s']:>9.3f} {f['latch_velocity_rad_s']:>14.4f} "
+              f"{'-' if f['worst_section'] is None else f['worst_section']:>8} {f['mean_latch_velocity_rad_s']:>8.4f} "
+              f"{f['latch_velocity_spread_rad_s']:>9.4f} {'yes' if f['success'] else 'no':>3}")
+    print("per section: latch time s / latch velocity rad/s, one column per friction")
+    for k in range(params.sections):
+        cells = [("-" if not d.latched[k] else f"{d.t_latch_s[k]:7.3f} / {d.latch_velocity_rad_s[k]:.4f}")
+                 for d in deployments]
+        print(f"{k:>6}  " + "   ".join(f"{c:>18}" for c in cells))
+
+
+def main_ring(args, frictions, mcap_envs) -> None:
+    """The ring branch of truss-eval (args as train.evaluate parses them)."""
+    from envs.cases import load_case
+    from kernels.geometry import load_section
+    from train.evaluate import file_sha256
+
+    base = _ring_params(args.sections)
+    module, meta, kind, params = load_ring_or_section_policy(args.policy, "--policy", base, args.device)
+    second = None
+    if args.ring_policy:
+        second = load_ring_or_section_policy(args.ring_policy, "--ring-policy", base, args.device)
+        if second[3].motor_layout != params.motor_layout:
+            raise UsageError(f"--ring-policy drives motor layout {second[3].motor_layout!r}, --policy "
+                             f"{params.motor_layout!r}: compare policies on one ring")
+    case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
+    geometry = load_section()
+
+    def controller(mod, m, k, p):
+        return section_controller(mod, m, geometry, p) if k == "section" else ring_controller(mod)
+
+    logger = None
+    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+        from envs.section_env import warp_device
+        from train.mcap_log import RingLogger
+
+        logger = RingLogger(args.mcap, geometry, params, mcap_envs, frictions,
+                            {"command": "truss-eval --structure ring", "case_number": case.number, "seed": 0,
+                             "case": dict(case.raw), "policy": {"path": str(args.policy), "kind": kind,
+                                                                "sha256": file_sha256(args.policy),
+                                                                "policy.json": json.dumps(meta)}},
+                            num_envs=len(frictions), sim_dtype="float32", sim_device=warp_device(args.device))
+    try:
+        on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
+        results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, frictions, geometry, params,
+                                           args.device, on_state=on_state)}
+    finally:
+        if logger:
+            logger.close()
+    if second:
+        results["ring_policy"] = evaluate_ring(controller(second[0], second[1], second[2], second[3]), case, frictions,
+                                               geometry, second[3], args.device)
+    _print_results("policy", args.policy, kind, meta, params, results["policy"])
+    if second:
+        print()
+        _print_results("ring policy", args.ring_policy, second[2], second[1], second[3], results["ring_policy"])
+        print()
+        print(f"{'friction N m s':>15} {'worst v: policy -> ring policy':>32} {'spread s: policy -> ring policy':>33}")
+        for a, b in zip(results["policy"], results["ring_policy"]):
+            fa, fb = a.figures(), b.figures()
+            print(f"{fa['friction_nms']:>15.5f} {fa['latch_velocity_rad_s']:>14.4f} -> {fb['latch_velocity_rad_s']:<14.4f} "
+                  f"{fa['latch_time_spread_s']:>15.3f} -> {fb['latch_time_spread_s']:<15.3f}")
+    if args.json:
+        doc = {"structure": "ring", "sections": params.sections, "support": params.support,
+               "motor_layout": params.motor_layout, "case": case.number, "policy": str(args.policy),
+               "policy_sha256": file_sha256(args.policy), "policy_kind": kind,
+               "observed_section": "slowest free section per motor" if kind == "section" else "ring observation",
+               "deployments": [d.summary() for d in results["policy"]]}
+        if second:
+            doc["ring_policy"] = {"path": str(args.ring_policy), "sha256": file_sha256(args.ring_policy),
+                                  "kind": second[2], "deployments": [d.summary() for d in results["ring_policy"]]}
+        with atomic_write(args.json) as f:
+            json.dump(doc, f, indent=1, default=float)
+    if args.plots:
+        named = {f"{kind}-trained": results["policy"]}
+        if second:
+            named = {f"--policy ({kind}-trained)": results["policy"],
+                     f"--ring-policy ({second[2]}-trained)": results["ring_policy"]}
+        written = plot_ring(named, Path(args.plots), geometry.deploy_time_s)
+        print("plots: " + ", ".join(str(p) for p in written))
+    if args.mcap:
+        print(f"mcap: {args.mcap}")

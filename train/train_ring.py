@@ -1,0 +1,250 @@
+"""truss-train --structure ring: PPO on the full ring, normally fine-tuning a section policy.
+
+    truss-train --structure ring --case 3 --num-envs 512 [--sections 24] [--motor-layout one|two]
+                [--init-from SECTION_RUNDIR/model_best.pt] [--iterations I] [--out RUNDIR] ...
+
+Every other flag is truss-train's. The env is envs.ring_env.RingDeployEnv (the case's cost per
+section, averaged over the sections); the actor is envs.ring_env.RingSectionActor, the section's
+two-head network applied to each motor's slowest free section, and the critic RingCritic, the
+section's critic on that section, both with zero-initialized inputs for the rest of the ring.
+--init-from takes a section run's checkpoint (loaded into the section networks: before the first
+update the actor commands exactly what truss-eval --structure ring makes of that section policy)
+or a ring run's. The deterministic evaluation after each iteration (best-policy selection) runs
+one ring per evaluation friction and scores the worst section (train.evaluate_ring.ring_score).
+RUNDIR holds what a section run's does; exported/policy.json says "structure": "ring" and lists
+the sections and the motor layout, and its policy takes the ring observation (truss-eval
+--structure ring --policy RUNDIR/exported/policy.pt).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime
+import json
+import math
+import os
+from pathlib import Path
+
+from kernels.configfile import ConfigError
+from train.cli import UsageError
+from train.train import Trainer, TrainingHooks, parse_overrides, rsl_rl_config, validate_args
+
+
+def wants_ring(args) -> bool:
+    """Whether truss-train runs the ring: --structure ring, or --resume of a ring run."""
+    structure = getattr(args, "structure", "section")
+    if structure not in ("section", "ring"):
+        raise UsageError(f"--structure must be section or ring, got {structure!r}")
+    if args.resume is not None:
+        run = Path(args.resume) / "run.json"
+        return run.is_file() and json.loads(run.read_text()).get("args", {}).get("structure") == "ring"
+    if structure == "section":
+        for flag in ("sections", "motor_layout"):
+            if getattr(args, flag, None) is not None:
+                raise UsageError(f"--{flag.replace('_', '-')} applies to --structure ring only")
+    return structure == "ring"
+
+
+def ring_params(args):
+    """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
+    from kernels.ring import MOTOR_LAYOUTS, load_ring
+
+    params = load_ring()
+    from train.rollout import MAX_SECTIONS
+
+    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
+        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+    if args.motor_layout is not None and args.motor_layout not in MOTOR_LAYOUTS:
+        raise UsageError(f"--motor-layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {args.motor_layout!r}")
+    changes = {k: v for k, v in (("sections", args.sections), ("motor_layout", args.motor_layout)) if v is not None}
+    try:
+        return dataclasses.replace(params, **changes)
+    except ConfigError as err:  # RingParams' own checks (e.g. two motors need an even ring)
+        raise UsageError(f"--sections/--motor-layout: {err}") from None
+
+
+def check_init_from(path, actor_time: bool) -> None:
+    """A section or ring checkpoint whose actor fits (before any simulation)."""
+    import torch
+
+    try:
+        saved = torch.load(path, weights_only=False, map_location="cpu")
+        actor = saved["actor_state_dict"]
+    except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
+        raise UsageError(f"--init-from: not an rsl-rl checkpoint: {path} ({str(err).splitlines()[0][:80]})") from None
+    w = actor.get("mlp.shared.0.weight")
+    want = 2 + int(actor_time)
+    if w is None or w.shape[1] != want:
+        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got "
+                         f"{None if w is None else w.shape[1]}: {path}")
+
+
+class RingTrainer(Trainer):
+    """Trainer on RingDeployEnv with the ring actor-critic; evaluation, export and summary of the ring."""
+
+    def __init__(self, args, run_settings: dict | None = None):  # noqa: C901  (mirrors Trainer.__init__)
+        import torch
+
+        import kernels  # noqa: F401
+        from envs.cases import load_case, load_case_file, load_train_settings
+        from envs.ring_env import RingDeployEnv, load_section_checkpoint, ring_actor_kwargs
+        from kernels.geometry import load_section
+        from train.runner import TrussRunner
+
+        self.args = args
+        self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+        self.is_main = self.rank == 0
+        if self.world > 1 and args.device.startswith("cuda"):
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.set_num_threads(1) if args.device == "cpu" else None
+        torch.manual_seed(args.seed + self.rank)
+        self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
+                     else load_case(args.case, paper_form=args.paper_form))
+        if args.control_weight is not None:
+            self.case.reward["r1"] = self.case.reward["r2"] = args.control_weight
+        self.settings = load_train_settings(overrides=parse_overrides(args.set))
+        self.train_friction = self.case.friction_nms if args.friction_nms is None else args.friction_nms
+        self.curriculum = None
+        if args.friction_curriculum is not None:
+            from train.cli import parse_float_list
+
+            v = parse_float_list(args.friction_curriculum, "--friction-curriculum")
+            c = self.settings["curriculum"]
+            self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
+        self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
+                                self.curriculum[1]] if self.curriculum else [self.train_friction])
+        self.geometry = load_section()
+        self.params = ring_params(args)
+        self.rundir = Path(args.out or f"runs/ring{self.params.sections}-case{args.case}-"
+                                       f"{datetime.datetime.now():%Y%m%d-%H%M%S}")
+        if self.is_main:
+            self.rundir.mkdir(parents=True, exist_ok=True)
+        self.env = RingDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed + self.rank,
+                                 geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
+                                 desync=True)
+        cfg = rsl_rl_config(self.case, self.settings, args.steps_per_env)
+        ring_kw = ring_actor_kwargs(self.geometry, self.params)
+        cfg["actor"] = {**cfg["actor"], "class_name": "envs.ring_env:RingSectionActor", **ring_kw,
+                        "actor_time": self.env.actor_time}
+        cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
+        self.cfg = cfg
+        self.runner = TrussRunner(self.env, copy.deepcopy(cfg), log_dir=str(self.rundir) if self.is_main else None,
+                                  device=args.device, hooks=TrainingHooks(self))
+        self.env_steps = 0
+        self.run_time = 0.0
+        self.best = {"score": math.inf, "iteration": None, "deployments": None}
+        self.first_success = None
+        self.first_deadline = None
+        self.initial_evaluation = None
+        self.init_kind = None
+        if args.init_from:
+            loaded = torch.load(args.init_from, weights_only=False, map_location=args.device)
+            self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+        if not self.is_main:
+            return
+        with (self.rundir / "run.json").open("w") as f:
+            json.dump(run_settings or {"args": vars(args), "case": self.case.raw, "variant_note": self.case.variant_note,
+                                       "paper_form": self.case.paper_form, "settings": self.settings,
+                                       "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind,
+                                       "rsl_rl": self.cfg}, f, indent=1, default=str)
+
+    # evaluation ------------------------------------------------------------------------------
+    def policy_fn(self):
+        """The deterministic ring command (the exports' output) of a CPU copy of the actor."""
+        from envs.ring_env import RingPolicyExport
+
+        policy = RingPolicyExport(self.runner.alg.get_policy()).cpu().eval()
+        return lambda obs, t_s: policy(obs["policy"].cpu())
+
+    def evaluate_current(self, frictions=None) -> dict:
+        from train.evaluate_ring import evaluate_ring, ring_score
+
+        deployments = evaluate_ring(self.policy_fn(), self.case, frictions or self.eval_frictions, self.geometry,
+                                    self.params, device="cpu")
+        t_d = self.geometry.deploy_time_s
+        scores = [ring_score(d, self.case.cost, t_d) for d in deployments]
+        deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
+        return {"score": max(scores), "success": all(d.success for d in deployments), "deadline_met": deadline,
+                "deployments": [d.figures() for d in deployments]}
+
+    # the end ---------------------------------------------------------------------------------
+    def finish(self) -> dict:
+        if self.world > 1:
+            print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
+        if not self.is_main:
+            return {}
+        import time
+
+        from train.train import T_START
+
+        best_path = self.rundir / "model_best.pt"
+        summary = {"structure": "ring", "sections": self.params.sections, "motor_layout": self.params.motor_layout,
+                   "case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
+                   "device": self.args.device, "seed": self.args.seed,
+                   "iterations": self.runner.current_learning_iteration, "env_steps": self.env_steps,
+                   "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START, "best": self.best,
+                   "first_success": self.first_success, "first_deadline": self.first_deadline,
+                   "initial_evaluation": self.initial_evaluation, "init_from": self.args.init_from,
+                   "init_kind": self.init_kind, "variant_note": self.case.variant_note,
+                   "train_friction_nms": self.train_friction}
+        if best_path.is_file():
+            import torch
+
+            best = torch.load(best_path, weights_only=False, map_location=self.args.device)
+            self.runner.alg.actor.load_state_dict(best["actor_state_dict"])
+            tests = sorted(set(self.case.test_friction_nms) | set(self.eval_frictions))
+            summary["test"] = self.evaluate_current(tests)
+            self.export(self.rundir / "exported")
+        with (self.rundir / "summary.json").open("w") as f:
+            json.dump(summary, f, indent=1, default=float)
+        self.print_summary(summary)
+        return summary
+
+    def export(self, out_dir: Path) -> Path:
+        """TorchScript, ONNX and policy.json of the current actor (input: the ring observation)."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.runner.export_policy_to_jit(str(out_dir), "policy.pt")
+        self.runner.export_policy_to_onnx(str(out_dir), "policy.onnx")
+        n, g = self.params.sections, self.geometry
+        inputs = [name for k in range(n) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+        inputs += ["t_s"] if self.env.actor_time else []
+        description = {
+            "structure": "ring", "sections": n, "motor_layout": self.params.motor_layout,
+            "support": self.params.support, "inputs": inputs, "input_shape": [None, len(inputs)],
+            "output": "a per motor", "output_shape": [None, self.params.num_motors],
+            "tension": "T_n = tension_max_n * clip(a, 0, 1) at each motor",
+            "tension_max_n": self.params.tension_max_n, "u_max_nm": g.u_max_nm,
+            "observed_section": "each motor's slowest free section (envs.ring_env.ring_features)",
+            "control_period_s": g.control_dt_s, "deploy_time_s": g.deploy_time_s,
+            "phi0_deg": round(math.degrees(g.phi0_rad), 9), "case": self.case.number,
+            "paper_form": self.case.paper_form, "cost": self.case.cost, "best_iteration": self.best["iteration"],
+            "best_score": self.best["score"], "train_friction_nms": self.train_friction,
+            "init_from": self.args.init_from, "curriculum": self.curriculum}
+        (out_dir / "policy.json").write_text(json.dumps(description, indent=1, default=float) + "\n")
+        return out_dir
+
+
+def main_ring(args):
+    """truss-train's ring branch: check everything, then train (or resume a ring run)."""
+    if args.resume is not None:
+        rundir = Path(args.resume)
+        ckpt = rundir / "checkpoint_latest.pt"
+        if not ckpt.is_file():
+            raise UsageError(f"--resume: no checkpoint_latest.pt in {rundir}")
+        saved = json.loads((rundir / "run.json").read_text())
+        import argparse
+
+        resumed = argparse.Namespace(**saved["args"])
+        resumed.resume, resumed.out = None, str(rundir)
+        trainer = RingTrainer(resumed, run_settings=saved)
+        trainer.restore(ckpt)
+        return trainer.run(resumed.iterations)
+    validate_args(args)
+    ring_params(args)
+    if args.init_from is not None:
+        from envs.cases import load_case, load_case_file
+
+        case = load_case_file(args.case_file) if args.case_file else load_case(args.case, paper_form=args.paper_form)
+        check_init_from(args.init_from, bool(case.observation.get("actor_time")))
+    return RingTrainer(args).run(args.iterations)
