@@ -341,10 +341,11 @@ def test_truss_eval_ring_refuses_bad_input(section_run, ring_run, tmp_path, caps
     (bad / "policy.pt").write_bytes((ring_run[0] / "exported" / "policy.pt").read_bytes())
     meta = json.loads((ring_run[0] / "exported" / "policy.json").read_text())
     (bad / "policy.json").write_text(json.dumps({**meta, "motor_layout": "three"}))
-    assert truss_eval.main(["--structure", "ring", "--sections", "6", "--policy", str(bad / "policy.pt")] + outputs) == 2
+    bad_argv = ["--structure", "ring", "--sections", "6", "--policy", str(bad / "policy.pt")] + outputs
+    assert truss_eval.main(bad_argv) == 2
     assert "unknown motor layout 'three'" in one_error_line(capsys)
     (bad / "policy.json").write_text(json.dumps({"inputs": ["phi_rad"], "u_max_nm": 0.002}))
-    assert truss_eval.main(["--structure", "ring", "--sections", "6", "--policy", str(bad / "policy.pt")] + outputs) == 2
+    assert truss_eval.main(bad_argv) == 2
     assert "policy.json inputs must be" in one_error_line(capsys)
     assert not (tmp_path / "e.json").exists() and not (tmp_path / "e.mcap").exists()
 

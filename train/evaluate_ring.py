@@ -118,7 +118,8 @@ class RingDeployment:
             t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
             worst = int(np.flatnonzero(lat)[np.argmax(v)])
             out.update(t_latch_s=float(t.max()), first_latch_s=float(t.min()), latch_time_spread_s=float(np.ptp(t)),
-                       latch_velocity_rad_s=float(v.max()), worst_section=worst, mean_latch_velocity_rad_s=float(v.mean()),
+                       latch_velocity_rad_s=float(v.max()), worst_section=worst,
+                       mean_latch_velocity_rad_s=float(v.mean()),
                        latch_velocity_spread_rad_s=float(np.ptp(v)))
         return out
 
@@ -278,7 +279,8 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     if meta.get("structure") == "ring":
         layout = meta.get("motor_layout", "one")
         if layout not in MOTOR_LAYOUTS:
-            raise UsageError(f"{flag}: unknown motor layout {layout!r} in policy.json (known: {', '.join(MOTOR_LAYOUTS)})")
+            raise UsageError(f"{flag}: unknown motor layout {layout!r} in policy.json "
+                             f"(known: {', '.join(MOTOR_LAYOUTS)})")
         if meta.get("sections") != params.sections:
             raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
                              f"sections ({path})")
@@ -360,7 +362,8 @@ def main_ring(args, frictions, mcap_envs) -> None:
         print(f"{'friction N m s':>15} {'worst v: policy -> ring policy':>32} {'spread s: policy -> ring policy':>33}")
         for a, b in zip(results["policy"], results["ring_policy"]):
             fa, fb = a.figures(), b.figures()
-            print(f"{fa['friction_nms']:>15.5f} {fa['latch_velocity_rad_s']:>14.4f} -> {fb['latch_velocity_rad_s']:<14.4f} "
+            print(f"{fa['friction_nms']:>15.5f} {fa['latch_velocity_rad_s']:>14.4f} -> "
+                  f"{fb['latch_velocity_rad_s']:<14.4f} "
                   f"{fa['latch_time_spread_s']:>15.3f} -> {fb['latch_time_spread_s']:<15.3f}")
     if args.json:
         doc = {"structure": "ring", "sections": params.sections, "support": params.support,

@@ -144,7 +144,8 @@ class RingTrainer(Trainer):
         if not self.is_main:
             return
         with (self.rundir / "run.json").open("w") as f:
-            json.dump(run_settings or {"args": vars(args), "case": self.case.raw, "variant_note": self.case.variant_note,
+            json.dump(run_settings or {"args": vars(args), "case": self.case.raw,
+                                       "variant_note": self.case.variant_note,
                                        "paper_form": self.case.paper_form, "settings": self.settings,
                                        "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind,
                                        "rsl_rl": self.cfg}, f, indent=1, default=str)
