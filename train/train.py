@@ -24,7 +24,6 @@ import sys
 import time
 from pathlib import Path
 
-from kernels.configfile import ConfigError
 from train.cli import UsageError, parse_float_list, run_main
 
 T_START = time.time()
@@ -53,10 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RUNDIR", help="continue an interrupted run from its checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a setting of assets/train.toml (TOML value), e.g. --set ppo.entropy_coef=0")
+    p.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     p.add_argument("--structure", default="section", help="section (default) or ring: the full ring (train.train_ring)")
     p.add_argument("--sections", type=int, default=None, help="ring: number of sections (default: assets/ring.toml)")
     p.add_argument("--motor-layout", default=None, help="ring: one or two motors (default: assets/ring.toml)")
-    p.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     return p
 
 
@@ -428,11 +427,11 @@ class Trainer:
 
 
 def _body(argv):
+    args = build_parser().parse_args(argv)
     from train.train_ring import main_ring, wants_ring
 
     if wants_ring(args):
         return main_ring(args)
-    args = build_parser().parse_args(argv)
     validate_args(args)
     if args.resume is not None:
         rundir = Path(args.resume)
