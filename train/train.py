@@ -195,7 +195,6 @@ class Trainer:
 
         import kernels  # noqa: F401
         from envs.cases import load_case, load_case_file, load_train_settings
-        from envs.section_env import SectionDeployEnv
 
         self.args = args
         # under torchrun: one process per GPU (or per CPU process over gloo), each with its own
@@ -219,12 +218,11 @@ class Trainer:
             self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
         self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
                                 self.curriculum[1]] if self.curriculum else [self.train_friction])
-        self.rundir = Path(args.out or f"runs/case{args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+        self.rundir = Path(args.out) if args.out else self.default_rundir()
         if self.is_main:
             self.rundir.mkdir(parents=True, exist_ok=True)
-        self.env = SectionDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed + self.rank,
-                                    friction_nms=self.train_friction, desync=True)
-        self.cfg = rsl_rl_config(self.case, self.settings, args.steps_per_env)
+        self.env = self.make_env()
+        self.cfg = self.make_rsl_rl_config()
         from train.runner import TrussRunner
 
         self.runner = TrussRunner(self.env, copy.deepcopy(self.cfg), log_dir=str(self.rundir) if self.is_main else None,
@@ -236,15 +234,33 @@ class Trainer:
         self.first_deadline = None  # the first that latched within t_d +- 0.5 s at every friction
         self.initial_evaluation = None
         if args.init_from:
-            loaded = torch.load(args.init_from, weights_only=False, map_location=args.device)
-            self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
-            self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+            self.load_initial_weights(torch.load(args.init_from, weights_only=False, map_location=args.device))
         if not self.is_main:
             return
         with (self.rundir / "run.json").open("w") as f:
-            json.dump(run_settings or {"args": vars(args), "case": self.case.raw, "variant_note": self.case.variant_note,
-                                       "paper_form": self.case.paper_form, "settings": self.settings,
-                                       "rsl_rl": self.cfg}, f, indent=1, default=str)
+            json.dump(run_settings or self.run_record(), f, indent=1, default=str)
+
+    # what a structure (section, ring) defines -------------------------------------------------
+    def default_rundir(self) -> Path:
+        return Path(f"runs/case{self.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+    def make_env(self):
+        from envs.section_env import SectionDeployEnv
+
+        return SectionDeployEnv(self.case, self.args.num_envs, device=self.args.device,
+                                seed=self.args.seed + self.rank, friction_nms=self.train_friction, desync=True)
+
+    def make_rsl_rl_config(self) -> dict:
+        return rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
+
+    def load_initial_weights(self, loaded: dict) -> None:
+        """--init-from: the actor and critic (with their normalizers), not the optimizer."""
+        self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+        self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+
+    def run_record(self) -> dict:
+        return {"args": vars(self.args), "case": self.case.raw, "variant_note": self.case.variant_note,
+                "paper_form": self.case.paper_form, "settings": self.settings, "rsl_rl": self.cfg}
 
     # evaluation ------------------------------------------------------------------------------
     def policy_fn(self):

@@ -18,17 +18,15 @@ the sections and the motor layout, and its policy takes the ring observation (tr
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import datetime
 import json
 import math
-import os
 from pathlib import Path
 
 from kernels.configfile import ConfigError
 from train.cli import UsageError
-from train.train import Trainer, TrainingHooks, parse_overrides, rsl_rl_config, validate_args
+from train.train import Trainer, rsl_rl_config, validate_args
 
 
 def wants_ring(args) -> bool:
@@ -83,72 +81,42 @@ def check_init_from(path, actor_time: bool) -> None:
 class RingTrainer(Trainer):
     """Trainer on RingDeployEnv with the ring actor-critic; evaluation, export and summary of the ring."""
 
-    def __init__(self, args, run_settings: dict | None = None):  # noqa: C901  (mirrors Trainer.__init__)
-        import torch
-
-        import kernels  # noqa: F401
-        from envs.cases import load_case, load_case_file, load_train_settings
-        from envs.ring_env import RingDeployEnv, load_section_checkpoint, ring_actor_kwargs
+    def __init__(self, args, run_settings: dict | None = None):
         from kernels.geometry import load_section
-        from train.runner import TrussRunner
 
-        self.args = args
-        self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-        self.is_main = self.rank == 0
-        if self.world > 1 and args.device.startswith("cuda"):
-            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-        torch.set_num_threads(1) if args.device == "cpu" else None
-        torch.manual_seed(args.seed + self.rank)
-        self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
-                     else load_case(args.case, paper_form=args.paper_form))
-        if args.control_weight is not None:
-            self.case.reward["r1"] = self.case.reward["r2"] = args.control_weight
-        self.settings = load_train_settings(overrides=parse_overrides(args.set))
-        self.train_friction = self.case.friction_nms if args.friction_nms is None else args.friction_nms
-        self.curriculum = None
-        if args.friction_curriculum is not None:
-            from train.cli import parse_float_list
-
-            v = parse_float_list(args.friction_curriculum, "--friction-curriculum")
-            c = self.settings["curriculum"]
-            self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
-        self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
-                                self.curriculum[1]] if self.curriculum else [self.train_friction])
         self.geometry = load_section()
         self.params = ring_params(args)
-        self.rundir = Path(args.out or f"runs/ring{self.params.sections}-case{args.case}-"
-                                       f"{datetime.datetime.now():%Y%m%d-%H%M%S}")
-        if self.is_main:
-            self.rundir.mkdir(parents=True, exist_ok=True)
-        self.env = RingDeployEnv(self.case, args.num_envs, device=args.device, seed=args.seed + self.rank,
-                                 geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
-                                 desync=True)
-        cfg = rsl_rl_config(self.case, self.settings, args.steps_per_env)
+        self.init_kind = None
+        super().__init__(args, run_settings)
+
+    def default_rundir(self) -> Path:
+        return Path(f"runs/ring{self.params.sections}-case{self.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+    def make_env(self):
+        from envs.ring_env import RingDeployEnv
+
+        return RingDeployEnv(self.case, self.args.num_envs, device=self.args.device, seed=self.args.seed + self.rank,
+                             geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
+                             desync=True)
+
+    def make_rsl_rl_config(self) -> dict:
+        from envs.ring_env import ring_actor_kwargs
+
+        cfg = rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
         ring_kw = ring_actor_kwargs(self.geometry, self.params)
         cfg["actor"] = {**cfg["actor"], "class_name": "envs.ring_env:RingSectionActor", **ring_kw,
                         "actor_time": self.env.actor_time}
         cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
-        self.cfg = cfg
-        self.runner = TrussRunner(self.env, copy.deepcopy(cfg), log_dir=str(self.rundir) if self.is_main else None,
-                                  device=args.device, hooks=TrainingHooks(self))
-        self.env_steps = 0
-        self.run_time = 0.0
-        self.best = {"score": math.inf, "iteration": None, "deployments": None}
-        self.first_success = None
-        self.first_deadline = None
-        self.initial_evaluation = None
-        self.init_kind = None
-        if args.init_from:
-            loaded = torch.load(args.init_from, weights_only=False, map_location=args.device)
-            self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
-        if not self.is_main:
-            return
-        with (self.rundir / "run.json").open("w") as f:
-            json.dump(run_settings or {"args": vars(args), "case": self.case.raw,
-                                       "variant_note": self.case.variant_note,
-                                       "paper_form": self.case.paper_form, "settings": self.settings,
-                                       "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind,
-                                       "rsl_rl": self.cfg}, f, indent=1, default=str)
+        return cfg
+
+    def load_initial_weights(self, loaded: dict) -> None:
+        """A section checkpoint (or a ring one) into the ring actor-critic."""
+        from envs.ring_env import load_section_checkpoint
+
+        self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+
+    def run_record(self) -> dict:
+        return {**super().run_record(), "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
 
     # evaluation ------------------------------------------------------------------------------
     def policy_fn(self):
