@@ -57,7 +57,8 @@ from torch import nn
 import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
-from envs.rewards import COSTS, latch_penalty
+from envs.episodes import DeploymentEpisodes
+from envs.rewards import latch_penalty
 from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
@@ -136,7 +137,7 @@ def motor_command(a: torch.Tensor, factor: torch.Tensor, u_max_nm: float, pulley
 
 
 # --- the env ----------------------------------------------------------------------------------
-class RingDeployEnv:
+class RingDeployEnv(DeploymentEpisodes):
     """Many rings deployed in parallel under one case's reward (an rsl_rl.env.VecEnv)."""
 
     def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
@@ -190,14 +191,7 @@ class RingDeployEnv:
         self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
         self.torque_scale = self.params.pulley_radius_m / g.u_max_nm  # u_n,k = r_p T_k / u_max
 
-        r = case.reward
-        f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
-        self.reward_fn = COSTS[case.cost]
-        self.reward_args = dict(deploy_time_s=g.deploy_time_s, phi_d_rad=g.phi_latch_rad, q1=f(r["q1"]),
-                                q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]), t_switch_s=r["t_switch_s"],
-                                constant=r["constant"])
-        self.reward_scale = r["scale"]
-        self.latch_velocity_weight = r["latch_velocity_weight"]
+        self._setup_reward(case, g)
         if not (math.isfinite(unlatched_velocity_rad_s) and unlatched_velocity_rad_s >= 0):
             raise ValueError(f"unlatched_velocity_rad_s must be finite and >= 0, got {unlatched_velocity_rad_s!r}")
         self.unlatched_velocity_rad_s = float(unlatched_velocity_rad_s)
@@ -205,19 +199,9 @@ class RingDeployEnv:
         self.auto_reset = auto_reset
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
         if desync:
-            self.episode_limit.copy_(torch.randint(1, self.max_episode_length + 1, (num_envs,),
-                                                   generator=self.generator, device=self.device))
+            self._desynchronize()
 
-    # --- curriculum and resets -----------------------------------------------------------------
-    def set_friction_range(self, low_nms: float, high_nms: float) -> None:
-        """Draw each ring's friction (all its hinges alike) uniformly from [low, high] at its next reset."""
-        if not (0.0 <= low_nms <= high_nms) or not math.isfinite(high_nms):
-            raise ValueError(f"friction range must satisfy 0 <= low <= high, got [{low_nms}, {high_nms}]")
-        self.friction_range_nms = (float(low_nms), float(high_nms))
-
-    def _uniform(self, n, low, high):
-        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
-
+    # --- resets ------------------------------------------------------------------------------
     def _reset(self, done: torch.Tensor) -> None:
         n = int(done.sum())
         if n == 0:

@@ -17,7 +17,6 @@ The kernel's state arrays are Warp arrays viewed by torch with no copy.
 
 from __future__ import annotations
 
-import math
 
 import torch
 import warp as wp
@@ -25,7 +24,8 @@ from tensordict import TensorDict
 
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
-from envs.rewards import COSTS, latch_penalty
+from envs.episodes import DeploymentEpisodes
+from envs.rewards import latch_penalty
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 
@@ -43,7 +43,7 @@ def warp_device(torch_device) -> str:
     return "cpu"
 
 
-class SectionDeployEnv:
+class SectionDeployEnv(DeploymentEpisodes):
     """N sections deployed in parallel under one case's reward (an rsl_rl.env.VecEnv)."""
 
     num_actions = 1
@@ -85,31 +85,14 @@ class SectionDeployEnv:
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
 
-        r = case.reward
-        f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
-        self.reward_fn = COSTS[case.cost]
-        self.reward_args = dict(deploy_time_s=g.deploy_time_s, phi_d_rad=g.phi_latch_rad, q1=f(r["q1"]),
-                                q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]), t_switch_s=r["t_switch_s"],
-                                constant=r["constant"])
-        self.reward_scale = r["scale"]
-        self.latch_velocity_weight = r["latch_velocity_weight"]
+        self._setup_reward(case, g)
         self.actor_time = bool(case.observation.get("actor_time"))
         self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
         if desync:
-            self.episode_limit.copy_(torch.randint(1, self.max_episode_length + 1, (num_envs,),
-                                                   generator=self.generator, device=self.device))
+            self._desynchronize()
 
-    # --- curriculum and resets ---------------------------------------------------------------
-    def set_friction_range(self, low_nms: float, high_nms: float) -> None:
-        """Draw each env's friction uniformly from [low, high] at its next reset."""
-        if not (0.0 <= low_nms <= high_nms) or not math.isfinite(high_nms):
-            raise ValueError(f"friction range must satisfy 0 <= low <= high, got [{low_nms}, {high_nms}]")
-        self.friction_range_nms = (float(low_nms), float(high_nms))
-
-    def _uniform(self, n, low, high):
-        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
-
+    # --- resets ------------------------------------------------------------------------------
     def _reset(self, done: torch.Tensor) -> None:
         n = int(done.sum())
         if n == 0:
