@@ -396,20 +396,29 @@ class Trainer:
             raise SystemExit(130 if stop.signum == 2 else 143) from None
         return self.finish()
 
-    def finish(self) -> dict:
+    def summary_record(self) -> dict:
+        return {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
+                "device": self.args.device, "seed": self.args.seed, "iterations": self.runner.current_learning_iteration,
+                "env_steps": self.env_steps, "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START,
+                "best": self.best, "first_success": self.first_success, "first_deadline": self.first_deadline,
+                "initial_evaluation": self.initial_evaluation,
+                "variant_note": self.case.variant_note, "train_friction_nms": self.train_friction}
+
+    def export(self, out_dir: Path) -> Path:
+        """TorchScript, ONNX and policy.json of the current actor."""
         from train.export import export_policy
 
+        return export_policy(self.runner, out_dir, self.case, self.env.geometry,
+                             extra={"best_iteration": self.best["iteration"], "best_score": self.best["score"],
+                                    "train_friction_nms": self.train_friction, "curriculum": self.curriculum})
+
+    def finish(self) -> dict:
         if self.world > 1:
             print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
         if not self.is_main:
             return {}
         best_path = self.rundir / "model_best.pt"
-        summary = {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
-                   "device": self.args.device, "seed": self.args.seed, "iterations": self.runner.current_learning_iteration,
-                   "env_steps": self.env_steps, "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START,
-                   "best": self.best, "first_success": self.first_success, "first_deadline": self.first_deadline,
-                   "initial_evaluation": self.initial_evaluation,
-                   "variant_note": self.case.variant_note, "train_friction_nms": self.train_friction}
+        summary = self.summary_record()
         if best_path.is_file():
             import torch
 
@@ -417,9 +426,7 @@ class Trainer:
             self.runner.alg.actor.load_state_dict(best["actor_state_dict"])
             tests = sorted(set(self.case.test_friction_nms) | set(self.eval_frictions))
             summary["test"] = self.evaluate_current(tests)
-            export_policy(self.runner, self.rundir / "exported", self.case, self.env.geometry,
-                          extra={"best_iteration": self.best["iteration"], "best_score": self.best["score"],
-                                 "train_friction_nms": self.train_friction, "curriculum": self.curriculum})
+            self.export(self.rundir / "exported")
         with (self.rundir / "summary.json").open("w") as f:
             json.dump(summary, f, indent=1, default=float)
         self.print_summary(summary)

@@ -138,37 +138,9 @@ class RingTrainer(Trainer):
                 "deployments": [d.figures() for d in deployments]}
 
     # the end ---------------------------------------------------------------------------------
-    def finish(self) -> dict:
-        if self.world > 1:
-            print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
-        if not self.is_main:
-            return {}
-        import time
-
-        from train.train import T_START
-
-        best_path = self.rundir / "model_best.pt"
-        summary = {"structure": "ring", "sections": self.params.sections, "motor_layout": self.params.motor_layout,
-                   "case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
-                   "device": self.args.device, "seed": self.args.seed,
-                   "iterations": self.runner.current_learning_iteration, "env_steps": self.env_steps,
-                   "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START, "best": self.best,
-                   "first_success": self.first_success, "first_deadline": self.first_deadline,
-                   "initial_evaluation": self.initial_evaluation, "init_from": self.args.init_from,
-                   "init_kind": self.init_kind, "variant_note": self.case.variant_note,
-                   "train_friction_nms": self.train_friction}
-        if best_path.is_file():
-            import torch
-
-            best = torch.load(best_path, weights_only=False, map_location=self.args.device)
-            self.runner.alg.actor.load_state_dict(best["actor_state_dict"])
-            tests = sorted(set(self.case.test_friction_nms) | set(self.eval_frictions))
-            summary["test"] = self.evaluate_current(tests)
-            self.export(self.rundir / "exported")
-        with (self.rundir / "summary.json").open("w") as f:
-            json.dump(summary, f, indent=1, default=float)
-        self.print_summary(summary)
-        return summary
+    def summary_record(self) -> dict:
+        return {"structure": "ring", "sections": self.params.sections, "motor_layout": self.params.motor_layout,
+                **super().summary_record(), "init_from": self.args.init_from, "init_kind": self.init_kind}
 
     def export(self, out_dir: Path) -> Path:
         """TorchScript, ONNX and policy.json of the current actor (input: the ring observation)."""
