@@ -2,7 +2,8 @@
 # The GPU measurements recorded in docs/benchmarks.md, in two self-contained parts (each under
 # 10 minutes on one H100/H200). Run from the repository root with the packages installed;
 # results land in $OUT (default ./out).
-#   bash docs/gpu_session.sh bench   # kernel and training throughput, case 3 time to success
+#   bash docs/gpu_session.sh bench   # CUDA tests; section, ring and training throughput
+#   bash docs/gpu_session.sh train   # case 3 time to first success (4096 and 65536 envs), curriculum
 #   bash docs/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
@@ -16,15 +17,25 @@ if [ "$part" = bench ]; then
   python3 -m train.bench --device cuda --repeats 7 --json "$OUT/bench_section.json" > "$OUT/bench_section.txt" 2>&1
   python3 -m train.bench --device cuda --structure training --sizes 4096,65536 --iterations 10 \
       --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
-  if [ -f train/bench_ring.py ]; then
-    python3 -m train.bench --device cuda --structure ring --sizes 4096,65536 --json "$OUT/bench_ring.json" \
-        > "$OUT/bench_ring.txt" 2>&1
-  fi
-  python3 -m train.train --case 3 --num-envs 65536 --device cuda --iterations 300 --until-success \
-      --quiet --out runs/gpu-case3 > "$OUT/case3_until_success.txt" 2>&1
-  tar -cf "$OUT/case3.tar" runs/gpu-case3/summary.json runs/gpu-case3/history.csv runs/gpu-case3/exported \
-      runs/gpu-case3/model_best.pt
-  tail -n 12 "$OUT"/bench_*.txt "$OUT/case3_until_success.txt"
+  python3 -m train.bench --device cuda --structure ring --sizes 4096,65536 --json "$OUT/bench_ring.json" \
+      > "$OUT/bench_ring.txt" 2>&1
+  tail -n 8 "$OUT"/bench_*.txt
+fi
+
+if [ "$part" = train ]; then
+  mkdir -p runs
+  python3 -m pytest -q -p no:cacheprovider tests/test_section_cuda.py 2>&1 | tail -3
+  for n in 4096 65536; do
+    python3 -m train.train --case 3 --num-envs $n --device cuda --iterations 300 --until-success \
+        --quiet --out runs/gpu-case3-$n > "$OUT/case3_until_success_$n.txt" 2>&1
+  done
+  python3 -m train.train --case 3 --num-envs "${CURR_ENVS:-65536}" --device cuda --iterations "${CURR_ITERS:-600}" \
+      --quiet --friction-curriculum 0.0005,0.0015,200 --out runs/gpu-curriculum > "$OUT/curriculum.txt" 2>&1
+  python3 -m train.evaluate --policy runs/gpu-curriculum/exported/policy.pt \
+      --friction-nms 0.0005,0.00075,0.001,0.00125,0.0015 --json runs/gpu-curriculum/eval.json > "$OUT/curriculum_eval.txt" 2>&1
+  tar -cf "$OUT/train.tar" runs/gpu-curriculum/eval.json runs/gpu-*/summary.json runs/gpu-*/history.csv runs/gpu-*/exported
+  tail -n 6 "$OUT"/case3_until_success_*.txt "$OUT/curriculum.txt"
+  cat "$OUT/curriculum_eval.txt"
 fi
 
 if [ "$part" = cases ]; then

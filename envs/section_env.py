@@ -35,6 +35,8 @@ SUCCESS_VELOCITY_RAD_S = 0.1
 
 
 def warp_device(torch_device) -> str:
+    """Warp's name of a torch device; initializes Warp, whose torch interop needs its runtime."""
+    wp.init()
     dev = torch.device(torch_device)
     if dev.type == "cuda":
         return f"cuda:{dev.index if dev.index is not None else torch.cuda.current_device()}"

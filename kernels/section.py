@@ -48,9 +48,12 @@ def _build(dtype):
         # g^2 = b^2 - d^2/4 = k_diag + a^2 cos^2(phi/2): k_diag = b^2 - h^2/4 - a^2 is precomputed
         # in float64 so that the small g^2 near straight has no cancellation in float32.
         k_diag: dtype
-        m_h: dtype  # horizontal half rod mass [kg]
-        m_d: dtype  # diagonal half rod mass [kg]
-        m_v: dtype  # vertical rod mass [kg]
+        # M(phi) = m_0 + m_1 w'^2 + m_2 w^2 w'^2 / g^2 [kg m^2], from the half rod masses m_h
+        # (horizontal), m_d (diagonal) and the vertical's m_v: m_0 = m_h a^2 / 3,
+        # m_1 = m_h + m_v + 2 m_d / 3, m_2 = m_d / 24
+        m_0: dtype
+        m_1: dtype
+        m_2: dtype
         phi_latch: dtype  # phi_d [rad]
         dt_sub: dtype  # substep [s]
         control_dt: dtype  # control period [s]
@@ -61,24 +64,26 @@ def _build(dtype):
 
     @wp.func
     def inertia_terms(phi: dtype, p: Params):
-        """M(phi), dM/dphi and dpsi/dphi from the rod endpoint velocities (module docstring)."""
+        """M(phi), dM/dphi and dpsi/dphi from the rod endpoint velocities (module docstring).
+
+        With w = 2a sin(phi/2) the section's width, w' = a cos(phi/2), w'' = -w/4 and
+        g^2 = k_diag + w'^2 the squared radial offset of the diagonal hinge:
+            M  = m_0 + m_1 w'^2 + m_2 w^2 w'^2 / g^2
+            M' = w w' (-m_1/2 + m_2 ((2 w'^2 - w^2/2) / g^2 + w^2 w'^2 / (2 g^4)))
+            psi' = w w' / sqrt((w^2 + h^2) g^2)
+        one sin, one cos, one sqrt and two divisions per call (the kernel is arithmetic bound).
+        """
         half = dtype(0.5)
-        s = wp.sin(half * phi)
-        c = wp.cos(half * phi)
-        w = dtype(2.0) * p.a * s  # width of the section
-        w1 = p.a * c  # dw/dphi
-        w2 = -half * p.a * s  # d2w/dphi2
-        g2 = p.k_diag + p.a * p.a * c * c  # (radial offset of the diagonal hinge)^2
-        d = wp.sqrt(w * w + p.h * p.h)  # diagonal chord
-        m = (dtype(2.0) * p.m_h / dtype(3.0)) * (half * p.a * p.a + dtype(1.5) * w1 * w1)
-        m = m + p.m_v * w1 * w1
-        m = m + (p.m_d / dtype(3.0)) * (dtype(2.0) * w1 * w1 + w * w * w1 * w1 / (dtype(8.0) * g2))
-        # derivative of w^2 w1^2 / g^2, with (g^2)' = -w w1 / 2
-        q1 = (dtype(2.0) * w * w1 * w1 * w1 + dtype(2.0) * w * w * w1 * w2) / g2
-        q1 = q1 + w * w * w * w1 * w1 * w1 / (dtype(2.0) * g2 * g2)
-        dm = dtype(2.0) * p.m_h * w1 * w2 + dtype(2.0) * p.m_v * w1 * w2
-        dm = dm + (p.m_d / dtype(3.0)) * (dtype(4.0) * w1 * w2 + q1 / dtype(8.0))
-        dpsi = w * w1 / (d * wp.sqrt(g2))
+        w = dtype(2.0) * p.a * wp.sin(half * phi)
+        w1 = p.a * wp.cos(half * phi)
+        ww = w * w
+        w1w1 = w1 * w1
+        g2 = p.k_diag + w1w1
+        inv_g2 = dtype(1.0) / g2
+        r = ww * w1w1 * inv_g2
+        m = p.m_0 + p.m_1 * w1w1 + p.m_2 * r
+        dm = w * w1 * (p.m_2 * ((dtype(2.0) * w1w1 - half * ww) * inv_g2 + half * r * inv_g2) - half * p.m_1)
+        dpsi = w * w1 / wp.sqrt((ww + p.h * p.h) * g2)
         return m, dm, dpsi
 
     @wp.func
@@ -209,9 +214,10 @@ class SectionModel:
         p.a = g.horizontal_half_m
         p.h = g.height_m
         p.k_diag = g.diagonal_half_m**2 - g.height_m**2 / 4.0 - g.horizontal_half_m**2
-        p.m_h = g.horizontal_half_mass_kg
-        p.m_d = g.diagonal_half_mass_kg
-        p.m_v = g.vertical_mass_kg
+        m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
+        p.m_0 = m_h * g.horizontal_half_m**2 / 3.0
+        p.m_1 = m_h + m_v + 2.0 * m_d / 3.0
+        p.m_2 = m_d / 24.0
         p.phi_latch = g.phi_latch_rad
         p.dt_sub = g.control_dt_s / g.substeps
         p.control_dt = g.control_dt_s

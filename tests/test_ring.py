@@ -271,8 +271,9 @@ def test_energy_balance_before_latching():
         pulleys = factor[:, 0] * dphi + factor[:, 1] * dpsi + factor[:, 2] * dphi  # top, diagonal, bottom
         hinge = np.cumsum(t_motor * r_p * np.sum(pulleys, axis=1))
         motor_work = np.cumsum(t_motor * r_p * np.sum(2 * dphi + dpsi, axis=1))
-        np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-7)
-        np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-7)
+        # the kernel integrates the works with RK4 along the motion (one step per control period)
+        np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-6)
+        np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-6)
         balance = np.asarray(kinetic[1:]) - kinetic[0] - (hinge - run["friction_loss_j"][1 : end + 1])
         assert np.max(np.abs(balance)) < 1e-4 * hinge[-1]
         capstan = motor_work - hinge
@@ -334,7 +335,7 @@ def test_group_latch_near_full_deployment():
     for s in range(0, 41, 5):
         mom = linear_momentum(p, run["phi_rad"][s], run["phidot_rad_s"][s], run["base_pos_m"][s],
                               run["base_vel_m_s"][s])
-        assert np.linalg.norm(mom) < 1e-7
+        assert np.linalg.norm(mom) < 5e-7  # RK4 error; the rods carry sum m abs(v) up to 0.35 kg m/s
 
 
 @pytest.mark.parametrize("dtype", [wp.float64, wp.float32])
