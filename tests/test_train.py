@@ -96,6 +96,24 @@ def test_truss_eval_reports_and_plots(short_run, tmp_path, capsys):
     assert t == sorted(t)
 
 
+def test_truss_eval_feeds_time_to_a_policy_whose_case_file_added_it(tmp_path):
+    """policy.json, not the case number, says what the policy observes."""
+    case_file = tmp_path / "case3_time.toml"
+    case_file.write_text(open(load_case(3).source).read() + "\n[variant.observation]\nactor_time = true\n")
+    out = tmp_path / "run"
+    assert truss_train.main(["--case-file", str(case_file), "--num-envs", "16", "--iterations", "2",
+                             "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "exported" / "policy.json").read_text())["inputs"] == ["phi_rad", "phidot_rad_s", "t_s"]
+    js = tmp_path / "eval.json"
+    assert truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.001",
+                            "--json", str(js)]) == 0
+    evaluated = json.loads(js.read_text())["deployments"][0]
+    kept = json.loads((out / "summary.json").read_text())["best"]["deployments"][0]
+    assert evaluated["latched"] == kept["latched"]
+    if kept["latched"]:
+        assert abs(evaluated["t_latch_s"] - kept["t_latch_s"]) < 1e-3
+
+
 @pytest.mark.parametrize("paper_form", [False, True])
 @pytest.mark.parametrize("number", CASE_NUMBERS)
 def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form):

@@ -13,6 +13,7 @@ against training episodes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -84,7 +85,15 @@ def _body(argv):
     from envs.cases import load_case
     from envs.evaluate import evaluate
 
+    from train.evaluate_ring import SECTION_INPUTS
+
+    if meta.get("inputs") not in SECTION_INPUTS:
+        raise UsageError(f"--policy: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]}, "
+                         f"got {meta.get('inputs')!r}")
     case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
+    # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
+    # may have added time to a case that does not)
+    case = dataclasses.replace(case, observation={**case.observation, "actor_time": "t_s" in meta["inputs"]})
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
