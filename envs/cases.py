@@ -38,6 +38,9 @@ CASE_SCHEMA = {
         "t_switch_s": Field(float, low=0.0, **_OPT, default=1e9),
         "constant": Field(str, choices=("one", "indicator"), **_OPT, default="one"),
         "latch_velocity_weight": Field(float, low=0.0, **_OPT, default=0.0),
+        # section env: an env still unlatched when a full episode ends pays the latch penalty at
+        # this velocity (0: not charged); the ring env charges its own (envs/ring_env.py)
+        "unlatched_velocity_rad_s": Field(float, low=0.0, **_OPT, default=0.0),
         "scale": _POS,
     },
     "actor": {
@@ -65,7 +68,8 @@ TRAIN_SCHEMA = {
         "save_interval": Field(int, low=1), "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),
     },
-    "curriculum": {"low_nms": _NONNEG, "high_nms": _NONNEG, "widen_iterations": Field(int, low=1)},
+    "curriculum": {"low_nms": _NONNEG, "high_nms": _NONNEG, "widen_iterations": Field(int, low=1),
+                   "critic_friction": Field(bool)},
 }
 
 

@@ -24,6 +24,7 @@ class DeploymentEpisodes:
                                 t_switch_s=r["t_switch_s"], constant=r["constant"])
         self.reward_scale = r["scale"]
         self.latch_velocity_weight = r["latch_velocity_weight"]
+        self.unlatched_velocity_rad_s = r["unlatched_velocity_rad_s"]
 
     def _desynchronize(self) -> None:
         """Cut each env's first episode at a random length (see the section env's docstring)."""

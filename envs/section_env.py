@@ -34,6 +34,10 @@ SUCCESS_TIME_TOL_S = 0.5
 SUCCESS_VELOCITY_RAD_S = 0.1
 
 
+# friction [N m s] x this in the critic's observation (the critic normalizes its inputs anyway)
+CRITIC_FRICTION_SCALE = 1000.0
+
+
 def warp_device(torch_device) -> str:
     """Warp's name of a torch device; initializes Warp, whose torch interop needs its runtime."""
     wp.init()
@@ -52,7 +56,7 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
                  geometry: SectionGeometry | None = None, friction_nms=None, phi0_range_rad=None,
-                 auto_reset: bool = True, desync: bool = False):
+                 auto_reset: bool = True, desync: bool = False, critic_friction: bool = False):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.case = case
@@ -89,6 +93,7 @@ class SectionDeployEnv(DeploymentEpisodes):
 
         self._setup_reward(case, g)
         self.actor_time = bool(case.observation.get("actor_time"))
+        self.critic_friction = bool(critic_friction)
         self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
         if desync:
@@ -134,7 +139,10 @@ class SectionDeployEnv(DeploymentEpisodes):
     def get_observations(self) -> TensorDict:
         t = self.t_s
         policy = torch.stack([self.phi, self.phidot, t] if self.actor_time else [self.phi, self.phidot], dim=-1)
-        critic = torch.stack([self.phi, self.phidot, t / self.geometry.episode_s], dim=-1)
+        critic = [self.phi, self.phidot, t / self.geometry.episode_s]
+        if self.critic_friction:  # privileged: the return depends on it, the actor must not see it
+            critic.append(self.friction * CRITIC_FRICTION_SCALE)
+        critic = torch.stack(critic, dim=-1)
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions: torch.Tensor):
@@ -147,12 +155,15 @@ class SectionDeployEnv(DeploymentEpisodes):
         t = self.t_s
         reward = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=self.phi, phidot=self.phidot,
                                 phi0_rad=self.phi0, **self.reward_args)
+        time_outs = self.episode_length_buf >= self.episode_limit
+        full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:
             reward = reward + latch_penalty(latched & ~was_latched, self.v_latch, self.latch_velocity_weight)
+            if self.unlatched_velocity_rad_s:  # else a large latch penalty teaches the policy to stall
+                reward = reward + latch_penalty(full & ~latched, torch.full_like(reward, self.unlatched_velocity_rad_s),
+                                                self.latch_velocity_weight)
         reward = reward * self.reward_scale
-        time_outs = self.episode_length_buf >= self.episode_limit
         extras = {"time_outs": time_outs, "log": {}}
-        full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if bool(full.any()):
             extras["log"] = self.episode_statistics(full)
         if self.auto_reset:

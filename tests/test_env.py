@@ -1,5 +1,6 @@
 """The section VecEnv against rsl-rl's contract and MODEL.md section 2's rewards."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,9 +9,10 @@ import torch
 import warp as wp
 
 from envs.actor import expected_clipped
-from envs.cases import load_case
+from envs.cases import load_case, load_case_file
 from envs.rewards import cost3, parabolic_reference
 from envs.section_env import SectionDeployEnv
+from kernels.configfile import ASSETS_DIR
 
 
 def test_observation_groups_and_action_clipping():
@@ -21,6 +23,17 @@ def test_observation_groups_and_action_clipping():
     env.step(torch.tensor([[-0.5], [0.3], [1.0], [7.0]]))
     np.testing.assert_allclose(env.torque.numpy(), [0.0, 0.0006, 0.002, 0.002], rtol=1e-6)
     assert env.get_observations()["critic"][0, 2] == pytest.approx(0.05 / 15.0)
+
+
+def test_under_a_curriculum_the_critic_alone_sees_each_envs_friction():
+    env = SectionDeployEnv(load_case(3), 4, friction_nms=[0.0005, 0.001, 0.0012, 0.0015], critic_friction=True)
+    obs = env.get_observations()
+    assert obs["policy"].shape == (4, 2)
+    torch.testing.assert_close(obs["critic"][:, 3], torch.tensor([0.5, 1.0, 1.2, 1.5]))
+    env.set_friction_range(0.0007, 0.0007)
+    env._reset(torch.tensor([True, False, False, False]))  # a reset draws a new friction ...
+    torch.testing.assert_close(env.get_observations()["critic"][:, 3], torch.tensor([0.7, 1.0, 1.2, 1.5]))
+    assert SectionDeployEnv(load_case(3), 4).get_observations()["critic"].shape == (4, 3)  # ... off by default
 
 
 def test_episodes_time_out_after_15_s_and_reset_inside_step():
@@ -42,6 +55,23 @@ def test_state_is_a_zero_copy_view_of_the_kernel_arrays():
     assert env.phi.data_ptr() == wp.to_torch(env.state.phi_rad).data_ptr()
     env.step(torch.full((2, 1), 1.0))
     assert env.phi[0].item() == env.state.phi_rad.numpy()[0]
+
+
+def test_a_stalled_env_pays_the_latch_penalty_at_the_unlatched_velocity():
+    """With a latch penalty -w v^2, a policy that never latches must not be better off than one
+    that latches hard: the case's unlatched_velocity_rad_s charges it at the episode's end."""
+    plain = load_case_file(ASSETS_DIR / "curriculum" / "case3-robust.toml")
+    w, v_u = plain.reward["latch_velocity_weight"], 1.0
+    assert w > 0 and plain.reward["unlatched_velocity_rad_s"] == 0  # off unless a case sets it
+    case = dataclasses.replace(plain, reward={**plain.reward, "unlatched_velocity_rad_s": v_u})
+    rewards = []
+    for c in (case, plain):
+        env = SectionDeployEnv(c, 2, friction_nms=[0.001, 0.001])
+        for _ in range(env.max_episode_length):
+            _, r, done, _ = env.step(torch.zeros(2, 1))  # no torque: the section never latches
+        rewards.append(r / env.reward_scale)
+        assert done.all()
+    torch.testing.assert_close(rewards[0] - rewards[1], torch.full((2,), -w * v_u**2))
 
 
 def test_cost3_reward_matches_the_printed_formula_and_the_variant():

@@ -9,6 +9,9 @@ import pytest
 import torch
 
 from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file
+from kernels.configfile import ASSETS_DIR
+
+ROBUST = ASSETS_DIR / "curriculum" / "case3-robust.toml"
 from train import evaluate as truss_eval
 from train import train as truss_train
 
@@ -103,7 +106,8 @@ def test_truss_eval_feeds_time_to_a_policy_whose_case_file_added_it(tmp_path):
     out = tmp_path / "run"
     assert truss_train.main(["--case-file", str(case_file), "--num-envs", "16", "--iterations", "2",
                              "--out", str(out), "--quiet"]) == 0
-    assert json.loads((out / "exported" / "policy.json").read_text())["inputs"] == ["phi_rad", "phidot_rad_s", "t_s"]
+    meta = json.loads((out / "exported" / "policy.json").read_text())
+    assert meta["inputs"] == ["phi_rad", "phidot_rad_s", "t_s"] and meta["case_file"] == str(case_file.resolve())
     js = tmp_path / "eval.json"
     assert truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.001",
                             "--json", str(js)]) == 0
@@ -136,6 +140,24 @@ def test_paper_form_and_variant_differ_only_where_documented():
     assert {k: v for k, v in paper.reward.items() if k not in changed} == \
            {k: v for k, v in variant.reward.items() if k not in changed}
     assert paper.actor == variant.actor and paper.friction_nms == variant.friction_nms
+
+
+def test_the_robust_curriculum_case_is_case_3_printed_with_its_documented_variant():
+    robust = load_case_file(ROBUST)
+    printed = load_case_file(ROBUST, paper_form=True)
+    assert printed.reward == load_case(3, paper_form=True).reward and printed.actor == load_case(3).actor
+    assert robust.observation["actor_time"] and robust.actor["std_scale"] == 0.05
+    assert robust.reward["latch_velocity_weight"] == 1000 and robust.reward["constant"] == "indicator"
+    assert robust.test_friction_nms == [0.0005, 0.001, 0.0015]
+    for word in ("time", "std", "1000"):
+        assert word in robust.variant_note
+
+
+@pytest.mark.parametrize("path", sorted((ASSETS_DIR.parent / "docs" / "curriculum-variants").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_the_curriculum_variants_of_the_docs_load(path):
+    case = load_case_file(path)
+    assert case.number == 3 and case.variant_note and case.reward["constant"] == "indicator"
 
 
 @pytest.mark.parametrize("argv,message", [

@@ -1,9 +1,12 @@
-"""The README's main job, to the end: case 3 on the CPU meets the success criterion (pytest -m slow)."""
+"""Training to the end on the CPU (pytest -m slow): the README's main job meets the success
+criterion, and the curriculum policy meets its target."""
 
 import json
 
 import pytest
 
+from kernels.configfile import ASSETS_DIR
+from train import evaluate as truss_eval
 from train import train as truss_train
 
 
@@ -16,3 +19,19 @@ def test_case3_reaches_success_within_the_readme_run(tmp_path):
     assert summary["first_success"] is not None
     d = summary["test"]["deployments"][0]
     assert abs(d["t_latch_s"] - 10.0) <= 0.5 and d["latch_velocity_rad_s"] <= 0.1
+
+
+@pytest.mark.slow
+def test_the_curriculum_policy_meets_its_target_over_the_whole_friction_range(tmp_path):
+    """assets/curriculum/case3-robust.toml, as its header says: one policy, not told the friction,
+    latches within 10 +- 0.3 s at no more than 0.05 rad/s from 0.0005 to 0.0015 N m s."""
+    out = tmp_path / "robust"
+    argv = ["--case-file", str(ASSETS_DIR / "curriculum" / "case3-robust.toml"), "--friction-curriculum", "0.0005,0.0015,250",
+            "--num-envs", "1024", "--iterations", "500", "--out", str(out), "--quiet"]
+    assert truss_train.main(argv) == 0
+    js = tmp_path / "eval.json"
+    frictions = ",".join(f"{c:.5f}" for c in [0.0005 + 0.0001 * k for k in range(11)])
+    assert truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", frictions,
+                            "--json", str(js)]) == 0
+    for d in json.loads(js.read_text())["deployments"]:
+        assert d["latched"] and abs(d["t_latch_s"] - 10.0) <= 0.3 and d["latch_velocity_rad_s"] <= 0.05, d

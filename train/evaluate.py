@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 from train.cli import UsageError, atomic_write, check_writable, parse_float_list, run_main
@@ -82,7 +83,7 @@ def _body(argv):
 
         return main_ring(args, frictions, mcap_envs)
     policy, meta = load_policy(args.policy, args.device)
-    from envs.cases import load_case
+    from envs.cases import load_case, load_case_file
     from envs.evaluate import evaluate
 
     from train.evaluate_ring import SECTION_INPUTS
@@ -90,7 +91,15 @@ def _body(argv):
     if meta.get("inputs") not in SECTION_INPUTS:
         raise UsageError(f"--policy: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]}, "
                          f"got {meta.get('inputs')!r}")
-    case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
+    paper_form = bool(meta.get("paper_form", False))
+    case_file = meta.get("case_file")
+    if case_file and Path(case_file).is_file():
+        case = load_case_file(case_file, paper_form=paper_form)
+    else:
+        if case_file:
+            print(f"note: the policy's case file {case_file} is not here; episode returns use case "
+                  f"{meta.get('case', 3)}'s reward", file=sys.stderr)
+        case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
     # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
     # may have added time to a case that does not)
     case = dataclasses.replace(case, observation={**case.observation, "actor_time": "t_s" in meta["inputs"]})

@@ -28,6 +28,7 @@ def export_policy(runner, out_dir: Path, case, geometry, extra: dict | None = No
         "phi0_deg": round(geometry.phi0_rad * 180 / 3.141592653589793, 9),
         "t_s": "seconds since the start of the deployment",
         "case": case.number,
+        "case_file": str(Path(case.source).resolve()) if case.source else None,  # truss-eval reads its reward
         "paper_form": case.paper_form,
         "cost": case.cost,
         **(extra or {}),

@@ -248,7 +248,9 @@ class Trainer:
         from envs.section_env import SectionDeployEnv
 
         return SectionDeployEnv(self.case, self.args.num_envs, device=self.args.device,
-                                seed=self.args.seed + self.rank, friction_nms=self.train_friction, desync=True)
+                                seed=self.args.seed + self.rank, friction_nms=self.train_friction, desync=True,
+                                critic_friction=self.curriculum is not None
+                                and self.settings["curriculum"]["critic_friction"])
 
     def make_rsl_rl_config(self) -> dict:
         return rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
