@@ -12,8 +12,9 @@ reaches phi_d = pi.
 
 In Newton's manner the data are plain: a `SectionModel` (constants and per-env friction), a
 `SectionState` (per-env phi, phidot, latch record), a `SectionControl` (per-env torque), and
-`step()` advances a state by one control period with `substeps` RK4 substeps. Every array is a
-Warp array: `wp.to_torch` views it with no copy. Everything runs in float32 or float64.
+`step()` advances a state by one control period with `substeps` RK4 steps (section.toml: 1; a
+fast fold is split further). Every array is a Warp array: `wp.to_torch` views it with no copy.
+Everything runs in float32 or float64.
 """
 
 
@@ -71,7 +72,7 @@ def _build(dtype):
             M  = m_0 + m_1 w'^2 + m_2 w^2 w'^2 / g^2
             M' = w w' (-m_1/2 + m_2 ((2 w'^2 - w^2/2) / g^2 + w^2 w'^2 / (2 g^4)))
             psi' = w w' / sqrt((w^2 + h^2) g^2)
-        one sin, one cos, one sqrt and two divisions per call (the kernel is arithmetic bound).
+        one sin, one cos, one sqrt and two divisions per call (four calls per RK4 step).
         """
         half = dtype(0.5)
         w = dtype(2.0) * p.a * wp.sin(half * phi)
