@@ -10,10 +10,10 @@ import torch
 
 from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file
 from kernels.configfile import ASSETS_DIR
-
-ROBUST = ASSETS_DIR / "curriculum" / "case3-robust.toml"
 from train import evaluate as truss_eval
 from train import train as truss_train
+
+ROBUST = ASSETS_DIR / "curriculum" / "case3-robust.toml"
 
 
 @pytest.fixture(scope="module")
