@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from envs.rewards import COSTS
+from envs.rewards import COSTS, latch_penalty
 
 
 class DeploymentEpisodes:
@@ -25,6 +25,16 @@ class DeploymentEpisodes:
         self.reward_scale = r["scale"]
         self.latch_velocity_weight = r["latch_velocity_weight"]
         self.unlatched_velocity_rad_s = r["unlatched_velocity_rad_s"]
+
+    def _latch_terms(self, just_latched, v_latch, unlatched_at_end):
+        """The case's one-off -w v_latch^2 at each latch, and -w v_u^2 (v_u: the case's, or the ring
+        env's, unlatched_velocity_rad_s) for what is still unlatched when a full episode ends: with
+        a large w, a policy that never latches would otherwise pay less than one that latches hard."""
+        terms = latch_penalty(just_latched, v_latch, self.latch_velocity_weight)
+        if self.unlatched_velocity_rad_s:
+            terms = terms + latch_penalty(unlatched_at_end, torch.full_like(terms, self.unlatched_velocity_rad_s),
+                                          self.latch_velocity_weight)
+        return terms
 
     def _desynchronize(self) -> None:
         """Cut each env's first episode at a random length (see the section env's docstring)."""

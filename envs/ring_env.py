@@ -58,7 +58,6 @@ import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
-from envs.rewards import latch_penalty
 from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
@@ -266,11 +265,8 @@ class RingDeployEnv(DeploymentEpisodes):
         time_outs = self.episode_length_buf >= self.episode_limit
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:
-            per_section = per_section + latch_penalty(latched & ~was_latched, self.v_latch.to(torch.float32),
-                                                      self.latch_velocity_weight)
-            if self.unlatched_velocity_rad_s and bool(full.any()):
-                per_section = per_section + latch_penalty(full.unsqueeze(-1) & ~latched, torch.full_like(
-                    per_section, self.unlatched_velocity_rad_s), self.latch_velocity_weight)
+            per_section = per_section + self._latch_terms(latched & ~was_latched, self.v_latch.to(torch.float32),
+                                                          full.unsqueeze(-1) & ~latched)
         reward = per_section.mean(dim=-1) if self.reduce == "mean" else per_section.min(dim=-1).values
         reward = reward * self.reward_scale
         extras = {"time_outs": time_outs, "log": {}}

@@ -25,7 +25,6 @@ from tensordict import TensorDict
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
-from envs.rewards import latch_penalty
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 
@@ -158,10 +157,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         time_outs = self.episode_length_buf >= self.episode_limit
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:
-            reward = reward + latch_penalty(latched & ~was_latched, self.v_latch, self.latch_velocity_weight)
-            if self.unlatched_velocity_rad_s:  # else a large latch penalty teaches the policy to stall
-                reward = reward + latch_penalty(full & ~latched, torch.full_like(reward, self.unlatched_velocity_rad_s),
-                                                self.latch_velocity_weight)
+            reward = reward + self._latch_terms(latched & ~was_latched, self.v_latch, full & ~latched)
         reward = reward * self.reward_scale
         extras = {"time_outs": time_outs, "log": {}}
         if bool(full.any()):

@@ -22,6 +22,16 @@ from pathlib import Path
 from train.cli import UsageError, atomic_write, check_writable, parse_float_list, run_main
 
 
+# what a section policy may observe, in order (policy.json's "inputs")
+SECTION_INPUTS = (["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"])
+
+
+def check_section_inputs(meta: dict, flag: str) -> None:
+    if meta.get("inputs") not in SECTION_INPUTS:
+        raise UsageError(f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
+                         f"section policy, got {meta.get('inputs')!r}")
+
+
 def load_policy(path: str | Path, device: str = "cpu"):
     """A TorchScript policy and its policy.json description (from the same folder)."""
     import torch
@@ -86,11 +96,7 @@ def _body(argv):
     from envs.cases import load_case, load_case_file
     from envs.evaluate import evaluate
 
-    from train.evaluate_ring import SECTION_INPUTS
-
-    if meta.get("inputs") not in SECTION_INPUTS:
-        raise UsageError(f"--policy: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]}, "
-                         f"got {meta.get('inputs')!r}")
+    check_section_inputs(meta, "--policy")
     paper_form = bool(meta.get("paper_form", False))
     case_file = meta.get("case_file")
     if case_file and Path(case_file).is_file():

@@ -51,8 +51,6 @@ import numpy as np
 
 from train.cli import UsageError, atomic_write
 
-SECTION_INPUTS = (["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"])
-
 
 # --- controllers: (RingDeployEnv observation, t_s) -> motor commands (R, M) ------------------
 def section_controller(module, meta: dict, geometry, params):
@@ -270,7 +268,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
     from kernels.ring import MOTOR_LAYOUTS
-    from train.evaluate import load_policy
+    from train.evaluate import check_section_inputs, load_policy
 
     try:
         module, meta = load_policy(path, device)
@@ -285,9 +283,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
                              f"sections ({path})")
         return module, meta, "ring", dataclasses.replace(params, motor_layout=layout)
-    if meta.get("inputs") not in SECTION_INPUTS:
-        raise UsageError(f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
-                         f"section policy, got {meta.get('inputs')!r}")
+    check_section_inputs(meta, flag)
     u_max = meta.get("u_max_nm")
     if not isinstance(u_max, (int, float)) or isinstance(u_max, bool) or not (math.isfinite(u_max) and u_max > 0):
         raise UsageError(f"{flag}: policy.json u_max_nm must be a number > 0, got {u_max!r}")

@@ -459,17 +459,22 @@ def _body(argv):
         return main_ring(args)
     validate_args(args)
     if args.resume is not None:
-        rundir = Path(args.resume)
-        ckpt = rundir / "checkpoint_latest.pt"
-        if not (rundir / "run.json").is_file() or not ckpt.is_file():
-            raise UsageError(f"--resume: no run.json and checkpoint_latest.pt in {rundir}")
-        saved = json.loads((rundir / "run.json").read_text())
-        resumed = argparse.Namespace(**saved["args"])
-        resumed.resume, resumed.out = None, str(rundir)
-        trainer = Trainer(resumed, run_settings=saved)
-        trainer.restore(ckpt)
-        return trainer.run(resumed.iterations)
+        return resume(Trainer, args.resume)
     return Trainer(args).run(args.iterations)
+
+
+def resume(trainer_class, rundir) -> int:
+    """--resume RUNDIR: the run's own arguments and settings (run.json), from its last checkpoint."""
+    rundir = Path(rundir)
+    ckpt = rundir / "checkpoint_latest.pt"
+    if not (rundir / "run.json").is_file() or not ckpt.is_file():
+        raise UsageError(f"--resume: no run.json and checkpoint_latest.pt in {rundir}")
+    saved = json.loads((rundir / "run.json").read_text())
+    resumed = argparse.Namespace(**saved["args"])
+    resumed.resume, resumed.out = None, str(rundir)
+    trainer = trainer_class(resumed, run_settings=saved)
+    trainer.restore(ckpt)
+    return trainer.run(resumed.iterations)
 
 
 def main(argv=None) -> int:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from kernels.configfile import ConfigError
 from train.cli import UsageError
-from train.train import Trainer, rsl_rl_config, validate_args
+from train.train import Trainer, resume, rsl_rl_config, validate_args
 
 
 def wants_ring(args) -> bool:
@@ -169,18 +169,7 @@ class RingTrainer(Trainer):
 def main_ring(args):
     """truss-train's ring branch: check everything, then train (or resume a ring run)."""
     if args.resume is not None:
-        rundir = Path(args.resume)
-        ckpt = rundir / "checkpoint_latest.pt"
-        if not ckpt.is_file():
-            raise UsageError(f"--resume: no checkpoint_latest.pt in {rundir}")
-        saved = json.loads((rundir / "run.json").read_text())
-        import argparse
-
-        resumed = argparse.Namespace(**saved["args"])
-        resumed.resume, resumed.out = None, str(rundir)
-        trainer = RingTrainer(resumed, run_settings=saved)
-        trainer.restore(ckpt)
-        return trainer.run(resumed.iterations)
+        return resume(RingTrainer, args.resume)
     validate_args(args)
     ring_params(args)
     if args.init_from is not None:
