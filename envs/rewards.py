@@ -40,7 +40,8 @@ def cost3(t_s, latched, u_n, deploy_time_s, phi, phidot, phi0_rad, phi_d_rad, q1
           t_switch_s, constant, **_):
     """1 - e^T Q e - R u_n^2 with e the error to the parabolic reference; Q, R switch at t_p.
 
-    constant = "one" is the paper's printed form; "indicator" replaces the +1 by Cost 1's +-1.
+    constant = "one" is the paper's printed form; "indicator" replaces the +1 by Cost 1's +-1;
+    "none" drops it (the ring controller's reward, where latch times are charged directly).
     """
     phi_ref, phidot_ref = parabolic_reference(t_s, phi0_rad, phi_d_rad, deploy_time_s)
     e_phi, e_phidot = phi - phi_ref, phidot - phidot_ref
@@ -48,7 +49,10 @@ def cost3(t_s, latched, u_n, deploy_time_s, phi, phidot, phi0_rad, phi_d_rad, q1
     q_phi = torch.where(after, q2[0], q1[0])
     q_phidot = torch.where(after, q2[1], q1[1])
     r = torch.where(after, r2, r1)
-    base = indicator(t_s, latched, deploy_time_s) if constant == "indicator" else torch.ones_like(t_s)
+    if constant == "indicator":
+        base = indicator(t_s, latched, deploy_time_s)
+    else:
+        base = torch.full_like(t_s, 1.0 if constant == "one" else 0.0)
     return base - q_phi * e_phi * e_phi - q_phidot * e_phidot * e_phidot - r * u_n * u_n
 
 

@@ -58,6 +58,7 @@ import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
+from envs.ring_control import RingRandomization, RingReward
 from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
@@ -143,7 +144,8 @@ class RingDeployEnv(DeploymentEpisodes):
                  geometry: SectionGeometry | None = None, params: ring.RingParams | None = None,
                  friction_nms=None, phi0_range_rad=None, auto_reset: bool = True, desync: bool = False,
                  reduce: str = "mean", unlatched_velocity_rad_s: float = UNLATCHED_VELOCITY_RAD_S,
-                 dtype=wp.float32):
+                 dtype=wp.float32, randomization: RingRandomization | None = None,
+                 ring_reward: RingReward | None = None, nominal_tension_n: float | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if reduce not in REDUCTIONS:
@@ -174,6 +176,16 @@ class RingDeployEnv(DeploymentEpisodes):
         self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
         ring.check_phi0(self.params, g, np.asarray(self.phi0_range_rad))
         self.friction_range_nms = None
+        # a whole-ring controller (envs.ring_control): rings drawn per reset, action about a nominal tension
+        self.randomization = randomization
+        self.ring_reward = ring_reward or RingReward()
+        if nominal_tension_n is not None and not (math.isfinite(nominal_tension_n) and nominal_tension_n > 0):
+            raise ValueError(f"nominal_tension_n must be finite and > 0, got {nominal_tension_n!r}")
+        self.nominal_tension_n = nominal_tension_n
+        if randomization is not None:
+            self.cfg["randomization"] = dict(randomization.__dict__)
+        if nominal_tension_n is not None:
+            self.cfg["nominal_tension_n"] = nominal_tension_n
 
         t, s = wp.to_torch, self.state
         self.phi, self.phidot, self.hinge_mode = t(s.phi_rad), t(s.phidot_rad_s), t(s.hinge_mode)
@@ -194,8 +206,9 @@ class RingDeployEnv(DeploymentEpisodes):
         if not (math.isfinite(unlatched_velocity_rad_s) and unlatched_velocity_rad_s >= 0):
             raise ValueError(f"unlatched_velocity_rad_s must be finite and >= 0, got {unlatched_velocity_rad_s!r}")
         self.unlatched_velocity_rad_s = float(unlatched_velocity_rad_s)
-        self.actor_time = bool(case.observation.get("actor_time"))
+        self.actor_time = bool(case.observation.get("actor_time")) or nominal_tension_n is not None
         self.auto_reset = auto_reset
+        self.ring_done = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
         if desync:
             self._desynchronize()
@@ -208,8 +221,14 @@ class RingDeployEnv(DeploymentEpisodes):
         lo, hi = self.phi0_range_rad
         self.phi0[done] = (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device)
                            ).to(self.phi0.dtype).unsqueeze(-1)
-        if self.friction_range_nms is not None:
+        if self.randomization is not None:
+            per_ring = self._uniform(n, *self.friction_range_nms) if self.friction_range_nms is not None else None
+            self.friction[done] = self.randomization.draw_friction(self.generator, n, self.num_sections, self.device,
+                                                                   per_ring).to(self.friction.dtype)
+        elif self.friction_range_nms is not None:
             self.friction[done] = self._uniform(n, *self.friction_range_nms).to(self.friction.dtype)[:, None, None]
+        if hasattr(self, "ring_done"):
+            self.ring_done[done] = False
         self.reset_mask.copy_(done.to(torch.int32))
         ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
         self.episode_length_buf[done] = 0
@@ -251,8 +270,10 @@ class RingDeployEnv(DeploymentEpisodes):
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions: torch.Tensor):
-        a = torch.clamp(actions.reshape(self.num_envs, self.num_actions), 0.0, 1.0)
-        self.command.copy_(a.to(self.command.dtype))
+        a = actions.reshape(self.num_envs, self.num_actions)
+        if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom (1 + a)
+            a = self.nominal_tension_n / self.params.tension_max_n * (1.0 + a)
+        self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
         was_latched = self.hinge_mode == ring.MODE_LATCHED
         ring.ring_step(self.model, self.state, self.control)
         self.episode_length_buf += 1
@@ -265,9 +286,12 @@ class RingDeployEnv(DeploymentEpisodes):
         time_outs = self.episode_length_buf >= self.episode_limit
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:
-            per_section = per_section + self._latch_terms(latched & ~was_latched, self.v_latch.to(torch.float32),
+            v_latch = self.ring_reward.charged_velocity(self.v_latch.to(torch.float32))
+            per_section = per_section + self._latch_terms(latched & ~was_latched, v_latch,
                                                           full.unsqueeze(-1) & ~latched)
         reward = per_section.mean(dim=-1) if self.reduce == "mean" else per_section.min(dim=-1).values
+        if self.ring_reward.active:
+            reward = reward + self._ring_figure_terms(latched & ~was_latched, latched, full)
         reward = reward * self.reward_scale
         extras = {"time_outs": time_outs, "log": {}}
         if bool(full.any()):
@@ -275,6 +299,19 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.auto_reset:
             self._reset(time_outs)
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def _ring_figure_terms(self, just_latched, latched, full) -> torch.Tensor:
+        """Per ring, the RingReward charges of this step (unscaled; see envs.ring_control)."""
+        rr, t_d = self.ring_reward, self.geometry.deploy_time_s
+        t_end = self.t_s.unsqueeze(-1).expand_as(self.t_latch)
+        t_latch = torch.where(latched, self.t_latch.to(torch.float32), t_end)  # unlatched: at the episode's end
+        counted = just_latched | (full.unsqueeze(-1) & ~latched)
+        out = -rr.latch_time_weight * (counted.float() * (t_latch - t_d) ** 2).mean(dim=-1)
+        all_latched = latched.all(dim=-1)
+        finished = (all_latched & ~self.ring_done) | (full & ~all_latched)
+        spread = t_latch.max(dim=-1).values - t_latch.min(dim=-1).values
+        self.ring_done |= all_latched
+        return out - rr.spread_weight * finished.float() * spread ** 2
 
     def episode_statistics(self, done: torch.Tensor) -> dict:
         """Latch times and velocities of the rings that finish now: over all their sections (the

@@ -98,6 +98,7 @@ class RingDeployment:
     command: np.ndarray  # (steps, motors), applied over the step ending at t_s[k + 1]
     tension_n: np.ndarray  # (steps, N), arriving at each section's top pulley
     success: bool = False
+    motor_work_j: float = math.nan  # the motors' work over the episode
 
     @property
     def latched(self) -> np.ndarray:
@@ -111,7 +112,7 @@ class RingDeployment:
                "latch_time_spread_s": math.nan, "latch_velocity_rad_s": math.nan, "worst_section": None,
                "mean_latch_velocity_rad_s": math.nan, "latch_velocity_spread_rad_s": math.nan,
                "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
-               "episode_return": self.episode_return, "success": self.success}
+               "motor_work_j": self.motor_work_j, "episode_return": self.episode_return, "success": self.success}
         if lat.any():
             t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
             worst = int(np.flatnonzero(lat)[np.argmax(v)])
@@ -151,9 +152,12 @@ def ring_score(d: RingDeployment, cost: int, deploy_time_s: float) -> float:
 
 
 def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, device: str = "cpu",
-                  phi0_rad=None, on_state=None) -> list[RingDeployment]:
-    """One deterministic episode per friction, one ring each. `on_state(k, env, reward)` is
-    called at t = 0 and after every control step (reward: unscaled, None at t = 0)."""
+                  phi0_rad=None, on_state=None, hinge_friction_nms=None, nominal_tension_n=None) -> list[RingDeployment]:
+    """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
+    reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
+    hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
+    labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom (1 + a) (a
+    whole-ring controller, envs.ring_control), not the command T / T_max."""
     import torch
 
     from envs.ring_env import RingDeployEnv
@@ -161,8 +165,9 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
 
     frictions = [float(c) for c in frictions_nms]
     env = RingDeployEnv(case, len(frictions), device=device, geometry=geometry, params=params,
-                        friction_nms=frictions, phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
-                        auto_reset=False)
+                        friction_nms=frictions if hinge_friction_nms is None else np.asarray(hinge_friction_nms),
+                        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+                        auto_reset=False, nominal_tension_n=nominal_tension_n)
     g, r, n, steps = env.geometry, env.num_envs, env.num_sections, env.max_episode_length
     phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
     command, tension = np.empty((steps, r, env.num_actions)), np.empty((steps, r, n))
@@ -185,14 +190,36 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
     t_latch = np.where(latched, env.t_latch.cpu().numpy(), np.nan).astype(np.float64)
     v_latch = np.where(latched, env.v_latch.cpu().numpy(), np.nan).astype(np.float64)
     group = env.latch_group.cpu().numpy()
+    work = env.accumulators[0].cpu().numpy().astype(np.float64)
     t = np.arange(steps + 1) * env.dt
     out = []
     for i, c in enumerate(frictions):
         d = RingDeployment(c, t_latch[i], v_latch[i], group[i].copy(), float(reward[:, i].sum()), t,
-                           phi[:, i].copy(), phidot[:, i].copy(), command[:, i].copy(), tension[:, i].copy())
+                           phi[:, i].copy(), phidot[:, i].copy(), command[:, i].copy(), tension[:, i].copy(),
+                           motor_work_j=float(work[i]))
         d.success = ring_score(d, case.cost, g.deploy_time_s) <= 1.0
         out.append(d)
     return out
+
+
+def ensemble_figures(deployments: list[RingDeployment], cost: int, deploy_time_s: float) -> dict:
+    """Over an ensemble of rings: the share in which every section meets the criterion, the worst
+    latch velocity, the last latch, the largest spread, the peak tension and the mean motor
+    energy, and the score that chooses the best policy (the mean ring_score: lower is better)."""
+    figs = [d.figures() for d in deployments]
+    scores = [ring_score(d, cost, deploy_time_s) for d in deployments]
+
+    def over_rings(key, reduce):
+        values = [f[key] for f in figs if math.isfinite(f[key])]
+        return float(reduce(values)) if values else math.nan
+
+    return {"rings": len(figs), "success_share": float(np.mean([f["success"] for f in figs])),
+            "all_latched_share": float(np.mean([f["latched"] for f in figs])),
+            "worst_latch_velocity_rad_s": over_rings("latch_velocity_rad_s", max),
+            "first_latch_s": over_rings("first_latch_s", min), "last_latch_s": over_rings("t_latch_s", max),
+            "max_spread_s": over_rings("latch_time_spread_s", max), "peak_tension_n": over_rings("peak_tension_n", max),
+            "mean_motor_work_j": float(np.mean([f["motor_work_j"] for f in figs])),
+            "score": float(np.mean(scores)), "median_score": float(np.median(scores))}
 
 
 # --- plots -----------------------------------------------------------------------------------

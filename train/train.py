@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--structure", default="section", help="section (default) or ring: the full ring (train.train_ring)")
     p.add_argument("--sections", type=int, default=None, help="ring: number of sections (default: assets/ring.toml)")
     p.add_argument("--motor-layout", default=None, help="ring: one or two motors (default: assets/ring.toml)")
+    p.add_argument("--ring-control", default=None, metavar="FILE",
+                   help="ring: train a whole-ring controller from scratch for the design and rings of FILE "
+                        "(assets/ring-control/*.toml)")
     return p
 
 

@@ -85,9 +85,12 @@ class RingTrainer(Trainer):
         from kernels.geometry import load_section
 
         self.geometry = load_section()
-        self.params = ring_params(args)
+        self.params = self.make_params(args)
         self.init_kind = None
         super().__init__(args, run_settings)
+
+    def make_params(self, args):
+        return ring_params(args)
 
     def default_rundir(self) -> Path:
         return Path(f"runs/ring{self.params.sections}-case{self.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
@@ -166,12 +169,109 @@ class RingTrainer(Trainer):
         return out_dir
 
 
+class RingControlTrainer(RingTrainer):
+    """A whole-ring controller trained from scratch for one actuation design (--ring-control FILE,
+    envs.ring_control): the env draws its rings per reset and adds the ring's figures to the
+    reward; the actor and critic are rsl-rl MLPs on the whole ring; the best policy is the one
+    with the lowest mean ring_score over a fixed ensemble of randomized rings."""
+
+    def __init__(self, args, run_settings: dict | None = None):
+        from envs.ring_control import ensemble_rings, load_ring_control
+
+        self.control = load_ring_control(args.ring_control)
+        super().__init__(args, run_settings)
+        c = self.control
+        self.eval_frictions, self.eval_hinge_friction = ensemble_rings(
+            c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params.sections, c.eval_seed)
+
+    def make_params(self, args):
+        """The design of the ring-control file over assets/ring.toml (--sections still wins)."""
+        design = dict(self.control.design)
+        if args.sections is not None:
+            design["sections"] = args.sections
+        if "motors" in design and "motors" not in {f.name for f in dataclasses.fields(ring_params(args))}:
+            motors = design.pop("motors")  # a kernel of one or two motors
+            design["motor_layout"] = {1: "one", 2: "two"}.get(motors, str(motors))
+        try:
+            return dataclasses.replace(ring_params(args), **design)
+        except (ConfigError, TypeError) as err:
+            raise UsageError(f"--ring-control {self.args.ring_control}: design: {err}") from None
+
+    def default_rundir(self) -> Path:
+        return Path(f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(self.args.ring_control).stem}-"
+                    f"{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+    def make_env(self):
+        from envs.ring_env import RingDeployEnv
+
+        c = self.control
+        self.case.reward.update(c.case_reward)
+        return RingDeployEnv(self.case, self.args.num_envs, device=self.args.device, seed=self.args.seed + self.rank,
+                             geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
+                             desync=True, randomization=c.randomization, ring_reward=c.reward,
+                             nominal_tension_n=c.nominal_tension_n, unlatched_velocity_rad_s=c.unlatched_velocity_rad_s)
+
+    def make_rsl_rl_config(self) -> dict:
+        c = self.control
+        cfg = rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
+        mlp = {"class_name": "MLPModel", "hidden_dims": c.hidden_dims, "activation": c.activation,
+               "obs_normalization": True}
+        cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
+        cfg["critic"] = dict(mlp)
+        return cfg
+
+    def load_initial_weights(self, loaded: dict) -> None:
+        self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+        self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        self.init_kind = "ring-control"
+
+    def run_record(self) -> dict:
+        return {**super().run_record(), "ring_control": self.control.raw}
+
+    def policy_fn(self):
+        policy = self.runner.alg.get_policy().as_jit().cpu().eval()  # the exported module, a copy
+        return lambda obs, t_s: policy(obs["policy"].cpu())
+
+    def evaluate_current(self, frictions=None) -> dict:
+        from train.evaluate_ring import ensemble_figures, evaluate_ring
+
+        deployments = evaluate_ring(self.policy_fn(), self.case, self.eval_frictions, self.geometry, self.params,
+                                    device="cpu", hinge_friction_nms=self.eval_hinge_friction,
+                                    nominal_tension_n=self.control.nominal_tension_n)
+        t_d = self.geometry.deploy_time_s
+        ens = ensemble_figures(deployments, self.case.cost, t_d)
+        per_friction = []
+        for c in sorted(set(self.eval_frictions)):
+            group = [d for d in deployments if d.friction_nms == c]
+            per_friction.append({"friction_nms": c, **ensemble_figures(group, self.case.cost, t_d)})
+        deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
+        return {"score": ens["score"], "success": ens["success_share"] >= 0.95, "deadline_met": deadline,
+                "ensemble": ens, "per_friction": per_friction,
+                "deployments": [d.figures() for d in deployments[:: self.control.eval_rings_per_friction]]}
+
+    def export(self, out_dir: Path) -> Path:
+        """rsl-rl's TorchScript and ONNX exports of the MLP, and policy.json."""
+        out_dir = super().export(out_dir)
+        meta = json.loads((out_dir / "policy.json").read_text())
+        meta.update(controller="mlp", nominal_tension_n=self.control.nominal_tension_n,
+                    output="a per motor: tension T_m = clip(nominal_tension_n * (1 + a_m), 0, tension_max_n)",
+                    observed_section="the whole ring", ring_control=str(Path(self.args.ring_control).resolve()),
+                    motors=self.params.num_motors)
+        (out_dir / "policy.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
+        return out_dir
+
+
 def main_ring(args):
     """truss-train's ring branch: check everything, then train (or resume a ring run)."""
     if args.resume is not None:
         return resume(RingTrainer, args.resume)
     validate_args(args)
     ring_params(args)
+    if getattr(args, "ring_control", None):
+        from envs.ring_control import load_ring_control
+
+        load_ring_control(args.ring_control)
+        return RingControlTrainer(args).run(args.iterations)
     if args.init_from is not None:
         from envs.cases import load_case, load_case_file
 

@@ -1,0 +1,208 @@
+"""A ring controller trained on the ring: its configuration file (assets/ring-control/*.toml).
+
+The file names the actuation design the controller is trained for, the rings it must deploy
+(drawn per ring: `RingRandomization`), the reward on the ring's figures (`RingReward`), the
+policy network and the evaluation ensemble on which the best policy is chosen. The env is
+`envs.ring_env.RingDeployEnv` with these options; the trainer is train.train_ring's.
+
+The policy (`policy` table) is a plain rsl-rl MLP on the whole ring's observation (every
+section's [phi_k, phidot_k] and t, normalized by rsl-rl's empirical normalization) with one
+Gaussian output a_m per motor: the motor tension relative to a nominal one,
+T_m = clip(T_nom (1 + a_m), 0, T_max). The tensions a deployment in about 10 s needs are a few
+percent of T_max: a policy whose output starts near zero then starts from a ring that deploys,
+and explores in units of T_nom.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
+
+RING_CONTROL_DIR = ASSETS_DIR / "ring-control"
+
+_OPT = dict(required=False)
+SCHEMA = {
+    "design": {
+        "sections": Field(int, low=3, **_OPT, default=None),
+        "motors": Field(int, low=1, **_OPT, default=None),
+        "grading": Field(str, **_OPT, default=None),
+        "capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
+    },
+    "rings": {
+        "friction_nms": Field(list),
+        "hinge_scatter": Field(float, low=0.0, high=0.9, **_OPT, default=0.0),
+        "capstan_mu_scale": Field(list, **_OPT, default=[1.0, 1.0]),
+    },
+    "reward": {
+        "case": Field(int, choices=(3,), **_OPT, default=3),
+        "latch_velocity_weight": Field(float, low=0.0, high=1e6, **_OPT, default=None),
+        # the case's cost-3 terms, per section: the constant ("none": no +1 or indicator), the
+        # tracking weights [phi, phidot] of the parabolic reference (before and after t_switch_s
+        # alike) and the control weight on (T / T_max)^2 at the section
+        "constant": Field(str, choices=("one", "indicator", "none"), **_OPT, default=None),
+        "tracking_weights": Field(list, **_OPT, default=None),
+        "control_weight": Field(float, low=0.0, high=1e6, **_OPT, default=None),
+        "latch_time_weight": Field(float, low=0.0, high=1e6, **_OPT, default=0.0),
+        "spread_weight": Field(float, low=0.0, high=1e6, **_OPT, default=0.0),
+        "unlatched_velocity_rad_s": Field(float, low=0.0, high=100.0, **_OPT, default=10.0),
+        "latch_velocity_cap_rad_s": Field(float, low=0.0, high=100.0, low_open=True, **_OPT, default=5.0),
+    },
+    "policy": {
+        "hidden_dims": Field(list, **_OPT, default=[128.0, 128.0]),
+        "activation": Field(str, choices=("tanh", "elu", "relu"), **_OPT, default="elu"),
+        "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
+        "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
+    },
+    "evaluation": {
+        "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),
+        "friction_nms": Field(list, **_OPT, default=None),
+        "seed": Field(int, low=0, **_OPT, default=1234),
+    },
+}
+
+
+@dataclass(frozen=True)
+class RingRandomization:
+    """What differs from ring to ring, drawn per ring (training: at its reset)."""
+
+    friction_nms: tuple[float, float] = (0.001, 0.001)  # per ring, uniform in [low, high]
+    hinge_scatter: float = 0.0  # per hinge, that friction times a factor uniform in 1 +- s
+    capstan_mu_scale: tuple[float, float] = (1.0, 1.0)  # the real cable's mu_p over the design's
+
+    def __post_init__(self):
+        lo, hi = self.friction_nms
+        if not (0.0 <= lo <= hi <= 0.1):
+            raise ConfigError(f"rings.friction_nms must be [low, high] with 0 <= low <= high <= 0.1 N m s, "
+                              f"got {list(self.friction_nms)}")
+        if not (math.isfinite(self.hinge_scatter) and 0.0 <= self.hinge_scatter < 1.0):
+            raise ConfigError(f"rings.hinge_scatter must lie in [0, 1), got {self.hinge_scatter!r}")
+        lo, hi = self.capstan_mu_scale
+        if not (0.0 <= lo <= hi <= 10.0):
+            raise ConfigError(f"rings.capstan_mu_scale must be [low, high] with 0 <= low <= high <= 10, "
+                              f"got {list(self.capstan_mu_scale)}")
+
+    @property
+    def varies(self) -> bool:
+        return (self.friction_nms[0] != self.friction_nms[1] or self.hinge_scatter > 0
+                or self.capstan_mu_scale[0] != self.capstan_mu_scale[1])
+
+    def draw_friction(self, generator: torch.Generator, rings: int, sections: int, device,
+                      friction_nms: torch.Tensor | None = None) -> torch.Tensor:
+        """(rings, sections, 3) hinge frictions [N m s]: a friction per ring (or the given (rings,)),
+        each hinge's times its own factor."""
+        u = lambda *shape: torch.rand(*shape, generator=generator, device=device, dtype=torch.float64)  # noqa: E731
+        lo, hi = self.friction_nms
+        per_ring = (lo + (hi - lo) * u(rings) if friction_nms is None
+                    else torch.as_tensor(friction_nms, dtype=torch.float64, device=device))
+        factor = 1.0 + self.hinge_scatter * (2.0 * u(rings, sections, 3) - 1.0)
+        return per_ring.reshape(-1, 1, 1) * factor
+
+    def draw_capstan_scale(self, generator: torch.Generator, rings: int, device) -> torch.Tensor:
+        lo, hi = self.capstan_mu_scale
+        return lo + (hi - lo) * torch.rand(rings, generator=generator, device=device, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class RingReward:
+    """The ring's figures in the reward, added to the case's per-section cost [per s^2]:
+    at each section's latch -latch_time_weight (t_latch - t_d)^2 / N, and when a ring's last
+    section latches -spread_weight (max - min of its latch times)^2; a section still unlatched
+    when a full episode ends counts as latched at the episode's end. The per-section latch charge
+    is the case's -w v^2 (envs.episodes), v saturating at latch_velocity_cap_rad_s."""
+
+    latch_time_weight: float = 0.0
+    spread_weight: float = 0.0
+    # the latch-velocity charge saturates at this speed: the ring's last sections can whip
+    # straight at 10 to 40 rad/s, and a charge growing without bound there makes leaving them
+    # unlatched (charged at unlatched_velocity_rad_s) the better deal
+    latch_velocity_cap_rad_s: float = math.inf
+
+    def charged_velocity(self, v: torch.Tensor) -> torch.Tensor:
+        """The speed the latch charge -w v^2 sees: v_c sqrt(1 - exp(-(v / v_c)^2)), which is v
+        for v << v_c and grows smoothly to v_c (a gradient everywhere, a bounded charge)."""
+        vc = self.latch_velocity_cap_rad_s
+        if not math.isfinite(vc):
+            return v
+        return vc * torch.sqrt(-torch.expm1(-(v / vc) ** 2))
+
+    @property
+    def active(self) -> bool:
+        return bool(self.latch_time_weight or self.spread_weight)
+
+
+@dataclass
+class RingControlConfig:
+    path: Path
+    raw: dict
+    randomization: RingRandomization
+    reward: RingReward
+    case_reward: dict  # the case's [reward] keys the file replaces
+    unlatched_velocity_rad_s: float
+    hidden_dims: list[int]
+    activation: str
+    nominal_tension_n: float
+    init_std: float
+    eval_rings_per_friction: int
+    eval_friction_nms: list[float]
+    eval_seed: int
+    design: dict = field(default_factory=dict)  # RingParams fields the file sets (sections, motors, ...)
+
+
+def _range(values, where: str) -> tuple[float, float]:
+    if len(values) != 2 or values[0] > values[1]:
+        raise ConfigError(f"{where} must be [low, high] with low <= high, got {values}")
+    return float(values[0]), float(values[1])
+
+
+def load_ring_control(path: str | Path) -> RingControlConfig:
+    """Read and check a ring-control file (every key, before any work)."""
+    path = Path(path)
+    v = validate(read_toml(path), SCHEMA, str(path))
+    rings, rew, pol, ev = v["rings"], v["reward"], v["policy"], v["evaluation"]
+    randomization = RingRandomization(_range(rings["friction_nms"], f"{path}: rings.friction_nms"),
+                                      rings["hinge_scatter"],
+                                      _range(rings["capstan_mu_scale"], f"{path}: rings.capstan_mu_scale"))
+    dims = pol["hidden_dims"]
+    if not dims or any(d != int(d) or not 1 <= d <= 4096 for d in dims):
+        raise ConfigError(f"{path}: policy.hidden_dims must be integers in [1, 4096], got {dims}")
+    eval_f = ev["friction_nms"] or sorted({randomization.friction_nms[0], sum(randomization.friction_nms) / 2,
+                                            randomization.friction_nms[1]})
+    if any(not 0.0 <= c <= 0.1 for c in eval_f):
+        raise ConfigError(f"{path}: evaluation.friction_nms must lie in [0, 0.1] N m s, got {eval_f}")
+    design = {k: val for k, val in v["design"].items() if val is not None}
+    case_reward = {}
+    if rew["latch_velocity_weight"] is not None:
+        case_reward["latch_velocity_weight"] = rew["latch_velocity_weight"]
+    if rew["constant"] is not None:
+        case_reward["constant"] = rew["constant"]
+    if rew["tracking_weights"] is not None:
+        q = rew["tracking_weights"]
+        if len(q) != 2 or min(q) < 0 or max(q) > 1e6:
+            raise ConfigError(f"{path}: reward.tracking_weights must be [q_phi, q_phidot] in [0, 1e6], got {q}")
+        case_reward["q1"] = case_reward["q2"] = q
+    if rew["control_weight"] is not None:
+        case_reward["r1"] = case_reward["r2"] = rew["control_weight"]
+    if rew["latch_velocity_cap_rad_s"] >= rew["unlatched_velocity_rad_s"]:
+        raise ConfigError(f"{path}: reward.latch_velocity_cap_rad_s ({rew['latch_velocity_cap_rad_s']:g}) must be "
+                          f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
+                          f"unlatched must cost more than any latch")
+    ring_reward = RingReward(rew["latch_time_weight"], rew["spread_weight"], rew["latch_velocity_cap_rad_s"])
+    return RingControlConfig(path, v, randomization, ring_reward,
+                             case_reward, rew["unlatched_velocity_rad_s"], [int(d) for d in dims], pol["activation"],
+                             pol["nominal_tension_n"], pol["init_std"], ev["rings_per_friction"],
+                             [float(c) for c in eval_f], ev["seed"], design)
+
+
+def ensemble_rings(randomization: RingRandomization, frictions_nms, rings_per_friction: int, sections: int,
+                   seed: int) -> tuple[list[float], torch.Tensor]:
+    """The evaluation ensemble: rings_per_friction rings at each friction, each hinge's friction
+    scattered by the randomization's factor (seeded: the same rings every evaluation). Returns
+    (the nominal friction of each ring, the (R, N, 3) hinge frictions)."""
+    nominal = [float(c) for c in frictions_nms for _ in range(rings_per_friction)]
+    generator = torch.Generator().manual_seed(seed)
+    return nominal, randomization.draw_friction(generator, len(nominal), sections, "cpu", torch.tensor(nominal))
