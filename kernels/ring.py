@@ -62,7 +62,8 @@ from kernels.geometry import SectionGeometry
 RING_FILE = ASSETS_DIR / "ring.toml"
 
 SUPPORTS = ("floating", "clamped")
-MOTOR_LAYOUTS = ("one", "two")
+MOTOR_LAYOUTS = ("one", "two")  # the ring file's old names of motors = 1 and 2
+GRADINGS = ("uniform", "capstan", "custom")
 
 # hinge_mode values
 MODE_FREE, MODE_LATCHED, MODE_STOPPED = 0, 1, 2
@@ -107,13 +108,17 @@ RING_SCHEMA = {
     "ring": {
         "sections": Field(int, low=3),
         "support": Field(str, choices=SUPPORTS),
-        "motor_layout": Field(str, choices=MOTOR_LAYOUTS),
+        "motors": Field(int, low=1, required=False),
+        "motor_layout": Field(str, choices=MOTOR_LAYOUTS, required=False),
     },
     "cable": {
         "pulley_radius_m": _POSITIVE,
         "wrap_angle_deg": Field(float, low=0.0, high=360.0),
         "capstan_mu": Field(float, low=0.0),
         "tension_max_n": _POSITIVE,
+        "grading": Field(str, choices=GRADINGS, required=False, default="uniform"),
+        "design_capstan_mu": Field(float, low=0.0, required=False),
+        "pulley_radii_m": Field(list, required=False, default=[]),
     },
     "hinges": {
         "friction_nms": Field(float, low=0.0),
@@ -123,13 +128,52 @@ RING_SCHEMA = {
 }
 
 
+def motors_of_layout(layout) -> int:
+    """The number of motors an old-style `motor_layout` names: "one" 1, "two" 2 (and "M", the
+    `motor_layout` of an M-motor ring, M)."""
+    if isinstance(layout, str) and layout.isdecimal() and int(layout) >= 1:
+        return int(layout)
+    if layout not in MOTOR_LAYOUTS:
+        raise ConfigError(f"motor_layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {layout!r} "
+                          f"(or give motors = M)")
+    return MOTOR_LAYOUTS.index(layout) + 1
+
+
+def _accepts_motor_layout(cls):
+    """RingParams(motor_layout="one" | "two"), the old keyword, sets motors (also through
+    dataclasses.replace, where it wins over the motors copied from the original)."""
+    init = cls.__init__
+
+    @functools.wraps(init)
+    def __init__(self, *args, motor_layout=None, **kwargs):
+        if motor_layout is not None:
+            kwargs["motors"] = motors_of_layout(motor_layout)
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls
+
+
+@_accepts_motor_layout
 @dataclass(frozen=True)
 class RingParams:
-    """What the ring adds to the section (assets/ring.toml). Checked on construction."""
+    """What the ring adds to the section (assets/ring.toml). Checked on construction.
+
+    motors: M motors (M divides N), motor m at vertical m N/M reeling its own cable over the
+    N/M sections m N/M .. (m + 1) N/M - 1; M = N is a drive per section. The old keyword
+    motor_layout = "one" | "two" is accepted for M = 1 | 2.
+    grading: the pulley radii along each cable (r_i at the cable's i-th pulley counted from
+    its motor): "uniform" r_p; "capstan" r_p exp(mu_design beta i), which cancels the capstan
+    loss of a cable with mu_p = mu_design (design_capstan_mu, default capstan_mu): every hinge
+    then gets r_p T; "custom" pulley_radii_m, 3 N/M values (repeated on every cable) or 3 N,
+    in cable order top, diagonal, bottom per section. design_capstan_mu and pulley_radii_m
+    are ignored by the other gradings. capstan_mu is the real cable's mu_p (per ring:
+    make_ring_model's capstan_mu).
+    """
 
     sections: int = 24
     support: str = "floating"
-    motor_layout: str = "one"
+    motors: int = 1
     pulley_radius_m: float = 0.01
     wrap_angle_rad: float = math.pi / 2
     capstan_mu: float = 0.01
@@ -137,6 +181,9 @@ class RingParams:
     friction_nms: float = 0.001
     phi_min_rad: float = math.radians(5.0)
     substeps: int = 2
+    grading: str = "uniform"
+    design_capstan_mu: float | None = None
+    pulley_radii_m: tuple = ()
 
     def __post_init__(self):
         n = self.sections
@@ -144,12 +191,12 @@ class RingParams:
             raise ConfigError(f"sections must be an integer >= 3, got {n!r}")
         if self.support not in SUPPORTS:
             raise ConfigError(f"support must be one of {', '.join(SUPPORTS)}, got {self.support!r}")
-        if self.motor_layout not in MOTOR_LAYOUTS:
-            raise ConfigError(f"motor_layout must be one of {', '.join(MOTOR_LAYOUTS)}, "
-                              f"got {self.motor_layout!r}")
-        if self.motor_layout == "two" and n % 2:
-            raise ConfigError(f"motor_layout 'two' (motors at verticals 0 and N/2) needs an even "
-                              f"number of sections, got {n}")
+        m = self.motors
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
+            raise ConfigError(f"motors must be an integer >= 1, got {m!r}")
+        if n % m:
+            what = "an even number of sections" if m == 2 else f"a number of sections divisible by {m}"
+            raise ConfigError(f"motors = {m} (evenly spaced, motor j at vertical j N/M) needs {what}, got {n}")
         for name in ("pulley_radius_m", "tension_max_n"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -160,13 +207,35 @@ class RingParams:
                 raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 < self.phi_min_rad < math.pi / 2):
             raise ConfigError(f"phi_min must lie in (0, 90) deg, got {math.degrees(self.phi_min_rad):g} deg")
-        m = self.substeps
-        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
+        s = self.substeps
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1:
             raise ConfigError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if self.grading not in GRADINGS:
+            raise ConfigError(f"grading must be one of {', '.join(GRADINGS)}, got {self.grading!r}")
+        mu_d = self.design_capstan_mu
+        if mu_d is not None and not (isinstance(mu_d, (int, float)) and math.isfinite(mu_d) and mu_d >= 0):
+            raise ConfigError(f"design_capstan_mu must be finite and >= 0, got {mu_d!r}")
+        radii = tuple(float(r) for r in np.ravel(np.asarray(self.pulley_radii_m, dtype=np.float64)))
+        object.__setattr__(self, "pulley_radii_m", radii)  # a tuple: the params stay hashable
+        bad = [r for r in radii if not (math.isfinite(r) and r > 0)]
+        if bad:
+            raise ConfigError(f"pulley_radii_m must be finite and > 0, got {bad[0]!r}")
+        if self.grading == "custom" and len(radii) not in (3 * n // m, 3 * n):
+            raise ConfigError(f"grading 'custom' needs pulley_radii_m of 3 N/M = {3 * n // m} (one cable, "
+                              f"repeated) or 3 N = {3 * n} values, got {len(radii)}")
 
     @property
     def num_motors(self) -> int:
-        return 1 if self.motor_layout == "one" else 2
+        return self.motors
+
+    @property
+    def sections_per_motor(self) -> int:
+        return self.sections // self.motors
+
+    @property
+    def motor_layout(self) -> str:
+        """The old name: "one", "two", or the number of motors as a string."""
+        return MOTOR_LAYOUTS[self.motors - 1] if self.motors <= len(MOTOR_LAYOUTS) else str(self.motors)
 
     @property
     def clamped(self) -> bool:
@@ -177,10 +246,14 @@ def load_ring(path: str | Path = RING_FILE) -> RingParams:
     v = validate(read_toml(path), RING_SCHEMA, str(path))
     r, c, h = v["ring"], v["cable"], v["hinges"]
     try:
+        if r["motors"] is not None and r["motor_layout"] is not None:
+            raise ConfigError("give ring.motors or its old form ring.motor_layout, not both")
+        motors = motors_of_layout(r["motor_layout"]) if r["motor_layout"] is not None else (r["motors"] or 1)
         return RingParams(
-            sections=r["sections"], support=r["support"], motor_layout=r["motor_layout"],
+            sections=r["sections"], support=r["support"], motors=motors,
             pulley_radius_m=c["pulley_radius_m"], wrap_angle_rad=math.radians(c["wrap_angle_deg"]),
-            capstan_mu=c["capstan_mu"], tension_max_n=c["tension_max_n"],
+            capstan_mu=c["capstan_mu"], tension_max_n=c["tension_max_n"], grading=c["grading"],
+            design_capstan_mu=c["design_capstan_mu"], pulley_radii_m=tuple(c["pulley_radii_m"]),
             friction_nms=h["friction_nms"], phi_min_rad=math.radians(h["phi_min_deg"]),
             substeps=v["integration"]["substeps"])
     except ConfigError as err:
@@ -194,21 +267,57 @@ def section_directions(n: int) -> np.ndarray:
     return np.stack([np.cos(theta), np.sin(theta)], axis=-1)
 
 
-def cable_layout(params: RingParams) -> tuple[np.ndarray, np.ndarray]:
+def pulley_index(params: RingParams) -> np.ndarray:
+    """i, the place of each pulley on its cable counted from the motor: shape (N, 3), top,
+    diagonal, bottom (motor m's first section is m N/M; its top pulley is i = 0)."""
+    position = np.arange(params.sections) % params.sections_per_motor
+    return 3 * position[:, None] + np.arange(3)[None, :]
+
+
+def cable_layout(params: RingParams, capstan_mu=None) -> tuple[np.ndarray, np.ndarray]:
     """(motor index per section (N,), tension factor per pulley (N, 3): top, diagonal, bottom).
 
     The factor is the tension arriving at the pulley over the motor's: exp(-mu_p beta i) at the
-    cable's i-th pulley counted from its motor.
+    cable's i-th pulley counted from its motor; mu_p the real cable's (default the ring file's;
+    an array of shape (R,) gives factors (R, N, 3)).
     """
-    n = params.sections
-    half = n // 2
-    motor = np.zeros(n, dtype=np.int32)
-    position = np.arange(n)
-    if params.motor_layout == "two":
-        motor[half:] = 1
-        position = np.where(position >= half, position - half, position)
-    pulley = 3 * position[:, None] + np.arange(3)[None, :]
-    return motor, np.exp(-params.capstan_mu * params.wrap_angle_rad * pulley)
+    motor = (np.arange(params.sections) // params.sections_per_motor).astype(np.int32)
+    mu = params.capstan_mu if capstan_mu is None else np.asarray(capstan_mu, dtype=np.float64)
+    mu = np.asarray(mu, dtype=np.float64)[..., None, None]
+    return motor, np.exp(-mu * params.wrap_angle_rad * pulley_index(params))
+
+
+def pulley_radii(params: RingParams) -> np.ndarray:
+    """The radius of every pulley [m], shape (N, 3), top, diagonal, bottom (RingParams.grading)."""
+    n, m = params.sections, params.motors
+    if params.grading == "capstan":
+        mu_d = params.capstan_mu if params.design_capstan_mu is None else params.design_capstan_mu
+        return params.pulley_radius_m * np.exp(mu_d * params.wrap_angle_rad * pulley_index(params))
+    if params.grading == "custom":
+        radii = np.asarray(params.pulley_radii_m, dtype=np.float64)
+        return np.tile(radii, m if radii.size < 3 * n else 1).reshape(n, 3)
+    return np.full((n, 3), params.pulley_radius_m)
+
+
+def cable_arms_m(params: RingParams, capstan_mu=None) -> np.ndarray:
+    """The hinge torque per unit motor tension at every pulley, r_i exp(-mu_p beta i) [m]:
+    shape (N, 3), or (R, N, 3) for per-ring mu_p (capstan_mu of shape (R,))."""
+    return pulley_radii(params) * cable_layout(params, capstan_mu)[1]
+
+
+def friction_scatter_nms(nominal_nms, sections: int, scatter: float, seed=0) -> np.ndarray:
+    """Per-hinge friction [N m s], shape (R, N, 3): a nominal per ring (scalar or (R,)) times a
+    factor uniform in [1 - scatter, 1 + scatter] drawn per hinge (numpy's default_rng(seed);
+    seed may also be a numpy Generator). Training and evaluation draw the same rings from the
+    same seed."""
+    nominal = np.atleast_1d(np.asarray(nominal_nms, dtype=np.float64))
+    if nominal.ndim != 1 or not np.all(np.isfinite(nominal) & (nominal >= 0.0)):
+        raise ValueError(f"nominal_nms must be a finite value >= 0 or one per ring, got {nominal_nms!r}")
+    if not (math.isfinite(scatter) and 0.0 <= scatter < 1.0):
+        raise ValueError(f"scatter must lie in [0, 1), got {scatter!r}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    factor = rng.uniform(1.0 - scatter, 1.0 + scatter, (nominal.size, int(sections), 3))
+    return nominal[:, None, None] * factor
 
 
 def regular_base_m(geometry: SectionGeometry, params: RingParams, phi_rad) -> np.ndarray:
@@ -303,19 +412,41 @@ def _build(dtype, n: int):
         refine_zone: dtype  # pi - phi below which a substep may be cut finer [rad]
         refine_step: dtype  # largest angle a hinge may turn in one piece there [rad]
         piece_turn: dtype  # largest angle a hinge may turn in one piece elsewhere [rad]
-        r_p: dtype  # pulley radius [m]
         tension_max: dtype
+        per_motor: int  # N / M: motor m drives sections m N/M .. (m + 1) N/M - 1
         ex: vec  # section directions
         ey: vec
-        cab_hb: vec  # r_p (f_top + f_bottom) per section [m]
-        cab_d: vec  # r_p f_diagonal [m]
-        f_top: vec  # tension entering the section over the motor's
-        motor: ivec
+        r_hb: vec  # top + bottom pulley radii [m]
+        r_d: vec  # diagonal pulley radius [m]
+
+    @wp.struct
+    class Loads:
+        """What drives and brakes the hinges during one control step, per section."""
+
+        tension: vec  # tension at the section's cable's motor [N]
+        arm_hb: vec  # hinge torque per unit motor tension, top + bottom: r_i exp(-mu_p beta i) [m]
+        arm_d: vec  # at the diagonal hinge [m]
+        ch: vec  # viscous friction, top + bottom hinges [N m s]
+        cd: vec  # diagonal hinge [N m s]
 
     zero = dtype(0.0)
     one = dtype(1.0)
     half = dtype(0.5)
     tiny = dtype(1e-280 if dtype == wp.float64 else 1e-30)
+
+    @wp.func
+    def loads_of(i: int, command: wp.array2d(dtype=dtype), friction_nms: wp.array3d(dtype=dtype),
+                 cable_terms: wp.array3d(dtype=dtype), p: Params):
+        """Ring i's loads for this step: each section's motor tension T = clip(a, 0, 1) T_max
+        (a cable can only pull), its cable arms and friction."""
+        ld = Loads()
+        for k in range(n):
+            ld.tension[k] = wp.clamp(command[i, k // p.per_motor], zero, one) * p.tension_max
+            ld.arm_hb[k] = cable_terms[i, k, 0]
+            ld.arm_d[k] = cable_terms[i, k, 1]
+            ld.ch[k] = friction_nms[i, k, 0] + friction_nms[i, k, 2]
+            ld.cd[k] = friction_nms[i, k, 1]
+        return ld
 
     @wp.func
     def section_terms(phi: dtype, p: Params):
@@ -372,8 +503,7 @@ def _build(dtype, n: int):
         return vec2(coef * ux, coef * uy)
 
     @wp.func
-    def solve(phi: vec, phid: vec, lock: ivec, momentum: int, tin: vec, tension: vec2,
-              ch: vec, cd: vec, f_base: vec2, p: Params):
+    def solve(phi: vec, phid: vec, lock: ivec, momentum: int, tin: vec, ld: Loads, f_base: vec2, p: Params):
         """Articulated-body solve of the chain with its loop closed.
 
         momentum == 0: accelerations (phiddot, base acceleration) under the cable, friction and
@@ -416,12 +546,13 @@ def _build(dtype, n: int):
             tau = zero
             if momentum == 0:
                 vv = vk * vk
-                tq = tension[p.motor[k]] * (p.cab_hb[k] + p.cab_d[k] * dpsi)
-                fr = ch[k] + cd[k] * dpsi * dpsi
+                tq = ld.tension[k] * (ld.arm_hb[k] + ld.arm_d[k] * dpsi)
+                fr = ld.ch[k] + ld.cd[k] * dpsi * dpsi
                 tau = tq - fr * vk
                 pw_hinge = pw_hinge + tq * vk
                 pw_fric = pw_fric + fr * vv
-                pw_motor = pw_motor + tension[p.motor[k]] * p.r_p * (dtype(2.0) + dpsi) * vk
+                # the motor reels in r_i dtheta_i at every pulley
+                pw_motor = pw_motor + ld.tension[k] * (p.r_hb[k] + p.r_d[k] * dpsi) * vk
             else:
                 tau = tin[k]
             sx = w1 * ex
@@ -697,22 +828,21 @@ def _build(dtype, n: int):
         return lock
 
     @wp.func
-    def rk4(x: vec, v: vec, pb: vec2, vb: vec2, lock: ivec, h: dtype, tension: vec2, ch: vec, cd: vec,
-            p: Params):
+    def rk4(x: vec, v: vec, pb: vec2, vb: vec2, lock: ivec, h: dtype, ld: Loads, p: Params):
         """One classical RK4 step of (phi, phidot, base position, base velocity, works)."""
         nothing = vec()
         no_force = vec2(zero, zero)
         hh = half * h
-        k1a, k1b, k1p, lam1 = solve(x, v, lock, 0, nothing, tension, ch, cd, no_force, p)
+        k1a, k1b, k1p, lam1 = solve(x, v, lock, 0, nothing, ld, no_force, p)
         x2 = x + hh * v
         v2 = v + hh * k1a
-        k2a, k2b, k2p, lam2 = solve(x2, v2, lock, 0, nothing, tension, ch, cd, no_force, p)
+        k2a, k2b, k2p, lam2 = solve(x2, v2, lock, 0, nothing, ld, no_force, p)
         x3 = x + hh * v2
         v3 = v + hh * k2a
-        k3a, k3b, k3p, lam3 = solve(x3, v3, lock, 0, nothing, tension, ch, cd, no_force, p)
+        k3a, k3b, k3p, lam3 = solve(x3, v3, lock, 0, nothing, ld, no_force, p)
         x4 = x + h * v3
         v4 = v + h * k3a
-        k4a, k4b, k4p, lam4 = solve(x4, v4, lock, 0, nothing, tension, ch, cd, no_force, p)
+        k4a, k4b, k4p, lam4 = solve(x4, v4, lock, 0, nothing, ld, no_force, p)
         sixth = h / dtype(6.0)
         xn = x + sixth * (v + dtype(2.0) * (v2 + v3) + v4)
         vn = v + sixth * (k1a + dtype(2.0) * (k2a + k3a) + k4a)
@@ -728,6 +858,7 @@ def _build(dtype, n: int):
     def step_kernel(
         p: Params,
         friction_nms: wp.array3d(dtype=dtype),
+        cable_terms: wp.array3d(dtype=dtype),
         command: wp.array2d(dtype=dtype),
         phi_rad: wp.array2d(dtype=dtype),
         phidot_rad_s: wp.array2d(dtype=dtype),
@@ -747,22 +878,16 @@ def _build(dtype, n: int):
         i = wp.tid()
         steps_done = step_count[i]
         step_count[i] = steps_done + 1
-        tension = vec2(zero, zero)
-        for m in range(command.shape[1]):
-            tension[m] = wp.clamp(command[i, m], zero, one) * p.tension_max  # a cable can only pull
+        ld = loads_of(i, command, friction_nms, cable_terms, p)
         x = vec()
         v = vec()
         mode = ivec()
-        ch = vec()
-        cd = vec()
         n_locked = int(0)
         for k in range(n):
             x[k] = phi_rad[i, k]
             v[k] = phidot_rad_s[i, k]
             mode[k] = hinge_mode[i, k]
-            ch[k] = friction_nms[i, k, 0] + friction_nms[i, k, 2]
-            cd[k] = friction_nms[i, k, 1]
-            tension_n[i, k] = tension[p.motor[k]] * p.f_top[k]
+            tension_n[i, k] = ld.tension[k] * cable_terms[i, k, 2]  # arriving at the top pulley
             if mode[k] == 1:
                 n_locked = n_locked + 1
         if n_locked == n:
@@ -806,7 +931,7 @@ def _build(dtype, n: int):
                     for k in range(n):
                         if mode[k] == 1:
                             only_latched[k] = 1
-                    acc, ab, pw, lam = solve(x, v, only_latched, 0, nothing, tension, ch, cd, no_force, p)
+                    acc, ab, pw, lam = solve(x, v, only_latched, 0, nothing, ld, no_force, p)
                     for k in range(n):
                         if mode[k] == 2 and acc[k] > zero:
                             mode[k] = 0
@@ -816,7 +941,7 @@ def _build(dtype, n: int):
                 rem = h_piece
                 t_in = zero
                 for seg in range(2):
-                    xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, tension, ch, cd, p)
+                    xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, ld, p)
                     n_event = int(0)
                     for k in range(n):
                         if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
@@ -828,7 +953,7 @@ def _build(dtype, n: int):
                         work = work + wk
                         break
                     # crossing times from the quintic through both ends
-                    k5a, k5b, k5p, lam5 = solve(xn, vn, lock, 0, nothing, tension, ch, cd, no_force, p)
+                    k5a, k5b, k5p, lam5 = solve(xn, vn, lock, 0, nothing, ld, no_force, p)
                     taus = vec()
                     vels = vec()
                     first_tau = rem
@@ -845,15 +970,14 @@ def _build(dtype, n: int):
                     hit = ivec()  # 1: latches now, 2: stops now
                     accs = vec()  # a hit's acceleration at the event, where known
                     if seg == 0:
-                        xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, tension, ch, cd, p)
+                        xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, ld, p)
                         acc_s = vec()  # the accelerations there, for latch records only
                         n_latching = int(0)
                         for k in range(n):
                             if mode[k] == 0 and xn[k] >= p.latch_at:
                                 n_latching = n_latching + 1
                         if n_latching > 0:
-                            acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, tension, ch, cd,
-                                                             no_force, p)
+                            acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, ld, no_force, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
@@ -933,7 +1057,7 @@ def _build(dtype, n: int):
                     lock = locks_of(mode)
                     x, v = project(x, v, lock_before, lock_before, 1, p)
                     pm, mom, ke_unused = momenta(x, v, vb, p)
-                    v, vb, pw, lam = solve(x, v, lock, 1, pm, tension, ch, cd, mom, p)
+                    v, vb, pw, lam = solve(x, v, lock, 1, pm, ld, mom, p)
                     # then, at rest, onto straight or the stop, the free angles closing the ring
                     for k in range(n):
                         if old[k] != mode[k]:
@@ -1022,6 +1146,7 @@ def _build(dtype, n: int):
     def diagnostics_kernel(
         p: Params,
         friction_nms: wp.array3d(dtype=dtype),
+        cable_terms: wp.array3d(dtype=dtype),
         command: wp.array2d(dtype=dtype),
         phi_rad: wp.array2d(dtype=dtype),
         phidot_rad_s: wp.array2d(dtype=dtype),
@@ -1031,21 +1156,15 @@ def _build(dtype, n: int):
         scalars_out: wp.array2d(dtype=dtype),
     ):
         i = wp.tid()
-        tension = vec2(zero, zero)
-        for m in range(command.shape[1]):
-            tension[m] = wp.clamp(command[i, m], zero, one) * p.tension_max
+        ld = loads_of(i, command, friction_nms, cable_terms, p)
         x = vec()
         v = vec()
         mode = ivec()
-        ch = vec()
-        cd = vec()
         for k in range(n):
             x[k] = phi_rad[i, k]
             v[k] = phidot_rad_s[i, k]
             mode[k] = hinge_mode[i, k]
-            ch[k] = friction_nms[i, k, 0] + friction_nms[i, k, 2]
-            cd[k] = friction_nms[i, k, 1]
-        acc, ab, pw, lam = solve(x, v, locks_of(mode), 0, vec(), tension, ch, cd, vec2(zero, zero), p)
+        acc, ab, pw, lam = solve(x, v, locks_of(mode), 0, vec(), ld, vec2(zero, zero), p)
         pm, mom, ke = momenta(x, v, base_vel_m_s[i], p)
         gap = closure_gap(x, p)
         for k in range(n):
@@ -1065,7 +1184,8 @@ DIAGNOSTIC_NAMES = ("kinetic_energy_j", "momentum_x_kg_m_s", "momentum_y_kg_m_s"
 # --- data --------------------------------------------------------------------------------
 @dataclass
 class RingModel:
-    """Constants of the ring and the per-ring, per-hinge friction [N m s] (top, diagonal, bottom)."""
+    """Constants of the ring and the per-ring, per-hinge data (top, diagonal, bottom): friction
+    [N m s] and cable arms [m] (the cable's real mu_p may differ per ring and from the design)."""
 
     geometry: SectionGeometry
     params: RingParams
@@ -1073,6 +1193,8 @@ class RingModel:
     dtype: type
     device: str
     kernel_params: object
+    cable_terms: wp.array = None  # (num_rings, N, 3), see _cable_terms
+    capstan_mu: np.ndarray = None  # (num_rings,): each ring's real mu_p
 
     @property
     def num_rings(self) -> int:
@@ -1140,12 +1262,35 @@ def _friction_array(friction_nms, num_rings: int, n: int) -> np.ndarray:
     return f
 
 
+def _capstan_mu_array(capstan_mu, num_rings: int) -> np.ndarray:
+    mu = np.asarray(capstan_mu, dtype=np.float64)
+    if mu.ndim > 1 or (mu.ndim == 1 and mu.shape != (num_rings,)):
+        raise ValueError(f"capstan_mu must be a scalar or one value per ring ({num_rings},), got shape {mu.shape}")
+    bad = ~np.isfinite(mu) | (mu < 0.0)
+    if bad.any():
+        raise ValueError(f"capstan_mu must be finite and >= 0, got {mu[bad].flat[0]!r}")
+    return np.broadcast_to(mu, (num_rings,)).copy()
+
+
+def _cable_terms(radii: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """What the step reads of each ring's cable, per section (R, N, 3): the hinge torque per unit
+    motor tension at the top and bottom hinges together and at the diagonal one [m], and the
+    tension factor at the top pulley (for tension_n)."""
+    r_top, r_d, r_bot = radii[:, 0], radii[:, 1], radii[:, 2]
+    f_top, f_d, f_bot = factor[..., 0], factor[..., 1], factor[..., 2]
+    # one product where the two radii agree: a uniform cable rounds as it always did
+    hb = np.where(r_top == r_bot, r_top * (f_top + f_bot), r_top * f_top + r_bot * f_bot)
+    return np.stack([hb, r_d * f_d, f_top], axis=-1)
+
+
 def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: int, friction_nms=None,
-                    dtype=wp.float32, device: str = "cpu") -> RingModel:
+                    dtype=wp.float32, device: str = "cpu", capstan_mu=None) -> RingModel:
     """A model of `num_rings` rings.
 
     friction_nms [N m s]: a scalar (default: the ring file's), one per ring (R,), one per section
-    (R, N) or one per hinge (R, N, 3) in cable order top, diagonal, bottom.
+    (R, N) or one per hinge (R, N, 3) in cable order top, diagonal, bottom (friction_scatter_nms
+    draws it). capstan_mu: the real cable's mu_p, a scalar (default: the ring file's) or one per
+    ring (R,); the pulley radii (params.grading) stay those of the design.
     """
     if int(num_rings) < 1:
         raise ValueError(f"num_rings must be >= 1, got {num_rings}")
@@ -1154,8 +1299,10 @@ def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: in
     n = params.sections
     friction = _friction_array(params.friction_nms if friction_nms is None else friction_nms, num_rings, n)
     Params = _build(dtype, n)[0]
-    vec, ivec = _build(dtype, n)[4], _build(dtype, n)[5]
-    motor, factor = cable_layout(params)
+    vec = _build(dtype, n)[4]
+    mu = _capstan_mu_array(params.capstan_mu if capstan_mu is None else capstan_mu, int(num_rings))
+    radii = pulley_radii(params)
+    terms = _cable_terms(radii, cable_layout(params, mu)[1])
     e = section_directions(n)
     g = geometry
     p = Params()
@@ -1181,17 +1328,15 @@ def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: in
     p.refine_zone = REFINE_ZONE_RAD
     p.refine_step = REFINE_STEP_RAD
     p.piece_turn = PIECE_TURN_RAD
-    p.r_p = params.pulley_radius_m
     p.tension_max = params.tension_max_n
+    p.per_motor = params.sections_per_motor
     p.ex = vec(*e[:, 0])
     p.ey = vec(*e[:, 1])
-    p.cab_hb = vec(*(params.pulley_radius_m * (factor[:, 0] + factor[:, 2])))
-    p.cab_d = vec(*(params.pulley_radius_m * factor[:, 1]))
-    p.f_top = vec(*factor[:, 0])
-    p.motor = ivec(*motor.tolist())
+    p.r_hb = vec(*(radii[:, 0] + radii[:, 2]))
+    p.r_d = vec(*radii[:, 1])
     np_dtype = wp.dtype_to_numpy(dtype)
-    return RingModel(geometry, params, wp.array(friction.astype(np_dtype), dtype=dtype, device=device),
-                     dtype, device, p)
+    as_array = lambda a: wp.array(np.ascontiguousarray(a, dtype=np_dtype), dtype=dtype, device=device)  # noqa: E731
+    return RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)
 
 
 def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
@@ -1239,7 +1384,8 @@ def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
     """Advance every ring by one control period, in place (no allocation, no host sync)."""
     kernel = _build(model.dtype, model.num_sections)[1]
     wp.launch(kernel, dim=model.num_rings,
-              inputs=[model.kernel_params, model.friction_nms, control.command, *state.arrays()],
+              inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.command,
+                      *state.arrays()],
               device=model.device, block_dim=CUDA_BLOCK_DIM)
 
 
@@ -1264,7 +1410,7 @@ def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -
     r, n = model.num_rings, model.num_sections
     acc = wp.zeros((r, n), dtype=model.dtype, device=model.device)
     out = wp.zeros((r, len(DIAGNOSTIC_NAMES)), dtype=model.dtype, device=model.device)
-    wp.launch(kernel, dim=r, inputs=[model.kernel_params, model.friction_nms, control.command,
+    wp.launch(kernel, dim=r, inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.command,
                                      state.phi_rad, state.phidot_rad_s, state.hinge_mode,
                                      state.base_vel_m_s, acc, out], device=model.device)
     vals = out.numpy().astype(np.float64)

@@ -420,8 +420,19 @@ def test_bad_input_is_refused_with_the_value_named():
 def test_ring_file_errors_name_the_key(tmp_path):
     text = ring.RING_FILE.read_text()
     bad = tmp_path / "ring.toml"
-    bad.write_text(text.replace('motor_layout = "one"', 'motor_layout = "three"'))
+    bad.write_text(text.replace("motors = 1 ", 'motor_layout = "three" '))
     with pytest.raises(ConfigError, match=r"ring.motor_layout must be one of one, two, got 'three'"):
+        ring.load_ring(bad)
+    bad.write_text(text.replace("motors = 1 ", 'motor_layout = "two" '))  # the old key still reads
+    assert ring.load_ring(bad).motors == 2
+    bad.write_text(text.replace("motors = 1 ", "motors = 5 "))
+    with pytest.raises(ConfigError, match=r"ring.toml: motors = 5 .* divisible by 5, got 24$"):
+        ring.load_ring(bad)
+    bad.write_text(text.replace("motors = 1 ", 'motors = 2\nmotor_layout = "two" '))
+    with pytest.raises(ConfigError, match=r"not both"):
+        ring.load_ring(bad)
+    bad.write_text(text.replace('grading = "uniform"', 'grading = "custom"\npulley_radii_m = [0.01, 0.02]'))
+    with pytest.raises(ConfigError, match=r"pulley_radii_m of 3 N/M = 72 .* got 2"):
         ring.load_ring(bad)
     bad.write_text(text.replace("sections = 24", "sections = 2"))
     with pytest.raises(ConfigError, match=r"ring.sections must be >= 3, got 2"):
