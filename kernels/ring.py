@@ -93,6 +93,12 @@ REFINE_ZONE_RAD = 0.2
 REFINE_STEP_RAD = 0.003
 MAX_PIECES = 128
 
+# At a latch the ring may hold at most this much more kinetic energy than its books allow (the
+# cable's work on the hinges since the reset less friction and impact losses; relative, RK4
+# keeps a resolved deployment ~1e-5 within them). Beyond, the latch record's rates are scaled
+# back to it (see energy_scale).
+ENERGY_TOL = {wp.float32: 1e-2, wp.float64: 1e-3}
+
 # Crossings within this fraction of a substep after the first are simultaneous with it (a
 # symmetric ring's hinges cross together up to rounding).
 _EVENT_WINDOW = {wp.float32: 1e-3, wp.float64: 1e-6}
@@ -412,6 +418,7 @@ def _build(dtype, n: int):
         refine_zone: dtype  # pi - phi below which a substep may be cut finer [rad]
         refine_step: dtype  # largest angle a hinge may turn in one piece there [rad]
         piece_turn: dtype  # largest angle a hinge may turn in one piece elsewhere [rad]
+        energy_tol: dtype  # ENERGY_TOL
         tension_max: dtype
         per_motor: int  # N / M: motor m drives sections m N/M .. (m + 1) N/M - 1
         ex: vec  # section directions
@@ -789,6 +796,41 @@ def _build(dtype, n: int):
         return th * h, der / h
 
     @wp.func
+    def latch_record(tau: dtype, vel: dtype, acc: dtype, room: dtype, ke: dtype, p: Params):
+        """A hinge met the zone's edge at tau (into the segment) at rate vel, accelerating at acc,
+        the ring holding kinetic energy ke: its latch time and rate, extrapolated on to straight
+        under uniform acceleration when that arrives within the control step (room: the step's
+        time left at the segment's start). The rate gained there is at most what the ring's
+        whole kinetic energy would give the section alone (mu at the edge; near straight the
+        accelerations are ill-conditioned). Otherwise (a hinge that creeps in, or stops inside
+        the zone) the record is the edge's: never after the step."""
+        t_out = wp.min(tau, room)
+        if vel > zero:
+            zone = p.phi_latch - p.latch_at
+            w, w1, w2, b_e, b_n, db_e, db_n, mu, dmu, dpsi = section_terms(p.latch_at, p)
+            gain = wp.min(dtype(2.0) * acc * zone, dtype(2.0) * ke / mu)
+            v_pi = wp.sqrt(wp.max(vel * vel + gain, zero))
+            if v_pi > zero:
+                t_pi = tau + dtype(2.0) * zone / (vel + v_pi)
+                if t_pi <= room:
+                    return t_pi, v_pi
+        return t_out, wp.max(vel, zero)
+
+    @wp.func
+    def energy_scale(x: vec, v: vec, vb: vec2, budget: dtype, p: Params):
+        """(1, or less where the state (x, v) holds more kinetic energy than the ring's energy
+        budget (the cable's work on the hinges since the reset less friction and impact losses,
+        ENERGY_TOL slack): the factor that brings its rates back; the kinetic energy so
+        bounded). Near straight the closure is ill-conditioned and in float32 a piece can whip
+        the last free hinges far faster than the energy the ring has; their latch record is then
+        scaled down to it."""
+        pm, mom, ke = momenta(x, v, vb, p)
+        allowed = wp.max(budget, zero) * (one + p.energy_tol)
+        if ke > allowed and ke > tiny:
+            return wp.sqrt(allowed / ke), allowed
+        return one, ke
+
+    @wp.func
     def half_plane(mode: ivec):
         """Do the unlatched sections lie in a closed half-plane of directions?
 
@@ -899,6 +941,9 @@ def _build(dtype, n: int):
         nothing = vec()
         no_force = vec2(zero, zero)
         t0 = dtype(steps_done) * p.control_dt
+        t_step_end = t0 + p.control_dt
+        # the ring's kinetic energy from the reset to this step's start, by the books
+        energy_left = hinge_work_j[i] - friction_loss_j[i] - impact_loss_j[i]
         for sub in range(p.substeps):
             # shorter pieces while a hinge turns fast (PIECE_TURN_RAD)
             done = zero
@@ -968,6 +1013,7 @@ def _build(dtype, n: int):
                             if tau < first_tau:
                                 first_tau = tau
                     hit = ivec()  # 1: latches now, 2: stops now
+                    ke_event = zero  # the ring's kinetic energy there, for latch records
                     accs = vec()  # a hit's acceleration at the event, where known
                     if seg == 0:
                         xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, ld, p)
@@ -976,8 +1022,11 @@ def _build(dtype, n: int):
                         for k in range(n):
                             if mode[k] == 0 and xn[k] >= p.latch_at:
                                 n_latching = n_latching + 1
+                        rate_scale = one
                         if n_latching > 0:
                             acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, ld, no_force, p)
+                            budget = energy_left + work[0] + wks[0] - work[1] - wks[1] - impact
+                            rate_scale, ke_event = energy_scale(xs, vs, vbs, budget, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
@@ -994,7 +1043,7 @@ def _build(dtype, n: int):
                                 if dtau <= p.event_window or taus[k] <= first_tau:
                                     hit[k] = kind_k
                                     taus[k] = first_tau + dtau
-                                    vels[k] = vs[k]
+                                    vels[k] = vs[k] * rate_scale
                                     accs[k] = acc_s[k]
                         x = xs
                         v = vs
@@ -1002,11 +1051,14 @@ def _build(dtype, n: int):
                         vb = vbs
                         work = work + wks
                     else:
+                        budget = energy_left + work[0] + wk[0] - work[1] - wk[1] - impact
+                        rate_scale, ke_event = energy_scale(xn, vn, vbn, budget, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 hit[k] = 2
                                 if xn[k] >= p.latch_at:
                                     hit[k] = 1
+                                    vels[k] = vels[k] * rate_scale
                         x = xn
                         v = vn
                         pb = pbn
@@ -1020,12 +1072,9 @@ def _build(dtype, n: int):
                     for k in range(n):
                         if hit[k] == 1:
                             mode[k] = 1
-                            if vels[k] > zero:  # from the zone's edge on to straight, uniformly accelerated
-                                zone = p.phi_latch - p.latch_at
-                                v_pi = wp.sqrt(wp.max(vels[k] * vels[k] + dtype(2.0) * accs[k] * zone, zero))
-                                if v_pi > zero:
-                                    taus[k] = taus[k] + dtype(2.0) * zone / (vels[k] + v_pi)
-                                    vels[k] = v_pi
+                            tau_k, vel_k = latch_record(taus[k], vels[k], accs[k], t_step_end - (t_sub + t_in), ke_event, p)
+                            taus[k] = tau_k
+                            vels[k] = vel_k
                             t_latch_s[i, k] = t_sub + t_in + taus[k]
                             phidot_latch_rad_s[i, k] = vels[k]
                             latch_group[i, k] = k
@@ -1328,6 +1377,7 @@ def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: in
     p.refine_zone = REFINE_ZONE_RAD
     p.refine_step = REFINE_STEP_RAD
     p.piece_turn = PIECE_TURN_RAD
+    p.energy_tol = ENERGY_TOL[dtype]
     p.tension_max = params.tension_max_n
     p.per_motor = params.sections_per_motor
     p.ex = vec(*e[:, 0])
