@@ -4,7 +4,7 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
 - "policy" observation: per ring, every section's [phi_k, phidot_k], interleaved and flattened,
   [phi_0, phidot_0, phi_1, phidot_1, ..] (2 N values; t_s appended if the case gives the actor
   time); "critic": the same pairs and t / episode_s.
-- action: the motor command a_m in [0, 1] per motor (1, or 2 with the two-motor layout); the
+- action: the motor command a_m in [0, 1] per motor (RingParams.motors of them); the
   motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring).
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
   phidot_k, latch flag and u_n,k = r_p T_k / u_max (the torque of the tension T_k arriving at its
@@ -89,8 +89,9 @@ def motor_groups(params: ring.RingParams) -> np.ndarray:
 
 
 def section_factors(params: ring.RingParams) -> np.ndarray:
-    """(N,) the mean capstan factor of each section's three pulleys (tension there / motor's)."""
-    return ring.cable_layout(params)[1].mean(axis=1)
+    """(N,) the mean capstan factor of each section's three pulleys (tension there / motor's),
+    times their radius over r_p (graded pulleys): the hinge torque is r_p f T."""
+    return (ring.pulley_radii(params) / params.pulley_radius_m * ring.cable_layout(params)[1]).mean(axis=1)
 
 
 def ring_features(phi: torch.Tensor, phidot: torch.Tensor, groups: torch.Tensor, factors: torch.Tensor,

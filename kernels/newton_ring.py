@@ -170,3 +170,21 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
     out = run_schedule(model, middle, np.full(n, phi0), g.phi_latch_rad, torque, g.control_dt_s, dt_s,
                        stop_when, observe, **kw)
     return {**out, "closure_gap_m": track["gap"], "centroid_drift_m": track["drift"]}
+
+
+def cable_torques_nm(params, tension_n_per_step) -> np.ndarray:
+    """The hinge torques of the reduced ring's cables (kernels.ring: motor m drives sections
+    m N/M .. (m + 1) N/M - 1, the torque at a pulley is r_i times the tension arriving there),
+    shape (sections, steps), from motor tensions (steps, motors) [N]: the form
+    simulate_ring_newton takes, which drives a section's three middle hinges alike. So every
+    section's three pulleys must give one torque (mu_p = 0 with radii equal within each
+    section, or a grading that cancels the loss); other designs are refused."""
+    from kernels.ring import cable_arms_m, cable_layout
+
+    tension = np.asarray(tension_n_per_step, dtype=np.float64)
+    motor, _ = cable_layout(params)
+    arms = cable_arms_m(params)  # (sections, 3)
+    if np.max(np.ptp(arms, axis=1) / arms.max(axis=1)) > 1e-12:
+        raise ValueError("the three pulleys of a section give different torques: this reference drives a "
+                         "section's three hinges alike")
+    return arms[:, 0][:, None] * tension[:, motor].T

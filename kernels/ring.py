@@ -36,11 +36,21 @@ momentum-consistent ones (the generalized momenta of the free coordinates are ke
 holds; a floating ring keeps its linear momentum), then the locked hinge, at rest, is set onto
 straight or the stop; the kinetic energy the event takes is accumulated in `impact_loss_j`.
 
-The cable: three pulleys per section (top, diagonal, bottom), tension falling by exp(-mu_p beta)
-at each. The hinge torque at a pulley is r_p times the tension arriving there (motor side), so
-sum_k Q_k = r_p (T_top + T_bot + T_diag psi'(phi_k)) at section k. The motor's work is
-T * r_p * (cable reeled in: the sum of all its hinges' opening angles); with mu_p > 0 it exceeds
+The cables: M motors (M divides N), motor m at vertical m N/M reeling its own cable over sections
+m N/M .. (m + 1) N/M - 1 (M = N: a drive per section); three pulleys per section (top, diagonal,
+bottom), the tension falling by exp(-mu_p beta) at each. The hinge torque at the cable's i-th
+pulley (counted from its motor) is r_i times the tension arriving there, r_i exp(-mu_p beta i) T,
+so sum_k Q_k = T (a_top + a_bot + a_diag psi'(phi_k)) with those arms a at section k. The radii
+are uniform (r_p), graded (r_p exp(mu_design beta i): every hinge gets r_p T when the real
+cable's mu_p, which may differ per ring, is the design's) or given per pulley. The motor's work
+is T times the cable it reels in, sum over its pulleys of r_i dtheta_i; with mu_p > 0 it exceeds
 the hinges' work by the capstan loss.
+
+A latch's record is bounded by the ring's state: its time lies in the control step that latched
+it, and its rate is at most what the ring's energy (by its books: the cable's work on the
+hinges since the reset less friction and impacts) allows (see latch_record and energy_scale):
+in float32 a hinge creeping into the latch zone, or whipped near straight where the closure is
+ill-conditioned, would otherwise get a record after the episode or thousands of rad/s.
 
 In Newton's manner the data are plain: a `RingModel`, a `RingState`, a `RingControl`, and
 `ring_step()` advancing every ring by one control period (capturable in a CUDA graph). Kernels
@@ -94,10 +104,11 @@ REFINE_STEP_RAD = 0.003
 MAX_PIECES = 128
 
 # At a latch the ring may hold at most this much more kinetic energy than its books allow (the
-# cable's work on the hinges since the reset less friction and impact losses; relative, RK4
-# keeps a resolved deployment ~1e-5 within them). Beyond, the latch record's rates are scaled
-# back to it (see energy_scale).
-ENERGY_TOL = {wp.float32: 1e-2, wp.float64: 1e-3}
+# cable's work on the hinges since the reset less friction and impact losses; relative: a
+# deployment keeps ~1e-5 within them, one started a hair from straight ~1e-3, a float32 whip
+# near straight 10 to 1e5 times too much). Beyond, the latch record's rates are scaled back
+# to it (see energy_scale).
+ENERGY_TOL = {wp.float32: 0.1, wp.float64: 0.1}
 
 # Crossings within this fraction of a substep after the first are simultaneous with it (a
 # symmetric ring's hinges cross together up to rounding).
@@ -803,18 +814,19 @@ def _build(dtype, n: int):
         time left at the segment's start). The rate gained there is at most what the ring's
         whole kinetic energy would give the section alone (mu at the edge; near straight the
         accelerations are ill-conditioned). Otherwise (a hinge that creeps in, or stops inside
-        the zone) the record is the edge's: never after the step."""
-        t_out = wp.min(tau, room)
+        the zone) the record is the edge's: never outside the step (a slow hinge's Newton step
+        onto the edge can overshoot it)."""
+        t_edge = wp.clamp(tau, zero, room)
         if vel > zero:
             zone = p.phi_latch - p.latch_at
             w, w1, w2, b_e, b_n, db_e, db_n, mu, dmu, dpsi = section_terms(p.latch_at, p)
             gain = wp.min(dtype(2.0) * acc * zone, dtype(2.0) * ke / mu)
             v_pi = wp.sqrt(wp.max(vel * vel + gain, zero))
             if v_pi > zero:
-                t_pi = tau + dtype(2.0) * zone / (vel + v_pi)
+                t_pi = t_edge + dtype(2.0) * zone / (vel + v_pi)
                 if t_pi <= room:
                     return t_pi, v_pi
-        return t_out, wp.max(vel, zero)
+        return t_edge, wp.max(vel, zero)
 
     @wp.func
     def energy_scale(x: vec, v: vec, vb: vec2, budget: dtype, p: Params):
@@ -1317,7 +1329,7 @@ def _capstan_mu_array(capstan_mu, num_rings: int) -> np.ndarray:
         raise ValueError(f"capstan_mu must be a scalar or one value per ring ({num_rings},), got shape {mu.shape}")
     bad = ~np.isfinite(mu) | (mu < 0.0)
     if bad.any():
-        raise ValueError(f"capstan_mu must be finite and >= 0, got {mu[bad].flat[0]!r}")
+        raise ValueError(f"capstan_mu must be finite and >= 0, got {float(mu[bad].flat[0])!r}")
     return np.broadcast_to(mu, (num_rings,)).copy()
 
 

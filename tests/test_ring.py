@@ -14,6 +14,7 @@ Tolerances are float64 unless a test says otherwise; float32 is checked against 
 """
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -494,3 +495,209 @@ def test_cuda_graph_step_matches_cpu():
             wp.capture_launch(capture.graph)
         out[device] = state.phi_rad.numpy()
     np.testing.assert_allclose(out["cuda:0"], out["cpu"], atol=1e-9)
+
+
+# --- actuation designs: M motors, pulley gradings, the real cable, friction scatter ------------
+@functools.cache
+def symmetric_reference_cached(steps, level, n):
+    command = varying(steps, level)
+    return command, symmetric_reference(command[:, 0] * RING.tension_max_n, n, 0.001)
+
+
+SYMMETRIC_DESIGNS = [dict(capstan_mu=0.0), dict(grading="capstan", capstan_mu=0.01)]
+
+
+@pytest.mark.parametrize("design", SYMMETRIC_DESIGNS, ids=["mu0", "capstan-graded"])
+@pytest.mark.parametrize("motors", [1, 2, 3, 4, 6, 24])
+def test_symmetric_designs_are_the_one_dof_ring(motors, design):
+    """Every hinge gets r_p T (no capstan loss, or pulleys graded for the real cable's mu_p):
+    whatever the number of motors, all commanded alike, the 24 sections keep one angle, that of
+    the symmetric one-degree-of-freedom ring, and latch together."""
+    p = params(sections=24, motors=motors, **design)
+    command, (ref_phi, ref_latch) = symmetric_reference_cached(60, 0.5, 24)
+    run = rollout(p, np.repeat(command, motors, axis=1), friction=0.001)
+    assert np.max(np.ptp(run["phi_rad"], axis=1)) < 1e-6
+    assert np.max(np.ptp(run["phidot_rad_s"], axis=1)) < 1e-6
+    assert np.max(np.abs(run["phi_rad"][:, 0] - ref_phi)) < 1e-5
+    assert np.all(run["hinge_mode"][-1] == ring.MODE_LATCHED)
+    np.testing.assert_allclose(run["t_latch_s"], ref_latch[0], atol=1e-5)
+    np.testing.assert_allclose(run["phidot_latch_rad_s"], ref_latch[1], rtol=1e-4)
+
+
+@pytest.mark.parametrize("motors", [3, 4, 12])
+def test_each_motor_reels_its_own_cable(motors):
+    """Motor m at vertical m N/M pulls sections m N/M .. (m + 1) N/M - 1; the tension falls by
+    exp(-mu_p beta) at every pulley from its motor on."""
+    p = params(sections=12, motors=motors)
+    commands = np.linspace(0.1, 0.9, motors)
+    run = rollout(p, commands[None, :])
+    per = 12 // motors
+    decay = math.exp(-p.capstan_mu * p.wrap_angle_rad)
+    expected = np.repeat(commands, per) * decay ** (3 * np.tile(np.arange(per), motors))
+    np.testing.assert_allclose(run["tension_n"][0], expected * p.tension_max_n, rtol=1e-12)
+    motor, _ = ring.cable_layout(p)
+    assert motor.tolist() == np.repeat(np.arange(motors), per).tolist()
+
+
+def test_pulley_gradings():
+    """uniform: r_p; capstan: r_p exp(mu_design beta i), so the cable arm r_i exp(-mu_p beta i)
+    is r_p for the design's cable and falls as exp(-(mu_p - mu_design) beta i) for another;
+    custom: one cable's radii repeated on every cable, or every pulley's."""
+    p = params(sections=6, motors=2, grading="capstan")
+    beta, i = p.wrap_angle_rad, ring.pulley_index(p)
+    assert i[:, 0].tolist() == [0, 3, 6, 0, 3, 6]
+    np.testing.assert_allclose(ring.pulley_radii(p), p.pulley_radius_m * np.exp(0.01 * beta * i), rtol=1e-15)
+    np.testing.assert_allclose(ring.cable_arms_m(p), p.pulley_radius_m, rtol=1e-15)
+    arms = ring.cable_arms_m(p, capstan_mu=np.array([0.01, 0.013]))  # per ring
+    assert arms.shape == (2, 6, 3)
+    np.testing.assert_allclose(arms[1], p.pulley_radius_m * np.exp(-0.003 * beta * i), rtol=1e-14)
+    q = params(sections=6, motors=2, grading="capstan", design_capstan_mu=0.02)
+    np.testing.assert_allclose(ring.cable_arms_m(q), p.pulley_radius_m * np.exp(0.01 * beta * i), rtol=1e-14)
+    one_cable = np.linspace(0.01, 0.018, 9)
+    c = params(sections=6, motors=2, grading="custom", pulley_radii_m=one_cable.tolist())
+    np.testing.assert_array_equal(ring.pulley_radii(c), np.tile(one_cable, 2).reshape(6, 3))
+    every = np.linspace(0.01, 0.02, 18)
+    c = params(sections=6, motors=2, grading="custom", pulley_radii_m=every)
+    np.testing.assert_array_equal(ring.pulley_radii(c), every.reshape(6, 3))
+    np.testing.assert_array_equal(ring.pulley_radii(params(sections=6, pulley_radii_m=every)), 0.01)
+
+
+def test_real_capstan_mu_per_ring():
+    """make_ring_model(capstan_mu=(R,)): ring i of the batch is the ring alone with its mu_p;
+    graded for 0.01, the ring with 0.01 stays symmetric, those with 0.013 and 0 do not."""
+    p = params(sections=6, motors=2, grading="capstan")
+    mus = np.array([0.01, 0.013, 0.0])
+
+    def run(mu, rings):
+        model = ring.make_ring_model(G, p, rings, 0.001, dtype=wp.float64, capstan_mu=mu)
+        state, control = ring.make_ring_state(model), ring.make_ring_control(model)
+        control.command.fill_(0.05)
+        for _ in range(10):
+            ring.ring_step(model, state, control)
+        return state.phi_rad.numpy()
+
+    phi = run(mus, 3)
+    assert np.ptp(phi[0]) < 1e-9 and np.ptp(phi[1]) > 1e-4 and np.ptp(phi[2]) > 1e-3
+    assert np.all(phi < math.pi - 0.1), "the check must cover moving rings"
+    for k, mu in enumerate(mus):
+        np.testing.assert_array_equal(run(mu, 1)[0], phi[k])
+    with pytest.raises(ValueError, match=r"capstan_mu must be a scalar or one value per ring \(3,\), got shape \(2,\)"):
+        ring.make_ring_model(G, p, 3, capstan_mu=[0.01, 0.02])
+    with pytest.raises(ValueError, match="capstan_mu must be finite and >= 0, got -0.1"):
+        ring.make_ring_model(G, p, 1, capstan_mu=-0.1)
+
+
+def test_energy_balance_with_graded_pulleys_and_two_motors():
+    """Hinge work = sum T_m r_i exp(-mu_p beta i) dtheta_i, motor work = sum T_m r_i dtheta_i
+    (the cable reeled in over every pulley), kinetic energy = hinge work - friction loss."""
+    rng = np.random.default_rng(6)
+    friction = rng.uniform(0.0005, 0.0015, (1, 8, 3))
+    p = params(sections=8, motors=2, grading="capstan", design_capstan_mu=0.02, capstan_mu=0.01)
+    command = np.concatenate([varying(40, 0.04), 0.7 * varying(40, 0.04)], axis=1)
+    run = rollout(p, command, friction=friction)
+    free = np.all(run["hinge_mode"] == ring.MODE_FREE, axis=1)
+    end = int(np.argmin(free)) - 1 if not free.all() else len(free) - 1
+    assert end > 20, "the check must cover most of the deployment"
+    phi, phidot = run["phi_rad"], run["phidot_rad_s"]
+    kinetic = [kinetic_energy(p, phi[s], phidot[s], run["base_pos_m"][s], run["base_vel_m_s"][s])
+               for s in range(end + 1)]
+    motor, _ = ring.cable_layout(p)
+    t_motor = command[:end][:, motor] * p.tension_max_n  # (steps, N)
+    dtheta = np.diff(phi[: end + 1], axis=0)
+    dpsi = np.diff(psi_of(phi[: end + 1]), axis=0)
+    angles = np.stack([dtheta, dpsi, dtheta], axis=-1)  # top, diagonal, bottom
+    hinge = np.cumsum(np.sum(t_motor[..., None] * ring.cable_arms_m(p) * angles, axis=(1, 2)))
+    motor_work = np.cumsum(np.sum(t_motor[..., None] * ring.pulley_radii(p) * angles, axis=(1, 2)))
+    np.testing.assert_allclose(run["hinge_work_j"][1 : end + 1], hinge, rtol=1e-6)
+    np.testing.assert_allclose(run["motor_work_j"][1 : end + 1], motor_work, rtol=1e-6)
+    balance = np.asarray(kinetic[1:]) - kinetic[0] - (hinge - run["friction_loss_j"][1 : end + 1])
+    assert np.max(np.abs(balance)) < 1e-4 * hinge[-1]
+    # graded for 0.02 on a cable of 0.01: the far hinges get more than r_p T, the motor pays for it
+    assert np.all(motor_work[5:] > hinge[5:])
+
+
+def test_designs_that_do_not_fit_are_refused_in_one_line():
+    with pytest.raises(ConfigError, match=r"^motors = 5 \(evenly spaced, motor j at vertical j N/M\) needs a "
+                                          r"number of sections divisible by 5, got 24$"):
+        params(sections=24, motors=5)
+    with pytest.raises(ConfigError, match=r"^motors must be an integer >= 1, got 0$"):
+        params(motors=0)
+    with pytest.raises(ConfigError, match=r"^grading must be one of uniform, capstan, custom, got 'cone'$"):
+        params(grading="cone")
+    with pytest.raises(ConfigError, match=r"^grading 'custom' needs pulley_radii_m of 3 N/M = 18 .* got 4$"):
+        params(sections=12, motors=2, grading="custom", pulley_radii_m=[0.01] * 4)
+    with pytest.raises(ConfigError, match=r"^pulley_radii_m must be finite and > 0, got -0.01$"):
+        params(sections=6, grading="custom", pulley_radii_m=[0.01] * 17 + [-0.01])
+    # the old keyword still names M = 1 and 2, also through dataclasses.replace
+    assert params(motor_layout="two").motors == 2
+    assert dataclasses.replace(params(motors=3), motor_layout="one").motor_layout == "one"
+    assert params(motors=3).motor_layout == "3" and params(motor_layout="3").motors == 3
+
+
+def test_friction_scatter_is_seeded_and_within_its_band():
+    f = ring.friction_scatter_nms([0.0005, 0.001], 24, 0.1, seed=4)
+    assert f.shape == (2, 24, 3)
+    ratio = f / np.array([0.0005, 0.001])[:, None, None]
+    assert ratio.min() >= 0.9 and ratio.max() <= 1.1 and np.ptp(ratio) > 0.15
+    np.testing.assert_array_equal(f, ring.friction_scatter_nms([0.0005, 0.001], 24, 0.1, seed=4))
+    assert not np.array_equal(f, ring.friction_scatter_nms([0.0005, 0.001], 24, 0.1, seed=5))
+    np.testing.assert_array_equal(ring.friction_scatter_nms(0.001, 6, 0.0), 0.001)
+    with pytest.raises(ValueError, match="scatter must lie in"):
+        ring.friction_scatter_nms(0.001, 6, 1.5)
+
+
+# --- the latch record in float32 ---------------------------------------------------------------
+def run_until_latched(p, commands, friction, dtype, phi0=None):
+    """Step until every hinge latches (or the commands end): (state, step of each latch)."""
+    model = ring.make_ring_model(G, p, 1, friction, dtype=dtype)
+    state, control = ring.make_ring_state(model, phi0), ring.make_ring_control(model)
+    step_of = np.full(p.sections, -1)
+    for s, cmd in enumerate(commands):
+        control.command.assign(np.asarray(cmd, dtype=wp.dtype_to_numpy(dtype)).reshape(1, -1))
+        ring.ring_step(model, state, control)
+        mode = state.hinge_mode.numpy()[0]
+        step_of[(mode == ring.MODE_LATCHED) & (step_of < 0)] = s
+        if np.all(mode == ring.MODE_LATCHED):
+            break
+    return state, step_of
+
+
+def test_float32_slow_arrival_is_recorded_within_its_step():
+    """A ring creeping to straight (5 mrad/s) enters float32's 3e-3 rad latch zone some 0.6 s
+    before it is straight: the record is the zone edge's, inside the step that latched it
+    (extrapolated at that speed it came after the run), at no more than float64's rate."""
+    p = params(sections=6, capstan_mu=0.0, substeps=1)
+    commands = np.full((60, 1), 1e-4)
+    s32, step32 = run_until_latched(p, commands, 0.001, wp.float32, phi0=math.pi - 0.01)
+    s64, _ = run_until_latched(p, commands, 0.001, wp.float64, phi0=math.pi - 0.01)
+    t32 = s32.t_latch_s.numpy()[0].astype(float)
+    v32 = s32.phidot_latch_rad_s.numpy()[0].astype(float)
+    assert np.all(step32 >= 0) and np.all(s64.hinge_mode.numpy() == ring.MODE_LATCHED)
+    np.testing.assert_array_less(step32 * DT - 1e-6, t32)
+    np.testing.assert_array_less(t32, (step32 + 1) * DT + 1e-6)
+    assert np.all(t32 <= s64.t_latch_s.numpy()[0])
+    v64 = s64.phidot_latch_rad_s.numpy()[0]
+    assert np.all((v32 > 0.5 * v64) & (v32 < 1.05 * v64))
+
+
+def test_float32_whip_near_straight_is_recorded_within_the_rings_energy():
+    """24 sections, capstan loss, a varying profile and +-10 % friction per hinge: in float32 the
+    last free pair whips far beyond the energy the ring has (the impact takes 1e4 J where float64
+    takes < 1 J), the old record showed 8500 rad/s; now every latch is recorded within the step
+    and at a rate like float64's."""
+    rng = np.random.default_rng(1)
+    lvl, per, ph = rng.uniform(0.01, 0.3, 128), rng.uniform(0.5, 4, 128), rng.uniform(0, 6, 128)
+    nominal = rng.uniform(0.0005, 0.0015, (128, 1, 1))
+    friction = (nominal * rng.uniform(0.9, 1.1, (128, 24, 3)))[22:23]
+    t = np.arange(300) * DT
+    commands = np.clip(lvl[22] * (1 + 0.8 * np.sin(t / per[22] + ph[22])), 0, 1)[:, None]
+    s32, step32 = run_until_latched(RING, commands, friction, wp.float32)
+    s64, _ = run_until_latched(RING, commands, friction, wp.float64)
+    assert s32.impact_loss_j.numpy()[0] > 1e3 * s64.impact_loss_j.numpy()[0], "this ring must whip in float32"
+    assert np.all(s32.hinge_mode.numpy() == ring.MODE_LATCHED) and np.all(s64.hinge_mode.numpy() == ring.MODE_LATCHED)
+    t32 = s32.t_latch_s.numpy()[0].astype(float)
+    np.testing.assert_array_less(step32 * DT - 1e-6, t32)
+    np.testing.assert_array_less(t32, (step32 + 1) * DT + 1e-6)
+    np.testing.assert_allclose(t32, s64.t_latch_s.numpy()[0], atol=0.05)
+    v32, v64 = s32.phidot_latch_rad_s.numpy()[0], s64.phidot_latch_rad_s.numpy()[0]
+    assert v32.max() < 1.5 * v64.max()

@@ -267,7 +267,8 @@ def _ring_params(sections):
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
-    from kernels.ring import MOTOR_LAYOUTS
+    from kernels.configfile import ConfigError
+    from kernels.ring import motors_of_layout
     from train.evaluate import check_section_inputs, load_policy
 
     try:
@@ -276,13 +277,18 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
         raise UsageError(str(err).replace("--policy", flag, 1)) from None
     if meta.get("structure") == "ring":
         layout = meta.get("motor_layout", "one")
-        if layout not in MOTOR_LAYOUTS:
+        try:
+            motors = motors_of_layout(layout)
+        except ConfigError:
             raise UsageError(f"{flag}: unknown motor layout {layout!r} in policy.json "
-                             f"(known: {', '.join(MOTOR_LAYOUTS)})")
+                             f"(known: one, two or a number of motors)") from None
         if meta.get("sections") != params.sections:
             raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
                              f"sections ({path})")
-        return module, meta, "ring", dataclasses.replace(params, motor_layout=layout)
+        try:
+            return module, meta, "ring", dataclasses.replace(params, motors=motors)
+        except ConfigError as err:
+            raise UsageError(f"{flag}: {err}") from None
     check_section_inputs(meta, flag)
     u_max = meta.get("u_max_nm")
     if not isinstance(u_max, (int, float)) or isinstance(u_max, bool) or not (math.isfinite(u_max) and u_max > 0):
