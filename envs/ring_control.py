@@ -19,19 +19,24 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
+from kernels.ring import friction_scatter_nms
 
 RING_CONTROL_DIR = ASSETS_DIR / "ring-control"
 
 _OPT = dict(required=False)
 SCHEMA = {
-    "design": {
+    "design": {  # RingParams fields over assets/ring.toml (kernels.ring checks them)
         "sections": Field(int, low=3, **_OPT, default=None),
         "motors": Field(int, low=1, **_OPT, default=None),
         "grading": Field(str, **_OPT, default=None),
         "capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
+        "design_capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
+        "pulley_radii_m": Field(list, **_OPT, default=None),
+        "tension_max_n": Field(float, low=0.0, low_open=True, high=1000.0, **_OPT, default=None),
     },
     "rings": {
         "friction_nms": Field(list),
@@ -103,6 +108,7 @@ class RingRandomization:
         return per_ring.reshape(-1, 1, 1) * factor
 
     def draw_capstan_scale(self, generator: torch.Generator, rings: int, device) -> torch.Tensor:
+        """(rings,) the real cable's mu_p over the design's."""
         lo, hi = self.capstan_mu_scale
         return lo + (hi - lo) * torch.rand(rings, generator=generator, device=device, dtype=torch.float64)
 
@@ -175,6 +181,8 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
     if any(not 0.0 <= c <= 0.1 for c in eval_f):
         raise ConfigError(f"{path}: evaluation.friction_nms must lie in [0, 0.1] N m s, got {eval_f}")
     design = {k: val for k, val in v["design"].items() if val is not None}
+    if "pulley_radii_m" in design:
+        design["pulley_radii_m"] = tuple(design["pulley_radii_m"])
     case_reward = {}
     if rew["latch_velocity_weight"] is not None:
         case_reward["latch_velocity_weight"] = rew["latch_velocity_weight"]
@@ -198,11 +206,27 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
                              [float(c) for c in eval_f], ev["seed"], design)
 
 
-def ensemble_rings(randomization: RingRandomization, frictions_nms, rings_per_friction: int, sections: int,
-                   seed: int) -> tuple[list[float], torch.Tensor]:
-    """The evaluation ensemble: rings_per_friction rings at each friction, each hinge's friction
-    scattered by the randomization's factor (seeded: the same rings every evaluation). Returns
-    (the nominal friction of each ring, the (R, N, 3) hinge frictions)."""
+def design_capstan_mu(params) -> float:
+    """The mu_p the design was made for (what RingRandomization.capstan_mu_scale multiplies)."""
+    return params.capstan_mu if params.design_capstan_mu is None else params.design_capstan_mu
+
+
+@dataclass
+class RingEnsemble:
+    """Fixed rings to judge a controller on (the same every evaluation)."""
+
+    friction_nms: list[float]  # each ring's nominal friction
+    hinge_friction_nms: np.ndarray  # (R, N, 3)
+    capstan_mu: np.ndarray  # (R,) each ring's real mu_p
+
+
+def ensemble_rings(randomization: RingRandomization, frictions_nms, rings_per_friction: int, params,
+                   seed: int) -> RingEnsemble:
+    """rings_per_friction rings at each friction, each hinge's friction scattered by the
+    randomization's factor (kernels.ring.friction_scatter_nms) and each cable's mu_p drawn from
+    its range about the design's, all from one seed."""
     nominal = [float(c) for c in frictions_nms for _ in range(rings_per_friction)]
-    generator = torch.Generator().manual_seed(seed)
-    return nominal, randomization.draw_friction(generator, len(nominal), sections, "cpu", torch.tensor(nominal))
+    rng = np.random.default_rng(seed)
+    hinge = friction_scatter_nms(nominal, params.sections, randomization.hinge_scatter, rng)
+    mu = design_capstan_mu(params) * rng.uniform(*randomization.capstan_mu_scale, len(nominal))
+    return RingEnsemble(nominal, hinge, mu)

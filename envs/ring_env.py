@@ -58,7 +58,7 @@ import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
-from envs.ring_control import RingRandomization, RingReward
+from envs.ring_control import RingRandomization, RingReward, design_capstan_mu
 from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
@@ -146,7 +146,8 @@ class RingDeployEnv(DeploymentEpisodes):
                  friction_nms=None, phi0_range_rad=None, auto_reset: bool = True, desync: bool = False,
                  reduce: str = "mean", unlatched_velocity_rad_s: float = UNLATCHED_VELOCITY_RAD_S,
                  dtype=wp.float32, randomization: RingRandomization | None = None,
-                 ring_reward: RingReward | None = None, nominal_tension_n: float | None = None):
+                 ring_reward: RingReward | None = None, nominal_tension_n: float | None = None,
+                 capstan_mu=None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if reduce not in REDUCTIONS:
@@ -171,7 +172,8 @@ class RingDeployEnv(DeploymentEpisodes):
                     "motor_layout": self.params.motor_layout, "reduce": reduce}
 
         friction = case.friction_nms if friction_nms is None else friction_nms
-        self.model = ring.make_ring_model(g, self.params, num_envs, friction, dtype=dtype, device=self.wp_device)
+        self.model = ring.make_ring_model(g, self.params, num_envs, friction, dtype=dtype, device=self.wp_device,
+                                          capstan_mu=capstan_mu)
         self.state = ring.make_ring_state(self.model)
         self.control = ring.make_ring_control(self.model)
         self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
@@ -195,6 +197,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.base_pos, self.base_vel = t(s.base_pos_m), t(s.base_vel_m_s)
         self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
         self.command, self.friction = t(self.control.command), t(self.model.friction_nms)
+        self.cable_terms = t(self.model.cable_terms)
         self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
@@ -223,20 +226,25 @@ class RingDeployEnv(DeploymentEpisodes):
         self.phi0[done] = (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device)
                            ).to(self.phi0.dtype).unsqueeze(-1)
         if self.randomization is not None:
+            rnd = self.randomization
             per_ring = self._uniform(n, *self.friction_range_nms) if self.friction_range_nms is not None else None
-            self.friction[done] = self.randomization.draw_friction(self.generator, n, self.num_sections, self.device,
-                                                                   per_ring).to(self.friction.dtype)
+            self.friction[done] = rnd.draw_friction(self.generator, n, self.num_sections, self.device,
+                                                    per_ring).to(self.friction.dtype)
+            if rnd.capstan_mu_scale != (1.0, 1.0):
+                mu = design_capstan_mu(self.params) * rnd.draw_capstan_scale(self.generator, n, self.device)
+                terms = torch.as_tensor(ring.cable_terms(self.params, mu.cpu().numpy()), device=self.device)
+                self.cable_terms[done] = terms.to(self.cable_terms.dtype)
         elif self.friction_range_nms is not None:
             self.friction[done] = self._uniform(n, *self.friction_range_nms).to(self.friction.dtype)[:, None, None]
-        if hasattr(self, "ring_done"):
-            self.ring_done[done] = False
+        self.ring_done[done] = False
         self.reset_mask.copy_(done.to(torch.int32))
         ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
         self.episode_length_buf[done] = 0
         self.episode_limit[done] = self.max_episode_length
 
     _STATE_NAMES = ("phi", "phidot", "hinge_mode", "t_latch", "v_latch", "latch_group", "tension", "step_count",
-                    "base_pos", "base_vel", "command", "friction", "phi0", "episode_length_buf", "episode_limit")
+                    "base_pos", "base_vel", "command", "friction", "cable_terms", "phi0", "episode_length_buf",
+                    "episode_limit", "ring_done")
 
     def state_dict(self) -> dict:
         """Everything needed to continue these rings exactly (checkpoints, resume)."""

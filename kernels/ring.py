@@ -1344,6 +1344,14 @@ def _cable_terms(radii: np.ndarray, factor: np.ndarray) -> np.ndarray:
     return np.stack([hb, r_d * f_d, f_top], axis=-1)
 
 
+def cable_terms(params: RingParams, capstan_mu) -> np.ndarray:
+    """(R, N, 3) the cable terms a RingModel holds (see _cable_terms) for rings of the design
+    `params` whose real cables have mu_p = capstan_mu (R,): what an env writes into
+    `model.cable_terms` when it draws a new cable for a ring."""
+    mu = _capstan_mu_array(capstan_mu, int(np.size(capstan_mu)))
+    return _cable_terms(pulley_radii(params), cable_layout(params, mu)[1])
+
+
 def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: int, friction_nms=None,
                     dtype=wp.float32, device: str = "cpu", capstan_mu=None) -> RingModel:
     """A model of `num_rings` rings.

@@ -68,6 +68,13 @@ def _parse(argv):
     p.add_argument("--mcap", default=None, help="log the evaluated rollouts to this MCAP file")
     p.add_argument("--mcap-envs", default="0", help="indices of the evaluated envs (frictions) to log")
     p.add_argument("--ring-policy", default=None, help="ring: a ring-trained policy to compare")
+    p.add_argument("--rings-per-friction", type=int, default=1,
+                   help="ring: rings per friction in an ensemble of randomized rings (default 1)")
+    p.add_argument("--hinge-scatter", type=float, default=0.0,
+                   help="ring: each hinge's friction times a factor uniform in 1 +- S (default 0)")
+    p.add_argument("--capstan-mu-scale", default="1,1", metavar="LOW,HIGH",
+                   help="ring: each ring's real mu_p, uniform in [LOW, HIGH] times the design's (default 1,1)")
+    p.add_argument("--seed", type=int, default=0, help="ring: the ensemble's seed (default 0)")
     return p.parse_args(argv)
 
 
@@ -91,6 +98,14 @@ def _body(argv):
     if args.structure == "ring":
         from train.evaluate_ring import main_ring
 
+        if not 1 <= args.rings_per_friction <= 4096:
+            raise UsageError(f"--rings-per-friction must lie in [1, 4096], got {args.rings_per_friction}")
+        scale = parse_float_list(args.capstan_mu_scale, "--capstan-mu-scale")
+        if len(scale) != 2:
+            raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
+        args.capstan_mu_scale = scale
+        if not 0 <= args.seed < 2**63:
+            raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
         return main_ring(args, frictions, mcap_envs)
     policy, meta = load_policy(args.policy, args.device)
     from envs.cases import load_case, load_case_file

@@ -152,12 +152,14 @@ def ring_score(d: RingDeployment, cost: int, deploy_time_s: float) -> float:
 
 
 def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, device: str = "cpu",
-                  phi0_rad=None, on_state=None, hinge_friction_nms=None, nominal_tension_n=None) -> list[RingDeployment]:
+                  phi0_rad=None, on_state=None, hinge_friction_nms=None, nominal_tension_n=None,
+                  capstan_mu=None) -> list[RingDeployment]:
     """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
     reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
     hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
     labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom (1 + a) (a
-    whole-ring controller, envs.ring_control), not the command T / T_max."""
+    whole-ring controller, envs.ring_control), not the command T / T_max; capstan_mu: each
+    ring's real mu_p (R,) (default the ring file's)."""
     import torch
 
     from envs.ring_env import RingDeployEnv
@@ -167,7 +169,7 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
     env = RingDeployEnv(case, len(frictions), device=device, geometry=geometry, params=params,
                         friction_nms=frictions if hinge_friction_nms is None else np.asarray(hinge_friction_nms),
                         phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
-                        auto_reset=False, nominal_tension_n=nominal_tension_n)
+                        auto_reset=False, nominal_tension_n=nominal_tension_n, capstan_mu=capstan_mu)
     g, r, n, steps = env.geometry, env.num_envs, env.num_sections, env.max_episode_length
     phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
     command, tension = np.empty((steps, r, env.num_actions)), np.empty((steps, r, n))
@@ -220,6 +222,38 @@ def ensemble_figures(deployments: list[RingDeployment], cost: int, deploy_time_s
             "max_spread_s": over_rings("latch_time_spread_s", max), "peak_tension_n": over_rings("peak_tension_n", max),
             "mean_motor_work_j": float(np.mean([f["motor_work_j"] for f in figs])),
             "score": float(np.mean(scores)), "median_score": float(np.median(scores))}
+
+
+def evaluation_ensemble(args, frictions, params):
+    """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
+    RingEnsemble (None where they ask for one plain ring per friction)."""
+    from envs.ring_control import RingRandomization, ensemble_rings
+    from kernels.configfile import ConfigError
+
+    k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
+    if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
+        return None
+    try:
+        randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
+    except ConfigError as err:
+        raise UsageError(str(err).replace("rings.hinge_scatter", "--hinge-scatter").replace(
+            "rings.capstan_mu_scale", "--capstan-mu-scale").replace("rings.friction_nms", "--friction-nms")) from None
+    return ensemble_rings(randomization, frictions, k, params, args.seed)
+
+
+def ensemble_table(label: str, deployments: list[RingDeployment], cost: int, deploy_time_s: float) -> dict:
+    """Print and return the ensemble's figures per friction and over all its rings."""
+    rows = {f"{c:g}": ensemble_figures([d for d in deployments if d.friction_nms == c], cost, deploy_time_s)
+            for c in dict.fromkeys(d.friction_nms for d in deployments)}
+    rows["all"] = ensemble_figures(deployments, cost, deploy_time_s)
+    print(f"{label}: every section within t_d +- 0.5 s at <= 0.1 rad/s ('ok'), over each friction's rings")
+    print(f"{'friction N m s':>15} {'rings':>6} {'ok %':>6} {'latched %':>9} {'worst v':>9} {'first s':>8} "
+          f"{'last s':>8} {'spread s':>9} {'peak T N':>9} {'energy J':>9}")
+    for name, f in rows.items():
+        print(f"{name:>15} {f['rings']:>6} {100 * f['success_share']:>6.1f} {100 * f['all_latched_share']:>9.1f} "
+              f"{f['worst_latch_velocity_rad_s']:>9.3f} {f['first_latch_s']:>8.2f} {f['last_latch_s']:>8.2f} "
+              f"{f['max_spread_s']:>9.2f} {f['peak_tension_n']:>9.3f} {f['mean_motor_work_j']:>9.4f}")
+    return rows
 
 
 # --- plots -----------------------------------------------------------------------------------
@@ -313,8 +347,12 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
                              f"sections ({path})")
         try:
+            if isinstance(meta.get("ring_params"), dict):  # a whole-ring controller: its own design
+                saved = meta["ring_params"]
+                design = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
+                return module, meta, "ring", dataclasses.replace(params, **design)
             return module, meta, "ring", dataclasses.replace(params, motors=motors)
-        except ConfigError as err:
+        except (ConfigError, TypeError) as err:
             raise UsageError(f"{flag}: {err}") from None
     check_section_inputs(meta, flag)
     u_max = meta.get("u_max_nm")
@@ -362,6 +400,14 @@ def main_ring(args, frictions, mcap_envs) -> None:
     def controller(mod, m, k, p):
         return section_controller(mod, m, geometry, p) if k == "section" else ring_controller(mod)
 
+    ensemble = evaluation_ensemble(args, frictions, params)
+    rings = ensemble.friction_nms if ensemble else frictions
+    ring_kw = {} if ensemble is None else {"hinge_friction_nms": ensemble.hinge_friction_nms,
+                                           "capstan_mu": ensemble.capstan_mu}
+
+    def kw(m):
+        return {**ring_kw, "nominal_tension_n": m.get("nominal_tension_n")}
+
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
@@ -375,14 +421,32 @@ def main_ring(args, frictions, mcap_envs) -> None:
                             num_envs=len(frictions), sim_dtype="float32", sim_device=warp_device(args.device))
     try:
         on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
-        results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, frictions, geometry, params,
-                                           args.device, on_state=on_state)}
+        results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, rings, geometry, params,
+                                           args.device, on_state=on_state, **kw(meta))}
     finally:
         if logger:
             logger.close()
     if second:
-        results["ring_policy"] = evaluate_ring(controller(second[0], second[1], second[2], second[3]), case, frictions,
-                                               geometry, second[3], args.device)
+        results["ring_policy"] = evaluate_ring(controller(second[0], second[1], second[2], second[3]), case, rings,
+                                               geometry, second[3], args.device, **kw(second[1]))
+    if ensemble is not None:
+        summary = {label: ensemble_table(label, res, case.cost, geometry.deploy_time_s)
+                   for label, res in results.items()}
+        if args.json:
+            with atomic_write(args.json) as f:
+                json.dump({"structure": "ring", "sections": params.sections, "ring_params": dataclasses.asdict(params),
+                           "policy": str(args.policy), "policy_sha256": file_sha256(args.policy),
+                           "policy_kind": kind, "ring_policy": args.ring_policy,
+                           "ensemble": {"rings_per_friction": args.rings_per_friction,
+                                        "hinge_scatter": args.hinge_scatter,
+                                        "capstan_mu": ensemble.capstan_mu.tolist(), "seed": args.seed},
+                           "results": summary}, f, indent=1, default=float)
+        if args.plots:
+            shown = {label: res[::args.rings_per_friction] for label, res in results.items()}
+            print("plots: " + ", ".join(str(p) for p in plot_ring(shown, Path(args.plots), geometry.deploy_time_s)))
+        if args.mcap:
+            print(f"mcap: {args.mcap}")
+        return
     _print_results("policy", args.policy, kind, meta, params, results["policy"])
     if second:
         print()

@@ -181,21 +181,17 @@ class RingControlTrainer(RingTrainer):
         self.control = load_ring_control(args.ring_control)
         super().__init__(args, run_settings)
         c = self.control
-        self.eval_frictions, self.eval_hinge_friction = ensemble_rings(
-            c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params.sections, c.eval_seed)
+        self.ensemble = ensemble_rings(c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params,
+                                       c.eval_seed)
+        self.eval_frictions = self.ensemble.friction_nms
 
     def make_params(self, args):
         """The design of the ring-control file over assets/ring.toml (--sections still wins)."""
-        design = dict(self.control.design)
-        if args.sections is not None:
-            design["sections"] = args.sections
-        if "motors" in design and "motors" not in {f.name for f in dataclasses.fields(ring_params(args))}:
-            motors = design.pop("motors")  # a kernel of one or two motors
-            design["motor_layout"] = {1: "one", 2: "two"}.get(motors, str(motors))
+        design = {**self.control.design, **({"sections": args.sections} if args.sections is not None else {})}
         try:
             return dataclasses.replace(ring_params(args), **design)
-        except (ConfigError, TypeError) as err:
-            raise UsageError(f"--ring-control {self.args.ring_control}: design: {err}") from None
+        except ConfigError as err:
+            raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
 
     def default_rundir(self) -> Path:
         return Path(f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(self.args.ring_control).stem}-"
@@ -236,8 +232,9 @@ class RingControlTrainer(RingTrainer):
         from train.evaluate_ring import ensemble_figures, evaluate_ring
 
         deployments = evaluate_ring(self.policy_fn(), self.case, self.eval_frictions, self.geometry, self.params,
-                                    device="cpu", hinge_friction_nms=self.eval_hinge_friction,
-                                    nominal_tension_n=self.control.nominal_tension_n)
+                                    device="cpu", hinge_friction_nms=self.ensemble.hinge_friction_nms,
+                                    nominal_tension_n=self.control.nominal_tension_n,
+                                    capstan_mu=self.ensemble.capstan_mu)
         t_d = self.geometry.deploy_time_s
         ens = ensemble_figures(deployments, self.case.cost, t_d)
         per_friction = []
@@ -254,6 +251,7 @@ class RingControlTrainer(RingTrainer):
         out_dir = super().export(out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
         meta.update(controller="mlp", nominal_tension_n=self.control.nominal_tension_n,
+                    tension="see output", ring_params=dataclasses.asdict(self.params),
                     output="a per motor: tension T_m = clip(nominal_tension_n * (1 + a_m), 0, tension_max_n)",
                     observed_section="the whole ring", ring_control=str(Path(self.args.ring_control).resolve()),
                     motors=self.params.num_motors)
