@@ -198,6 +198,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
         self.command, self.friction = t(self.control.command), t(self.model.friction_nms)
         self.cable_terms = t(self.model.cable_terms)
+        self.capstan_mu = torch.as_tensor(self.model.capstan_mu, dtype=torch.float64, device=self.device)
         self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
@@ -234,6 +235,7 @@ class RingDeployEnv(DeploymentEpisodes):
                 mu = design_capstan_mu(self.params) * rnd.draw_capstan_scale(self.generator, n, self.device)
                 terms = torch.as_tensor(ring.cable_terms(self.params, mu.cpu().numpy()), device=self.device)
                 self.cable_terms[done] = terms.to(self.cable_terms.dtype)
+                self.capstan_mu[done] = mu
         elif self.friction_range_nms is not None:
             self.friction[done] = self._uniform(n, *self.friction_range_nms).to(self.friction.dtype)[:, None, None]
         self.ring_done[done] = False
@@ -243,7 +245,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.episode_limit[done] = self.max_episode_length
 
     _STATE_NAMES = ("phi", "phidot", "hinge_mode", "t_latch", "v_latch", "latch_group", "tension", "step_count",
-                    "base_pos", "base_vel", "command", "friction", "cable_terms", "phi0", "episode_length_buf",
+                    "base_pos", "base_vel", "command", "friction", "cable_terms", "capstan_mu", "phi0", "episode_length_buf",
                     "episode_limit", "ring_done")
 
     def state_dict(self) -> dict:

@@ -1,0 +1,186 @@
+"""A whole-ring controller trained for one actuation design (envs/ring_control.py): its file, the
+rings it is trained and judged on, its action and reward, and the commands end to end."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from envs.cases import load_case
+from envs.ring_control import (RING_CONTROL_DIR, RingRandomization, RingReward, design_capstan_mu, ensemble_rings,
+                               load_ring_control)
+from envs.ring_env import RingDeployEnv
+from kernels import ring
+from kernels.configfile import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+DESIGNS = sorted(RING_CONTROL_DIR.glob("*.toml"))
+
+
+def write(tmp_path, text: str) -> Path:
+    path = tmp_path / "design.toml"
+    path.write_text(text)
+    return path
+
+
+MINIMAL = """
+[rings]
+friction_nms = [0.0005, 0.0015]
+"""
+
+
+# --- the file --------------------------------------------------------------------------------
+@pytest.mark.parametrize("path", DESIGNS, ids=[p.stem for p in DESIGNS])
+def test_every_shipped_design_loads_and_names_a_valid_ring(path):
+    control = load_ring_control(path)
+    import dataclasses
+
+    params = dataclasses.replace(ring.load_ring(), **control.design)
+    assert params.sections % params.motors == 0
+    assert control.randomization.varies
+
+
+def test_a_minimal_file_takes_the_defaults(tmp_path):
+    c = load_ring_control(write(tmp_path, MINIMAL))
+    assert c.randomization.friction_nms == (0.0005, 0.0015)
+    assert c.randomization.hinge_scatter == 0.0 and c.randomization.capstan_mu_scale == (1.0, 1.0)
+    assert c.case_reward == {} and c.design == {}
+    assert c.eval_friction_nms == [0.0005, 0.001, 0.0015]
+
+
+@pytest.mark.parametrize("text, says", [
+    (MINIMAL + "[policy]\nwidth = 3\n", "unknown key policy.width"),
+    ("[rings]\nfriction_nms = [0.002, 0.001]\n", "low <= high"),
+    ("[rings]\nfriction_nms = [0.001, 1.0]\n", "<= 0.1 N m s"),
+    (MINIMAL + "hinge_scatter = 0.95\n", "hinge_scatter must be <= 0.9"),
+    (MINIMAL + "[reward]\nlatch_velocity_cap_rad_s = 20.0\nunlatched_velocity_rad_s = 10.0\n",
+     "must cost more than any latch"),
+    (MINIMAL + "[reward]\ntracking_weights = [1.0]\n", "[q_phi, q_phidot]"),
+    (MINIMAL + "[policy]\nhidden_dims = [64.5]\n", "integers in [1, 4096]"),
+    (MINIMAL + "[policy]\nnominal_tension_n = 1e308\n", "nominal_tension_n must be <= 100"),
+])
+def test_bad_files_are_refused_with_the_key_named(tmp_path, text, says):
+    with pytest.raises(ConfigError, match=None) as err:
+        load_ring_control(write(tmp_path, text))
+    assert says in str(err.value)
+
+
+# --- the rings ---------------------------------------------------------------------------------
+def test_friction_draws_stay_in_their_ranges_and_repeat_with_the_seed():
+    rnd = RingRandomization((0.0005, 0.0015), 0.1)
+    draw = lambda seed: rnd.draw_friction(torch.Generator().manual_seed(seed), 200, 6, "cpu")  # noqa: E731
+    a, b = draw(3), draw(3)
+    assert a.shape == (200, 6, 3) and torch.equal(a, b)
+    assert float(a.min()) >= 0.0005 * 0.9 and float(a.max()) <= 0.0015 * 1.1
+    per_ring = a / a.mean(dim=(1, 2), keepdim=True)
+    assert float(per_ring.std()) > 0.02  # the hinges of one ring differ
+
+
+def test_the_evaluation_ensemble_is_fixed_and_spans_its_frictions():
+    params = ring.load_ring()
+    rnd = RingRandomization((0.0005, 0.0015), 0.1, (0.7, 1.3))
+    a = ensemble_rings(rnd, [0.0005, 0.001], 3, params, seed=7)
+    b = ensemble_rings(rnd, [0.0005, 0.001], 3, params, seed=7)
+    assert a.friction_nms == [0.0005] * 3 + [0.001] * 3
+    assert np.array_equal(a.hinge_friction_nms, b.hinge_friction_nms) and np.array_equal(a.capstan_mu, b.capstan_mu)
+    mu = design_capstan_mu(params)
+    assert np.all((a.capstan_mu >= 0.7 * mu) & (a.capstan_mu <= 1.3 * mu))
+    ratio = a.hinge_friction_nms / np.asarray(a.friction_nms)[:, None, None]
+    assert ratio.min() >= 0.9 and ratio.max() <= 1.1
+
+
+def test_drawn_cables_reach_the_kernel_as_the_same_design_with_another_mu():
+    import dataclasses
+
+    params = dataclasses.replace(ring.load_ring(), sections=6, motors=2, grading="capstan")
+    env = RingDeployEnv(load_case(3), 8, params=params, randomization=RingRandomization(
+        (0.001, 0.001), 0.0, (0.5, 1.5)), nominal_tension_n=0.25)
+    # every ring's cable is the design's graded cable with its own real mu_p, within +-50 % of 0.01
+    mu = env.capstan_mu.numpy()
+    assert np.all((mu >= 0.005) & (mu <= 0.015)) and np.ptp(mu) > 0
+    expected = ring.cable_terms(params, mu)
+    assert np.allclose(env.cable_terms.double().numpy(), expected, rtol=1e-6, atol=0)
+    assert not np.allclose(expected[0], expected[1])
+
+
+# --- the action and the reward --------------------------------------------------------------------
+def test_the_action_is_a_tension_about_the_nominal_one():
+    import dataclasses
+
+    params = dataclasses.replace(ring.load_ring(), sections=6, motors=3)
+    env = RingDeployEnv(load_case(3), 4, params=params, nominal_tension_n=0.25)
+    env.step(torch.tensor([[0.0, -1.0, 1.0], [-3.0, 100.0, 0.5], [0.0] * 3, [0.0] * 3]))
+    t_max = params.tension_max_n
+    assert torch.allclose(env.command[0].double(), torch.tensor([0.25, 0.0, 0.5], dtype=torch.float64) / t_max)
+    assert torch.allclose(env.command[1].double(), torch.tensor([0.0, t_max, 0.375], dtype=torch.float64) / t_max)
+    assert env.get_observations()["policy"].shape == (4, 2 * 6 + 1)  # every section and t
+
+
+def test_the_latch_charge_saturates_but_keeps_a_gradient():
+    r = RingReward(latch_velocity_cap_rad_s=5.0)
+    v = torch.tensor([0.01, 0.1, 1.0, 5.0, 20.0, 6e4], requires_grad=True)
+    seen = r.charged_velocity(v)
+    s = seen.detach()
+    assert torch.allclose(s[:2], v[:2].detach(), rtol=1e-3)  # slow latches are charged as they are
+    assert float(s.max()) <= 5.0 and bool(torch.all(s[1:] >= s[:-1]))  # bounded, never decreasing
+    seen.sum().backward()
+    assert bool(torch.all(v.grad[:5] > 0))
+    assert torch.equal(RingReward().charged_velocity(v.detach()), v.detach())
+
+
+def test_latch_times_and_the_spread_are_charged_once_per_ring():
+    import dataclasses
+
+    params = dataclasses.replace(ring.load_ring(), sections=6)
+    env = RingDeployEnv(load_case(3), 2, params=params, nominal_tension_n=0.25,
+                        ring_reward=RingReward(latch_time_weight=1.0, spread_weight=2.0))
+    t_d = env.geometry.deploy_time_s
+    env.episode_length_buf[:] = 210  # t = 10.5 s
+    env.t_latch[:] = torch.tensor([[t_d] * 6, [t_d - 1.0] * 3 + [t_d] * 3], dtype=env.t_latch.dtype)
+    all_latched = torch.ones(2, 6, dtype=torch.bool)
+    just = torch.ones(2, 6, dtype=torch.bool)
+    no_end = torch.zeros(2, dtype=torch.bool)
+    first = env._ring_figure_terms(just, all_latched, no_end)
+    assert first[0].item() == pytest.approx(0.0)
+    assert first[1].item() == pytest.approx(-(3 * 1.0) / 6 - 2.0 * 1.0)
+    again = env._ring_figure_terms(torch.zeros_like(just), all_latched, no_end)
+    assert torch.all(again == 0)  # nothing new latched, the spread was charged already
+
+
+# --- end to end ---------------------------------------------------------------------------------
+def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path):
+    design = tmp_path / "m3.toml"
+    design.write_text((RING_CONTROL_DIR / "m2-capstan.toml").read_text().replace("motors = 2", "motors = 3")
+                      .replace("rings_per_friction = 8", "rings_per_friction = 2"))
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3",
+           "--ring-control", str(design), "--num-envs", "16", "--iterations", "2", "--out", str(run), "--quiet"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    meta = json.loads((run / "exported" / "policy.json").read_text())
+    assert meta["controller"] == "mlp" and meta["motors"] == 3 and meta["ring_params"]["grading"] == "capstan"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["test"]["ensemble"]["rings"] == 2 * 3
+    out = tmp_path / "eval.json"
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6",
+           "--policy", str(run / "exported" / "policy.pt"), "--rings-per-friction", "3", "--hinge-scatter", "0.1",
+           "--capstan-mu-scale", "0.7,1.3", "--json", str(out)]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "ok %" in done.stdout
+    doc = json.loads(out.read_text())
+    assert doc["ring_params"]["motors"] == 3 and doc["results"]["policy"]["all"]["rings"] == 9
+    assert all(math.isfinite(doc["results"]["policy"][c]["mean_motor_work_j"]) for c in ("0.0005", "all"))
+
+
+def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6", "--policy",
+           str(tmp_path / "none.pt"), "--hinge-scatter", "1.5"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith("error:")
