@@ -253,11 +253,12 @@ class SearchResult:
     wall_s: float = 0.0  # the whole search, kernel builds and the first guess included
     generations_s: float = 0.0  # the generations alone
     stop: str = ""
+    initial_guess: str = ""  # "constant T N" or "the warm start"
     history: list = field(default_factory=list)  # [generation, best so far, generation's best, median, sigma]
 
 
 def run_search(geometry, params, friction_nms: np.ndarray, s: SearchSettings, dtype, device: str,
-               warm_start=None, log=print) -> SearchResult:
+               warm_start=None, log=functools.partial(print, flush=True)) -> SearchResult:
     """CMA-ES over the knot values; returns the best profile seen. KeyboardInterrupt is caught:
     the result is then the best so far, with stop = "interrupted"."""
     import cma
@@ -280,7 +281,9 @@ def run_search(geometry, params, friction_nms: np.ndarray, s: SearchSettings, dt
         "maxiter": s.generations, "tolfun": 0.0, "tolfunhist": 0.0, "tolflatfitness": 10 ** 9,
         "tolx": 1e-12})
     t_gen = time.perf_counter()
-    log(f"t_d {s.deadline_s:g} s, episode {s.episode_s:g} s: first guess (constant {guesses[i0][0] * params.tension_max_n:.4g} N) "
+    res.initial_guess = ("the warm start" if warm_start is not None and i0 == s.popsize - 1
+                         else f"constant {guesses[i0][0] * params.tension_max_n:.4g} N")
+    log(f"t_d {s.deadline_s:g} s, episode {s.episode_s:g} s: first guess ({res.initial_guess}) "
         f"objective {res.initial_objective:.4g}; CMA-ES over {space.dim} knot values, {s.popsize} profiles x "
         f"{batch.ensemble} rings per generation")
     try:
@@ -447,6 +450,27 @@ def plot_search(res: SearchResult, nominal: dict, friction_nms: float, out_dir: 
     return written
 
 
+def bisect_deadline(attempt, lo: float, hi: float, tol_s: float):
+    """The shortest t_d in [lo, hi] (to tol_s) at which `attempt(t_d, warm) -> (result, ok)`
+    succeeds, assuming a longer t_d is never harder; None if hi fails. ok None: interrupted, stop.
+    Each attempt after the first starts from the last success's profile (`result.best_x`, its
+    knots at the same fractions of the episode). Returns (t_d or None, the last result)."""
+    r, ok = attempt(hi, None)
+    if not ok:
+        return None, r
+    best, warm = hi, r.best_x
+    while hi - lo > tol_s:
+        mid = 0.5 * (lo + hi)
+        r, ok = attempt(mid, warm)
+        if ok is None:
+            break
+        if ok:
+            hi, best, warm = mid, mid, r.best_x
+        else:
+            lo = mid
+    return best, r
+
+
 # --- the command -----------------------------------------------------------------------------
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-search", description=__doc__,
@@ -591,7 +615,7 @@ def _body(argv):
                        res.space.profiles, -1).tolist(),
                    "success": success, "best_objective": res.best_objective,
                    "initial_objective": res.initial_objective,
-                   "initial_constant_tension_n": float(res.initial_x[0] * params.tension_max_n),
+                   "initial_guess": res.initial_guess,
                    "generations": res.generations, "evaluations": res.evaluations,
                    "ring_episodes": res.ring_episodes, "popsize": res.popsize, "ensemble": int(draws.shape[0]),
                    "stop": res.stop, "search_wall_s": res.wall_s,
@@ -650,19 +674,7 @@ def _body(argv):
         results[td] = r
         return r, ok
 
-    r, ok = attempt(hi, None)
-    best_ok = hi if ok else None
-    warm = r.best_x
-    while ok and hi - lo > args.deadline_tol_s:
-        mid = 0.5 * (lo + hi)
-        r, ok_mid = attempt(mid, warm)
-        if ok_mid is None:
-            break
-        if ok_mid:
-            hi, best_ok, warm = mid, mid, r.best_x
-        else:
-            lo = mid
-        ok = True
+    best_ok, r = bisect_deadline(attempt, lo, hi, args.deadline_tol_s)
     interrupted = r.stop == "interrupted"
     chosen = results.get(best_ok) or results.get(args.deadlines[1]) or r
     if interrupted:

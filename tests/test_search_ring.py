@@ -1,0 +1,239 @@
+"""truss-search: the open-loop limit of a ring design. A small ring (6 sections), few generations.
+
+What it must do: write a best profile that truss-rollout replays to the very latch figures its
+summary reports, improve on its first guess, refuse bad input in one line before any work, and
+keep the best profile so far when interrupted.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from train import rollout, search_ring
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--sections", "6", "--knots", "6", "--popsize", "6", "--ensemble", "2", "--print-every", "1"]
+
+
+def run_search(tmp_path, *extra, name="best"):
+    csv, js = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+    rc = search_ring.main(["--csv", str(csv), "--json", str(js), *SMALL, *extra])
+    return rc, csv, js
+
+
+@pytest.fixture(scope="module")
+def searched(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("search")
+    rc, csv, js = run_search(tmp, "--generations", "8", "--plots", str(tmp / "plots"))
+    assert rc == 0
+    return tmp, csv, json.loads(js.read_text())
+
+
+def test_best_profile_replays_through_truss_rollout_to_the_summary_latch(searched, capsys):
+    tmp, csv, summary = searched
+    assert csv.read_text().splitlines()[0] == "t_s,tension_n"
+    nominal = summary["nominal_float64"]
+    assert nominal["sections_latched"] == 6
+    capsys.readouterr()
+    assert rollout.main(["--structure", "ring", "--sections", "6", "--friction-nms", "0.001",
+                         "--tension-csv", str(csv), "--out", str(tmp / "replay.csv")]) == 0
+    printed = capsys.readouterr().out
+    assert (f"the last at t = {nominal['last_latch_s']:.4f} s "
+            f"(fastest latch {nominal['worst_latch_velocity_rad_s']:.4f} rad/s)") in printed
+    # per section, to rounding: the CSV holds the tension the search applied at every step
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring, ring_rollout
+    import dataclasses
+
+    times, tension = rollout.read_schedule(csv, ("t_s", "tension_n"))
+    out = ring_rollout(load_section(), dataclasses.replace(load_ring(), sections=6), times, tension,
+                       friction_nms=0.001)
+    np.testing.assert_allclose(out["t_latch_s"], nominal["t_latch_s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["phidot_latch_rad_s"], nominal["latch_velocity_rad_s"], rtol=0, atol=1e-9)
+    assert times[-1] == pytest.approx(summary["episode_s"]) and summary["episode_s"] == 15.0
+    assert max(tension) == pytest.approx(nominal["peak_tension_n"])
+
+
+def test_search_improves_on_its_first_guess_and_reports_what_it_found(searched):
+    _, _, summary = searched
+    assert summary["best_objective"] < summary["initial_objective"]
+    assert summary["generations"] == 8 and summary["stop"] == "generations"
+    assert summary["evaluations"] == 6 * 9 and summary["ring_episodes"] == 2 * 6 * 9  # first guess + 8 gens
+    history = np.asarray(summary["history"])
+    assert np.all(np.diff(history[:, 1]) <= 0) and history[-1, 1] == summary["best_objective"]
+    # the objective is the ensemble's worst ring, re-evaluated from the best profile
+    rings = summary["ensemble"]["per_ring"]
+    assert len(rings) == 2
+    assert max(r["objective"] for r in rings) == pytest.approx(summary["best_objective"], rel=1e-9)
+    # ring 0 is the nominal friction; float32 and float64 agree on a gentle latch to ~1e-4 s
+    np.testing.assert_allclose(rings[0]["t_latch_s"], summary["nominal_float64"]["t_latch_s"], atol=2e-3)
+    for key in ("last_latch_s", "latch_time_spread_s", "worst_latch_velocity_rad_s", "peak_tension_n",
+                "motor_energy_j"):
+        assert np.isfinite(summary["nominal_float64"][key])
+
+
+def test_plots_are_written(searched):
+    tmp, _, _ = searched
+    names = sorted(p.name for p in (tmp / "plots").iterdir())
+    assert names == ["ring_latch_per_section.png", "ring_phi_sections.png", "ring_search_history.png",
+                     "ring_search_tension.png"]
+
+
+def test_section_score_is_the_papers_criterion():
+    t = np.array([[10.4, 9.6, 10.0, 10.0], [10.6, 10.0, 10.0, 10.0]])
+    v = np.array([[0.1, 0.05, 0.0, 0.02], [0.05, 0.05, 0.05, 0.11]])
+    latched = np.ones_like(t, dtype=bool)
+    sc = search_ring.section_scores(latched, t, v, np.full_like(t, np.pi), np.pi, 10.0)
+    assert np.all(sc[0] <= 1.0) and sc[0, 0] == pytest.approx(1.0)
+    assert sc[1, 0] == pytest.approx(1.2) and sc[1, 3] == pytest.approx(1.1)
+    # an unlatched section scores worse than any latched one, the more so the farther from straight
+    latched[1, 1] = False
+    sc = search_ring.section_scores(latched, t, v, np.array([[0, 0, 0, 0], [0, 3.0, 0, 0]]), np.pi, 10.0)
+    assert sc[1, 1] > search_ring.UNLATCHED_SCORE
+    assert sc[1, 1] > search_ring.section_scores(latched, t, v, np.full_like(t, 3.1), np.pi, 10.0)[1, 1]
+
+
+def test_profile_is_piecewise_linear_through_its_knots():
+    space = search_ring.ProfileSpace(knots=3, motors=2, shared=False, episode_s=2.0, control_dt_s=0.05,
+                                     tension_max_n=5.0)
+    x = np.array([0.0, 0.2, 0.1, 0.4, 0.4, 0.4])  # motor 0: 0 -> 1 N -> 0.5 N; motor 1: 2 N flat
+    tension = space.tension_n(x)
+    assert tension.shape == (40, 2)
+    assert tension[0, 0] == 0.0 and tension[20, 0] == pytest.approx(1.0) and tension[10, 0] == pytest.approx(0.5)
+    assert tension[30, 0] == pytest.approx(0.75)
+    np.testing.assert_allclose(tension[:, 1], 2.0)
+    shared = search_ring.ProfileSpace(3, 2, True, 2.0, 0.05, 5.0)
+    assert shared.dim == 3 and np.array_equal(shared.tension_n(x[:3])[:, 0], shared.tension_n(x[:3])[:, 1])
+
+
+def test_bisection_finds_the_shortest_deadline_that_succeeds():
+    class R:
+        best_x = None
+
+    tried = []
+
+    def attempt(td, warm):
+        tried.append(td)
+        return R(), td >= 13.3
+
+    best, _ = search_ring.bisect_deadline(attempt, 10.0, 20.0, 0.5)
+    assert 13.3 <= best <= 13.3 + 0.5 and tried[0] == 20.0
+    tried.clear()
+    assert search_ring.bisect_deadline(lambda td, w: (R(), False), 10.0, 20.0, 0.5)[0] is None
+
+
+def two_motor_ring_file(tmp_path):
+    text = (ROOT / "assets" / "ring.toml").read_text()
+    path = tmp_path / "ring-two.toml"
+    path.write_text(re.sub(r'motor_layout = "one"', 'motor_layout = "two"', text))
+    return path
+
+
+def test_two_motors_one_column_per_profile(tmp_path):
+    ring_file = two_motor_ring_file(tmp_path)
+    rc, csv, js = run_search(tmp_path, "--ring-file", str(ring_file), "--generations", "2", "--ensemble", "1")
+    assert rc == 0
+    assert csv.read_text().splitlines()[0] == "t_s,tension_0_n,tension_1_n"
+    summary = json.loads(js.read_text())
+    assert summary["num_motors"] == 2 and summary["profiles"] == 2
+    table = np.genfromtxt(csv, delimiter=",", names=True)
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring, ring_rollout
+    import dataclasses
+
+    out = ring_rollout(load_section(), dataclasses.replace(load_ring(ring_file), sections=6), table["t_s"],
+                       np.column_stack([table["tension_0_n"], table["tension_1_n"]]), friction_nms=0.001)
+    np.testing.assert_allclose(out["t_latch_s"], np.array(summary["nominal_float64"]["t_latch_s"], dtype=float),
+                               atol=1e-9)
+    rc, csv, _ = run_search(tmp_path, "--ring-file", str(ring_file), "--generations", "1", "--ensemble", "1",
+                            "--profiles", "shared", name="shared")
+    assert rc == 0 and csv.read_text().splitlines()[0] == "t_s,tension_n"
+
+
+BAD = {
+    "one knot": (["--knots", "1"], "--knots"),
+    "negative friction": (["--friction-nms", "-0.001"], "--friction-nms"),
+    "nan friction": (["--friction-nms", "nan"], "--friction-nms"),
+    "empty ensemble": (["--ensemble", "0"], "--ensemble"),
+    "popsize one": (["--popsize", "1"], "--popsize"),
+    "no generations": (["--generations", "0"], "--generations"),
+    "deadline too short": (["--deadline-s", "0.2"], "t_d must be > 0.5"),
+    "episode ends before the window": (["--episode-s", "10.2"], "--episode-s"),
+    "scatter of 100 %": (["--hinge-scatter", "1.0"], "--hinge-scatter"),
+    "reversed deadline range": (["--shortest-deadline", "12,10"], "--shortest-deadline"),
+    "deadline range of one": (["--shortest-deadline", "12"], "--shortest-deadline"),
+    "two sections": (["--sections", "2"], "sections"),
+    "missing ring file": (["--ring-file", "nope.toml"], "--ring-file not found"),
+    "unknown device": (["--device", "tpu"], "--device"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_one_line_error_and_no_output(tmp_path, capsys, case):
+    extra, message = BAD[case]
+    capsys.readouterr()
+    rc, csv, js = run_search(tmp_path, *extra)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0]
+    assert not csv.exists() and not js.exists()
+
+
+def test_output_in_a_missing_directory_is_refused(tmp_path, capsys):
+    rc = search_ring.main(["--csv", str(tmp_path / "no" / "best.csv"), "--json", str(tmp_path / "s.json"), *SMALL])
+    assert rc == 2 and "--csv directory does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_ctrl_c_writes_the_best_profile_so_far(tmp_path):
+    csv, js = tmp_path / "best.csv", tmp_path / "best.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH",
+                                                                                     str(ROOT / ".warp_cache"))}
+    proc = subprocess.Popen([sys.executable, "-m", "train.search_ring", "--csv", str(csv), "--json", str(js),
+                             *SMALL, "--generations", "100000"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("gen     2/"):
+                break
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err
+    summary = json.loads(js.read_text())
+    assert summary["stop"] == "interrupted" and 2 <= summary["generations"] < 100000
+    assert summary["best_objective"] == min(h[1] for h in summary["history"])
+    assert csv.read_text().splitlines()[0] == "t_s,tension_n" and "wrote" in out
+
+
+def test_shortest_deadline_mode_bisects_on_a_ring_that_can_succeed(tmp_path):
+    # without capstan loss every section sees the motor's tension: a gentle, timely latch exists
+    text = (ROOT / "assets" / "ring.toml").read_text()
+    ring_file = tmp_path / "ring-mu0.toml"
+    ring_file.write_text(re.sub(r"capstan_mu = [0-9.]+", "capstan_mu = 0.0", text))
+    rc, csv, js = run_search(tmp_path, "--ring-file", str(ring_file), "--shortest-deadline", "10,20",
+                             "--deadline-tol-s", "3", "--generations", "60", "--ensemble", "1")
+    assert rc == 0
+    summary = json.loads(js.read_text())
+    assert summary["mode"] == "shortest-deadline" and summary["deadline_range_s"] == [10.0, 20.0]
+    tried = summary["deadlines_tried"]
+    assert [t["deadline_s"] for t in tried][:2] == [20.0, 15.0] and tried[0]["success"]
+    for t in tried:
+        assert t["success"] == (t["nominal_score"] <= 1.0 and t["ensemble_worst_score"] <= 1.0)
+    shortest = min(t["deadline_s"] for t in tried if t["success"])
+    assert summary["shortest_deadline_s"] == shortest and shortest <= 15.0
+    # the outputs are the profile at the shortest deadline, and it meets the criterion there
+    assert summary["deadline_s"] == shortest and summary["episode_s"] == shortest + 5.0
+    assert summary["success"] and summary["nominal_float64"]["success"]
+    nominal = summary["nominal_float64"]
+    assert abs(nominal["last_latch_s"] - shortest) <= 0.5 and abs(nominal["first_latch_s"] - shortest) <= 0.5
+    assert nominal["worst_latch_velocity_rad_s"] <= 0.1
