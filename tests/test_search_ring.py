@@ -31,7 +31,8 @@ def run_search(tmp_path, *extra, name="best"):
 @pytest.fixture(scope="module")
 def searched(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("search")
-    rc, csv, js = run_search(tmp, "--generations", "8", "--plots", str(tmp / "plots"))
+    rc, csv, js = run_search(tmp, "--generations", "8", "--plots", str(tmp / "plots"), "--eval-rings", "3",
+                             "--hinge-scatter", "0.1")
     assert rc == 0
     return tmp, csv, json.loads(js.read_text())
 
@@ -77,6 +78,17 @@ def test_search_improves_on_its_first_guess_and_reports_what_it_found(searched):
     for key in ("last_latch_s", "latch_time_spread_s", "worst_latch_velocity_rad_s", "peak_tension_n",
                 "motor_energy_j"):
         assert np.isfinite(summary["nominal_float64"][key])
+
+
+def test_best_profile_is_evaluated_on_fresh_random_rings(searched):
+    _, _, summary = searched
+    fresh, ens = summary["eval_rings"], summary["ensemble"]
+    assert fresh["rings"] == 3 and len(fresh["per_ring"]) == 3
+    assert fresh["rings_succeeding"] == sum(r["success"] for r in fresh["per_ring"])
+    # fresh draws: friction per ring within +-5 % of the nominal, none equal to the search's rings
+    c = np.array(fresh["friction_nms_mean_per_ring"])
+    assert np.all(np.abs(c / 0.001 - 1) <= 0.05 + 0.1) and not set(c) & set(ens["friction_nms_mean_per_ring"])
+    assert fresh["worst_latch_velocity_rad_s"] == max(r["worst_latch_velocity_rad_s"] for r in fresh["per_ring"])
 
 
 def test_plots_are_written(searched):
