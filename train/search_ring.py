@@ -11,7 +11,8 @@ times from 0 to the episode's end (t_d + 5 s by default), each tension in [0, T_
 `--profiles shared` every motor follows one profile. CMA-ES (the `cma` package) searches the
 knot values. A population member is evaluated on an ensemble of rings: the nominal friction and
 `--ensemble - 1` draws (friction per ring uniform within +-`--friction-spread` of the nominal,
-times a factor per hinge uniform within +-`--hinge-scatter`), fixed for the whole search, so that
+times a factor per hinge uniform within +-`--hinge-scatter`; with `--mu-spread` the real cable's
+mu_p per ring within +-that share of the ring file's), fixed for the whole search, so that
 every generation compares profiles on the same rings. The whole population's rings run in one
 batched kernel launch per control step (`kernels.ring`, num_rings = popsize x ensemble).
 
@@ -153,21 +154,45 @@ def ring_figures(t_latch_s, v_latch_rad_s, scores, tension_n, motor_work_j) -> d
 
 
 # --- the batched evaluation ------------------------------------------------------------------
-def friction_draws(nominal_nms: float, ensemble: int, spread: float, scatter: float, sections: int,
-                   rng: np.random.Generator) -> np.ndarray:
-    """(ensemble, N, 3) per-hinge frictions: ring 0 the nominal, the others drawn."""
-    out = np.full((ensemble, sections, 3), float(nominal_nms))
-    if ensemble > 1:
-        ring = nominal_nms * rng.uniform(1.0 - spread, 1.0 + spread, size=(ensemble - 1, 1, 1))
-        out[1:] = ring * rng.uniform(1.0 - scatter, 1.0 + scatter, size=(ensemble - 1, sections, 3))
-    return out
+@dataclass
+class Rings:
+    """An ensemble: friction per hinge (E, N, 3) [N m s]; the real cable's mu_p per ring (E,),
+    or None for the ring file's."""
+
+    friction_nms: np.ndarray
+    capstan_mu: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        return self.friction_nms.shape[0]
+
+
+def ring_draws(nominal_nms: float, rings: int, spread: float, scatter: float, mu_nominal: float,
+               mu_spread: float, sections: int, rng: np.random.Generator) -> Rings:
+    """Ring 0 the nominal, the others drawn: friction per ring uniform within +-spread of the
+    nominal times a factor per hinge within +-scatter; mu_p per ring within +-mu_spread."""
+    friction = np.full((rings, sections, 3), float(nominal_nms))
+    mu = np.full(rings, float(mu_nominal))
+    if rings > 1:
+        ring = nominal_nms * rng.uniform(1.0 - spread, 1.0 + spread, size=(rings - 1, 1, 1))
+        friction[1:] = ring * rng.uniform(1.0 - scatter, 1.0 + scatter, size=(rings - 1, sections, 3))
+        mu[1:] = mu_nominal * rng.uniform(1.0 - mu_spread, 1.0 + mu_spread, size=rings - 1)
+    return Rings(friction, mu if mu_spread > 0 else None)
+
+
+def kernel_takes_capstan_mu() -> bool:
+    """Whether make_ring_model takes a real mu_p per ring (the M-motor ring kernel does)."""
+    import inspect
+
+    from kernels.ring import make_ring_model
+
+    return "capstan_mu" in inspect.signature(make_ring_model).parameters
 
 
 class RingBatch:
-    """`members` profiles, each on the same `friction (E, N, 3)` rings: one kernel launch per step."""
+    """`members` profiles, each on the same E rings: one kernel launch per control step for all."""
 
-    def __init__(self, geometry, params, space: ProfileSpace, friction_nms: np.ndarray, members: int,
-                 dtype, device: str):
+    def __init__(self, geometry, params, space: ProfileSpace, rings: Rings, members: int, dtype, device: str):
         import warp as wp
 
         from kernels import ring
@@ -175,10 +200,11 @@ class RingBatch:
         self.ring = ring
         self.wp = wp
         self.geometry, self.params, self.space = geometry, params, space
-        self.members, self.ensemble = members, friction_nms.shape[0]
+        self.members, self.ensemble = members, rings.count
         r = members * self.ensemble
-        self.model = ring.make_ring_model(geometry, params, r, np.tile(friction_nms, (members, 1, 1)),
-                                          dtype=dtype, device=device)
+        mu = {} if rings.capstan_mu is None else {"capstan_mu": np.tile(rings.capstan_mu, members)}
+        self.model = ring.make_ring_model(geometry, params, r, np.tile(rings.friction_nms, (members, 1, 1)),
+                                          dtype=dtype, device=device, **mu)
         self.state = ring.make_ring_state(self.model)
         self.mask = wp.ones(r, dtype=wp.int32, device=device)
         self.phi0 = wp.array(np.full((r, 1), geometry.phi0_rad, dtype=wp.dtype_to_numpy(dtype)), dtype=dtype,
@@ -257,7 +283,7 @@ class SearchResult:
     history: list = field(default_factory=list)  # [generation, best so far, generation's best, median, sigma]
 
 
-def run_search(geometry, params, friction_nms: np.ndarray, s: SearchSettings, dtype, device: str,
+def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device: str,
                warm_start=None, log=functools.partial(print, flush=True)) -> SearchResult:
     """CMA-ES over the knot values; returns the best profile seen. KeyboardInterrupt is caught:
     the result is then the best so far, with stop = "interrupted"."""
@@ -265,7 +291,7 @@ def run_search(geometry, params, friction_nms: np.ndarray, s: SearchSettings, dt
 
     space = ProfileSpace(s.knots, params.num_motors, s.shared or params.num_motors == 1, s.episode_s,
                          geometry.control_dt_s, params.tension_max_n)
-    batch = RingBatch(geometry, params, space, friction_nms, s.popsize, dtype, device)
+    batch = RingBatch(geometry, params, space, rings, s.popsize, dtype, device)
     t0 = time.perf_counter()
     # first guess: the best constant tension of popsize levels (a warm start replaces the last)
     levels = np.geomspace(*INITIAL_LEVELS, s.popsize)
@@ -334,9 +360,9 @@ def replay_nominal(geometry, params, res: SearchResult, friction_nms: float, dev
             "rollout": out}
 
 
-def batch_figures(geometry, params, res: SearchResult, friction_nms: np.ndarray, dtype, device: str) -> list[dict]:
-    """The best profile on every ring of `friction_nms` (E, N, 3), in the search's precision."""
-    batch = RingBatch(geometry, params, res.space, friction_nms, 1, dtype, device)
+def batch_figures(geometry, params, res: SearchResult, rings: Rings, dtype, device: str) -> list[dict]:
+    """The best profile on every ring of the ensemble, in the search's precision."""
+    batch = RingBatch(geometry, params, res.space, rings, 1, dtype, device)
     out = batch.run(res.best_x[None])
     sc = batch.scores(out, res.deadline_s)
     tension = res.space.tension_n(res.best_x)
@@ -344,7 +370,7 @@ def batch_figures(geometry, params, res: SearchResult, friction_nms: np.ndarray,
             for i in range(batch.ensemble)]
 
 
-def ensemble_summary(rings: list[dict], frictions: np.ndarray) -> dict:
+def ensemble_summary(rings: list[dict], drawn: Rings) -> dict:
     """Aggregates over rings, and per section the latest/earliest latch and fastest latch."""
     t = np.array([[np.nan if x is None else x for x in r["t_latch_s"]] for r in rings])
     v = np.array([[np.nan if x is None else x for x in r["latch_velocity_rad_s"]] for r in rings])
@@ -366,7 +392,8 @@ def ensemble_summary(rings: list[dict], frictions: np.ndarray) -> dict:
             "worst_score": float(max(r["score"] for r in rings)),
             "mean_motor_energy_j": float(np.mean([r["motor_energy_j"] for r in rings])),
             "peak_tension_n": float(max(r["peak_tension_n"] for r in rings)),
-            "friction_nms_mean_per_ring": [float(x) for x in frictions.mean(axis=(1, 2))],
+            "friction_nms_mean_per_ring": [float(x) for x in drawn.friction_nms.mean(axis=(1, 2))],
+            "capstan_mu_per_ring": None if drawn.capstan_mu is None else [float(x) for x in drawn.capstan_mu],
             "per_section": per_section, "per_ring": rings}
 
 
@@ -491,6 +518,8 @@ def _parse(argv):
     p.add_argument("--ensemble", type=int, default=4, help="rings per profile: the nominal and E - 1 draws")
     p.add_argument("--friction-spread", type=float, default=0.05, help="per-ring friction draw: +-this share")
     p.add_argument("--hinge-scatter", type=float, default=0.0, help="per-hinge friction factor: +-this share")
+    p.add_argument("--mu-spread", type=float, default=0.0,
+                   help="per-ring real cable mu_p: +-this share of the ring file's (needs the M-motor kernel)")
     p.add_argument("--reduce", choices=("worst", "mean"), default="worst", help="over a profile's ensemble")
     p.add_argument("--eval-rings", type=int, default=0, help="also evaluate the best profile on R fresh random rings")
     p.add_argument("--shortest-deadline", default=None, metavar="LO,HI", help="bisect t_d in [LO, HI]")
@@ -518,9 +547,11 @@ def _check(args, geometry, params) -> None:
     need(args.eval_rings >= 0, f"--eval-rings must be >= 0, got {args.eval_rings}")
     need(args.print_every >= 0, f"--print-every must be >= 0, got {args.print_every}")
     need(fin(args.sigma0) and 0 < args.sigma0 <= 1, f"--sigma0 must lie in (0, 1], got {args.sigma0!r}")
-    for name in ("friction_spread", "hinge_scatter"):
+    for name in ("friction_spread", "hinge_scatter", "mu_spread"):
         v = getattr(args, name)
         need(fin(v) and 0 <= v < 1, f"--{name.replace('_', '-')} must lie in [0, 1), got {v!r}")
+    need(args.mu_spread == 0 or kernel_takes_capstan_mu(),
+         "--mu-spread needs a ring kernel with a mu_p per ring (make_ring_model capstan_mu=); this one has one per model")
     need(args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
          f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
     need(fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
@@ -582,11 +613,13 @@ def _body(argv):
     dtype = wp.float32 if args.dtype == "float32" else wp.float64
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms
     rng = np.random.default_rng(args.seed)
-    draws = friction_draws(friction, args.ensemble, args.friction_spread, args.hinge_scatter, params.sections, rng)
+    draws = ring_draws(friction, args.ensemble, args.friction_spread, args.hinge_scatter, params.capstan_mu,
+                       args.mu_spread, params.sections, rng)
     eval_draws = None
     if args.eval_rings:  # fresh rings, the nominal friction spread and scattered as in the search
-        eval_draws = friction_draws(friction, args.eval_rings + 1, args.friction_spread, args.hinge_scatter,
-                                    params.sections, np.random.default_rng(args.seed + 10 ** 6))[1:]
+        fresh = ring_draws(friction, args.eval_rings + 1, args.friction_spread, args.hinge_scatter,
+                           params.capstan_mu, args.mu_spread, params.sections, np.random.default_rng(args.seed + 10 ** 6))
+        eval_draws = Rings(fresh.friction_nms[1:], None if fresh.capstan_mu is None else fresh.capstan_mu[1:])
     profiles = 1 if args.profiles == "shared" else params.num_motors
     dim = profiles * args.knots
     start = time.perf_counter()
@@ -599,7 +632,7 @@ def _body(argv):
                                           "[rad]; success: every section <= 1",
                          "ring_objective": f"max section score + {MEAN_WEIGHT:g} mean section score",
                          "ensemble": args.reduce},
-           "ensemble_friction_nms_mean_per_ring": [float(x) for x in draws.mean(axis=(1, 2))]}
+           "ensemble_friction_nms_mean_per_ring": [float(x) for x in draws.friction_nms.mean(axis=(1, 2))]}
 
     def finish(res: SearchResult, extra: dict) -> None:
         """Verify the best profile and write CSV, JSON, plots (all built before anything is written)."""
@@ -617,7 +650,7 @@ def _body(argv):
                    "initial_objective": res.initial_objective,
                    "initial_guess": res.initial_guess,
                    "generations": res.generations, "evaluations": res.evaluations,
-                   "ring_episodes": res.ring_episodes, "popsize": res.popsize, "ensemble": int(draws.shape[0]),
+                   "ring_episodes": res.ring_episodes, "popsize": res.popsize, "ensemble": draws.count,
                    "stop": res.stop, "search_wall_s": res.wall_s,
                    "s_per_generation": res.generations_s / max(res.generations, 1),
                    "nominal_float64": nominal["figures"],
