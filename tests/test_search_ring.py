@@ -144,7 +144,10 @@ def test_bisection_finds_the_shortest_deadline_that_succeeds():
 def two_motor_ring_file(tmp_path):
     text = (ROOT / "assets" / "ring.toml").read_text()
     path = tmp_path / "ring-two.toml"
-    path.write_text(re.sub(r'motor_layout = "one"', 'motor_layout = "two"', text))
+    # the ring file names the motors by layout ("one" | "two") or, in the M-motor kernel, by count
+    text = re.sub(r'^motors = 1\b', 'motors = 2', re.sub(r'motor_layout = "one"', 'motor_layout = "two"', text),
+                  flags=re.M)
+    path.write_text(text)
     return path
 
 
