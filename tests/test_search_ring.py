@@ -40,6 +40,7 @@ def searched(tmp_path_factory):
 def test_best_profile_replays_through_truss_rollout_to_the_summary_latch(searched, capsys):
     tmp, csv, summary = searched
     assert csv.read_text().splitlines()[0] == "t_s,tension_n"
+    assert summary["replay"].startswith("truss-rollout --structure ring --sections 6 --friction-nms 0.001 ")
     nominal = summary["nominal_float64"]
     assert nominal["sections_latched"] == 6
     capsys.readouterr()
@@ -157,7 +158,7 @@ def test_two_motors_one_column_per_profile(tmp_path):
     assert rc == 0
     assert csv.read_text().splitlines()[0] == "t_s,tension_0_n,tension_1_n"
     summary = json.loads(js.read_text())
-    assert summary["num_motors"] == 2 and summary["profiles"] == 2
+    assert summary["num_motors"] == 2 and summary["profiles"] == 2 and summary["replay"].startswith("none")
     table = np.genfromtxt(csv, delimiter=",", names=True)
     from kernels.geometry import load_section
     from kernels.ring import load_ring, ring_rollout

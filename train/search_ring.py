@@ -639,8 +639,12 @@ def _body(argv):
         nominal = replay_nominal(geometry, params, res, friction, args.device)
         ens = ensemble_summary(batch_figures(geometry, params, res, draws, dtype, args.device), draws)
         success = bool(nominal["figures"]["success"] and ens["rings_succeeding"] == ens["rings"])
-        replay = (f"truss-rollout --structure ring --sections {params.sections} --friction-nms {friction:g} "
+        replay = (f"truss-rollout --structure ring --sections {params.sections} --friction-nms {friction:.10g} "
                   f"--tension-csv {csv_path} --out ROLLOUT.csv")
+        if res.space.profiles > 1:
+            replay = "none: several profiles, and truss-rollout reads one tension column"
+        elif dataclasses.replace(load_ring(), sections=params.sections) != params:
+            replay = f"none: truss-rollout simulates {RING_FILE}, not this design ({doc['ring_file']})"
         summary = {**doc, **extra, "deadline_s": res.deadline_s, "episode_s": res.episode_s,
                    "knots": res.space.knots, "profiles": res.space.profiles,
                    "knot_times_s": res.space.knot_times_s.tolist(),
@@ -655,8 +659,7 @@ def _body(argv):
                    "s_per_generation": res.generations_s / max(res.generations, 1),
                    "nominal_float64": nominal["figures"],
                    "nominal_search_precision": ens["per_ring"][0],
-                   "ensemble": ens, "replay": replay if res.space.profiles == 1 else
-                   "several profiles: truss-rollout reads one tension column",
+                   "ensemble": ens, "replay": replay,
                    "history": res.history}
         if eval_draws is not None:
             summary["eval_rings"] = ensemble_summary(
@@ -676,7 +679,7 @@ def _body(argv):
             print(f"{e['rings']} fresh rings: {e['rings_succeeding']} succeed, worst v "
                   f"{_fmt(e['worst_latch_velocity_rad_s'], '.4f')} rad/s (median {_fmt(e['median_worst_latch_velocity_rad_s'], '.4f')}), "
                   f"last latch {_fmt(e['last_latch_s'])} s")
-        print(f"wrote {csv_path}, {json_path}" + (f"; replay: {replay}" if res.space.profiles == 1 else ""))
+        print(f"wrote {csv_path}, {json_path}; replay: {replay}")
         if args.plots:
             written = plot_search(res, nominal, friction, Path(args.plots))
             print("plots: " + ", ".join(str(p) for p in written))
