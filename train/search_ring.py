@@ -300,8 +300,9 @@ def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device:
         guesses[-1] = np.clip(warm_start, 0.0, 1.0)
     f0, _, _ = batch.objective(guesses, s.deadline_s, s.reduce)
     i0 = int(np.argmin(f0))
-    res = SearchResult(s.deadline_s, s.episode_s, space, s.popsize, guesses[i0].copy(), float(f0[i0]), guesses[i0].copy(),
-                       float(f0[i0]), evaluations=s.popsize, ring_episodes=s.popsize * batch.ensemble)
+    res = SearchResult(s.deadline_s, s.episode_s, space, s.popsize, guesses[i0].copy(), float(f0[i0]),
+                       guesses[i0].copy(), float(f0[i0]), evaluations=s.popsize,
+                       ring_episodes=s.popsize * batch.ensemble)
     es = cma.CMAEvolutionStrategy(guesses[i0], s.sigma0, {
         "popsize": s.popsize, "bounds": [0.0, 1.0], "seed": s.seed + 1, "verbose": -9,
         "maxiter": s.generations, "tolfun": 0.0, "tolfunhist": 0.0, "tolflatfitness": 10 ** 9,
@@ -331,8 +332,9 @@ def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device:
                 v = np.nanmax(np.abs(out["v_latch_rad_s"][rings])) if lat.any() else math.nan
                 span = (f"{np.nanmin(t):.2f}-{np.nanmax(t):.2f} s" if lat.any() else "-")
                 el = time.perf_counter() - t_gen
-                log(f"gen {res.generations:>5}/{s.generations}  best {res.best_objective:10.4g}  this gen {f[j]:10.4g}  "
-                    f"(its {batch.ensemble} rings: {int(lat.sum())}/{lat.size} sections latched, {span}, worst v {v:.3g} rad/s, "
+                log(f"gen {res.generations:>5}/{s.generations}  best {res.best_objective:10.4g}  "
+                    f"this gen {f[j]:10.4g}  (its {batch.ensemble} rings: {int(lat.sum())}/{lat.size} sections "
+                    f"latched, {span}, worst v {v:.3g} rad/s, "
                     f"score {float(sc[rings].max()):.3g})  sigma {es.sigma:.3g}  {el / res.generations:.3g} s/gen")
             stop = es.stop()
             if stop and res.generations < s.generations:
@@ -551,7 +553,8 @@ def _check(args, geometry, params) -> None:
         v = getattr(args, name)
         need(fin(v) and 0 <= v < 1, f"--{name.replace('_', '-')} must lie in [0, 1), got {v!r}")
     need(args.mu_spread == 0 or kernel_takes_capstan_mu(),
-         "--mu-spread needs a ring kernel with a mu_p per ring (make_ring_model capstan_mu=); this one has one per model")
+         "--mu-spread needs a ring kernel with a mu_p per ring (make_ring_model capstan_mu=); "
+         "this one has one per model")
     need(args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
          f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
     need(fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
@@ -618,7 +621,8 @@ def _body(argv):
     eval_draws = None
     if args.eval_rings:  # fresh rings, the nominal friction spread and scattered as in the search
         fresh = ring_draws(friction, args.eval_rings + 1, args.friction_spread, args.hinge_scatter,
-                           params.capstan_mu, args.mu_spread, params.sections, np.random.default_rng(args.seed + 10 ** 6))
+                           params.capstan_mu, args.mu_spread, params.sections,
+                           np.random.default_rng(args.seed + 10 ** 6))
         eval_draws = Rings(fresh.friction_nms[1:], None if fresh.capstan_mu is None else fresh.capstan_mu[1:])
     profiles = 1 if args.profiles == "shared" else params.num_motors
     dim = profiles * args.knots
@@ -677,7 +681,8 @@ def _body(argv):
         if eval_draws is not None:
             e = summary["eval_rings"]
             print(f"{e['rings']} fresh rings: {e['rings_succeeding']} succeed, worst v "
-                  f"{_fmt(e['worst_latch_velocity_rad_s'], '.4f')} rad/s (median {_fmt(e['median_worst_latch_velocity_rad_s'], '.4f')}), "
+                  f"{_fmt(e['worst_latch_velocity_rad_s'], '.4f')} rad/s "
+                  f"(median {_fmt(e['median_worst_latch_velocity_rad_s'], '.4f')}), "
                   f"last latch {_fmt(e['last_latch_s'])} s")
         print(f"wrote {csv_path}, {json_path}; replay: {replay}")
         if args.plots:
