@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control-weight", type=float, default=None, help="set the control weights R1 = R2 (cost 2, 3)")
     p.add_argument("--init-from", default=None, help="start from this checkpoint's actor and critic (fine-tuning)")
     p.add_argument("--until-success", action="store_true", help="stop at the first policy that meets the success criterion")
+    p.add_argument("--time-limit-s", type=float, default=None,
+                   help="stop after the iteration that passes this wall-clock time from the start, then export as usual")
     p.add_argument("--checkpoint-interval", type=int, default=10, help="iterations between checkpoint_latest.pt writes")
     p.add_argument("--resume", default=None, metavar="RUNDIR", help="continue an interrupted run from its checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -83,6 +85,8 @@ def validate_args(args) -> None:
         raise UsageError(f"--iterations must be >= 1, got {args.iterations}")
     if args.steps_per_env is not None and args.steps_per_env < 1:
         raise UsageError(f"--steps-per-env must be >= 1, got {args.steps_per_env}")
+    if args.time_limit_s is not None and not (math.isfinite(args.time_limit_s) and args.time_limit_s > 0):
+        raise UsageError(f"--time-limit-s must be a number of seconds > 0, got {args.time_limit_s!r}")
     if args.checkpoint_interval < 1:
         raise UsageError(f"--checkpoint-interval must be >= 1, got {args.checkpoint_interval}")
     for flag in ("friction_nms", "control_weight"):
@@ -184,6 +188,9 @@ class TrainingHooks:
             if evaluated["success"] and t.first_success is None:
                 t.first_success = mark
                 stop = t.args.until_success
+        limit = getattr(t.args, "time_limit_s", None)  # absent in run.json of older runs
+        if limit is not None and time.time() - T_START > limit:
+            stop = True
         t.append_history(it, episode_logs, evaluated)
         if (it + 1) % t.args.checkpoint_interval == 0 or it + 1 == total_it or stop:
             t.save_latest()
