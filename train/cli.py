@@ -1,14 +1,19 @@
-"""What every command shares: one-line errors instead of tracebacks, atomic output files."""
+"""What every command shares: one-line errors instead of tracebacks, checks of devices, numbers and
+output paths before any work, atomic output files with the user's normal permissions."""
 
 from __future__ import annotations
 
 import contextlib
+import csv
+import json
 import math
 import os
+import re
 import signal
+import stat
 import sys
-import threading
 import tempfile
+import threading
 from pathlib import Path
 
 from kernels.configfile import ConfigError
@@ -34,11 +39,26 @@ def run_main(body, argv=None) -> int:
     return 0
 
 
+# --- numbers ---------------------------------------------------------------------------------
+# What float() takes beyond a plain decimal: "0_002" (PEP 515 digit grouping) reads as 2.0, a typo
+# of 0.002 a thousand times too large; such a cell is refused rather than read.
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.IGNORECASE)
+
+
+def parse_float(text: str, name: str) -> float:
+    """A decimal number (no '_' digit groups, no hex); UsageError naming `name` otherwise.
+    Not-finite values (nan, inf) are returned: the caller's range check names them."""
+    s = str(text).strip()
+    if not _NUMBER.fullmatch(s):
+        raise UsageError(f"{name} must be a number, got {text!r}")
+    return float(s)
+
+
 def parse_float_list(text: str, name: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise UsageError(f"{name} must be comma-separated numbers, got {text!r}") from None
+    items = [v for v in str(text).split(",") if v.strip()]
+    if not all(_NUMBER.fullmatch(v.strip()) for v in items):
+        raise UsageError(f"{name} must be comma-separated numbers, got {text!r}")
+    values = [float(v) for v in items]
     if not values:
         raise UsageError(f"{name} is empty")
     for v in values:
@@ -47,25 +67,220 @@ def parse_float_list(text: str, name: str) -> list[float]:
     return values
 
 
+def parse_int_list(text: str, name: str, low: int | None = None, high: int | None = None) -> list[int]:
+    """Comma-separated whole numbers (no '1.5', no '1e3'), each in [low, high] where given."""
+    items = [v.strip() for v in str(text).split(",") if v.strip()]
+    if not items:
+        raise UsageError(f"{name} is empty")
+    values = []
+    for v in items:
+        if not re.fullmatch(r"[+-]?\d+", v):
+            raise UsageError(f"{name} must be comma-separated whole numbers, got {v!r}")
+        values.append(int(v))
+    for v in values:
+        if (low is not None and v < low) or (high is not None and v > high):
+            raise UsageError(f"{name} must lie in [{low}, {high}], got {v}")
+    return values
+
+
+# --- devices ---------------------------------------------------------------------------------
+_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp() -> None:
+    """Initialize Warp once, without its 'Warp CUDA warning: Could not find or load the NVIDIA CUDA
+    driver' line on a machine without a GPU (the native library writes it to fd 2 itself, so the
+    fd is redirected for the call); anything else it writes there is passed on."""
+    import warp as wp
+
+    import kernels  # noqa: F401  (Warp's log level)
+
+    if getattr(getattr(wp, "_src", None), "context", None) is not None and wp._src.context.runtime is not None:
+        return
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2 (a daemon): nothing to hide it from
+        wp.init()
+        return
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        try:
+            os.dup2(captured.fileno(), 2)
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    rest = [line for line in text.splitlines(keepends=True) if _DRIVER_WARNING not in line]
+    if rest:
+        sys.stderr.write("".join(rest))
+
+
+def check_device(value: str, flag: str = "--device", *, need_warp: bool = True, need_torch: bool = True) -> str:
+    """`cpu`, `cuda` or `cuda:N`, checked against what this machine has (Warp's CUDA devices, and
+    torch's where the command runs torch there); UsageError in one line otherwise. Call it before
+    any output exists. Returns the value (stripped)."""
+    text = str(value).strip()
+    m = re.fullmatch(r"cpu|cuda(?::(\d+))?", text)
+    if not m:
+        raise UsageError(f"{flag} must be cpu, cuda or cuda:N, got {value!r}")
+    if need_warp:
+        init_warp()
+    if text == "cpu":
+        return text
+    index = int(m.group(1)) if m.group(1) is not None else 0
+    counts = []
+    if need_warp:
+        import warp as wp
+
+        counts.append(wp.get_cuda_device_count() if wp.is_cuda_available() else 0)
+    if need_torch:
+        import torch
+
+        counts.append(torch.cuda.device_count() if torch.cuda.is_available() else 0)
+    seen = min(counts) if counts else 0
+    if seen == 0:
+        raise UsageError(f"{flag} {text}: no CUDA GPU is available here (use --device cpu)")
+    if index >= seen:
+        raise UsageError(f"{flag} {text}: this machine has {seen} CUDA device(s), cuda:0..cuda:{seen - 1}")
+    return text
+
+
+# --- output paths ------------------------------------------------------------------------------
+def _probe_dir(directory: Path, name: str) -> None:
+    """Create and remove a file in `directory`: the only test that holds for root, read-only
+    mounts and /proc or /sys alike (os.access says yes to root almost everywhere)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".truss-probe.", dir=directory)
+    except OSError as err:  # the message names the directory, never the probe's own name
+        raise UsageError(f"{name}: cannot write in {directory} ({err.strerror or type(err).__name__})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path.parent if str(path.parent) else Path(".")
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
 def check_writable(path: str | Path, name: str = "output") -> Path:
-    """Fail now, before any work, if `path` cannot be created."""
+    """Fail now, before any work, if the file `path` cannot be written: a directory there, a
+    device or pipe there, a missing or unwritable directory. Creates nothing."""
     path = Path(path)
+    if str(path) == "":
+        raise UsageError(f"{name} is empty")
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise UsageError(f"{name} path is a directory: {path}")
-    if not parent.is_dir():
+    if path.exists() and not path.is_file():
+        raise UsageError(f"{name} exists and is not a regular file: {path}")
+    if not parent.exists():
         raise UsageError(f"{name} directory does not exist: {parent}")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{name} directory is not writable: {parent}")
+    if not parent.is_dir():
+        raise UsageError(f"{name} directory is not a directory: {parent}")
+    _probe_dir(parent, name)
     return path
+
+
+def check_output_dir(path: str | Path, name: str = "output directory") -> Path:
+    """Fail now if the directory `path` cannot be made and written: a file there, or the nearest
+    existing directory above it unwritable. Creates nothing (a refused command leaves no empty
+    directory); the caller makes it when it writes."""
+    path = Path(path)
+    if str(path) == "":
+        raise UsageError(f"{name} is empty")
+    if path.exists():
+        if not path.is_dir():
+            raise UsageError(f"{name} is a file, not a directory: {path}")
+        _probe_dir(path, name)
+        return path
+    ancestor = _existing_ancestor(path)
+    if not ancestor.is_dir():
+        raise UsageError(f"{name}: {ancestor} is a file, not a directory (in {path})")
+    _probe_dir(ancestor, name)
+    return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    with contextlib.suppress(OSError):
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_distinct(outputs: dict, inputs: dict | None = None) -> None:
+    """{flag: path or None} of outputs, {flag: path or None} of inputs: no output is an input
+    or another output; UsageError naming both flags."""
+    outs = [(f, Path(p)) for f, p in outputs.items() if p]
+    ins = [(f, Path(p)) for f, p in (inputs or {}).items() if p]
+    for i, (flag, path) in enumerate(outs):
+        for in_flag, in_path in ins:
+            if _same(path, in_path):
+                raise UsageError(f"{flag} {path} is the input {in_flag}: it would be overwritten")
+        for other_flag, other in outs[:i]:
+            if _same(path, other):
+                raise UsageError(f"{flag} {path} is the same file as {other_flag}")
+
+
+# --- reading -----------------------------------------------------------------------------------
+def read_csv_rows(path: str | Path) -> list[list[str]]:
+    """The rows of a CSV file, a UTF-8 byte-order mark (what spreadsheet programs write) dropped;
+    ConfigError naming the file if it is not UTF-8 text or not CSV."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            return list(csv.reader(f))
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a readable CSV (not UTF-8 text: byte {err.start})") from None
+    except csv.Error as err:
+        raise ConfigError(f"{path}: not a readable CSV ({err})") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read ({err.strerror or type(err).__name__})") from None
+
+
+def read_json(path: str | Path, what: str = "JSON file"):
+    """A JSON document; ConfigError naming the file if it is missing, not UTF-8 or malformed."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise ConfigError(f"{what} not found: {path}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: {what} is not UTF-8 text (byte {err.start})") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: {what} cannot be read ({err.strerror or type(err).__name__})") from None
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as err:
+        where = f" (line {err.lineno}: {err.msg})" if isinstance(err, json.JSONDecodeError) else ""
+        raise ConfigError(f"{path}: {what} is not valid JSON{where}") from None
+
+
+# --- writing -----------------------------------------------------------------------------------
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w"):
-    """Write to a temporary file beside `path` and rename it over `path` only on success."""
+    """Write to a temporary file beside `path` and rename it over `path` only on success.
+
+    The file gets the permissions a plain open() would give (0666 less the umask; an existing
+    file keeps its own), not mkstemp's 0600."""
     path = Path(path)
+    try:
+        perms = stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        perms = 0o666 & ~_umask()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
     try:
+        os.fchmod(fd, perms)
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
