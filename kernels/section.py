@@ -32,6 +32,17 @@ from kernels.geometry import SectionGeometry
 # of the previous (quadratic convergence from a linear-interpolation start).
 LATCH_NEWTON_ITERATIONS = 4
 
+# Where the integrator holds (inputs outside are refused, not integrated into nonsense):
+# - friction: RK4 on the friction term alone is stable for lambda h < 2.785, lambda = c (2 + psi'^2) / M;
+#   a slow fold is not split, so h is a whole substep, and lambda is largest near straight (M
+#   smallest): c <= 0.0056 N m s at one 0.05 s substep (3.7 times the paper's largest friction).
+#   Above it a hinge coasting near straight oscillates and grows (c = 0.01: 0.001 -> 0.06 rad/s).
+RK4_STABLE_FRACTION = 0.9  # of RK4's stability limit 2.785 on the negative real axis
+# - torque: the first RK4 step from rest is not split (the split follows the velocity), so the
+#   torque must be moderate: up to 100 u_max the latch time is within 1.1e-5 s and the latch
+#   velocity within 1e-4 of solve_ivp (float64, c = 0 and 0.001); at 1000 u_max it is 2 ms late.
+MAX_TORQUE_U_MAX = 100.0
+
 
 # fast_math (CUDA only) turns sin, cos, sqrt and division into the hardware approximations;
 # tests/test_section_cuda.py checks the float32 trajectories against float64 on the CPU.
@@ -259,15 +270,48 @@ def _as_array(values, n, dtype, device, name):
     return wp.array(arr.astype(wp.dtype_to_numpy(dtype)), dtype=dtype, device=device)
 
 
+def max_friction_nms(geometry: SectionGeometry, substeps: int | None = None) -> float:
+    """The largest hinge friction [N m s] at which an unsplit RK4 substep stays stable (see
+    RK4_STABLE_FRACTION); `substeps` per control period, default the geometry's."""
+    g = geometry
+    n = g.substeps if substeps is None else int(substeps)
+    phi = np.linspace(0.0, math.pi, 2049)
+    a, h = g.horizontal_half_m, g.height_m
+    k_diag = g.diagonal_half_m**2 - h**2 / 4.0 - a**2
+    w, w1 = 2.0 * a * np.sin(0.5 * phi), a * np.cos(0.5 * phi)
+    g2 = k_diag + w1 * w1
+    m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
+    m = m_h * a * a / 3.0 + (m_h + m_v + 2.0 * m_d / 3.0) * w1 * w1 + (m_d / 24.0) * w * w * w1 * w1 / g2
+    dpsi = w * w1 / np.sqrt((w * w + h * h) * g2)
+    rate_per_c = np.max((2.0 + dpsi * dpsi) / m)
+    return RK4_STABLE_FRACTION * 2.785 / (rate_per_c * g.control_dt_s / n)
+
+
+def max_torque_nm(geometry: SectionGeometry) -> float:
+    """The largest hinge torque [N m] the integrator is accurate for (MAX_TORQUE_U_MAX)."""
+    return MAX_TORQUE_U_MAX * geometry.u_max_nm
+
+
+def check_friction(friction_nms, geometry: SectionGeometry, name: str = "friction_nms",
+                   substeps: int | None = None) -> None:
+    """ValueError naming the first friction that is not finite, negative or above max_friction_nms."""
+    friction = np.atleast_1d(np.asarray(friction_nms, dtype=np.float64))
+    bad = ~np.isfinite(friction) | (friction < 0.0)
+    if bad.any():
+        raise ValueError(f"{name} must be finite and >= 0, got {friction[bad][0]}")
+    limit = max_friction_nms(geometry, substeps)
+    if (friction > limit).any():
+        raise ValueError(f"{name} must be <= {limit:.4g} N m s (above it an RK4 step of the hinge is "
+                         f"unstable; more substeps allow more), got {friction[friction > limit][0]:g}")
+
+
 def make_model(geometry: SectionGeometry, num_envs: int, friction_nms=0.001,
                dtype=wp.float32, device: str = "cpu") -> SectionModel:
     """A model of `num_envs` sections; `friction_nms` is a scalar or one value per env."""
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     friction = np.broadcast_to(np.asarray(friction_nms, dtype=np.float64), (num_envs,))
-    bad = ~np.isfinite(friction) | (friction < 0.0)
-    if bad.any():
-        raise ValueError(f"friction_nms must be finite and >= 0, got {friction[bad][0]}")
+    check_friction(friction, geometry)
     return SectionModel(geometry, _as_array(friction, num_envs, dtype, device, "friction_nms"),
                         dtype, device)
 

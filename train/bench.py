@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from train.cli import UsageError, parse_float_list, run_main
+from train.cli import UsageError, atomic_write, check_device, check_writable, parse_int_list, run_main
 
 MAX_ENVS = 1 << 26  # 67M envs: 2 GB of state, the most one GPU is asked to hold here
 DEFAULT_SIZES = {"cuda": [4096, 65536, 1 << 20, 1 << 24], "cpu": [4096, 65536, 1 << 20]}
@@ -201,40 +201,53 @@ def _device_name(device):
     return f"{platform.processor() or platform.machine()} CPU ({__import__('os').cpu_count()} cores)"
 
 
+MAX_STEPS = 100_000  # control steps per timing: 1.4 hours of deployment, far past any episode
+MAX_REPEATS = 1000
+MAX_ITERATIONS = 10_000
+
+
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--structure", choices=("section", "ring", "training"), default="section",
                    help="section kernel, ring kernel, or end-to-end PPO training throughput")
-    p.add_argument("--iterations", type=int, default=10, help="training: timed PPO iterations")
+    p.add_argument("--iterations", default="10", help="training: timed PPO iterations")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--sizes", default=None, help="comma-separated env (or ring) counts")
-    p.add_argument("--sections", type=int, default=24, help="ring: sections per ring")
-    p.add_argument("--steps", type=int, default=None, help="control steps per timing (default 50 on cuda, 10 on cpu)")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--sections", default="24", help="ring: sections per ring")
+    p.add_argument("--steps", default=None, help="control steps per timing (default 50 on cuda, 10 on cpu)")
+    p.add_argument("--repeats", default="5")
     p.add_argument("--no-torch", action="store_true", help="skip the torch baseline")
     p.add_argument("--json", default=None, help="also write the results here")
     return p.parse_args(argv)
 
 
+def _whole(text, name: str, low: int, high: int) -> int:
+    """One whole number in [low, high]: '1.5', '1e3', '0_5' and '3,4' are refused, not rounded."""
+    values = parse_int_list(text, name, low, high)
+    if len(values) != 1:
+        raise UsageError(f"{name} must be one whole number, got {text!r}")
+    return values[0]
+
+
 def _body(argv):
     args = _parse(argv)
-    import warp as wp
-
-    import kernels  # noqa: F401  (quiet Warp)
+    device = check_device(args.device)
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    steps = 50 if kind == "cuda" else 10
+    if args.steps is not None:
+        steps = _whole(args.steps, "--steps", 1, MAX_STEPS)
+    args.repeats = _whole(args.repeats, "--repeats", 1, MAX_REPEATS)
+    args.iterations = _whole(args.iterations, "--iterations", 1, MAX_ITERATIONS)
+    args.sections = _whole(args.sections, "--sections", 3, 256)
+    sizes = parse_int_list(args.sizes, "--sizes", 1, MAX_ENVS) if args.sizes else None
+    if sizes and args.structure == "ring" and max(sizes) * args.sections > MAX_ENVS:
+        raise UsageError(f"--sizes {max(sizes)} rings of {args.sections} sections exceed {MAX_ENVS} sections "
+                         f"(the state one GPU is asked to hold here)")
+    if args.json:
+        check_writable(args.json, "--json")
     from kernels.geometry import load_section
 
-    device = args.device
-    if device.startswith("cuda") and not wp.is_cuda_available():
-        raise UsageError(f"--device {device}: no CUDA device is available here")
-    kind = "cuda" if device.startswith("cuda") else "cpu"
-    steps = args.steps or (50 if kind == "cuda" else 10)
-    if steps < 1 or args.repeats < 1:
-        raise UsageError(f"--steps and --repeats must be >= 1, got {steps}, {args.repeats}")
-    sizes = [int(v) for v in parse_float_list(args.sizes, "--sizes")] if args.sizes else None
-    if sizes and (min(sizes) < 1 or max(sizes) > MAX_ENVS):
-        bad = min(sizes) if min(sizes) < 1 else max(sizes)
-        raise UsageError(f"--sizes must lie in [1, {MAX_ENVS}], got {bad}")
     geometry = load_section()
     rows = []
     header = f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, median of {args.repeats}"
@@ -253,8 +266,6 @@ def _body(argv):
     elif args.structure == "ring":
         from train.bench_ring import bench_ring
 
-        if not 3 <= args.sections <= 256:
-            raise UsageError(f"--sections must lie in [3, 256], got {args.sections}")
         for n in sizes or [4096, 65536]:
             rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
             rows.append({"rings": n, "sections": args.sections, "section_steps_per_s": rate})
@@ -280,7 +291,7 @@ def _body(argv):
             print(f"{r['envs']:>10} {r['warp_env_steps_per_s']:>17.3e} {t:>18.3e} "
                   f"{r.get('ratio', math.nan):>7.1f} {r['latched']:>8}")
     if args.json:
-        with open(args.json, "w") as f:
+        with atomic_write(args.json) as f:
             json.dump({"header": header, "rows": rows}, f, indent=1)
 
 

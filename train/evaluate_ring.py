@@ -12,7 +12,8 @@ per-section latch times and velocities (PNG); --mcap streams the evaluated rings
 evaluates a second policy, normally the ring-trained one, beside the first and prints the
 change of the worst latch velocity and of the latch-time spread.
 
-P is an exported TorchScript policy with its policy.json, of one of two kinds:
+P is an exported policy (policy.pt2, a torch.export program, or TorchScript policy.pt) with its
+policy.json, of one of two kinds:
 
 - ring-trained (policy.json "structure": "ring"): input the ring's observation, every section's
   [phi_k, phidot_k] interleaved (t_s appended if it lists t_s), output the motor commands a_m in
@@ -268,12 +269,12 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
     from kernels.ring import MOTOR_LAYOUTS
-    from train.evaluate import check_section_inputs, load_policy
+    from train.evaluate import check_section_inputs, load_module, probe_policy, read_policy_json
 
-    try:
-        module, meta = load_policy(path, device)
-    except UsageError as err:
-        raise UsageError(str(err).replace("--policy", flag, 1)) from None
+    if not Path(path).is_file():
+        raise UsageError(f"{flag} file not found: {path}")
+    meta_path, meta = read_policy_json(path, flag)
+    module = load_module(path, device, flag)
     if meta.get("structure") == "ring":
         layout = meta.get("motor_layout", "one")
         if layout not in MOTOR_LAYOUTS:
@@ -282,11 +283,18 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
         if meta.get("sections") != params.sections:
             raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
                              f"sections ({path})")
-        return module, meta, "ring", dataclasses.replace(params, motor_layout=layout)
-    check_section_inputs(meta, flag)
+        ring_params = dataclasses.replace(params, motor_layout=layout)
+        expected = [name for k in range(params.sections) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+        if meta["inputs"] not in (expected, expected + ["t_s"]):
+            raise UsageError(f"{meta_path}: policy.json inputs must be phi_k_rad, phidot_k_rad_s for k = 0.."
+                             f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names")
+        probe_policy(module, len(meta["inputs"]), ring_params.num_motors, path, flag)
+        return module, meta, "ring", ring_params
+    check_section_inputs(meta, str(meta_path))
     u_max = meta.get("u_max_nm")
     if not isinstance(u_max, (int, float)) or isinstance(u_max, bool) or not (math.isfinite(u_max) and u_max > 0):
-        raise UsageError(f"{flag}: policy.json u_max_nm must be a number > 0, got {u_max!r}")
+        raise UsageError(f"{meta_path}: policy.json u_max_nm must be a number > 0, got {u_max!r}")
+    probe_policy(module, len(meta["inputs"]), 1, path, flag)
     return module, meta, "section", params
 
 
@@ -315,7 +323,11 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from kernels.geometry import load_section
     from train.evaluate import file_sha256
 
+    from kernels import section
+
     base = _ring_params(args.sections)
+    # the ring's hinges carry at least a section's inertia: the section's RK4 bound holds for them
+    section.check_friction(frictions, load_section(), "--friction-nms", substeps=base.substeps)
     module, meta, kind, params = load_ring_or_section_policy(args.policy, "--policy", base, args.device)
     second = None
     if args.ring_policy:
@@ -340,13 +352,16 @@ def main_ring(args, frictions, mcap_envs) -> None:
                                                                 "sha256": file_sha256(args.policy),
                                                                 "policy.json": json.dumps(meta)}},
                             num_envs=len(frictions), sim_dtype="float32", sim_device=warp_device(args.device))
-    try:
-        on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
-        results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, frictions, geometry, params,
-                                           args.device, on_state=on_state)}
-    finally:
-        if logger:
-            logger.close()
+    from train.rollout import removed_on_error
+
+    with removed_on_error(args.mcap):
+        try:
+            on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
+            results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, frictions, geometry,
+                                               params, args.device, on_state=on_state)}
+        finally:
+            if logger:
+                logger.close()
     if second:
         results["ring_policy"] = evaluate_ring(controller(second[0], second[1], second[2], second[3]), case, frictions,
                                                geometry, second[3], args.device)

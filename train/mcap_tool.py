@@ -56,6 +56,11 @@ def _readable_prefix(path: Path) -> tuple[int, float | None]:
     return count, None if last is None else last / 1e9
 
 
+def _short(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:160] if text else ""
+
+
 def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
     """Channels, counts, times, metadata and (decoded) state messages; UsageError on a bad file."""
     from mcap.exceptions import McapError
@@ -79,7 +84,7 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
                          f"killed); {count} complete message(s){until} are readable")
     try:
         with path.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
             summary = reader.get_summary()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             if summary is not None and summary.statistics is not None:
@@ -91,7 +96,7 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             else:  # no summary section: count in one pass
                 counts, names, start, end = {}, {}, None, None
                 f.seek(0)
-                for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
                     counts[channel.topic] = counts.get(channel.topic, 0) + 1
                     names[channel.topic] = schema.name if schema else ""
                     start = message.log_time if start is None else min(start, message.log_time)
@@ -102,11 +107,14 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             topics = [t for t, name, _ in channels if name in ("truss.SectionState", "truss.RingState")]
             if decode_states and topics:
                 f.seek(0)
-                for _, _, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                for _, _, _, msg in make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
                         topics=topics, log_time_order=True):
                     log.states.setdefault(int(msg.env), []).append(msg)
     except (McapError, ValueError, EOFError, OSError) as err:
-        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {err})") from None
+        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {_short(err)})") from None
+    except Exception as err:  # noqa: BLE001  (a damaged chunk fails in zstd or protobuf, past mcap's checks)
+        raise UsageError(f"{path}: damaged MCAP file, a chunk or message does not decode "
+                         f"({type(err).__name__}: {_short(err)})") from None
     return log
 
 
@@ -217,7 +225,13 @@ def _parse(argv):
 def _body(argv):
     args = _parse(argv)
     log = read_log(args.file)
-    print(format_summary(log, recompute_latches(log)))
+    try:
+        latches = recompute_latches(log)
+    except ValueError as err:  # state the simulator refuses (a friction, an angle): the file is at fault
+        if isinstance(err, UsageError):
+            raise
+        raise UsageError(f"{log.path}: the logged state cannot be re-run ({err})") from None
+    print(format_summary(log, latches))
 
 
 def main(argv=None) -> int:

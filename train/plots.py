@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import matplotlib
@@ -10,6 +9,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from kernels.configfile import ConfigError  # noqa: E402
+from train.cli import read_csv_rows  # noqa: E402
 
 
 def plot_section_deployments(deployments, out_dir: Path, case) -> list[Path]:
@@ -38,10 +40,16 @@ def plot_section_deployments(deployments, out_dir: Path, case) -> list[Path]:
 
 
 def plot_training_history(history_csv: Path, out_dir: Path) -> Path:
-    with history_csv.open() as f:
-        rows = list(csv.DictReader(f))
-    episodes = np.array([float(r["episodes"]) for r in rows])
-    ret = np.array([float(r["mean_return"]) for r in rows])
+    rows = read_csv_rows(history_csv)
+    header = [c.strip() for c in rows[0]] if rows else []
+    if "episodes" not in header or "mean_return" not in header:
+        raise ConfigError(f"{history_csv}: no episodes and mean_return columns (header {','.join(header)!r})")
+    e, r = header.index("episodes"), header.index("mean_return")
+    try:
+        data = np.array([[float(row[e]), float(row[r])] for row in rows[1:] if any(c.strip() for c in row)])
+    except (IndexError, ValueError):
+        raise ConfigError(f"{history_csv}: a row is short or not numbers") from None
+    episodes, ret = (data[:, 0], data[:, 1]) if data.size else (np.empty(0), np.empty(0))
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(episodes, ret)
     ax.set_xlabel("training episodes")

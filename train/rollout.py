@@ -11,29 +11,30 @@ row per control step (0.05 s) from t = 0 to the last input time.
 from __future__ import annotations
 
 import argparse
-import csv
+import contextlib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
 from kernels.configfile import ConfigError
-from train.cli import UsageError, atomic_write, check_writable, run_main
+from train.cli import (UsageError, atomic_write, check_device, check_distinct, check_writable, parse_float,
+                       read_csv_rows, run_main)
 
 MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)
 MAX_SECTIONS = 256  # each ring size compiles its own kernel
 
 
-def read_schedule(path: str | Path, columns: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
-    """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value."""
+def read_schedule(path: str | Path, columns: tuple[str, str],
+                  max_value: tuple[float, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value.
+
+    max_value: (the largest value allowed, why) where the model stops holding above it."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"input CSV not found: {path}")
-    try:
-        with path.open(newline="") as f:
-            rows = [r for r in csv.reader(f) if any(cell.strip() for cell in r)]
-    except (UnicodeDecodeError, csv.Error) as err:
-        raise ConfigError(f"{path}: not a readable CSV ({err})") from None
+    rows = [r for r in read_csv_rows(path) if any(cell.strip() for cell in r)]
     if not rows:
         raise ConfigError(f"{path}: empty CSV (expected the header {','.join(columns)})")
     header = [c.strip() for c in rows[0]]
@@ -46,13 +47,16 @@ def read_schedule(path: str | Path, columns: tuple[str, str]) -> tuple[np.ndarra
         if len(row) != 2:
             raise ConfigError(f"{path}: line {line}: expected 2 values, got {len(row)}: {','.join(row)!r}")
         try:
-            t, v = float(row[0]), float(row[1])
-        except ValueError:
+            t, v = parse_float(row[0], "t"), parse_float(row[1], "v")
+        except UsageError:
             raise ConfigError(f"{path}: line {line}: not a number in {','.join(row)!r}") from None
         if not math.isfinite(t) or not math.isfinite(v):
             raise ConfigError(f"{path}: line {line}: values must be finite, got {','.join(row)!r}")
         if v < 0.0:
             raise ConfigError(f"{path}: line {line}: {columns[1]} must be >= 0 (a cable can only pull), got {v!r}")
+        if max_value is not None and v > max_value[0]:
+            raise ConfigError(f"{path}: line {line}: {columns[1]} must be <= {max_value[0]:g} ({max_value[1]}), "
+                              f"got {v!r}")
         if times and t <= times[-1]:
             raise ConfigError(f"{path}: line {line}: {columns[0]} must increase, got {t!r} after {times[-1]!r}")
         times.append(t)
@@ -93,6 +97,10 @@ def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | N
     if torque.ndim != 1 or np.any(~np.isfinite(torque)) or np.any(torque < 0):
         bad = torque[~np.isfinite(torque) | (torque < 0)]
         raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
+    limit = section.max_torque_nm(geometry)
+    if np.any(torque > limit):
+        raise ValueError(f"torque_nm must be <= {limit:g} N m ({section.MAX_TORQUE_U_MAX:g} u_max, where the "
+                         f"integrator is accurate), got {torque[torque > limit][0]!r}")
     model = section.make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
     state = section.make_state(model, phi0_rad)
     control = section.make_control(model)
@@ -136,10 +144,10 @@ def _parse(argv):
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--torque-csv", help="section: t_s,torque_nm table (torque at each V hinge)")
     p.add_argument("--tension-csv", help="ring: t_s,tension_n table (motor tension)")
-    p.add_argument("--friction-nms", type=float, default=None,
+    p.add_argument("--friction-nms", default=None,
                    help="viscous friction at each V hinge [N m s] (section default 0.001)")
-    p.add_argument("--phi0-deg", type=float, default=None, help="initial fold angle [deg], in (0, 180)")
-    p.add_argument("--sections", type=int, default=None, help="ring: number of sections (>= 3)")
+    p.add_argument("--phi0-deg", default=None, help="initial fold angle [deg], in (0, 180)")
+    p.add_argument("--sections", default=None, help="ring: number of sections (>= 3)")
     p.add_argument("--out", required=True, help="output CSV")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda[:N]")
     p.add_argument("--mcap", default=None, help="also log the rollout to this MCAP file")
@@ -147,33 +155,70 @@ def _parse(argv):
     return p.parse_args(argv)
 
 
-def _body(argv):
-    args = _parse(argv)
-    out = check_writable(args.out, "--out")
-    mcap_envs = None
+def check_args(args) -> None:
+    """Every check that needs no simulation, before any output exists; numbers parsed in place."""
+    check_device(args.device, need_torch=False)
+    check_writable(args.out, "--out")
     if args.mcap:
         from train.mcap_log import parse_env_ids
 
         check_writable(args.mcap, "--mcap")
-        mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
-    if args.friction_nms is not None and not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
-        raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
-    if args.phi0_deg is not None and not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
-        raise UsageError(f"--phi0-deg must lie in (0, 180), got {args.phi0_deg!r}")
-    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
-        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+        parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
+    table = ("--tension-csv", args.tension_csv) if args.structure == "ring" else ("--torque-csv", args.torque_csv)
+    check_distinct({"--out": args.out, "--mcap": args.mcap}, {table[0]: table[1]})
+    if args.friction_nms is not None:
+        args.friction_nms = parse_float(args.friction_nms, "--friction-nms")
+        if not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
+            raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
+    if args.phi0_deg is not None:
+        args.phi0_deg = parse_float(args.phi0_deg, "--phi0-deg")
+        if not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
+            raise UsageError(f"--phi0-deg must lie in (0, 180), got {args.phi0_deg!r}")
+    if args.sections is not None:
+        text = str(args.sections).strip()
+        if not text.lstrip("+-").isdigit() or not text.isascii():
+            raise UsageError(f"--sections must be a whole number, got {args.sections!r}")
+        args.sections = int(text)
+        if not 3 <= args.sections <= MAX_SECTIONS:
+            raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+
+
+@contextlib.contextmanager
+def removed_on_error(path):
+    """A log that the command fails to finish (bad input found late) is removed; one cut short by
+    Ctrl-C stays (it holds the run up to the interruption)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise
+    except BaseException:
+        if path:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        raise
+
+
+def _body(argv):
+    args = _parse(argv)
+    check_args(args)
+    out = Path(args.out)
+    mcap_envs = [0]
     if args.structure == "ring":
         from train.rollout_ring import main_ring
 
         return main_ring(args, out)
     if not args.torque_csv:
         raise UsageError("--torque-csv is required for --structure section")
+    from kernels import section
     from kernels.geometry import load_section
 
     geometry = load_section()
-    times, torque = read_schedule(args.torque_csv, ("t_s", "torque_nm"))
-    per_step = sample_per_step(times, torque, geometry.control_dt_s)
     friction = 0.001 if args.friction_nms is None else args.friction_nms
+    section.check_friction(friction, geometry, "--friction-nms")
+    times, torque = read_schedule(args.torque_csv, ("t_s", "torque_nm"),
+                                  (section.max_torque_nm(geometry),
+                                   f"{section.MAX_TORQUE_U_MAX:g} u_max, where the integrator is accurate"))
+    per_step = sample_per_step(times, torque, geometry.control_dt_s)
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
@@ -183,12 +228,13 @@ def _body(argv):
                                {"command": "truss-rollout", "torque_csv": str(args.torque_csv),
                                 "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
                                sim_dtype="float64", sim_device=args.device)
-    try:
-        result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry,
-                                 on_step=logger.on_step if logger else None)
-    finally:
-        if logger:
-            logger.close()
+    with removed_on_error(args.mcap):
+        try:
+            result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry,
+                                     on_step=logger.on_step if logger else None)
+        finally:
+            if logger:
+                logger.close()
     write_csv(out, {k: result[k] for k in ("t_s", "phi_rad", "phidot_rad_s", "latched")})
     if result["t_latch_s"] is None:
         print(f"not latched by t = {result['t_s'][-1]:.2f} s (phi = {result['phi_rad'][-1]:.6f} rad); wrote {out}")

@@ -40,9 +40,10 @@ def write_ring_rollout_csv(path, result: dict) -> None:
 
 def main_ring(args, out: Path) -> None:
     """The ring branch of truss-rollout (args as train.rollout parses them)."""
+    from kernels import section
     from kernels.geometry import load_section
     from kernels.ring import load_ring, ring_rollout
-    from train.rollout import read_schedule
+    from train.rollout import read_schedule, removed_on_error
 
     if not args.tension_csv:
         raise UsageError("--tension-csv is required for --structure ring")
@@ -50,7 +51,11 @@ def main_ring(args, out: Path) -> None:
     params = load_ring()
     if args.sections is not None:
         params = dataclasses.replace(params, sections=args.sections)
-    times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"))
+    friction = params.friction_nms if args.friction_nms is None else args.friction_nms
+    # the ring's hinges carry at least a section's inertia: the section's RK4 bound holds for them
+    section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
+    times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"),
+                                   (params.tension_max_n, "tension_max_n in assets/ring.toml"))
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
@@ -62,17 +67,17 @@ def main_ring(args, out: Path) -> None:
         tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
         if phi0 is not None:
             check_phi0(params, geometry, phi0)
-        friction = params.friction_nms if args.friction_nms is None else args.friction_nms
         logger = RingLogger(args.mcap, geometry, params, mcap_envs, [friction],
                             {"command": "truss-rollout --structure ring", "tension_csv": str(args.tension_csv),
                              "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
                             num_envs=1, sim_dtype="float64", sim_device=args.device)
-    try:
-        result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
-                              phi0_rad=phi0, device=args.device, on_state=logger.on_state if logger else None)
-    finally:
-        if logger:
-            logger.close()
+    with removed_on_error(args.mcap):
+        try:
+            result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
+                                  phi0_rad=phi0, device=args.device, on_state=logger.on_state if logger else None)
+        finally:
+            if logger:
+                logger.close()
     write_ring_rollout_csv(out, result)
     latched = np.isfinite(result["t_latch_s"])
     if latched.all():
