@@ -85,6 +85,17 @@ def section_example_inputs(num_inputs: int) -> tuple:
     return (x,)
 
 
+def ring_example_inputs(sections: int, actor_time: bool) -> tuple:
+    """Two ring observations (every section's [phi_k, phidot_k], t_s last if the actor observes it)."""
+    import torch
+
+    rows = []
+    for phi, phidot, t in ((0.17, 0.0, 0.0), (3.0, 0.5, 10.0)):
+        pairs = torch.stack([torch.linspace(phi, min(phi + 0.1, 3.1), sections), torch.full((sections,), phidot)], -1)
+        rows.append(torch.cat([pairs.reshape(-1), torch.tensor([t])]) if actor_time else pairs.reshape(-1))
+    return (torch.stack(rows),)
+
+
 def export_policy(runner, out_dir: Path, case, geometry, extra: dict | None = None) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

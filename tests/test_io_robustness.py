@@ -1,0 +1,436 @@
+"""What truss-rollout, truss-eval, truss-bench and truss-mcap do with what a user may hand them.
+
+- `--device` that this machine does not have: one line, before any output exists.
+- output paths (`--out`, `--mcap`, `--json`, `--plots`) that cannot be written, or that would
+  overwrite an input or each other: one line naming the flag, nothing left behind.
+- physics inputs outside where the integrator holds: refused, the bound backed by solve_ivp.
+- damaged files (policy.json, policy files, MCAP chunks): one line naming the file.
+- files written with the user's normal permissions; CSVs with a UTF-8 byte-order mark read.
+- normal runs quiet: no Warp driver warning, no exporter chatter, no deprecation warnings; the
+  torch.export program (policy.pt2) evaluates exactly as TorchScript does.
+"""
+
+import contextlib
+import io
+import json
+import math
+import os
+import re
+import stat
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from kernels import section
+from kernels.geometry import load_section
+from train import bench
+from train import evaluate as truss_eval
+from train import mcap_tool
+from train import rollout
+from train.cli import atomic_write
+
+REPO = Path(__file__).resolve().parent.parent
+G = load_section()
+TORQUE_CSV = "t_s,torque_nm\n0,0.002\n1,0.0005\n3,0\n"
+TENSION_CSV = "t_s,tension_n\n0,0.5\n1,0\n"
+
+
+def run(main, argv):
+    """(exit status, stdout, stderr) of a command's main, argparse's exits included."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as stop:
+            code = stop.code
+    return code, out.getvalue(), err.getvalue()
+
+
+def assert_one_line_error(code, err, *needles):
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (code, err)
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    # no temporary names: the writability probe's, or atomic_write's ".NAME.xxxxxxxx" beside the output
+    assert ".truss-probe" not in lines[0] and not re.search(r"/\.[\w.-]+\.[a-z0-9_]{8}\b", lines[0]), lines[0]
+
+
+def files_in(d):
+    return sorted(p.name for p in Path(d).rglob("*"))
+
+
+@pytest.fixture
+def torque_csv(tmp_path):
+    path = tmp_path / "in.csv"
+    path.write_text(TORQUE_CSV)
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """An exported (untrained) section policy: policy.pt2, policy.onnx, policy.pt, policy.json,
+    written by train.export.export_policy from an rsl-rl runner, with what it printed and warned."""
+    from rsl_rl.runners import OnPolicyRunner
+
+    from envs.cases import load_case, load_train_settings
+    from envs.section_env import SectionDeployEnv
+    from train.export import export_policy
+    from train.train import rsl_rl_config
+
+    torch.manual_seed(0)
+    case = load_case(3)
+    env = SectionDeployEnv(case, 4, device="cpu")
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(env, rsl_rl_config(case, load_train_settings(), None), log_dir=None, device="cpu")
+    folder = tmp_path_factory.mktemp("exported")
+    err = io.StringIO()
+    with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stderr(err):
+        warnings.simplefilter("always")
+        export_policy(runner, folder, case, env.geometry)
+    return folder, [str(w.message) for w in caught], err.getvalue()
+
+
+def copy_policy(exported, dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("policy.pt2", "policy.pt", "policy.json"):
+        (dest / name).write_bytes((exported[0] / name).read_bytes())
+    return dest
+
+
+# --- 5. --device ------------------------------------------------------------------------------
+NO_GPU = not (torch.cuda.is_available() and wp.is_cuda_available())
+DEVICES = [("cuda:abc", "must be cpu, cuda or cuda:N"), ("gpu", "must be cpu, cuda or cuda:N"),
+           ("cuda:99", "cuda:99")]
+if NO_GPU:
+    DEVICES.append(("cuda", "no CUDA GPU is available here"))
+
+
+@pytest.mark.parametrize("device,message", DEVICES)
+def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torque_csv, exported, device,
+                                                                     message):
+    before = files_in(tmp_path)
+    code, _, err = run(rollout.main, ["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
+                                      "--mcap", str(tmp_path / "o.mcap"), "--device", device])
+    assert_one_line_error(code, err, "--device", message)
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    code, _, err = run(rollout.main, ["--structure", "ring", "--sections", "4", "--tension-csv",
+                                      str(tmp_path / "ten.csv"), "--out", str(tmp_path / "o.csv"),
+                                      "--mcap", str(tmp_path / "o.mcap"), "--device", device])
+    assert_one_line_error(code, err, "--device", message)
+    policy = copy_policy(exported, tmp_path / "p") / "policy.pt"
+    before = files_in(tmp_path)
+    for structure in ("section", "ring"):
+        code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy", str(policy),
+                                             "--device", device, "--json", str(tmp_path / "e.json"),
+                                             "--mcap", str(tmp_path / "e.mcap"), "--plots", str(tmp_path / "pl")])
+        assert_one_line_error(code, err, "--device", message)
+    code, _, err = run(bench.main, ["--device", device, "--json", str(tmp_path / "b.json")])
+    assert_one_line_error(code, err, "--device", message)
+    assert files_in(tmp_path) == before, "no output file, no empty MCAP, no plots directory"
+
+
+def run_quietly(argv, cwd):
+    return subprocess.run([sys.executable, "-W", "default", *argv], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=300)
+
+
+def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
+    """A fresh process each (Warp initializes once per process): stderr stays empty."""
+    done = run_quietly(["-m", "train.rollout", "--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
+                        "--mcap", str(tmp_path / "o.mcap")], tmp_path)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    policy = copy_policy(exported, tmp_path / "p")
+    for name in ("policy.pt2", "policy.pt"):  # TorchScript's loader is deprecated in torch 2.13: not shown
+        done = run_quietly(["-m", "train.evaluate", "--policy", str(policy / name), "--friction-nms", "0.001",
+                            "--json", str(tmp_path / f"{name}.json")], tmp_path)
+        assert done.returncode == 0 and done.stderr == "", done.stderr
+        assert "latch s" in done.stdout
+
+
+def test_the_export_is_quiet_and_writes_a_torch_export_program(exported):
+    folder, caught, err = exported
+    assert {"policy.pt2", "policy.onnx", "policy.pt", "policy.json"} <= set(os.listdir(folder))
+    assert caught == [], caught  # no DeprecationWarning (torch.jit.script), no FutureWarning (ONNX)
+    assert "torchvision" not in err and err == "", err
+    program = torch.export.load(str(folder / "policy.pt2")).module()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.load(str(folder / "policy.pt"))
+    x = torch.stack([torch.linspace(0.17, math.pi, 33), torch.linspace(0.0, 0.8, 33)], dim=-1)
+    with torch.no_grad():
+        assert torch.equal(program(x), scripted(x))
+        assert program(x[:1]).shape == (1, 1), "the batch dimension is free"
+
+
+def test_truss_eval_reads_the_program_as_it_reads_torchscript(tmp_path, exported):
+    policy = copy_policy(exported, tmp_path / "p")
+    results = {}
+    for name in ("policy.pt2", "policy.pt"):
+        js = tmp_path / f"{name}.json"
+        code, _, err = run(truss_eval.main, ["--policy", str(policy / name), "--friction-nms", "0.0005,0.0015",
+                                             "--json", str(js)])
+        assert code == 0, err
+        results[name] = [{k: v for k, v in d.items()} for d in json.loads(js.read_text())["deployments"]]
+    assert results["policy.pt2"] == results["policy.pt"]
+
+
+# --- 6. output paths ------------------------------------------------------------------------------
+ROLLOUT_OUTPUTS = {
+    "--out is the input": (["--out", "{in}"], "--out", "is the input --torque-csv"),
+    "--mcap is --out": (["--out", "{d}/o.csv", "--mcap", "{d}/o.csv"], "--mcap", "same file as --out"),
+    "--mcap is the input": (["--out", "{d}/o.csv", "--mcap", "{in}"], "--mcap", "is the input"),
+    "--out in /sys": (["--out", "/sys/x"], "--out", "cannot write in /sys"),
+    "--out in /proc": (["--out", "/proc/x.csv"], "--out", "cannot write in /proc"),
+    "--mcap in /proc": (["--out", "{d}/o.csv", "--mcap", "/proc/x.mcap"], "--mcap", "cannot write in /proc"),
+    "--out a directory": (["--out", "{d}"], "--out", "is a directory"),
+    "--out under a file": (["--out", "{in}/o.csv"], "--out", "is not a directory"),
+    "--out a device": (["--out", "/dev/null"], "--out", "not a regular file"),
+}
+
+
+@pytest.mark.parametrize("case", list(ROLLOUT_OUTPUTS))
+def test_rollout_output_paths_are_checked_before_work(tmp_path, torque_csv, monkeypatch, case):
+    argv, flag, message = ROLLOUT_OUTPUTS[case]
+    argv = [a.replace("{in}", str(torque_csv)).replace("{d}", str(tmp_path)) for a in argv]
+    monkeypatch.setattr(rollout, "rollout_section", lambda *a, **k: pytest.fail("simulated despite bad output"))
+    code, _, err = run(rollout.main, ["--torque-csv", str(torque_csv), *argv])
+    assert_one_line_error(code, err, flag, message)
+    assert files_in(tmp_path) == ["in.csv"] and torque_csv.read_text() == TORQUE_CSV
+
+
+def test_a_read_only_working_directory_is_refused(torque_csv, monkeypatch):
+    monkeypatch.chdir("/proc")  # unwritable even for root, unlike a chmod'ed directory
+    code, _, err = run(rollout.main, ["--torque-csv", str(torque_csv), "--out", "out.csv"])
+    assert_one_line_error(code, err, "--out: cannot write in .")
+
+
+EVAL_OUTPUTS = {
+    "--plots is a file": (["--plots", "{p}/policy.json"], "--plots", "is a file, not a directory"),
+    "--plots under a file": (["--plots", "{p}/policy.pt/plots"], "--plots", "is a file, not a directory"),
+    "--plots in /proc": (["--plots", "/proc/plots"], "--plots", "cannot write in /proc"),
+    "--json in /sys": (["--json", "/sys/x.json"], "--json", "cannot write in /sys"),
+    "--json is policy.json": (["--json", "{p}/policy.json"], "--json", "is the input --policy's policy.json"),
+    "--mcap is the policy": (["--mcap", "{p}/policy.pt"], "--mcap", "is the input --policy"),
+    "--mcap is --json": (["--json", "{d}/x", "--mcap", "{d}/x"], "--mcap", "same file as --json"),
+    "--plots is --json": (["--json", "{d}/x", "--plots", "{d}/x"], "--plots", "same file as --json"),
+}
+
+
+@pytest.mark.parametrize("structure", ["section", "ring"])
+@pytest.mark.parametrize("case", list(EVAL_OUTPUTS))
+def test_eval_output_paths_are_checked_before_work(tmp_path, exported, case, structure):
+    argv, flag, message = EVAL_OUTPUTS[case]
+    p = copy_policy(exported, tmp_path / "p")
+    argv = [a.replace("{p}", str(p)).replace("{d}", str(tmp_path)) for a in argv]
+    before = files_in(tmp_path)
+    code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy",
+                                         str(p / "policy.pt"), "--friction-nms", "0.001", *argv])
+    assert_one_line_error(code, err, flag, message)
+    assert files_in(tmp_path) == before
+
+
+def test_bench_json_is_checked_before_timing(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite a bad --json"))
+    for path, message in (("/proc/b.json", "cannot write in /proc"), (str(tmp_path), "is a directory")):
+        code, _, err = run(bench.main, ["--json", path])
+        assert_one_line_error(code, err, "--json", message)
+
+
+# --- 7. physics inputs -------------------------------------------------------------------------------
+def test_the_torque_bound_is_where_rk4_still_matches_solve_ivp():
+    """At MAX_TORQUE_U_MAX u_max from rest (the one RK4 step that is not split) the latch is within
+    2e-5 s and 2e-4 of solve_ivp's; ten times that is milliseconds off (why the bound is there)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_section import kernel_rollout, reference_rollout
+
+    for factor, close in ((section.MAX_TORQUE_U_MAX, True), (10 * section.MAX_TORQUE_U_MAX, False)):
+        torque = np.full(20, factor * G.u_max_nm)
+        _, ref = reference_rollout(torque, 0.001, G.phi0_rad)
+        _, got = kernel_rollout(torque, 0.001, G.phi0_rad, wp.float64)
+        dt, dv = abs(got[0] - ref[0]), abs(got[1] - ref[1]) / ref[1]
+        assert (dt < 2e-5 and dv < 2e-4) == close, (factor, dt, dv)
+    assert section.max_torque_nm(G) == pytest.approx(0.2)
+
+
+def coast_near_straight(friction_nms):
+    """|phidot| over 3 s of a hinge let go at 0.01 rad short of straight, 1 mrad/s, no torque."""
+    model = section.make_model(G, 1, 0.0, dtype=wp.float64)
+    model.friction_nms.fill_(friction_nms)  # past make_model's check, to see what the bound keeps out
+    state, control = section.make_state(model, math.pi - 0.01), section.make_control(model)
+    state.phidot_rad_s.fill_(1e-3)
+    speeds = []
+    for _ in range(60):
+        section.step(model, state, control)
+        speeds.append(abs(state.phidot_rad_s.numpy()[0]))
+    return np.array(speeds)
+
+
+def test_the_friction_bound_is_where_the_hinge_rk4_step_is_stable():
+    limit = section.max_friction_nms(G)
+    assert 0.005 < limit < 0.0062  # RK4's 2.785 on the fastest friction rate (near straight), 90 %
+    assert np.all(np.diff(coast_near_straight(limit)) <= 0), "friction only slows a coasting hinge"
+    assert coast_near_straight(1.3 * limit).max() > 1e-3, "past the bound the step amplifies it"
+    assert section.max_friction_nms(G, substeps=4) == pytest.approx(4 * limit)
+    with pytest.raises(ValueError, match=r"friction_nms must be <= 0.0056"):
+        section.make_model(G, 1, 1e308)
+
+
+@pytest.mark.parametrize("cell,message", [
+    ("1e30", "torque_nm must be <= 0.2"), ("1e308", "torque_nm must be <= 0.2"), ("10", "torque_nm must be <= 0.2"),
+    ("0_002", "not a number"), ("0x10", "not a number"), ("1e400", "values must be finite")])
+def test_torque_tables_outside_the_model_are_refused(tmp_path, cell, message):
+    inp = tmp_path / "in.csv"
+    inp.write_text(f"t_s,torque_nm\n0,0.001\n0.5,{cell}\n1,0\n")
+    code, _, err = run(rollout.main, ["--torque-csv", str(inp), "--out", str(tmp_path / "o.csv"),
+                                      "--mcap", str(tmp_path / "o.mcap")])
+    assert_one_line_error(code, err, str(inp), "line 3", message)
+    assert files_in(tmp_path) == ["in.csv"]
+
+
+def test_the_torque_bound_itself_runs(tmp_path):
+    inp = tmp_path / "in.csv"
+    inp.write_text("t_s,torque_nm\n0,0.2\n1,0\n")
+    code, out, err = run(rollout.main, ["--torque-csv", str(inp), "--out", str(tmp_path / "o.csv")])
+    assert code == 0 and "wrote" in out, err
+    assert np.all(np.isfinite(np.genfromtxt(tmp_path / "o.csv", delimiter=",", skip_header=1)))
+
+
+@pytest.mark.parametrize("value,message", [("1e308", "must be <= 0.0056"), ("0.01", "must be <= 0.0056"),
+                                           ("0_001", "0_001")])
+def test_friction_outside_the_model_is_refused_everywhere(tmp_path, torque_csv, exported, value, message):
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    policy = copy_policy(exported, tmp_path / "p") / "policy.pt2"
+    before = files_in(tmp_path)
+    commands = [
+        (rollout.main, ["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
+                        "--mcap", str(tmp_path / "o.mcap")]),
+        (rollout.main, ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"),
+                        "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")]),
+        (truss_eval.main, ["--policy", str(policy), "--mcap", str(tmp_path / "e.mcap"), "--plots", str(tmp_path / "pl")]),
+        (truss_eval.main, ["--structure", "ring", "--sections", "4", "--policy", str(policy),
+                           "--mcap", str(tmp_path / "e.mcap")]),
+    ]
+    for main, argv in commands:
+        friction = value if main is rollout.main else f"0.001,{value}"
+        code, _, err = run(main, [*argv, "--friction-nms", friction])
+        assert_one_line_error(code, err, "--friction-nms", message)
+    assert files_in(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--iterations", "-1", "--structure", "training"], "--iterations must lie in [1,"),
+    (["--steps", "0"], "--steps must lie in [1,"), (["--repeats", "0"], "--repeats must lie in [1,"),
+    (["--sizes", "1.5"], "--sizes must be comma-separated whole numbers, got '1.5'"),
+    (["--sizes", "4096,0"], "--sizes must lie in [1,"), (["--sections", "2.5", "--structure", "ring"], "--sections"),
+    (["--structure", "ring", "--sizes", "10000000"], "exceed")])
+def test_bench_numbers_are_refused_not_rounded(monkeypatch, argv, message):
+    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite bad input"))
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite bad input"))
+    code, _, err = run(bench.main, argv)
+    assert_one_line_error(code, err, message)
+
+
+def test_bench_runs_the_steps_it_is_given(monkeypatch):
+    seen = []
+    monkeypatch.setattr(bench, "bench_warp_section", lambda n, d, steps, *a: seen.append(steps) or (1.0, 0))
+    code, out, err = run(bench.main, ["--steps", "3", "--sizes", "8", "--no-torch"])
+    assert code == 0 and seen == [3] and "3 steps" in out, err
+
+
+# --- 8. damaged files ------------------------------------------------------------------------------------
+def damage(folder: Path, kind: str) -> Path:
+    """The file truss-eval is given, damaged as `kind` says; returns the file the error must name."""
+    meta = folder / "policy.json"
+    if kind == "policy.json a list":
+        meta.write_text("[1, 2]")
+    elif kind == "policy.json malformed":
+        meta.write_text('{"inputs": [')
+    elif kind == "policy.json UTF-16":
+        meta.write_text(json.dumps({"inputs": ["phi_rad", "phidot_rad_s"]}), encoding="utf-16")
+    elif kind == "policy.json unknown inputs":
+        meta.write_text(json.dumps({**json.loads(meta.read_text()), "inputs": ["phi_rad", "torque"]}))
+    elif kind == "policy.json an input the module does not take":
+        meta.write_text(json.dumps({**json.loads(meta.read_text()), "inputs": ["phi_rad", "phidot_rad_s", "t_s"]}))
+        return folder / "policy.pt"
+    elif kind == "policy.json case 99":
+        meta.write_text(json.dumps({**json.loads(meta.read_text()), "case": 99}))
+    else:
+        name, how = kind.split()
+        data = (folder / name).read_bytes()
+        (folder / name).write_bytes({"truncated": data[: len(data) // 3], "empty": b"",
+                                     "random": np.random.default_rng(0).bytes(4096)}[how])
+        return folder / name
+    return meta
+
+
+DAMAGE = ["policy.json a list", "policy.json malformed", "policy.json UTF-16", "policy.json unknown inputs",
+          "policy.json an input the module does not take", "policy.json case 99",
+          "policy.pt truncated", "policy.pt empty", "policy.pt random",
+          "policy.pt2 truncated", "policy.pt2 empty", "policy.pt2 random"]
+
+
+@pytest.mark.parametrize("structure", ["section", "ring"])
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_a_damaged_policy_is_named_in_one_line(tmp_path, exported, kind, structure):
+    folder = copy_policy(exported, tmp_path / "p")
+    named = damage(folder, kind)
+    policy = folder / ("policy.pt2" if "policy.pt2" in kind else "policy.pt")
+    code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy", str(policy),
+                                         "--friction-nms", "0.001", "--mcap", str(tmp_path / "e.mcap")])
+    assert_one_line_error(code, err, str(named))
+    assert not (tmp_path / "e.mcap").exists()
+
+
+def test_a_corrupted_mcap_chunk_is_named_in_one_line(tmp_path, torque_csv):
+    log = tmp_path / "o.mcap"
+    assert rollout.main(["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"), "--mcap", str(log)]) == 0
+    good = log.read_bytes()
+    for where in (len(good) // 3, len(good) // 2, 100, len(good) - 200):
+        bad = bytearray(good)
+        bad[where:where + 64] = bytes(b ^ 0x5A for b in bad[where:where + 64])
+        path = tmp_path / f"bad{where}.mcap"
+        path.write_bytes(bytes(bad))
+        code, _, err = run(mcap_tool.main, ["summary", str(path)])
+        assert_one_line_error(code, err, str(path))
+
+
+# --- 12, 13. permissions, byte-order marks -------------------------------------------------------------
+@pytest.mark.parametrize("umask,mode", [(0o022, 0o644), (0o027, 0o640), (0o002, 0o664)])
+def test_written_files_get_the_users_normal_permissions(tmp_path, torque_csv, umask, mode):
+    old = os.umask(umask)
+    try:
+        assert rollout.main(["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv")]) == 0
+        with atomic_write(tmp_path / "x.json") as f:
+            f.write("{}")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "o.csv").stat().st_mode) == mode
+    assert stat.S_IMODE((tmp_path / "x.json").stat().st_mode) == mode
+
+
+def test_an_existing_file_keeps_its_permissions(tmp_path):
+    path = tmp_path / "x.csv"
+    path.write_text("old")
+    path.chmod(0o600)
+    with atomic_write(path) as f:
+        f.write("new")
+    assert path.read_text() == "new" and stat.S_IMODE(path.stat().st_mode) == 0o600
+
+
+def test_csv_with_a_byte_order_mark_reads_as_without(tmp_path):
+    for columns, text in ((("t_s", "torque_nm"), TORQUE_CSV), (("t_s", "tension_n"), TENSION_CSV)):
+        plain, bom = tmp_path / "plain.csv", tmp_path / "bom.csv"
+        plain.write_text(text)
+        bom.write_bytes(b"\xef\xbb\xbf" + text.encode())
+        for a, b in zip(rollout.read_schedule(plain, columns), rollout.read_schedule(bom, columns)):
+            np.testing.assert_array_equal(a, b)
+    bom = tmp_path / "torque_bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + TORQUE_CSV.encode())
+    code, out, err = run(rollout.main, ["--torque-csv", str(bom), "--out", str(tmp_path / "o.csv")])
+    assert code == 0 and "wrote" in out, err
