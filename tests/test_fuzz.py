@@ -1,7 +1,10 @@
 """Property-based: malformed CSVs, configs and flags never give a traceback or a half-written file.
 
 Every command answers bad input with exit status 2 and one `error: ...` line (or argparse's own
-usage message for an unknown flag), and leaves no output file behind.
+usage message for an unknown flag), and leaves no output file behind. The classes covered: malformed
+input files, absurd-but-finite numbers (a finite result or a refusal, never NaN or a silently
+rounded value), damaged files (policy.json, policy files, MCAP logs: named in the one line), and
+output paths (any mix of unwritable, clashing and input paths: refused before work, nothing left).
 """
 
 import contextlib
@@ -188,3 +191,196 @@ def test_ring_rollout_survives_any_tension_csv_and_flags(tmp_path_factory, body,
     code, _, err = run_cli(truss_rollout.main, argv)
     assert_clean_refusal(code, err)
     assert (d / "o.csv").exists() == (code == 0)
+
+
+# --- absurd-but-finite numbers: run with finite results, or refuse in one line -------------------
+finite = st.floats(min_value=0.0, max_value=1e308, allow_nan=False, allow_infinity=False)
+absurd = st.one_of(finite, st.sampled_from([1e-300, 5e-324, 1e30, 1e308, 0.2, 0.2000001, 0.0056, 0.0057]))
+
+
+def finite_table(path):
+    import numpy as np
+
+    data = np.genfromtxt(path, delimiter=",", skip_header=1)
+    return bool(np.all(np.isfinite(data)))
+
+
+@FAST
+@given(torques=st.lists(absurd, min_size=1, max_size=3), friction=absurd,
+       phi0=st.one_of(st.none(), st.floats(min_value=1e-300, max_value=179.999999)))
+def test_rollout_absurd_numbers_give_finite_tables_or_a_refusal(tmp_path_factory, torques, friction, phi0):
+    d = tmp_path_factory.mktemp("absurd")
+    rows = [f"{0.3 * k!r},{u!r}" for k, u in enumerate(torques)] + [f"{0.3 * len(torques) + 0.3!r},0"]
+    (d / "in.csv").write_text("t_s,torque_nm\n" + "\n".join(rows) + "\n")
+    argv = ["--torque-csv", str(d / "in.csv"), "--out", str(d / "o.csv"), "--friction-nms", repr(friction)]
+    argv += [] if phi0 is None else ["--phi0-deg", repr(phi0)]
+    code, out, err = run_cli(truss_rollout.main, argv)
+    assert_clean_refusal(code, err)
+    if code == 0:
+        assert finite_table(d / "o.csv") and "nan" not in out and "inf" not in out, out
+    else:
+        assert not (d / "o.csv").exists()
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(tension=absurd, friction=absurd)
+def test_ring_rollout_absurd_numbers_give_finite_tables_or_a_refusal(tmp_path_factory, tension, friction):
+    d = tmp_path_factory.mktemp("absurd_ring")
+    (d / "in.csv").write_text(f"t_s,tension_n\n0,{tension!r}\n0.5,0\n")
+    argv = ["--structure", "ring", "--sections", "4", "--tension-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
+            "--friction-nms", repr(friction)]
+    code, out, err = run_cli(truss_rollout.main, argv)
+    assert_clean_refusal(code, err)
+    if code == 0:
+        assert finite_table(d / "o.csv") and "nan" not in out, out
+    else:
+        assert not (d / "o.csv").exists()
+
+
+big_flags = st.sampled_from(["1e308", "-1e308", "1.5", "1_0", "99999999999999999999", "0", "-1", "2", "0x10"])
+
+
+@FAST
+@given(pairs=st.lists(st.tuples(st.sampled_from(["--sizes", "--steps", "--repeats", "--sections", "--iterations"]),
+                                big_flags), min_size=1, max_size=3),
+       structure=st.sampled_from(["section", "ring", "training"]))
+def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, structure):
+    from train import bench
+
+    seen = []
+    monkeypatch.setattr(bench, "bench_warp_section", lambda n, d, steps, repeats, g: seen.append((n, steps, repeats))
+                        or (1.0, 0))
+    monkeypatch.setattr(bench, "bench_torch_section", lambda *a, **k: (1.0, 0))
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: 1.0)
+    import train.bench_ring
+
+    monkeypatch.setattr(train.bench_ring, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats))
+                        or 1.0)
+    code, out, err = run_cli(bench.main, ["--structure", structure, *[x for p in pairs for x in p]])
+    assert_clean_refusal(code, err)
+    given_ = dict(pairs)  # argparse keeps a repeated flag's last value, as dict() does
+    for n, steps, repeats in seen:  # what ran is what was asked, never a rounded or defaulted value
+        assert n >= 1 and steps >= 1 and repeats >= 1
+        if "--steps" in given_:
+            assert str(steps) == given_["--steps"]
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frictions=st.lists(absurd, min_size=1, max_size=2))
+def test_eval_absurd_frictions_are_refused_or_evaluated(tmp_path_factory, frictions):
+    d = tmp_path_factory.mktemp("eval_absurd")
+    policy = constant_policy_file(d)
+    argv = ["--policy", str(policy), "--friction-nms", ",".join(map(repr, frictions)), "--json", str(d / "e.json")]
+    code, _, err = run_cli(truss_eval.main, argv)
+    assert_clean_refusal(code, err)
+    assert (d / "e.json").exists() == (code == 0)
+
+
+# --- damaged files: named in one line ------------------------------------------------------------
+def constant_policy_file(folder, inputs=("phi_rad", "phidot_rad_s")):
+    """A TorchScript policy commanding 0.12 everywhere, and its policy.json."""
+    import json
+    import warnings
+
+    import torch
+
+    class Constant(torch.nn.Module):
+        def forward(self, obs):
+            return torch.full((obs.shape[0], 1), 0.12) + 0.0 * obs[:, :1]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(Constant()).save(str(folder / "policy.pt"))
+    (folder / "policy.json").write_text(json.dumps({"case": 3, "inputs": list(inputs), "u_max_nm": 0.002}))
+    return folder / "policy.pt"
+
+
+json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10, 100), st.floats(allow_nan=False),
+                                     st.text(max_size=12)),
+                           lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                                   st.dictionaries(st.text(max_size=8), inner, max_size=4)),
+                           max_leaves=12)
+meta_fields = st.fixed_dictionaries({}, optional={
+    "inputs": st.one_of(json_values, st.sampled_from([["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"],
+                                                      ["phi_rad"], []])),
+    "case": st.one_of(json_values, st.integers(0, 10)), "paper_form": json_values, "case_file": json_values,
+    "u_max_nm": st.one_of(json_values, st.floats()), "structure": st.sampled_from(["ring", "section", 3])})
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(meta=st.one_of(json_values, meta_fields), structure=st.sampled_from(["section", "ring"]))
+def test_eval_survives_any_policy_json(tmp_path_factory, meta, structure):
+    import json
+
+    d = tmp_path_factory.mktemp("meta")
+    policy = constant_policy_file(d)
+    (d / "policy.json").write_text(json.dumps(meta))
+    argv = ["--structure", structure, "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001",
+            "--mcap", str(d / "e.mcap")]
+    code, _, err = run_cli(truss_eval.main, argv)
+    assert_clean_refusal(code, err)
+    assert (d / "e.mcap").exists() == (code == 0)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=4))
+def test_eval_survives_a_damaged_policy_file(tmp_path_factory, cut, flips):
+    d = tmp_path_factory.mktemp("damaged_policy")
+    policy = constant_policy_file(d)
+    data = bytearray(policy.read_bytes())
+    for where, mask in flips:
+        data[int(where * (len(data) - 1))] ^= mask
+    policy.write_bytes(bytes(data[: max(int(cut * len(data)), 0)] if cut < 1.0 else data))
+    code, _, err = run_cli(truss_eval.main, ["--policy", str(policy), "--friction-nms", "0.001"])
+    assert_clean_refusal(code, err)
+    if code != 0:
+        assert str(policy) in err
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("good_log")
+    (d / "in.csv").write_text("t_s,torque_nm\n0,0.002\n2.5,0\n")
+    assert truss_rollout.main(["--torque-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
+                               "--mcap", str(d / "o.mcap")]) == 0
+    return d / "o.mcap"
+
+
+@FAST
+@given(flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), min_size=1, max_size=6))
+def test_mcap_summary_names_a_damaged_log(tmp_path_factory, good_log, flips):
+    data = bytearray(good_log.read_bytes())
+    for where, mask in flips:
+        data[int(where * (len(data) - 1))] ^= mask
+    path = tmp_path_factory.mktemp("damaged_log") / "x.mcap"
+    path.write_bytes(bytes(data))
+    code, _, err = run_cli(mcap_tool.main, ["summary", str(path)])
+    assert_clean_refusal(code, err)
+    if code != 0:
+        assert str(path) in err
+
+
+# --- output paths: checked before work, nothing left behind ---------------------------------------
+path_kinds = st.sampled_from(["ok", "ok2", "input", "dir", "missing_dir", "under_file", "/proc/x.csv", "/sys/x",
+                              "/dev/null", "", "."])
+
+
+def place(d, kind, inp):
+    return {"ok": str(d / "o.csv"), "ok2": str(d / "o2.mcap"), "input": str(inp), "dir": str(d),
+            "missing_dir": str(d / "no" / "o.csv"), "under_file": str(inp / "o.csv")}.get(kind, kind)
+
+
+@FAST
+@given(out=path_kinds, mcap=st.one_of(st.none(), path_kinds))
+def test_rollout_output_paths_any_combination(tmp_path_factory, out, mcap):
+    d = tmp_path_factory.mktemp("paths")
+    inp = d / "in.csv"
+    inp.write_text("t_s,torque_nm\n0,0.001\n0.5,0\n")
+    argv = ["--torque-csv", str(inp), "--out", place(d, out, inp)]
+    argv += [] if mcap is None else ["--mcap", place(d, mcap, inp)]
+    code, _, err = run_cli(truss_rollout.main, argv)
+    assert_clean_refusal(code, err)
+    assert inp.read_text() == "t_s,torque_nm\n0,0.001\n0.5,0\n", "the input is never overwritten"
+    if code != 0:
+        assert sorted(p.name for p in d.iterdir()) == ["in.csv"], "a refused run leaves nothing"
+        assert ".truss-probe" not in err

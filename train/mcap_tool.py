@@ -118,13 +118,13 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
     return log
 
 
-def _geometry(config: dict):
+def _geometry(config: dict, path: Path):
     from kernels.geometry import SectionGeometry
 
     try:
         return SectionGeometry(**json.loads(config["geometry"]))
-    except (KeyError, TypeError, ValueError) as err:
-        raise UsageError(f"the log's config metadata has no usable geometry ({err})") from None
+    except (KeyError, TypeError, ValueError, RecursionError) as err:
+        raise UsageError(f"{path}: the log's config metadata has no usable geometry ({_short(err)})") from None
 
 
 def recompute_latches(log: LogContents) -> list[dict]:
@@ -134,7 +134,7 @@ def recompute_latches(log: LogContents) -> list[dict]:
     structure = config.get("structure")
     if structure not in ("section", "ring"):
         raise UsageError(f"{log.path}: no truss config metadata (structure {structure!r}): not a truss-deploy log")
-    geometry = _geometry(config)
+    geometry = _geometry(config, log.path)
     dtype = config.get("sim_dtype", "float64")
     out = []
     if structure == "section":
@@ -226,12 +226,12 @@ def _body(argv):
     args = _parse(argv)
     log = read_log(args.file)
     try:
-        latches = recompute_latches(log)
-    except ValueError as err:  # state the simulator refuses (a friction, an angle): the file is at fault
-        if isinstance(err, UsageError):
-            raise
-        raise UsageError(f"{log.path}: the logged state cannot be re-run ({err})") from None
-    print(format_summary(log, latches))
+        text = format_summary(log, recompute_latches(log))
+    except UsageError:
+        raise
+    except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
+        raise UsageError(f"{log.path}: the logged state cannot be re-run ({type(err).__name__}: {_short(err)})") from None
+    print(text)
 
 
 def main(argv=None) -> int:
