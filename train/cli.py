@@ -95,9 +95,7 @@ def init_warp() -> None:
 
     import kernels  # noqa: F401  (Warp's log level)
 
-    if getattr(getattr(wp, "_src", None), "context", None) is not None and wp._src.context.runtime is not None:
-        return
-    sys.stderr.flush()
+    sys.stderr.flush()  # wp.init() is a no-op once Warp runs: calling it again costs nothing
     try:
         saved = os.dup(2)
     except OSError:  # no fd 2 (a daemon): nothing to hide it from
