@@ -434,3 +434,36 @@ def test_csv_with_a_byte_order_mark_reads_as_without(tmp_path):
     bom.write_bytes(b"\xef\xbb\xbf" + TORQUE_CSV.encode())
     code, out, err = run(rollout.main, ["--torque-csv", str(bom), "--out", str(tmp_path / "o.csv")])
     assert code == 0 and "wrote" in out, err
+
+
+def test_a_ring_program_evaluates_on_the_ring_as_its_torchscript(tmp_path):
+    """A ring actor exported with train.export (ring_example_inputs) and as TorchScript: the ring
+    evaluator reports the same deployment from either file."""
+    import dataclasses
+
+    from envs.cases import load_case
+    from envs.ring_env import RingDeployEnv, RingPolicyExport, RingSectionActor, ring_actor_kwargs
+    from kernels import ring
+    from train.export import export_program, ring_example_inputs
+
+    torch.manual_seed(0)
+    params, case = dataclasses.replace(ring.load_ring(), sections=4), load_case(3)
+    obs = RingDeployEnv(case, 2, params=params).get_observations()
+    actor = RingSectionActor(obs, {"actor": ["policy"]}, "actor", 1, **ring_actor_kwargs(G, params),
+                             **{k: v for k, v in case.actor.items() if v is not None})
+    module = RingPolicyExport(actor)
+    export_program(module, ring_example_inputs(4, False), tmp_path / "policy.pt2")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(module).save(str(tmp_path / "policy.pt"))
+    inputs = [name for k in range(4) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+    (tmp_path / "policy.json").write_text(json.dumps({"structure": "ring", "sections": 4, "motor_layout": "one",
+                                                      "inputs": inputs, "case": 3, "u_max_nm": G.u_max_nm}))
+    reports = []
+    for name in ("policy.pt2", "policy.pt"):
+        js = tmp_path / f"{name}.json"
+        code, _, err = run(truss_eval.main, ["--structure", "ring", "--sections", "4", "--policy",
+                                             str(tmp_path / name), "--friction-nms", "0.001", "--json", str(js)])
+        assert code == 0, err
+        reports.append(json.loads(js.read_text())["deployments"])
+    assert reports[0] == reports[1] and reports[0][0]["sections"] == 4
