@@ -467,3 +467,19 @@ def test_a_ring_program_evaluates_on_the_ring_as_its_torchscript(tmp_path):
         assert code == 0, err
         reports.append(json.loads(js.read_text())["deployments"])
     assert reports[0] == reports[1] and reports[0][0]["sections"] == 4
+
+
+@pytest.mark.parametrize("history,plotted", [
+    (b"\xef\xbb\xbfiteration,episodes,mean_return\n1,10,5.0\n2,20,7.5\n", True),  # a spreadsheet's save
+    (b"iteration,episodes\n1,10\n", False), (b"\xff\xfe\x00garbage", False))])
+def test_the_reward_plot_reads_a_bom_history_and_names_a_damaged_one(tmp_path, exported, history, plotted):
+    run_dir = tmp_path / "run"
+    policy = copy_policy(exported, run_dir / "exported") / "policy.pt2"
+    (run_dir / "history.csv").write_bytes(history)
+    code, out, err = run(truss_eval.main, ["--policy", str(policy), "--friction-nms", "0.001",
+                                           "--plots", str(tmp_path / "plots")])
+    assert code == 0, err
+    assert (tmp_path / "plots" / "reward_vs_episode.png").exists() == plotted
+    if not plotted:  # the evaluation stands; one note names the damaged log
+        assert err.strip().startswith("note: no reward plot: ") and str(run_dir / "history.csv") in err
+        assert len(err.strip().splitlines()) == 1
