@@ -471,7 +471,7 @@ def test_a_ring_program_evaluates_on_the_ring_as_its_torchscript(tmp_path):
 
 @pytest.mark.parametrize("history,plotted", [
     (b"\xef\xbb\xbfiteration,episodes,mean_return\n1,10,5.0\n2,20,7.5\n", True),  # a spreadsheet's save
-    (b"iteration,episodes\n1,10\n", False), (b"\xff\xfe\x00garbage", False))])
+    (b"iteration,episodes\n1,10\n", False), (b"\xff\xfe\x00garbage", False)])
 def test_the_reward_plot_reads_a_bom_history_and_names_a_damaged_one(tmp_path, exported, history, plotted):
     run_dir = tmp_path / "run"
     policy = copy_policy(exported, run_dir / "exported") / "policy.pt2"
