@@ -326,7 +326,9 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from kernels import section
 
     base = _ring_params(args.sections)
-    # the ring's hinges carry at least a section's inertia: the section's RK4 bound holds for them
+    # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
+    # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
+    # the section's bound (0.0056) keeps the ring inside its stable range too
     section.check_friction(frictions, load_section(), "--friction-nms", substeps=base.substeps)
     module, meta, kind, params = load_ring_or_section_policy(args.policy, "--policy", base, args.device)
     second = None

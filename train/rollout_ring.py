@@ -52,7 +52,9 @@ def main_ring(args, out: Path) -> None:
     if args.sections is not None:
         params = dataclasses.replace(params, sections=args.sections)
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms
-    # the ring's hinges carry at least a section's inertia: the section's RK4 bound holds for them
+    # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
+    # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
+    # the section's bound (0.0056) keeps the ring inside its stable range too
     section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
     times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"),
                                    (params.tension_max_n, "tension_max_n in assets/ring.toml"))
