@@ -312,7 +312,8 @@ def test_friction_outside_the_model_is_refused_everywhere(tmp_path, torque_csv, 
                         "--mcap", str(tmp_path / "o.mcap")]),
         (rollout.main, ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"),
                         "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")]),
-        (truss_eval.main, ["--policy", str(policy), "--mcap", str(tmp_path / "e.mcap"), "--plots", str(tmp_path / "pl")]),
+        (truss_eval.main, ["--policy", str(policy), "--mcap", str(tmp_path / "e.mcap"),
+                           "--plots", str(tmp_path / "pl")]),
         (truss_eval.main, ["--structure", "ring", "--sections", "4", "--policy", str(policy),
                            "--mcap", str(tmp_path / "e.mcap")]),
     ]
@@ -483,3 +484,48 @@ def test_the_reward_plot_reads_a_bom_history_and_names_a_damaged_one(tmp_path, e
     if not plotted:  # the evaluation stands; one note names the damaged log
         assert err.strip().startswith("note: no reward plot: ") and str(run_dir / "history.csv") in err
         assert len(err.strip().splitlines()) == 1
+
+
+# --- the shared checks themselves (train.cli), as truss-train uses them too ----------------------------
+def test_shared_path_checks_create_nothing_and_name_the_flag(tmp_path):
+    from train.cli import UsageError, check_distinct, check_output_dir, check_writable
+
+    target = tmp_path / "a" / "b" / "run"
+    assert check_output_dir(target, "--out") == target and not (tmp_path / "a").exists()
+    (tmp_path / "file").write_text("x")
+    for bad, message in ((tmp_path / "file", "is a file, not a directory"),
+                         (tmp_path / "file" / "run", "is a file, not a directory"),
+                         (Path("/proc/run"), "cannot write in /proc")):
+        with pytest.raises(UsageError, match=message) as err:
+            check_output_dir(bad, "--out")
+        assert str(err.value).startswith("--out")
+    with pytest.raises(UsageError, match="--json path is a directory"):
+        check_writable(tmp_path, "--json")
+    (tmp_path / "link.csv").symlink_to(tmp_path / "file")
+    with pytest.raises(UsageError, match="--out .*link.csv is the input --torque-csv"):
+        check_distinct({"--out": tmp_path / "link.csv"}, {"--torque-csv": tmp_path / "file"})
+    check_distinct({"--out": tmp_path / "o.csv", "--mcap": None, "--json": tmp_path / "o.json"}, {"--in": None})
+    assert sorted(os.listdir(tmp_path)) == ["file", "link.csv"], "no probe file left"
+
+
+def test_shared_readers_name_the_file(tmp_path):
+    from kernels.configfile import ConfigError
+    from train.cli import parse_float, parse_float_list, parse_int_list, read_csv_rows, read_json
+
+    (tmp_path / "r.json").write_text('{"a": [1,}')
+    with pytest.raises(ConfigError, match=r"r.json: run.json is not valid JSON \(line 1"):
+        read_json(tmp_path / "r.json", "run.json")
+    with pytest.raises(ConfigError, match="run.json not found"):
+        read_json(tmp_path / "missing.json", "run.json")
+    (tmp_path / "b.json").write_bytes(b"\xef\xbb\xbf{\"a\": 1}")
+    assert read_json(tmp_path / "b.json") == {"a": 1}
+    (tmp_path / "u16.csv").write_text("t_s,x\n0,1\n", encoding="utf-16")
+    with pytest.raises(ConfigError, match="u16.csv: not a readable CSV"):
+        read_csv_rows(tmp_path / "u16.csv")
+    assert parse_float(" 1e-3 ", "--x") == 0.001 and math.isnan(parse_float("nan", "--x"))
+    for text in ("0_002", "0x10", "1.5.2", "", "1e"):
+        with pytest.raises(ValueError, match="--x must be"):
+            parse_float(text, "--x")
+    with pytest.raises(ValueError, match="comma-separated numbers"):
+        parse_float_list("0.001,1_0", "--x")
+    assert parse_int_list("4096, 65536", "--sizes", 1, 10**6) == [4096, 65536]

@@ -134,7 +134,8 @@ def file_sha256(path) -> str:
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it")
+    p.add_argument("--policy", required=True,
+                   help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it")
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--sections", default="24", help="ring: number of sections")
     p.add_argument("--friction-nms", default="0.0005,0.001,0.0015", help="comma-separated frictions [N m s]")
@@ -207,7 +208,6 @@ def _body(argv):
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
-        from kernels.geometry import load_section
         from train.mcap_log import SectionLogger
 
         logger = SectionLogger(args.mcap, load_section(), mcap_envs, frictions,

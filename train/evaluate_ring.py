@@ -320,10 +320,9 @@ def _print_results(label, path, kind, meta, params, deployments) -> None:
 def main_ring(args, frictions, mcap_envs) -> None:
     """The ring branch of truss-eval (args as train.evaluate parses them)."""
     from envs.cases import load_case
+    from kernels import section
     from kernels.geometry import load_section
     from train.evaluate import file_sha256
-
-    from kernels import section
 
     base = _ring_params(args.sections)
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and

@@ -107,8 +107,8 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             topics = [t for t, name, _ in channels if name in ("truss.SectionState", "truss.RingState")]
             if decode_states and topics:
                 f.seek(0)
-                for _, _, _, msg in make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                        topics=topics, log_time_order=True):
+                reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+                for _, _, _, msg in reader.iter_decoded_messages(topics=topics, log_time_order=True):
                     log.states.setdefault(int(msg.env), []).append(msg)
     except (McapError, ValueError, EOFError, OSError) as err:
         raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {_short(err)})") from None
@@ -230,7 +230,8 @@ def _body(argv):
     except UsageError:
         raise
     except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
-        raise UsageError(f"{log.path}: the logged state cannot be re-run ({type(err).__name__}: {_short(err)})") from None
+        raise UsageError(f"{log.path}: the logged state cannot be re-run "
+                         f"({type(err).__name__}: {_short(err)})") from None
     print(text)
 
 
