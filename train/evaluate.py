@@ -78,9 +78,9 @@ def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
                 module = torch.export.load(str(path)).module()
         except Exception as err:  # noqa: BLE001  (a damaged file fails anywhere in the unpickler)
             raise UsageError(f"{flag}: not a torch.export program: {path} ({_first_line(err)})") from None
-        if device != "cpu":
-            module = module.to(device)
-        return module
+        # a program records the devices it was traced on (CPU): off the CPU it runs there, its inputs
+        # and outputs moved (a policy of a few hundred weights: the copies cost nothing)
+        return module if device == "cpu" else _OnCpu(module)
     try:
         with quiet_torch():
             module = torch.jit.load(str(path), map_location=device)
@@ -89,6 +89,22 @@ def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
                          f"RUNDIR/exported/policy.pt2 or policy.pt)") from None
     module.eval()
     return module
+
+
+class _OnCpu:
+    """Calls a CPU module with inputs from any device; the output goes back to the input's device."""
+
+    def __init__(self, module):
+        self.module = module
+
+    def __call__(self, x):
+        return self.module(x.cpu()).to(x.device)
+
+    def parameters(self):
+        return self.module.parameters()
+
+    def buffers(self):
+        return self.module.buffers()
 
 
 def _first_line(err: BaseException) -> str:
