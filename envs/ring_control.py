@@ -92,6 +92,11 @@ class RingRandomization:
                               f"got {list(self.capstan_mu_scale)}")
 
     @property
+    def highest_friction_nms(self) -> float:
+        """The largest hinge friction a draw can give (what the integrator's bound must admit)."""
+        return self.friction_nms[1] * (1.0 + self.hinge_scatter)
+
+    @property
     def varies(self) -> bool:
         return (self.friction_nms[0] != self.friction_nms[1] or self.hinge_scatter > 0
                 or self.capstan_mu_scale[0] != self.capstan_mu_scale[1])

@@ -239,6 +239,11 @@ def evaluation_ensemble(args, frictions, params):
     except ConfigError as err:
         raise UsageError(str(err).replace("rings.hinge_scatter", "--hinge-scatter").replace(
             "rings.capstan_mu_scale", "--capstan-mu-scale").replace("rings.friction_nms", "--friction-nms")) from None
+    from kernels import section
+    from kernels.geometry import load_section
+
+    section.check_friction(randomization.highest_friction_nms, load_section(),
+                           "--friction-nms times 1 + --hinge-scatter", substeps=params.substeps)
     return ensemble_rings(randomization, frictions, k, params, args.seed)
 
 

@@ -187,11 +187,17 @@ class RingControlTrainer(RingTrainer):
 
     def make_params(self, args):
         """The design of the ring-control file over assets/ring.toml (--sections still wins)."""
+        from kernels import section
+
         design = {**self.control.design, **({"sections": args.sections} if args.sections is not None else {})}
         try:
-            return dataclasses.replace(ring_params(args), **design)
+            params = dataclasses.replace(ring_params(args), **design)
         except ConfigError as err:
             raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
+        section.check_friction(self.control.randomization.highest_friction_nms, self.geometry,
+                               f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
+                               substeps=params.substeps)
+        return params
 
     def default_rundir(self) -> Path:
         return Path(f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(self.args.ring_control).stem}-"
