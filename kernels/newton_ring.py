@@ -126,9 +126,11 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
         geometry: the section.
         num_sections: N, at least 3.
         torque_nm_per_step: torque at each of a section's three V middle hinges [N m], one value per
-            control period (geometry.control_dt_s), shape (steps,) for every section or
-            (sections, steps); negative values act as zero. Equal torques everywhere are the
-            symmetric loading of a cable with no capstan loss.
+            control period (geometry.control_dt_s), shape (steps,) for every section,
+            (sections, steps) or one per hinge (sections, 3, steps) in cable order top, diagonal,
+            bottom (cable_torques_nm: what the reduced ring's cables give); negative values act
+            as zero. Equal torques everywhere are the symmetric loading of a cable with no
+            capstan loss.
         friction_nms: viscous friction c [N m s]: scalar, per section (sections,) or per hinge
             (sections, 3), top, diagonal, bottom.
         phi0_rad: initial fold angle of every section (default: the geometry's phi0).
@@ -153,7 +155,9 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
     if not (0.0 < phi0 < g.phi_latch_rad) or (phi_min_rad is not None and phi0 < phi_min_rad):
         raise ValueError(f"phi0_rad = {phi0} must lie in [phi_min, phi_d)")
     torque = np.asarray(torque_nm_per_step, dtype=np.float64)
-    torque = np.broadcast_to(torque, (n, torque.shape[-1]))
+    torque = torque if torque.ndim == 3 else np.broadcast_to(torque, (n, torque.shape[-1]))
+    if torque.shape[:-1] not in ((n,), (n, 3)):
+        raise ValueError(f"torque_nm_per_step of shape {torque.shape} does not fit {n} sections")
     model, middle, vertical_bodies = build_ring(g, n, phi0, friction_nms, phi_min_rad=phi_min_rad,
                                                 clamped=clamped, device=device)
     track = dict(gap=0.0, drift=0.0, centroid=None)
@@ -173,18 +177,12 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
 
 
 def cable_torques_nm(params, tension_n_per_step) -> np.ndarray:
-    """The hinge torques of the reduced ring's cables (kernels.ring: motor m drives sections
-    m N/M .. (m + 1) N/M - 1, the torque at a pulley is r_i times the tension arriving there),
-    shape (sections, steps), from motor tensions (steps, motors) [N]: the form
-    simulate_ring_newton takes, which drives a section's three middle hinges alike. So every
-    section's three pulleys must give one torque (mu_p = 0 with radii equal within each
-    section, or a grading that cancels the loss); other designs are refused."""
+    """The hinge torques the reduced ring's cables give (kernels.ring: motor m drives sections
+    m N/M .. (m + 1) N/M - 1; the torque at a pulley is r_i times the tension arriving there,
+    r_i exp(-mu_p beta i) T_m), from motor tensions (steps, motors) [N]: shape (sections, 3,
+    steps), top, diagonal, bottom, as simulate_ring_newton takes them."""
     from kernels.ring import cable_arms_m, cable_layout
 
     tension = np.asarray(tension_n_per_step, dtype=np.float64)
     motor, _ = cable_layout(params)
-    arms = cable_arms_m(params)  # (sections, 3)
-    if np.max(np.ptp(arms, axis=1) / arms.max(axis=1)) > 1e-12:
-        raise ValueError("the three pulleys of a section give different torques: this reference drives a "
-                         "section's three hinges alike")
-    return arms[:, 0][:, None] * tension[:, motor].T
+    return cable_arms_m(params)[:, :, None] * tension[:, motor].T[:, None, :]

@@ -218,7 +218,8 @@ def run_schedule(model, middle: np.ndarray, phi0_rad: np.ndarray, phi_latch_rad:
     """Step a Newton model of sections under piecewise-constant middle-hinge torques and record phi.
 
     `middle` (units, 3) holds each section's (top, diagonal, bottom) middle-hinge joints, phi0_rad
-    (units,) their start angle and torque_nm_per_step (units, steps) the torque [N m] at all three.
+    (units,) their start angle and torque_nm_per_step (units, steps) the torque [N m] at all three,
+    or (units, 3, steps) one per hinge.
     phi is read from the top V's middle hinge. `stop_when` is "all" (every section latched),
     "first" (any latched) or "never"; later samples then read phi_d, 0. `observe(state)` is called
     at every control instant. The solver is `SolverSteel` with joint limits on.
@@ -228,7 +229,7 @@ def run_schedule(model, middle: np.ndarray, phi0_rad: np.ndarray, phi_latch_rad:
         raise ValueError(f"dt_s = {dt_s} must divide the control period {control_dt_s} s")
     if stop_when not in ("all", "first", "never"):
         raise ValueError(f"stop_when must be 'all', 'first' or 'never', got {stop_when!r}")
-    units, num_steps = torque_nm_per_step.shape
+    units, num_steps = torque_nm_per_step.shape[0], torque_nm_per_step.shape[-1]
     q_start, qd_start = model.joint_q_start.numpy(), model.joint_qd_start.numpy()
     top_q, top_qd, hinge_dofs = q_start[middle[:, 0]], qd_start[middle[:, 0]], qd_start[middle]
     # The latch is the top or bottom V reaching its limit. The diagonal's own limit engages a few
@@ -253,7 +254,7 @@ def run_schedule(model, middle: np.ndarray, phi0_rad: np.ndarray, phi_latch_rad:
     if observe is not None:
         observe(s0)
     for k in range(num_steps):
-        joint_f[hinge_dofs] = np.maximum(torque_nm_per_step[:, k], 0.0)[:, None]
+        joint_f[hinge_dofs] = np.maximum(torque_nm_per_step[..., k], 0.0).reshape(units, -1)
         control.joint_f.assign(joint_f)
         for s in range(substeps):
             solver.step(s0, s1, control, None, dt_s)

@@ -144,25 +144,26 @@ def test_newton_ring_loops_stay_closed(symmetric, unequal_friction):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("motors", [2, 3])
-def test_several_motors_and_pulley_radii_match_newton(motors):
-    """N = 6, a cable per motor, each its own tension schedule, pulleys growing along each cable
-    (radii alike within a section, no capstan loss): the sections part by motor and by pulley,
-    and the kernel (float64) follows Newton's multibody ring up to the first latch."""
+@pytest.mark.parametrize("motors, design", [(2, dict(capstan_mu=0.05)),
+                                            (3, dict(capstan_mu=0.05, grading="capstan", design_capstan_mu=0.02))],
+                         ids=["two-motors-uniform", "three-motors-graded"])
+def test_several_motors_with_capstan_loss_match_newton(motors, design):
+    """N = 6, a cable per motor with its own tension schedule, capstan loss mu_p = 0.05 on
+    uniform pulleys or on pulleys graded for 0.02: each hinge gets its own torque
+    r_i exp(-mu_p beta i) T_m, the sections part by motor and along each cable, and the kernel
+    (float64) follows Newton's multibody ring, driven hinge by hinge, up to the first latch."""
     g, n = load_section(), 6
-    per = n // motors
-    radii = np.repeat(0.01 * (1.0 + 0.25 * np.arange(per)), 3)  # one cable's 3 N/M pulleys
-    params = R.RingParams(sections=n, motors=motors, capstan_mu=0.0, grading="custom", pulley_radii_m=radii)
-    steps = g.episode_steps
-    t = g.control_dt_s * np.arange(steps)
-    tension = (g.u_max_nm / 0.01) * np.stack([np.select([t < 0.5 + 0.2 * m], [1.0], 0.35 - 0.05 * m)
-                                              for m in range(motors)], axis=1)
+    params = R.RingParams(sections=n, motors=motors, **design)
+    t = g.control_dt_s * np.arange(g.episode_steps)
+    tension = (g.u_max_nm / params.pulley_radius_m) * np.stack(
+        [np.where(t < 0.5 + 0.2 * m, 1.0, 0.35 - 0.05 * m) for m in range(motors)], axis=1)
     torque = cable_torques_nm(params, tension)
+    assert torque.shape == (n, 3, t.size) and np.ptp(torque[:, :, 0]) > 0.2 * torque.max()
     times = np.append(t, t[-1] + g.control_dt_s)
     run = R.ring_rollout(g, params, times, np.vstack([tension, tension[-1:]]), friction_nms=0.001)
     phi_kernel, t_latch_kernel = run["phi_rad"].T, np.nan_to_num(run["t_latch_s"], nan=-1.0)
     nw = simulate_ring_newton(g, n, torque, 0.001, phi_min_rad=params.phi_min_rad, stop_when="first")
-    assert np.ptp(phi_kernel[:, steps // 4]) > 0.05, "the design must part the sections"
+    assert np.ptp(phi_kernel[:, g.episode_steps // 8]) > 0.05, "the design must part the sections"
     assert compare_until_first_latch(nw, phi_kernel, t_latch_kernel) < TOL_PHI_RAD
     first_kernel = t_latch_kernel[t_latch_kernel > 0.0].min()
     np.testing.assert_allclose(nw["t_latch_s"][nw["t_latch_s"] >= 0.0].min(), first_kernel, atol=g.control_dt_s)
