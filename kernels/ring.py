@@ -882,6 +882,25 @@ def _build(dtype, n: int):
         return lock
 
     @wp.func
+    def release_stopped(x: vec, v: vec, mode: ivec, ld: Loads, p: Params) -> ivec:
+        """The hinge modes with the stopped hinges that, freed, would open released."""
+        out = mode
+        n_stopped = int(0)
+        for k in range(n):
+            if mode[k] == 2:
+                n_stopped = n_stopped + 1
+        if n_stopped > 0:
+            only_latched = ivec()
+            for k in range(n):
+                if mode[k] == 1:
+                    only_latched[k] = 1
+            acc, ab, pw, lam = solve(x, v, only_latched, 0, vec(), ld, vec2(zero, zero), p)
+            for k in range(n):
+                if mode[k] == 2 and acc[k] > zero:
+                    out[k] = 0
+        return out
+
+    @wp.func
     def rk4(x: vec, v: vec, pb: vec2, vb: vec2, lock: ivec, h: dtype, ld: Loads, p: Params):
         """One classical RK4 step of (phi, phidot, base position, base velocity, works)."""
         nothing = vec()
@@ -978,20 +997,7 @@ def _build(dtype, n: int):
                         last = 0
                 pieces = pieces + 1
                 t_sub = t0 + dtype(sub) * p.dt_sub + done
-                # release the stopped hinges that, freed, would open
-                n_stopped = int(0)
-                for k in range(n):
-                    if mode[k] == 2:
-                        n_stopped = n_stopped + 1
-                if n_stopped > 0:
-                    only_latched = ivec()
-                    for k in range(n):
-                        if mode[k] == 1:
-                            only_latched[k] = 1
-                    acc, ab, pw, lam = solve(x, v, only_latched, 0, nothing, ld, no_force, p)
-                    for k in range(n):
-                        if mode[k] == 2 and acc[k] > zero:
-                            mode[k] = 0
+                mode = release_stopped(x, v, mode, ld, p)
                 lock = locks_of(mode)
                 # Segment 0 spans the piece; at an event it is redone up to the first event and
                 # segment 1 finishes the piece (its own events are placed by interpolation only).
@@ -1084,7 +1090,8 @@ def _build(dtype, n: int):
                     for k in range(n):
                         if hit[k] == 1:
                             mode[k] = 1
-                            tau_k, vel_k = latch_record(taus[k], vels[k], accs[k], t_step_end - (t_sub + t_in), ke_event, p)
+                            room = t_step_end - (t_sub + t_in)
+                            tau_k, vel_k = latch_record(taus[k], vels[k], accs[k], room, ke_event, p)
                             taus[k] = tau_k
                             vels[k] = vel_k
                             t_latch_s[i, k] = t_sub + t_in + taus[k]
