@@ -47,8 +47,9 @@ is T times the cable it reels in, sum over its pulleys of r_i dtheta_i; with mu_
 the hinges' work by the capstan loss.
 
 A latch's record is bounded by the ring's state: its time lies in the control step that latched
-it, and its rate is at most what the ring's energy (by its books: the cable's work on the
-hinges since the reset less friction and impacts) allows (see latch_record and energy_scale):
+it, and its rate is at most what the ring's energy allows (its kinetic energy at the step's
+start plus the cable's work on the hinges since, less friction and impacts; see latch_record
+and energy_scale):
 in float32 a hinge creeping into the latch zone, or whipped near straight where the closure is
 ill-conditioned, would otherwise get a record after the episode or thousands of rad/s.
 
@@ -103,11 +104,11 @@ REFINE_ZONE_RAD = 0.2
 REFINE_STEP_RAD = 0.003
 MAX_PIECES = 128
 
-# At a latch the ring may hold at most this much more kinetic energy than its books allow (the
-# cable's work on the hinges since the reset less friction and impact losses; relative: a
-# deployment keeps ~1e-5 within them, one started a hair from straight ~1e-3, a float32 whip
-# near straight 10 to 1e5 times too much). Beyond, the latch record's rates are scaled back
-# to it (see energy_scale).
+# At a latch the ring may hold at most this much more kinetic energy than it had at the control
+# step's start plus the net work since (the cable's on the hinges less friction and impact
+# losses; relative: RK4 keeps a resolved step far within it, a ring started a hair from
+# straight ~1e-3, a float32 whip near straight gains 10 to 1e5 times too much). Beyond, the
+# latch record's rates are scaled back to it (see energy_scale).
 ENERGY_TOL = {wp.float32: 0.1, wp.float64: 0.1}
 
 # Crossings within this fraction of a substep after the first are simultaneous with it (a
@@ -829,15 +830,16 @@ def _build(dtype, n: int):
         return t_edge, wp.max(vel, zero)
 
     @wp.func
-    def energy_scale(x: vec, v: vec, vb: vec2, budget: dtype, p: Params):
-        """(1, or less where the state (x, v) holds more kinetic energy than the ring's energy
-        budget (the cable's work on the hinges since the reset less friction and impact losses,
-        ENERGY_TOL slack): the factor that brings its rates back; the kinetic energy so
-        bounded). Near straight the closure is ill-conditioned and in float32 a piece can whip
-        the last free hinges far faster than the energy the ring has; their latch record is then
-        scaled down to it."""
+    def energy_scale(x: vec, v: vec, vb: vec2, x0: vec, v0: vec, vb0: vec2, net_work: dtype, p: Params):
+        """(1, or less where the state (x, v) holds more kinetic energy than the ring had at the
+        control step's start (x0, v0) plus the net work since (the cable's on the hinges less
+        friction and impact losses), with ENERGY_TOL slack: the factor that brings its rates
+        back; the kinetic energy so bounded). Near straight the closure is ill-conditioned and
+        in float32 a piece can whip the last free hinges far faster than the energy the ring
+        has; their latch record is then scaled down to it."""
+        pm0, mom0, ke0 = momenta(x0, v0, vb0, p)
         pm, mom, ke = momenta(x, v, vb, p)
-        allowed = wp.max(budget, zero) * (one + p.energy_tol)
+        allowed = wp.max(ke0 + net_work, zero) * (one + p.energy_tol)
         if ke > allowed and ke > tiny:
             return wp.sqrt(allowed / ke), allowed
         return one, ke
@@ -973,8 +975,10 @@ def _build(dtype, n: int):
         no_force = vec2(zero, zero)
         t0 = dtype(steps_done) * p.control_dt
         t_step_end = t0 + p.control_dt
-        # the ring's kinetic energy from the reset to this step's start, by the books
-        energy_left = hinge_work_j[i] - friction_loss_j[i] - impact_loss_j[i]
+        # the step's start, for the energy bound of latch records
+        x_start = x
+        v_start = v
+        vb_start = vb
         for sub in range(p.substeps):
             # shorter pieces while a hinge turns fast (PIECE_TURN_RAD)
             done = zero
@@ -1043,8 +1047,8 @@ def _build(dtype, n: int):
                         rate_scale = one
                         if n_latching > 0:
                             acc_s, ab_s, pw_s, lam_s = solve(xs, vs, lock, 0, nothing, ld, no_force, p)
-                            budget = energy_left + work[0] + wks[0] - work[1] - wks[1] - impact
-                            rate_scale, ke_event = energy_scale(xs, vs, vbs, budget, p)
+                            net = work[0] + wks[0] - work[1] - wks[1] - impact
+                            rate_scale, ke_event = energy_scale(xs, vs, vbs, x_start, v_start, vb_start, net, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 target = p.phi_min
@@ -1069,8 +1073,8 @@ def _build(dtype, n: int):
                         vb = vbs
                         work = work + wks
                     else:
-                        budget = energy_left + work[0] + wk[0] - work[1] - wk[1] - impact
-                        rate_scale, ke_event = energy_scale(xn, vn, vbn, budget, p)
+                        net = work[0] + wk[0] - work[1] - wk[1] - impact
+                        rate_scale, ke_event = energy_scale(xn, vn, vbn, x_start, v_start, vb_start, net, p)
                         for k in range(n):
                             if mode[k] == 0 and (xn[k] >= p.latch_at or xn[k] < p.phi_min):
                                 hit[k] = 2
