@@ -2,7 +2,9 @@
 
 A case file states the case exactly as the paper prints it; its optional [variant] table holds
 the documented changes that make it train. `load_case(n)` applies them, `load_case(n,
-paper_form=True)` does not. Every key is validated (kernels.configfile) before any work.
+paper_form=True)` does not. An optional [mismatch] table randomizes what differs between the
+model and a real truss (envs/mismatch.py; none by default). Every key is validated
+(kernels.configfile) before any work.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
 from envs.actor import OUTPUTS
+from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
@@ -53,6 +56,7 @@ CASE_SCHEMA = {
     "observation": {
         "actor_time": Field(bool, **_OPT, default=False),
     },
+    "mismatch": MISMATCH_SCHEMA,
 }
 
 TRAIN_SCHEMA = {
@@ -87,6 +91,7 @@ class Case:
     variant_note: str | None = None
     source: str = ""
     raw: dict = field(default_factory=dict)
+    mismatch: Mismatch = field(default_factory=Mismatch)  # the [mismatch] table's draws (none by default)
 
     @property
     def training_case(self) -> int:
@@ -132,7 +137,8 @@ def load_case_file(path: str | Path, paper_form: bool = False) -> Case:
     return Case(number=v["case"]["number"], cost=v["case"]["cost"], friction_nms=v["case"]["friction_nms"],
                 test_friction_nms=tests, reward=v["reward"], actor=v["actor"], observation=v["observation"],
                 trained_as=v["case"]["trained_as"], paper_form=paper_form or not variant,
-                variant_note=None if (paper_form or not variant) else note, source=str(path), raw=merged)
+                variant_note=None if (paper_form or not variant) else note, source=str(path), raw=merged,
+                mismatch=from_table(merged.get("mismatch"), str(path)))
 
 
 def load_case(number, paper_form: bool = False) -> Case:

@@ -101,3 +101,58 @@ def evaluate(policy, case: Case, frictions_nms, device="cpu", geometry=None, phi
         d.success = deployment_score(d, case.cost, g.deploy_time_s) <= 1.0
         out.append(d)
     return out
+
+
+# --- evaluation over random draws of the model-to-real mismatches ---------------------------------
+@dataclass
+class DrawResults:
+    """One deployment per random draw of a mismatch (envs/mismatch.py), arrays over the draws."""
+
+    mismatch: object  # envs.mismatch.Mismatch
+    seed: int
+    latched: np.ndarray
+    t_latch_s: np.ndarray  # nan where it never latched
+    latch_velocity_rad_s: np.ndarray  # nan where it never latched
+    phi_end_rad: np.ndarray  # the fold angle at the episode's end (phi_d once latched)
+    parameters: dict  # what each draw drew: name -> array over the draws (or (draws, k))
+
+    def success(self, time_tol_s: float = SUCCESS_TIME_TOL_S, velocity_rad_s: float = SUCCESS_VELOCITY_RAD_S,
+                deploy_time_s: float = 10.0) -> np.ndarray:
+        t = np.where(self.latched, self.t_latch_s, np.inf)
+        v = np.where(self.latched, self.latch_velocity_rad_s, np.inf)
+        return self.latched & (np.abs(t - deploy_time_s) <= time_tol_s) & (v <= velocity_rad_s)
+
+
+@torch.no_grad()
+def evaluate_draws(controller, case: Case, mismatch, draws: int = 1000, seed: int = 0, device="cpu",
+                   geometry=None) -> DrawResults:
+    """One episode per draw, all draws in one batch of envs seeded with `seed`.
+
+    `controller(obs)` maps the measured observation [draws, 3] = (phi_rad, phidot_rad_s, t_s) to
+    the hinge torque [N m] it asks for, shape [draws] (the env delivers u_max clip(torque / u_max,
+    0, 1), scaled and delayed as the draw says); a controller with a `reset(env)` method is given
+    the env before the first step (a baseline that is told the true friction reads it there).
+    """
+    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+    env = SectionDeployEnv(case, draws, device=device, seed=seed, geometry=geometry, mismatch=mismatch,
+                           auto_reset=False)
+    g = env.geometry
+    parameters = {"friction_nms": env.friction.cpu().numpy().copy(),
+                  "hinge_friction_nms": env.hinge_friction_nms().cpu().numpy(),
+                  "phi0_rad": env.phi0.cpu().numpy().copy()}
+    if env.draws is not None:
+        parameters.update({k: v.cpu().numpy().copy() for k, v in env.draws.state_dict().items()})
+    if hasattr(controller, "reset"):
+        controller.reset(env)
+    t_latch = np.full(draws, math.nan)
+    v_latch = np.full(draws, math.nan)
+    for _ in range(env.max_episode_length):
+        phi, phidot = env.measured()
+        obs = torch.stack([phi, phidot, env.t_s], dim=-1)
+        torque = controller(obs).reshape(draws)
+        env.step((torque / g.u_max_nm).reshape(draws, 1))
+    latched = env.latched_i32.cpu().numpy() != 0
+    t_latch[latched] = env.t_latch.cpu().numpy()[latched]
+    v_latch[latched] = env.v_latch.cpu().numpy()[latched]
+    return DrawResults(mismatch, seed, latched, t_latch, v_latch, env.phi.cpu().numpy().copy(), parameters)

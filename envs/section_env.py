@@ -12,12 +12,18 @@ With `desync=True` (training) each env's first episode is cut short at a random 
 time-out, so PPO bootstraps it): afterwards the envs are spread over the episode's phases, and
 each PPO update sees every phase of the deployment, not one 1.2 s window shared by all envs.
 
+A case's `[mismatch]` table (envs/mismatch.py; none by default) makes each env draw, at every
+reset, rod masses, the initial angle, the friction of each hinge, the torque's scale and an
+actuation delay, and adds sensor noise to the policy's phi and phidot; with no table the env
+computes, and draws from its generator, exactly what it did before mismatches existed.
+
 The kernel's state arrays are Warp arrays viewed by torch with no copy.
 """
 
 from __future__ import annotations
 
 
+import numpy as np
 import torch
 import warp as wp
 from tensordict import TensorDict
@@ -25,6 +31,7 @@ from tensordict import TensorDict
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
+from envs.mismatch import Draws, Mismatch
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 
@@ -55,7 +62,8 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
                  geometry: SectionGeometry | None = None, friction_nms=None, phi0_range_rad=None,
-                 auto_reset: bool = True, desync: bool = False, critic_friction: bool = False):
+                 auto_reset: bool = True, desync: bool = False, critic_friction: bool = False,
+                 mismatch: Mismatch | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.case = case
@@ -72,17 +80,38 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.cfg = {"case": case.raw, "num_envs": num_envs}
 
         friction = case.friction_nms if friction_nms is None else friction_nms
-        self.model = section.make_model(g, num_envs, friction, device=self.wp_device)
+        # the case's [mismatch] table, or the one given (an evaluation's draws)
+        self.mismatch = mismatch if mismatch is not None else getattr(case, "mismatch", None) or Mismatch()
+        mm = self.mismatch
+        per_env = {}  # per-env kernel arrays only where a mismatch varies them (else shared, as before)
+        if mm.hinge_friction_frac:
+            per_env["hinge_friction_nms"] = np.stack([np.broadcast_to(np.asarray(friction, dtype=np.float64),
+                                                                      (num_envs,))] * 3, axis=1)
+            friction = 0.0
+        if mm.rod_mass_frac:
+            per_env["rod_mass_factors"] = np.ones((num_envs, len(section.ROD_NAMES)))
+        self.model = section.make_model(g, num_envs, friction, device=self.wp_device, **per_env)
         self.state = section.make_state(self.model)
         self.control = section.make_control(self.model)
-        self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
-        self.friction_range_nms = None  # (low, high) while a curriculum draws frictions
+        self.phi0_range_rad = phi0_range_rad or mm.phi0_range_rad() or (g.phi0_rad, g.phi0_rad)
+        self.friction_range_nms = mm.friction_nms  # (low, high) while a curriculum or a mismatch draws frictions
 
         t = wp.to_torch
         self.phi, self.phidot = t(self.state.phi_rad), t(self.state.phidot_rad_s)
         self.latched_i32, self.step_count = t(self.state.latched), t(self.state.step_count)
         self.t_latch, self.v_latch = t(self.state.t_latch_s), t(self.state.phidot_latch_rad_s)
         self.torque, self.friction = t(self.control.torque_nm), t(self.model.friction_nms)
+        self.draws = None
+        if mm.enabled:
+            self.draws = Draws(mm, num_envs, self.device)
+            # c before the per-hinge factors; the kernel gets the top and bottom's mean and the diagonal's difference
+            self.friction_base = self.friction.clone()
+            self.diag_friction_delta = t(self.model.diag_friction_delta_nms)
+            self.inertia_views = [t(a) for a in (self.model.inertia_m0_kgm2, self.model.inertia_m1_kg,
+                                                 self.model.inertia_m2_kg)]
+            self.rod_mass_weights = section.rod_mass_weights(g)
+            self.command_prev = torch.zeros(num_envs, device=self.device)  # the delayed envs' last command [N m]
+            self.noise = torch.zeros(num_envs, 2, device=self.device)  # the policy's sensor noise, this step
         self.phi0 = torch.full((num_envs,), g.phi0_rad, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
@@ -95,6 +124,8 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.critic_friction = bool(critic_friction)
         self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
+        if self.draws is not None and self.mismatch.noisy:
+            self._draw_noise()
         if desync:
             self._desynchronize()
 
@@ -105,12 +136,41 @@ class SectionDeployEnv(DeploymentEpisodes):
             return
         lo, hi = self.phi0_range_rad
         self.phi0[done] = self._uniform(n, lo, hi) if hi > lo else lo
-        if self.friction_range_nms is not None:
-            self.friction[done] = self._uniform(n, *self.friction_range_nms)
+        if self.draws is None:
+            if self.friction_range_nms is not None:
+                self.friction[done] = self._uniform(n, *self.friction_range_nms)
+        else:
+            self._draw_mismatch(done, n)
         self.reset_mask.copy_(done.to(torch.int32))
         section.reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
         self.episode_length_buf[done] = 0
         self.episode_limit[done] = self.max_episode_length
+
+    def _draw_mismatch(self, done: torch.Tensor, n: int) -> None:
+        if self.friction_range_nms is not None:
+            self.friction_base[done] = self._uniform(n, *self.friction_range_nms)
+        d = self.draws
+        d.draw(done, self.generator)
+        if self.mismatch.hinge_friction_frac:
+            c = self.friction_base[done].double()
+            top, diag, bottom = (c * d.hinge_factors[done, k] for k in range(3))
+            mean = 0.5 * (top + bottom)
+            self.friction[done] = mean.to(self.friction.dtype)
+            self.diag_friction_delta[done] = (diag - mean).to(self.friction.dtype)
+        else:
+            self.friction[done] = self.friction_base[done]
+        if self.mismatch.rod_mass_frac:
+            m = section.combine_rod_masses(self.rod_mass_weights, d.rod_mass_factors[done])
+            for view, v in zip(self.inertia_views, m):
+                view[done] = v.to(view.dtype)
+        self.command_prev[done] = 0.0
+
+    def hinge_friction_nms(self) -> torch.Tensor:
+        """Each env's (top, diagonal, bottom) V hinge friction [N m s], as the kernel has it."""
+        if self.draws is None or not self.mismatch.hinge_friction_frac:
+            return self.friction[:, None].expand(-1, 3).clone()
+        c = self.friction_base.double()[:, None] * self.draws.hinge_factors
+        return c.to(self.friction.dtype)
 
     def state_dict(self) -> dict:
         """Everything needed to continue these envs exactly (checkpoints, resume)."""
@@ -119,6 +179,11 @@ class SectionDeployEnv(DeploymentEpisodes):
         out = {n: getattr(self, n).clone() for n in names}
         out["generator"] = self.generator.get_state()
         out["friction_range_nms"] = self.friction_range_nms
+        if self.draws is not None:
+            out["mismatch_draws"] = self.draws.state_dict()
+            for name in ("friction_base", "diag_friction_delta", "command_prev", "noise"):
+                out[name] = getattr(self, name).clone()
+            out["inertia"] = [v.clone() for v in self.inertia_views]
         return out
 
     def load_state_dict(self, saved: dict) -> None:
@@ -127,6 +192,11 @@ class SectionDeployEnv(DeploymentEpisodes):
                 self.generator.set_state(value)
             elif name == "friction_range_nms":
                 self.friction_range_nms = value
+            elif name == "mismatch_draws":
+                self.draws.load_state_dict(value)
+            elif name == "inertia":
+                for view, v in zip(self.inertia_views, value):
+                    view.copy_(v)
             else:
                 getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
 
@@ -135,9 +205,21 @@ class SectionDeployEnv(DeploymentEpisodes):
     def t_s(self) -> torch.Tensor:
         return self.episode_length_buf.to(torch.float32) * self.dt
 
+    def measured(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """phi and phidot as the sensors give them (with the mismatch's noise of this step)."""
+        if self.draws is None or not self.mismatch.noisy:
+            return self.phi, self.phidot
+        return self.phi + self.noise[:, 0], self.phidot + self.noise[:, 1]
+
+    def _draw_noise(self) -> None:
+        mm = self.mismatch
+        z = torch.randn(self.num_envs, 2, generator=self.generator, device=self.device)
+        self.noise.copy_(z * torch.tensor([mm.phi_noise_rad, mm.phidot_noise_rad_s], device=self.device))
+
     def get_observations(self) -> TensorDict:
         t = self.t_s
-        policy = torch.stack([self.phi, self.phidot, t] if self.actor_time else [self.phi, self.phidot], dim=-1)
+        phi, phidot = self.measured()
+        policy = torch.stack([phi, phidot, t] if self.actor_time else [phi, phidot], dim=-1)
         critic = [self.phi, self.phidot, t / self.geometry.episode_s]
         if self.critic_friction:  # privileged: the return depends on it, the actor must not see it
             critic.append(self.friction * CRITIC_FRICTION_SCALE)
@@ -146,7 +228,10 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     def step(self, actions: torch.Tensor):
         u_n = torch.clamp(actions[:, 0], 0.0, 1.0)
-        self.torque.copy_(u_n * self.geometry.u_max_nm)
+        if self.draws is None:
+            self.torque.copy_(u_n * self.geometry.u_max_nm)
+        else:
+            self._actuate(u_n)
         was_latched = self.latched_i32 != 0
         section.step(self.model, self.state, self.control)
         self.episode_length_buf += 1
@@ -164,7 +249,15 @@ class SectionDeployEnv(DeploymentEpisodes):
             extras["log"] = self.episode_statistics(full)
         if self.auto_reset:
             self._reset(time_outs)
+        if self.draws is not None and self.mismatch.noisy:
+            self._draw_noise()
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def _actuate(self, u_n: torch.Tensor) -> None:
+        """The torque a real drive delivers: scaled by the drawn torque limit, one period late where delayed."""
+        command = u_n * (self.geometry.u_max_nm * self.draws.torque_scale)
+        self.torque.copy_(torch.where(self.draws.delayed, self.command_prev, command))
+        self.command_prev.copy_(command)
 
     def episode_statistics(self, done: torch.Tensor) -> dict:
         """Latch time, latch velocity and success over the envs that finish now."""

@@ -10,8 +10,15 @@ T = m/6 (|vP|^2 + vP.vQ + |vQ|^2)), u >= 0 the equal torque at the three V hinge
 viscous friction coefficient of each hinge. The hinges latch, perfectly plastic, when phi
 reaches phi_d = pi.
 
-In Newton's manner the data are plain: a `SectionModel` (constants and per-env friction), a
-`SectionState` (per-env phi, phidot, latch record), a `SectionControl` (per-env torque), and
+The friction term is the sum of the three hinges' viscous torques weighted by their rates: the
+top and bottom V hinges turn at phidot, the diagonal V hinge at psi' phidot, so with per-hinge
+coefficients it is -(c_top + c_bottom + c_diag psi'^2) phidot. Only the sum c_top + c_bottom
+enters (both hinges turn alike); `friction_nms` is their mean c and the diagonal hinge's
+difference c_diag - c is a second per-env array (zero when the hinges are alike). The rod masses
+enter only through m_0, m_1, m_2 of M(phi) (see `inertia_coefficients`), also per env.
+
+In Newton's manner the data are plain: a `SectionModel` (constants, per-env friction and rod
+masses), a `SectionState` (per-env phi, phidot, latch record), a `SectionControl` (per-env torque), and
 `step()` advances a state by one control period with `substeps` RK4 steps (section.toml: 1; a
 fast fold is split further). Every array is a Warp array: `wp.to_torch` views it with no copy.
 Everything runs in float32 or float64.
@@ -52,9 +59,11 @@ def _build(dtype):
         # M(phi) = m_0 + m_1 w'^2 + m_2 w^2 w'^2 / g^2 [kg m^2], from the half rod masses m_h
         # (horizontal), m_d (diagonal) and the vertical's m_v: m_0 = m_h a^2 / 3,
         # m_1 = m_h + m_v + 2 m_d / 3, m_2 = m_d / 24
+        # (the struct's values are one env's: the kernels copy it and set them from the per-env arrays)
         m_0: dtype
         m_1: dtype
         m_2: dtype
+        dc_diag: dtype  # c_diag - c: the diagonal V hinge's friction less the top and bottom's mean [N m s]
         phi_latch: dtype  # phi_d [rad]
         dt_sub: dtype  # substep [s]
         control_dt: dtype  # control period [s]
@@ -91,7 +100,12 @@ def _build(dtype):
     def acceleration(phi: dtype, phidot: dtype, torque: dtype, friction: dtype, p: Params) -> dtype:
         m, dm, dpsi = inertia_terms(phi, p)
         q_u = torque * (dtype(2.0) + dpsi)
-        q_f = -friction * (dtype(2.0) + dpsi * dpsi) * phidot
+        # c (2 + psi'^2) with the diagonal hinge's difference added only where there is one, so
+        # that alike hinges compute exactly what a single coefficient does
+        c_rate = friction * (dtype(2.0) + dpsi * dpsi)
+        if p.dc_diag != dtype(0.0):
+            c_rate = c_rate + p.dc_diag * dpsi * dpsi
+        q_f = -c_rate * phidot
         return (q_u + q_f - dtype(0.5) * dm * phidot * phidot) / m
 
     @wp.func
@@ -111,10 +125,25 @@ def _build(dtype):
             phidot + sixth * (k1v + dtype(2.0) * k2v + dtype(2.0) * k3v + k4v),
         )
 
+    @wp.func
+    def env_params(p: Params, i: int, m_0: wp.array(dtype=dtype), m_1: wp.array(dtype=dtype),
+                   m_2: wp.array(dtype=dtype), dc_diag: wp.array(dtype=dtype)):
+        """Env i's copy of the constants; an array of length 1 is shared by every env."""
+        q = p
+        q.m_0 = m_0[wp.min(i, m_0.shape[0] - 1)]
+        q.m_1 = m_1[wp.min(i, m_1.shape[0] - 1)]
+        q.m_2 = m_2[wp.min(i, m_2.shape[0] - 1)]
+        q.dc_diag = dc_diag[wp.min(i, dc_diag.shape[0] - 1)]
+        return q
+
     @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def step_kernel(
-        p: Params,
+        p_shared: Params,
         friction_nms: wp.array(dtype=dtype),
+        m_0: wp.array(dtype=dtype),
+        m_1: wp.array(dtype=dtype),
+        m_2: wp.array(dtype=dtype),
+        dc_diag_nms: wp.array(dtype=dtype),
         torque_nm: wp.array(dtype=dtype),
         phi_rad: wp.array(dtype=dtype),
         phidot_rad_s: wp.array(dtype=dtype),
@@ -128,6 +157,7 @@ def _build(dtype):
         step_count[i] = k + 1
         if latched[i] != 0:
             return
+        p = env_params(p_shared, i, m_0, m_1, m_2, dc_diag_nms)
         u = wp.max(torque_nm[i], dtype(0.0))  # a cable can only pull
         c = friction_nms[i]
         x = phi_rad[i]
@@ -185,9 +215,11 @@ def _build(dtype):
         phidot_latch_rad_s[i] = dtype(0.0)
 
     @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
-    def inertia_kernel(p: Params, phi: wp.array(dtype=dtype), out: wp.array2d(dtype=dtype)):
+    def inertia_kernel(p_shared: Params, env: int, m_0: wp.array(dtype=dtype), m_1: wp.array(dtype=dtype),
+                       m_2: wp.array(dtype=dtype), dc_diag_nms: wp.array(dtype=dtype),
+                       phi: wp.array(dtype=dtype), out: wp.array2d(dtype=dtype)):
         i = wp.tid()
-        m, dm, dpsi = inertia_terms(phi[i], p)
+        m, dm, dpsi = inertia_terms(phi[i], env_params(p_shared, env, m_0, m_1, m_2, dc_diag_nms))
         out[i, 0] = m
         out[i, 1] = dm
         out[i, 2] = dpsi
@@ -197,28 +229,49 @@ def _build(dtype):
 
 @dataclass
 class SectionModel:
-    """Constants of the section and the per-env friction coefficients [N m s]."""
+    """Constants of the section and its per-env parameters.
+
+    `friction_nms`: per env, the mean viscous friction c of the top and bottom V hinges [N m s];
+    `diag_friction_delta_nms`: c_diag - c, the diagonal V hinge's difference; `inertia_m0_kgm2`,
+    `inertia_m1_kg`, `inertia_m2_kg`: M(phi)'s coefficients from the rod masses
+    (`inertia_coefficients`). Each of the last four has one value per env, or one value shared
+    by every env (length 1: the nominal section, which costs the kernel no memory traffic).
+    """
 
     geometry: SectionGeometry
     friction_nms: wp.array
     dtype: type
     device: str
+    diag_friction_delta_nms: wp.array = None
+    inertia_m0_kgm2: wp.array = None
+    inertia_m1_kg: wp.array = None
+    inertia_m2_kg: wp.array = None
+
+    def __post_init__(self):
+        shared = lambda v: _as_array([v], 1, self.dtype, self.device, "model parameter")  # noqa: E731
+        if self.diag_friction_delta_nms is None:
+            self.diag_friction_delta_nms = shared(0.0)
+        if self.inertia_m0_kgm2 is None:
+            m = inertia_coefficients(self.geometry)
+            self.inertia_m0_kgm2, self.inertia_m1_kg, self.inertia_m2_kg = (shared(v) for v in m)
 
     @property
     def num_envs(self) -> int:
         return self.friction_nms.shape[0]
 
+    def env_arrays(self) -> list:
+        return [self.inertia_m0_kgm2, self.inertia_m1_kg, self.inertia_m2_kg, self.diag_friction_delta_nms]
+
     def params(self):
+        """The shared constants (the kernels take m_0, m_1, m_2 and dc_diag from `env_arrays`)."""
         g = self.geometry
         Params = _build(self.dtype)[0]
         p = Params()
         p.a = g.horizontal_half_m
         p.h = g.height_m
         p.k_diag = g.diagonal_half_m**2 - g.height_m**2 / 4.0 - g.horizontal_half_m**2
-        m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
-        p.m_0 = m_h * g.horizontal_half_m**2 / 3.0
-        p.m_1 = m_h + m_v + 2.0 * m_d / 3.0
-        p.m_2 = m_d / 24.0
+        p.m_0, p.m_1, p.m_2 = inertia_coefficients(g)
+        p.dc_diag = 0.0
         p.phi_latch = g.phi_latch_rad
         p.dt_sub = g.control_dt_s / g.substeps
         p.control_dt = g.control_dt_s
@@ -227,6 +280,60 @@ class SectionModel:
         p.latch_zone = 0.2
         p.fine_dphi = 0.03 * math.sqrt(p.k_diag) / g.horizontal_half_m
         return p
+
+
+def rod_mass_weights(geometry: SectionGeometry) -> np.ndarray:
+    """W, shape (3, 8), float64: (m_0, m_1, m_2) of M(phi) = W @ f for rod mass factors f (ROD_NAMES order).
+
+    M(phi) = m_0 + m_1 w'^2 + m_2 w^2 w'^2 / g^2 is linear in the rod masses. Per rod, from
+    T = m/6 (|vP|^2 + vP.vQ + |vQ|^2) with |v_Ht|^2 = a^2/4 and v_B1 = w' (at phidot = 1): a
+    horizontal half from the fixed left vertical to its V hinge gives m a^2/12, one from the V
+    hinge to the moving right vertical m a^2/12 + m w'^2/2, the right vertical m w'^2, the
+    diagonal halves m/3 |v_Hd|^2 = m/3 (w'^2/4 + w^2 w'^2 / (16 g^2)), the upper one (to the
+    moving vertical) plus m w'^2/2. The left vertical is fixed and adds nothing.
+    """
+    g = geometry
+    m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
+    a2 = g.horizontal_half_m**2
+    w = np.zeros((3, len(ROD_NAMES)))
+    col = {name: k for k, name in enumerate(ROD_NAMES)}
+    for name in ("top_left", "top_right", "bottom_left", "bottom_right"):
+        w[0, col[name]] = m_h * a2 / 12.0
+    w[1, col["top_right"]] = w[1, col["bottom_right"]] = m_h / 2.0
+    w[1, col["vertical_right"]] = m_v
+    w[1, col["diagonal_lower"]] = m_d / 12.0
+    w[1, col["diagonal_upper"]] = m_d / 12.0 + m_d / 2.0
+    w[2, col["diagonal_lower"]] = w[2, col["diagonal_upper"]] = m_d / 48.0
+    return w
+
+
+def inertia_coefficients(geometry: SectionGeometry, rod_mass_factors=None):
+    """(m_0, m_1, m_2) of M(phi), float64: the nominal rods' (as the kernels always computed them),
+    or, given each rod's mass over its nominal mass, shape (..., 8) in ROD_NAMES order,
+    `rod_mass_weights(geometry) @ f` with results of shape (...)."""
+    g = geometry
+    if rod_mass_factors is None:
+        m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
+        return m_h * g.horizontal_half_m**2 / 3.0, m_h + m_v + 2.0 * m_d / 3.0, m_d / 24.0
+    f = np.asarray(rod_mass_factors, dtype=np.float64)
+    if f.shape[-1:] != (len(ROD_NAMES),):
+        raise ValueError(f"rod_mass_factors must have {len(ROD_NAMES)} columns (ROD_NAMES), got shape {f.shape}")
+    bad = ~np.isfinite(f) | (f <= 0.0)
+    if bad.any():
+        raise ValueError(f"rod_mass_factors must be finite and > 0, got {f[bad][0]}")
+    return combine_rod_masses(rod_mass_weights(g), f)
+
+
+def combine_rod_masses(weights, factors):
+    """(m_0, m_1, m_2) = weights @ factors over the last axis, summed rod by rod in ROD_NAMES order
+    (numpy or torch; the same order for every env, so an env's values do not depend on the batch)."""
+    out = []
+    for k in range(3):
+        acc = factors[..., 0] * float(weights[k, 0])
+        for j in range(1, len(ROD_NAMES)):
+            acc = acc + factors[..., j] * float(weights[k, j])
+        out.append(acc)
+    return tuple(out)
 
 
 @dataclass
@@ -259,17 +366,45 @@ def _as_array(values, n, dtype, device, name):
     return wp.array(arr.astype(wp.dtype_to_numpy(dtype)), dtype=dtype, device=device)
 
 
+def _rows(values, n, k, name):
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.shape not in ((k,), (1, k), (n, k)):
+        raise ValueError(f"{name} must have shape ({n}, {k}) or ({k},), got {arr.shape}")
+    return np.broadcast_to(arr, (n, k))
+
+
 def make_model(geometry: SectionGeometry, num_envs: int, friction_nms=0.001,
-               dtype=wp.float32, device: str = "cpu") -> SectionModel:
-    """A model of `num_envs` sections; `friction_nms` is a scalar or one value per env."""
+               dtype=wp.float32, device: str = "cpu", hinge_friction_nms=None,
+               rod_mass_factors=None) -> SectionModel:
+    """A model of `num_envs` sections.
+
+    `friction_nms`: c at each of the three V hinges, a scalar or one value per env. Or
+    `hinge_friction_nms` in its place: per env (top, diagonal, bottom) hinge coefficients, shape
+    (num_envs, 3) or (3,). `rod_mass_factors`: None (nominal) or each rod's mass over its nominal
+    mass, shape (num_envs, 8) or (8,), in ROD_NAMES order.
+    """
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    delta = None
+    if hinge_friction_nms is not None:
+        hinges = _rows(hinge_friction_nms, num_envs, 3, "hinge_friction_nms")
+        bad = ~np.isfinite(hinges) | (hinges < 0.0)
+        if bad.any():
+            raise ValueError(f"hinge_friction_nms must be finite and >= 0, got {hinges[bad][0]}")
+        friction_nms = 0.5 * (hinges[:, 0] + hinges[:, 2])
+        delta = _as_array(hinges[:, 1] - friction_nms, num_envs, dtype, device, "hinge_friction_nms")
     friction = np.broadcast_to(np.asarray(friction_nms, dtype=np.float64), (num_envs,))
     bad = ~np.isfinite(friction) | (friction < 0.0)
     if bad.any():
         raise ValueError(f"friction_nms must be finite and >= 0, got {friction[bad][0]}")
+    inertia = {}
+    if rod_mass_factors is not None:
+        factors = _rows(rod_mass_factors, num_envs, len(ROD_NAMES), "rod_mass_factors")
+        m = inertia_coefficients(geometry, factors)
+        inertia = {k: _as_array(v, num_envs, dtype, device, "rod_mass_factors")
+                   for k, v in zip(("inertia_m0_kgm2", "inertia_m1_kg", "inertia_m2_kg"), m)}
     return SectionModel(geometry, _as_array(friction, num_envs, dtype, device, "friction_nms"),
-                        dtype, device)
+                        dtype, device, diag_friction_delta_nms=delta, **inertia)
 
 
 def make_state(model: SectionModel, phi0_rad=None) -> SectionState:
@@ -299,7 +434,8 @@ def step(model: SectionModel, state: SectionState, control: SectionControl) -> N
     """Advance every env by one control period, in place (capturable in a CUDA graph)."""
     kernel = _build(model.dtype)[1]
     wp.launch(kernel, dim=model.num_envs,
-              inputs=[model.params(), model.friction_nms, control.torque_nm, *state.arrays()],
+              inputs=[model.params(), model.friction_nms, *model.env_arrays(), control.torque_nm,
+                      *state.arrays()],
               device=model.device)
 
 
@@ -310,13 +446,14 @@ def reset(model: SectionModel, state: SectionState, mask: wp.array, phi0_rad: wp
               device=model.device)
 
 
-def inertia_terms(model: SectionModel, phi_rad) -> np.ndarray:
-    """[M, dM/dphi, dpsi/dphi] at each angle of `phi_rad`, shape (n, 3) (for checks and plots)."""
+def inertia_terms(model: SectionModel, phi_rad, env: int = 0) -> np.ndarray:
+    """[M, dM/dphi, dpsi/dphi] of env `env` at each angle of `phi_rad`, shape (n, 3) (for checks and plots)."""
     kernel = _build(model.dtype)[3]
     phi = wp.array(np.asarray(phi_rad, dtype=wp.dtype_to_numpy(model.dtype)).ravel(),
                    dtype=model.dtype, device=model.device)
     out = wp.zeros((phi.shape[0], 3), dtype=model.dtype, device=model.device)
-    wp.launch(kernel, dim=phi.shape[0], inputs=[model.params(), phi, out], device=model.device)
+    wp.launch(kernel, dim=phi.shape[0], inputs=[model.params(), int(env), *model.env_arrays(), phi, out],
+              device=model.device)
     return out.numpy()
 
 

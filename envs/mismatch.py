@@ -1,0 +1,165 @@
+"""What differs between the model and a real truss: randomized per env, in training and evaluation.
+
+A case file's optional `[mismatch]` table (every key off by default, so a case without one trains
+and evaluates exactly as before) sets the ranges that each env draws from at every reset:
+
+| key | draw per env and episode |
+|---|---|
+| `rod_mass_frac` f | each of the 8 rods' mass x U(1 - f, 1 + f), independently |
+| `phi0_deg` [lo, hi] | the initial fold angle, U(lo, hi) deg |
+| `friction_nms` [lo, hi] | the hinge friction c, U(lo, hi) N m s (`--friction-curriculum` replaces it) |
+| `hinge_friction_frac` f | each of the three V hinges' friction c x U(1 - f, 1 + f), independently |
+| `phi_noise_rad` s | the measured phi = phi + N(0, s^2), fresh at every control step |
+| `phidot_noise_rad_s` s | the measured phidot = phidot + N(0, s^2), fresh at every control step |
+| `delay_probability` p | with probability p the torque lags the command by one control period |
+| `torque_limit_frac` f | u = u_max (1 + U(-f, f)) clip(a, 0, 1): the delivered torque's scale |
+
+Only the policy's observation is noisy; the critic sees the true state. `EVAL_AXES` are the
+evaluation's axes (`truss-eval --mismatch AXIS`), each a `Mismatch` on its own; "all" is every
+axis at once. Nothing here imports the env: `envs.section_env` applies what this module draws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+
+from kernels.configfile import ConfigError, Field, check_value
+from kernels.section import ROD_NAMES
+
+MISMATCH_SCHEMA = {
+    "rod_mass_frac": Field(float, low=0.0, high=0.5, required=False, default=0.0),
+    "phi0_deg": Field(list, required=False, default=None),
+    "friction_nms": Field(list, required=False, default=None),
+    "hinge_friction_frac": Field(float, low=0.0, high=0.9, required=False, default=0.0),
+    "phi_noise_rad": Field(float, low=0.0, required=False, default=0.0),
+    "phidot_noise_rad_s": Field(float, low=0.0, required=False, default=0.0),
+    "delay_probability": Field(float, low=0.0, high=1.0, required=False, default=0.0),
+    "torque_limit_frac": Field(float, low=0.0, high=0.5, required=False, default=0.0),
+}
+
+# A 12-bit absolute encoder's quantization noise, q / sqrt(12) with q = 2 pi / 4096, and that of
+# its rate differenced over one 0.05 s control period, sqrt(2) sigma / dt (docs/robustness.md).
+ENCODER12_PHI_NOISE_RAD = 2.0 * math.pi / 4096 / math.sqrt(12.0)
+ENCODER12_PHIDOT_NOISE_RAD_S = math.sqrt(2.0) * ENCODER12_PHI_NOISE_RAD / 0.05
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """The ranges of one `[mismatch]` table (see the module docstring); the default is none."""
+
+    rod_mass_frac: float = 0.0
+    phi0_deg: tuple[float, float] | None = None
+    friction_nms: tuple[float, float] | None = None
+    hinge_friction_frac: float = 0.0
+    phi_noise_rad: float = 0.0
+    phidot_noise_rad_s: float = 0.0
+    delay_probability: float = 0.0
+    torque_limit_frac: float = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        return self != Mismatch()
+
+    @property
+    def noisy(self) -> bool:
+        return self.phi_noise_rad > 0.0 or self.phidot_noise_rad_s > 0.0
+
+    def phi0_range_rad(self):
+        return None if self.phi0_deg is None else tuple(math.radians(v) for v in self.phi0_deg)
+
+    def combine(self, other: "Mismatch") -> "Mismatch":
+        """Every range of both (the other's where both set one)."""
+        return dataclasses.replace(self, **{f.name: getattr(other, f.name) for f in dataclasses.fields(other)
+                                            if getattr(other, f.name) != f.default})
+
+    def as_dict(self) -> dict:
+        return {f.name: (list(v) if isinstance(v, tuple) else v)
+                for f in dataclasses.fields(self) if (v := getattr(self, f.name)) != f.default}
+
+
+def _range(where: str, value, low: float, high: float, unit: str):
+    if value is None:
+        return None
+    if len(value) != 2 or not (low <= value[0] <= value[1] <= high):
+        raise ConfigError(f"{where} must be [low, high] with {low:g} <= low <= high <= {high:g} {unit}, got {value!r}")
+    return (float(value[0]), float(value[1]))
+
+
+def from_table(table: dict | None, source: str = "[mismatch]") -> Mismatch:
+    """A `Mismatch` from a validated or raw `[mismatch]` table (unknown keys and bad values refused)."""
+    table = table or {}
+    values = {}
+    for key, value in table.items():
+        if key not in MISMATCH_SCHEMA:
+            raise ConfigError(f"{source}: unknown key mismatch.{key} (known: {', '.join(MISMATCH_SCHEMA)})")
+        values[key] = value if value is None else check_value(f"{source}: mismatch.{key}", value, MISMATCH_SCHEMA[key])
+    values["phi0_deg"] = _range(f"{source}: mismatch.phi0_deg", values.get("phi0_deg"), 0.5, 170.0, "deg")
+    values["friction_nms"] = _range(f"{source}: mismatch.friction_nms", values.get("friction_nms"), 0.0, 1.0, "N m s")
+    return Mismatch(**{k: v for k, v in values.items() if v is not None})
+
+
+# The evaluation's axes: the ranges of issue 15 (friction per hinge and sensor noise: choices,
+# docs/robustness.md). Delay: every draw lags (a structure has the delay or not; with it is the test).
+EVAL_AXES = {
+    "mass": Mismatch(rod_mass_frac=0.1),
+    "phi0": Mismatch(phi0_deg=(5.0, 15.0)),
+    "friction": Mismatch(friction_nms=(0.0003, 0.002)),
+    "hinge-friction": Mismatch(hinge_friction_frac=0.5),
+    "noise": Mismatch(phi_noise_rad=ENCODER12_PHI_NOISE_RAD, phidot_noise_rad_s=ENCODER12_PHIDOT_NOISE_RAD_S),
+    "delay": Mismatch(delay_probability=1.0),
+    "torque-limit": Mismatch(torque_limit_frac=0.1),
+}
+
+
+def axis(name: str) -> Mismatch:
+    """An evaluation axis by name, or "all" of them together."""
+    if name == "all":
+        out = Mismatch()
+        for m in EVAL_AXES.values():
+            out = out.combine(m)
+        return out
+    if name not in EVAL_AXES:
+        raise ConfigError(f"unknown mismatch axis {name!r} (known: all, {', '.join(EVAL_AXES)})")
+    return EVAL_AXES[name]
+
+
+class Draws:
+    """Per-env draws of the physical mismatches (masses, hinge factors, torque scale, delay)."""
+
+    def __init__(self, mismatch: Mismatch, num_envs: int, device):
+        self.m = mismatch
+        ones = lambda *shape: torch.ones(*shape, dtype=torch.float64, device=device)  # noqa: E731
+        self.rod_mass_factors = ones(num_envs, len(ROD_NAMES))  # ROD_NAMES order
+        self.hinge_factors = ones(num_envs, 3)  # top, diagonal, bottom
+        self.torque_scale = torch.ones(num_envs, device=device)
+        self.delayed = torch.zeros(num_envs, dtype=torch.bool, device=device)
+
+    def draw(self, done: torch.Tensor, generator: torch.Generator) -> None:
+        """New draws for the envs where `done`, in a fixed order (reproducible from the env's seed)."""
+        n = int(done.sum())
+        dev = done.device
+
+        def spread(frac, *shape):
+            u = torch.rand(*shape, generator=generator, device=dev, dtype=torch.float64)
+            return 1.0 + frac * (2.0 * u - 1.0)
+
+        if self.m.rod_mass_frac:
+            self.rod_mass_factors[done] = spread(self.m.rod_mass_frac, n, len(ROD_NAMES))
+        if self.m.hinge_friction_frac:
+            self.hinge_factors[done] = spread(self.m.hinge_friction_frac, n, 3)
+        if self.m.torque_limit_frac:
+            self.torque_scale[done] = spread(self.m.torque_limit_frac, n).to(self.torque_scale.dtype)
+        if self.m.delay_probability:
+            p = self.m.delay_probability
+            self.delayed[done] = torch.rand(n, generator=generator, device=dev) < p if p < 1.0 else True
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k).clone() for k in ("rod_mass_factors", "hinge_factors", "torque_scale", "delayed")}
+
+    def load_state_dict(self, saved: dict) -> None:
+        for k, v in saved.items():
+            getattr(self, k).copy_(v)
