@@ -3,6 +3,8 @@
     truss-eval --policy RUNDIR/exported/policy.pt --friction-nms 0.0005,0.001,0.0015
                [--plots DIR] [--json FILE] [--mcap FILE [--mcap-envs 0,1]] [--device cpu]
     truss-eval --structure ring --sections 24 --policy P ...     (the full ring)
+    truss-eval --policy P|--baseline B --mismatch AXIS [--draws 1000] [--seed 0] [--json F]
+                                                  (random model-to-real mismatches: train/robustness.py)
 
 For each friction: latch time, latch velocity, peak torque and control energy (the work of the
 three hinge torques). --plots writes what the paper plots: phi and phidot against time, the
@@ -58,7 +60,7 @@ def file_sha256(path) -> str:
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="exported TorchScript policy (policy.json beside it)")
+    p.add_argument("--policy", default=None, help="exported TorchScript policy (policy.json beside it)")
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--sections", type=int, default=24, help="ring: number of sections")
     p.add_argument("--friction-nms", default="0.0005,0.001,0.0015", help="comma-separated frictions [N m s]")
@@ -68,11 +70,20 @@ def _parse(argv):
     p.add_argument("--mcap", default=None, help="log the evaluated rollouts to this MCAP file")
     p.add_argument("--mcap-envs", default="0", help="indices of the evaluated envs (frictions) to log")
     p.add_argument("--ring-policy", default=None, help="ring: a ring-trained policy to compare")
+    from train import robustness
+
+    robustness.add_arguments(p)
     return p.parse_args(argv)
 
 
 def _body(argv):
     args = _parse(argv)
+    from train import robustness
+
+    if robustness.wanted(args):
+        return robustness.main_robustness(args)
+    if args.policy is None:
+        raise UsageError("--policy is required")
     frictions = parse_float_list(args.friction_nms, "--friction-nms")
     if min(frictions) < 0:
         raise UsageError(f"--friction-nms must be >= 0, got {min(frictions)!r}")

@@ -1,0 +1,131 @@
+"""The classical baselines (train/baselines.py) and the evaluation over draws (truss-eval --mismatch).
+
+A controller maps the measured (phi, phidot, t) of a batch of envs to the torque it asks for;
+the open-loop schedule ignores the sensors, the tracking controllers follow the paper's
+parabolic profile with the model's inverse dynamics, told the true friction or not.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from envs import mismatch as mm
+from envs.cases import load_case
+from envs.evaluate import evaluate_draws
+from kernels.geometry import load_section
+from train import baselines as B
+from train import evaluate as truss_eval
+from train.rollout import rollout_section
+
+G = load_section()
+CASE = load_case(3)
+
+
+def at_friction(c):
+    return mm.Mismatch(friction_nms=(c, c))
+
+
+def test_reference_crosses_phi_d_at_t_d_at_the_chosen_velocity():
+    phi0 = torch.tensor([G.phi0_rad, 0.1, 0.25], dtype=torch.float64)
+    amp, t_end = B.crossing_profile(phi0, G.phi_latch_rad, 10.0, 0.02)
+    s = 10.0 / t_end
+    assert torch.allclose(phi0 + amp * (3 * s**2 - 2 * s**3), torch.full_like(phi0, G.phi_latch_rad), atol=1e-12)
+    assert torch.allclose(6 * amp * s * (1 - s) / t_end, torch.full_like(phi0, 0.02), rtol=1e-9)
+
+
+@pytest.mark.parametrize("c", [0.0005, 0.001, 0.0015])
+def test_tracking_told_the_friction_latches_at_10_s_gently(c):
+    r = evaluate_draws(B.Tracking(G, friction="true"), CASE, at_friction(c), draws=1)
+    assert r.latched[0]
+    assert abs(r.t_latch_s[0] - 10.0) < 0.05 and r.latch_velocity_rad_s[0] < 0.03
+
+
+def test_tracking_not_told_assumes_the_nominal_friction():
+    # at the nominal friction both are the same controller; away from it only the told one keeps 10 s
+    same = [evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.001), draws=1).t_latch_s[0]
+            for n in ("tracking-true", "tracking-nominal")]
+    assert same[0] == same[1]
+    told, blind = (evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.002), draws=1).t_latch_s[0]
+                   for n in ("tracking-true", "tracking-nominal"))
+    assert abs(told - 10.0) < abs(blind - 10.0)
+
+
+def test_tracking_is_told_each_hinges_friction():
+    env_mismatch = mm.Mismatch(hinge_friction_frac=0.5)
+    ctrl = B.Tracking(G, friction="true")
+    evaluate_draws(ctrl, CASE, env_mismatch, draws=8, seed=2)
+    assert not torch.allclose(ctrl.hinges[:, 0], ctrl.hinges[:, 1])
+
+
+def test_open_loop_replays_its_schedule_as_truss_rollout_does():
+    torque = np.concatenate([np.full(20, G.u_max_nm), np.full(280, 0.05 * G.u_max_nm)])
+    r = evaluate_draws(B.OpenLoop(torque, G.control_dt_s), CASE, mm.Mismatch(), draws=1)
+    ref = rollout_section(torque, 0.001, geometry=G)  # float64, the env float32
+    assert r.t_latch_s[0] == pytest.approx(ref["t_latch_s"], abs=1e-3)
+    assert r.latch_velocity_rad_s[0] == pytest.approx(ref["phidot_latch_rad_s"], rel=1e-3)
+
+
+def test_open_loop_ignores_the_sensors():
+    torque = B.read_schedule(B.OPEN_LOOP_FILE)
+    quiet = evaluate_draws(B.OpenLoop(torque, G.control_dt_s), CASE, mm.Mismatch(), draws=4)
+    noisy = evaluate_draws(B.OpenLoop(torque, G.control_dt_s), CASE, mm.axis("noise"), draws=4)
+    np.testing.assert_array_equal(quiet.t_latch_s, noisy.t_latch_s)
+
+
+def test_committed_open_loop_schedule_latches_the_nominal_section_at_10_s():
+    r = evaluate_draws(B.make_controller("open-loop", G), CASE, mm.Mismatch(), draws=1)
+    assert r.latched[0] and abs(r.t_latch_s[0] - 10.0) < 1e-3
+    assert r.latch_velocity_rad_s[0] == pytest.approx(0.02, rel=0.02)
+
+
+def test_optimizer_meets_the_latch_time_and_velocity():
+    r = B.optimize_open_loop(G, 0.01, maxiter=40)
+    assert abs(r["t_latch_s"] - 10.0) < 1e-4
+    assert r["latch_velocity_rad_s"] == pytest.approx(0.01, rel=1e-3)
+    assert r["torque_nm"].min() >= 0.0 and r["torque_nm"].max() <= G.u_max_nm
+
+
+def test_policy_controller_feeds_the_policy_its_inputs():
+    seen = []
+
+    def module(obs):
+        seen.append(obs.shape[1])
+        return torch.full((obs.shape[0], 1), 2.0)  # clipped to 1: full torque
+
+    ctrl = B.PolicyController(module, ["phi_rad", "phidot_rad_s"], G.u_max_nm)
+    u = ctrl(torch.zeros(3, 3))
+    assert seen == [2] and torch.allclose(u, torch.full((3,), G.u_max_nm))
+
+
+# --- the command line --------------------------------------------------------------------------
+def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert truss_eval.main(["--baseline", "tracking-true", "--mismatch", "friction,delay", "--draws", "16",
+                            "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "friction" in text and "delay" in text and "success" in text
+    data = json.loads(out.read_text())
+    assert data["draws"] == 16 and data["seed"] == 0 and set(data["axes"]) == {"friction", "delay"}
+    axis = data["axes"]["friction"]
+    assert axis["ranges"] == {"friction_nms": [0.0003, 0.002]}
+    assert 0.0 <= axis["success_rate"] <= 1.0 and axis["draws"] == 16
+    assert 0.0003 <= axis["worst_draw"]["friction_nms"] <= 0.002
+    assert "machine" in data and "date" in data
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--baseline", "pid", "--mismatch", "all"], "unknown baseline 'pid'"),
+    (["--baseline", "open-loop", "--mismatch", "gravity"], "unknown axis 'gravity'"),
+    (["--baseline", "open-loop", "--mismatch", "all", "--draws", "0"], "--draws must be >= 1"),
+    (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
+    (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
+    (["--mismatch", "all"], "--policy or --baseline is required"),
+])
+def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):
+    out = tmp_path / "r.json"
+    assert truss_eval.main([*argv, "--json", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "\n" not in err
+    assert not out.exists()

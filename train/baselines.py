@@ -1,0 +1,338 @@
+"""Classical baselines for the section, as controllers of the robustness evaluation.
+
+A controller maps the measured observation, a batch [n, 3] = (phi_rad, phidot_rad_s, t_s), to
+the hinge torque it asks for [N m], shape [n]; one with a `reset(env)` method is given the env
+before the episode (envs.evaluate.evaluate_draws). Three baselines and the learned policy:
+
+- `OpenLoop`: a torque schedule on the 0.05 s control grid that ignores the sensors;
+  `optimize_open_loop()` finds, for the nominal section, the one that latches at 10 s at a given
+  latch velocity with the least sum of squared torques (scipy SLSQP, torques in [0, u_max], the
+  latch time and velocity equality constraints). The lowest latch velocity has no minimum (any
+  creep speed can be held against the friction with a positive torque):
+  `lowest_latch_velocity()` walks the target down to show it.
+- `Tracking`: the paper's parabolic profile, tracked by computed torque: feedforward from the
+  model's inverse dynamics, M(phi_r) phiddot_r + 1/2 M'(phi_r) phidot_r^2 + friction, over
+  (2 + psi'), plus PD feedback scaled by the same inertia. `friction="true"` is told each
+  draw's hinge frictions (tracking-true), a number is the friction it assumes (tracking-nominal:
+  the case's 0.001 N m s). Its model's rod masses are the nominal ones.
+- `PolicyController`: an exported policy (u = u_max clip(a, 0, 1)).
+
+    python3 -m train.baselines optimize --v-latch 0.02 --out assets/baselines/open_loop_nominal.csv
+    python3 -m train.baselines optimize --v-latch V2 --start THAT.csv --out ...   (walking V down)
+    python3 -m train.baselines sweep [--json F]
+
+writes the optimized open-loop schedule (`t_s,torque_nm`, the format of `truss-rollout
+--torque-csv`); `truss-eval --baseline open-loop` reads it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train.cli import UsageError, atomic_write, check_writable, run_main
+
+OPEN_LOOP_FILE = Path(__file__).resolve().parent.parent / "assets" / "baselines" / "open_loop_nominal.csv"
+BASELINES = ("open-loop", "tracking-true", "tracking-nominal")
+NOMINAL_FRICTION_NMS = 0.001  # the case-3 friction the nominal tracking controller assumes
+
+
+class PolicyController:
+    """An exported policy (TorchScript) as a controller; `inputs` are policy.json's input names."""
+
+    def __init__(self, module, inputs, u_max_nm: float):
+        names = ("phi_rad", "phidot_rad_s", "t_s")
+        self.columns = [names.index(k) for k in inputs]
+        self.module, self.u_max_nm = module, u_max_nm
+
+    def __call__(self, obs):
+        a = self.module(obs[:, self.columns]).reshape(-1)
+        return self.u_max_nm * torch.clamp(a, 0.0, 1.0)
+
+
+class OpenLoop:
+    """torque_nm[k] during control period k (from t = k dt), zero after the schedule ends."""
+
+    def __init__(self, torque_nm, control_dt_s: float):
+        self.torque = torch.as_tensor(np.asarray(torque_nm, dtype=np.float64), dtype=torch.float32)
+        self.dt = control_dt_s
+
+    def __call__(self, obs):
+        k = torch.round(obs[:, 2] / self.dt).long()
+        inside = k < self.torque.shape[0]
+        return torch.where(inside, self.torque[k.clamp(max=self.torque.shape[0] - 1)], torch.zeros(()))
+
+
+def read_schedule(path: str | Path) -> np.ndarray:
+    """The torques of a `t_s,torque_nm` CSV (one row per control period, from t = 0)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"open-loop schedule not found: {path}")
+    try:
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as err:
+        raise UsageError(f"{path}: not a t_s,torque_nm table ({err})") from None
+    if data.shape[1] != 2 or not np.all(np.isfinite(data)) or np.any(data[:, 1] < 0):
+        raise UsageError(f"{path}: expected two finite columns t_s,torque_nm with torques >= 0")
+    return data[:, 1]
+
+
+# --- the parabolic reference, ending in a latch at t_d at a chosen velocity ------------------------
+def crossing_profile(phi0_rad: torch.Tensor, phi_d_rad: float, t_d_s: float, v_latch_rad_s: float):
+    """(S, T) of phi_r(t) = phi0 + S (3 s^2 - 2 s^3), s = min(t/T, 1): the paper's parabolic
+    profile aimed a little past phi_d, so that it crosses phi_d at t_d at `v_latch_rad_s` (the
+    printed profile arrives at rest, which a tracking controller cannot latch at a set time).
+
+    With x = 1 - t_d/T: S (1 - 3x^2 + 2x^3) = phi_d - phi0 and 6 S (1 - x)^2 x / t_d = v_latch;
+    x by bisection (v grows with x on (0, 1/3)).
+    """
+    span = phi_d_rad - phi0_rad.double()
+    lo, hi = torch.zeros_like(span), torch.full_like(span, 1.0 / 3.0)
+    for _ in range(60):
+        x = 0.5 * (lo + hi)
+        s_amp = span / (1.0 - 3.0 * x * x + 2.0 * x ** 3)
+        v = 6.0 * s_amp * (1.0 - x) ** 2 * x / t_d_s
+        lo, hi = torch.where(v < v_latch_rad_s, x, lo), torch.where(v < v_latch_rad_s, hi, x)
+    x = 0.5 * (lo + hi)
+    return span / (1.0 - 3.0 * x * x + 2.0 * x ** 3), t_d_s / (1.0 - x)
+
+
+class Tracking:
+    """Computed-torque tracking of the parabolic profile from the measured phi0 (see the module)."""
+
+    def __init__(self, geometry, friction="true", omega_rad_s: float = 12.0, zeta: float = 1.0,
+                 v_latch_rad_s: float = 0.02):
+        import warp as wp
+
+        from kernels import section
+
+        self.g = geometry
+        self.friction = friction
+        self.kp, self.kd = omega_rad_s ** 2, 2.0 * zeta * omega_rad_s
+        self.v_latch = v_latch_rad_s
+        self.model = section.make_model(geometry, 1, 0.0, dtype=wp.float64)  # the nominal rod masses
+        self._inertia = section.inertia_terms
+        self.hinges = None
+        self.phi0 = None
+
+    def reset(self, env) -> None:
+        n = env.num_envs
+        if self.friction == "true":
+            self.hinges = env.hinge_friction_nms().double().cpu()
+        else:
+            self.hinges = torch.full((n, 3), float(self.friction), dtype=torch.float64)
+        self.phi0 = None
+
+    def _terms(self, phi):
+        out = self._inertia(self.model, phi.numpy())
+        return (torch.from_numpy(out[:, k].copy()) for k in range(3))
+
+    def __call__(self, obs):
+        obs = obs.double().cpu()
+        phi, phidot, t = obs[:, 0], obs[:, 1], obs[:, 2]
+        if self.phi0 is None:  # the first observation: at rest, the fold angle it starts from
+            self.phi0 = phi.clone()
+            self.amp, self.t_end = crossing_profile(self.phi0, self.g.phi_latch_rad, self.g.deploy_time_s, self.v_latch)
+            if self.hinges is None:
+                self.hinges = torch.full((phi.shape[0], 3), float(self.friction if self.friction != "true"
+                                                                   else NOMINAL_FRICTION_NMS), dtype=torch.float64)
+        # the reference at the middle of the coming hold period: the torque holds for all of it
+        tm = t + 0.5 * self.g.control_dt_s
+        s = torch.clamp(tm / self.t_end, max=1.0)
+        phi_r = self.phi0 + self.amp * (3 * s ** 2 - 2 * s ** 3)
+        v_r = 6 * self.amp * s * (1 - s) / self.t_end
+        a_r = torch.where(tm < self.t_end, 6 * self.amp * (1 - 2 * s) / self.t_end ** 2, torch.zeros(()))
+        phi_q = torch.clamp(phi_r, max=self.g.phi_latch_rad)
+        m, dm, dpsi = self._terms(phi_q)
+        c_rate = self.hinges[:, 0] + self.hinges[:, 2] + self.hinges[:, 1] * dpsi * dpsi
+        s_now = torch.clamp(t / self.t_end, max=1.0)
+        e = self.phi0 + self.amp * (3 * s_now ** 2 - 2 * s_now ** 3) - phi
+        e_dot = 6 * self.amp * s_now * (1 - s_now) / self.t_end - phidot
+        q = m * (a_r + self.kp * e + self.kd * e_dot) + 0.5 * dm * v_r * v_r + c_rate * v_r
+        u = q / (2.0 + dpsi)
+        return torch.clamp(u, 0.0, self.g.u_max_nm).float()
+
+
+# --- the open-loop optimum ----------------------------------------------------------------------
+class BatchRollout:
+    """Latch time and velocity of many torque schedules at once (the float64 section kernel)."""
+
+    def __init__(self, geometry, friction_nms: float, steps: int):
+        import warp as wp
+
+        import kernels  # noqa: F401
+        from kernels import section
+
+        self.S, self.wp, self.g, self.c, self.steps = section, wp, geometry, friction_nms, steps
+
+    def __call__(self, schedules: np.ndarray):
+        S, wp = self.S, self.wp
+        u = np.atleast_2d(schedules)
+        model = S.make_model(self.g, u.shape[0], self.c, dtype=wp.float64)
+        state, control = S.make_state(model), S.make_control(model)
+        for k in range(u.shape[1]):
+            control.torque_nm.assign(u[:, k])
+            S.step(model, state, control)
+        tl = state.t_latch_s.numpy()
+        # an unlatched schedule: "latches" late and fast in proportion to how far it stopped short
+        short = self.g.phi_latch_rad - state.phi_rad.numpy()
+        tl = np.where(tl > 0, tl, self.g.episode_s + 10.0 * short)
+        return tl, np.where(state.latched.numpy() != 0, state.phidot_latch_rad_s.numpy(), 1.0 + short)
+
+
+def optimize_open_loop(geometry, v_latch_rad_s: float = 0.02, friction_nms: float = NOMINAL_FRICTION_NMS,
+                       start_nm=None, horizon_s: float = 10.5, maxiter: int = 100, fd_step_nm: float = 1e-8) -> dict:
+    """Piecewise-constant torques u_k in [0, u_max] on the control grid up to `horizon_s` that latch
+    the nominal section at t_d at `v_latch_rad_s`, with the least sum of u_k^2 (SLSQP; the latch
+    time and velocity are equality constraints with forward-difference gradients from one batched
+    float64 kernel launch per control step). `start_nm`: the first guess (default: the nominal
+    tracking controller's torques).
+
+    "The lowest latch velocity at t_d" alone has no minimum: a positive torque can hold any creep
+    speed against the friction, u = c v (2 + psi'^2) / (2 + psi'), so the last milliradians can
+    be crossed arbitrarily slowly; `lowest_latch_velocity` walks the target down to show it."""
+    from scipy.optimize import minimize
+
+    g = geometry
+    steps = int(round(horizon_s / g.control_dt_s))
+    roll = BatchRollout(g, friction_nms, steps)
+    if start_nm is None:
+        start_nm = tracking_schedule(g, friction_nms, steps)
+    x0 = np.zeros(steps)  # scaled to [0, 1]
+    first = np.asarray(start_nm, dtype=np.float64)[:steps]
+    x0[:first.size] = np.clip(first, 0.0, g.u_max_nm) / g.u_max_nm
+    h = fd_step_nm / g.u_max_nm
+    cache = {}
+
+    def latch(x):
+        key = x.tobytes()
+        if key not in cache:
+            tl, vl = roll(np.vstack([x, x + h * np.eye(x.size)]) * g.u_max_nm)
+            cache.clear()
+            cache[key] = (np.array([tl[0] - g.deploy_time_s, vl[0] / v_latch_rad_s - 1.0]),
+                          np.vstack([(tl[1:] - tl[0]) / h, (vl[1:] - vl[0]) / h / v_latch_rad_s]))
+        return cache[key]
+
+    t0 = time.time()
+    res = minimize(lambda x: float(x @ x) / steps, x0, jac=lambda x: 2.0 * x / steps, method="SLSQP",
+                   bounds=[(0.0, 1.0)] * steps,
+                   constraints=[{"type": "eq", "fun": lambda x: latch(x)[0], "jac": lambda x: latch(x)[1]}],
+                   options={"maxiter": maxiter, "ftol": 1e-12})
+    tl, vl = roll(res.x[None, :] * g.u_max_nm)
+    return {"torque_nm": res.x * g.u_max_nm, "t_latch_s": float(tl[0]), "latch_velocity_rad_s": float(vl[0]),
+            "target_latch_velocity_rad_s": v_latch_rad_s, "friction_nms": friction_nms,
+            "iterations": int(res.nit), "success": bool(res.success), "message": str(res.message),
+            "seconds": time.time() - t0}
+
+
+def lowest_latch_velocity(geometry, targets=(0.02, 0.01, 0.005, 0.002, 0.001, 5e-4, 2e-4, 1e-4),
+                          time_tol_s: float = 1e-4, log=print, **kwargs) -> list[dict]:
+    """`optimize_open_loop` for ever lower target velocities, each from the last one's torques;
+    the results that latch within `time_tol_s` of t_d at their target (to 1 %)."""
+    out, start = [], kwargs.pop("start_nm", None)
+    for v in targets:
+        r = optimize_open_loop(geometry, v, start_nm=start, **kwargs)
+        r["met"] = (abs(r["t_latch_s"] - geometry.deploy_time_s) <= time_tol_s
+                    and abs(r["latch_velocity_rad_s"] / v - 1.0) <= 0.01)
+        if log:
+            log(f"target {v:g} rad/s: latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s, "
+                f"rms torque {np.sqrt(np.mean(r['torque_nm'] ** 2)):.3e} N m ({r['iterations']} SLSQP iterations, "
+                f"{r['seconds']:.0f} s{'' if r['met'] else '; not met'})")
+        out.append(r)
+        if r["met"]:
+            start = r["torque_nm"]
+    return out
+
+
+def tracking_schedule(geometry, friction_nms: float, steps: int) -> np.ndarray:
+    """The torques the tracking controller applies on the nominal section (an open-loop first guess)."""
+    from envs.cases import load_case
+    from envs.evaluate import evaluate_draws
+    from envs.mismatch import Mismatch
+
+    torques = []
+    ctrl = Tracking(geometry, friction=friction_nms)
+
+    def record(obs):
+        u = ctrl(obs)
+        torques.append(float(u[0]))
+        return u
+
+    record.reset = ctrl.reset
+    evaluate_draws(record, load_case(3), Mismatch(), draws=1, seed=0, geometry=geometry)
+    out = np.zeros(steps)
+    out[:min(steps, len(torques))] = torques[:steps]
+    return out
+
+
+def make_controller(name: str, geometry, open_loop_csv=None):
+    if name == "open-loop":
+        return OpenLoop(read_schedule(open_loop_csv or OPEN_LOOP_FILE), geometry.control_dt_s)
+    if name == "tracking-true":
+        return Tracking(geometry, friction="true")
+    if name == "tracking-nominal":
+        return Tracking(geometry, friction=NOMINAL_FRICTION_NMS)
+    raise UsageError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
+
+
+def write_schedule(path, torque_nm, control_dt_s: float) -> None:
+    with atomic_write(path) as f:
+        f.write("t_s,torque_nm\n")
+        for k, u in enumerate(torque_nm):
+            f.write(f"{k * control_dt_s:.2f},{u:.9g}\n")
+
+
+def _body(argv):
+    p = argparse.ArgumentParser(prog="python3 -m train.baselines", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("command", choices=("optimize", "sweep"),
+                   help="optimize: one schedule at --v-latch; sweep: ever lower latch velocities")
+    p.add_argument("--out", default=str(OPEN_LOOP_FILE), help="optimize: the schedule's CSV (t_s,torque_nm)")
+    p.add_argument("--v-latch", type=float, default=0.02, help="optimize: the latch velocity [rad/s] at t_d")
+    p.add_argument("--maxiter", type=int, default=100)
+    p.add_argument("--start", default=None, help="optimize: the first guess, a t_s,torque_nm CSV "
+                   "(default: the nominal tracking controller's torques)")
+    p.add_argument("--json", default=None, help="sweep: write the results (without the schedules) as JSON")
+    args = p.parse_args(argv)
+    if args.maxiter < 1:
+        raise UsageError(f"--maxiter must be >= 1, got {args.maxiter}")
+    if not (math.isfinite(args.v_latch) and args.v_latch > 0):
+        raise UsageError(f"--v-latch must be finite and > 0, got {args.v_latch!r}")
+    start = read_schedule(args.start) if args.start else None
+    if args.command == "optimize":
+        check_writable(args.out, "--out")
+    if args.json:
+        check_writable(args.json, "--json")
+    from kernels.geometry import load_section
+
+    g = load_section()
+    if args.command == "sweep":
+        results = lowest_latch_velocity(g, maxiter=args.maxiter)
+        if args.json:
+            import json
+
+            with atomic_write(args.json) as f:
+                json.dump([{k: v for k, v in r.items() if k != "torque_nm"} for r in results], f, indent=1)
+        return
+    r = optimize_open_loop(g, args.v_latch, maxiter=args.maxiter, start_nm=start)
+    print(f"latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s ({r['iterations']} SLSQP "
+          f"iterations, {r['seconds']:.0f} s; {r['message']})")
+    if abs(r["t_latch_s"] - g.deploy_time_s) > 1e-3 or abs(r["latch_velocity_rad_s"] / args.v_latch - 1) > 0.01:
+        raise UsageError(f"the optimizer did not meet t_latch = {g.deploy_time_s} s at {args.v_latch} rad/s; "
+                         f"nothing written")
+    write_schedule(args.out, r["torque_nm"], g.control_dt_s)
+    print(f"wrote {args.out}")
+
+
+def main(argv=None) -> int:
+    return run_main(_body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

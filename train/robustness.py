@@ -1,0 +1,168 @@
+"""truss-eval --mismatch / --baseline: success over random draws of the model-to-real mismatches.
+
+    truss-eval --policy P --mismatch all|mass|phi0|friction|hinge-friction|noise|delay|torque-limit|axes
+               [--draws 1000] [--seed 0] [--json F]
+    truss-eval --baseline open-loop|tracking-true|tracking-nominal --mismatch axes ...
+
+Each axis (envs/mismatch.py EVAL_AXES; "all": every axis at once; "axes": each axis, then all)
+is N seeded draws, one env each, one episode. Reported per axis: the success rate (latch within
+10 +- 0.5 s at no more than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at
+0.05 rad/s, the robust recipe's target), the draws that never latch, the worst latch time (the
+farthest from 10 s) and the worst latch velocity, and what the worst draw drew.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+
+import numpy as np
+
+from train.cli import UsageError, atomic_write, check_writable
+
+AXES = ("mass", "phi0", "friction", "hinge-friction", "noise", "delay", "torque-limit", "all")
+TARGET_TIME_TOL_S, TARGET_VELOCITY_RAD_S = 0.3, 0.05
+
+
+def add_arguments(parser) -> None:
+    """The flags of the evaluation over draws, as one argparse group of truss-eval."""
+    g = parser.add_argument_group("mismatch evaluation (train/robustness.py)")
+    g.add_argument("--mismatch", default=None, metavar="AXIS",
+                   help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, or 'axes' (each, then all)")
+    g.add_argument("--draws", type=int, default=1000, help="random draws per axis (default 1000)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    g.add_argument("--baseline", default=None, metavar="NAME",
+                   help="a classical baseline instead of --policy: open-loop, tracking-true, tracking-nominal")
+    g.add_argument("--open-loop-csv", default=None, help="open-loop: the t_s,torque_nm schedule "
+                   "(default assets/baselines/open_loop_nominal.csv)")
+
+
+def wanted(args) -> bool:
+    return args.mismatch is not None or args.baseline is not None
+
+
+def parse_axes(text: str) -> list[str]:
+    names = list(AXES) if text == "axes" else [t.strip() for t in text.split(",") if t.strip()]
+    for name in names:
+        if name not in AXES:
+            raise UsageError(f"--mismatch: unknown axis {name!r} (known: {', '.join(AXES)}, axes)")
+    if not names:
+        raise UsageError("--mismatch is empty")
+    return names
+
+
+def summarize(result, deploy_time_s: float) -> dict:
+    """The figures of one axis (see the module docstring) from an envs.evaluate.DrawResults."""
+    n = result.latched.size
+    ok = result.success(deploy_time_s=deploy_time_s)
+    target = result.success(TARGET_TIME_TOL_S, TARGET_VELOCITY_RAD_S, deploy_time_s)
+    lat = result.latched
+    out = {"draws": int(n), "success_rate": float(ok.mean()), "target_rate": float(target.mean()),
+           "unlatched": int((~lat).sum()), "worst_t_latch_s": None, "worst_latch_velocity_rad_s": None,
+           "t_latch_range_s": None, "latch_velocity_range_rad_s": None}
+    if lat.any():
+        t, v = result.t_latch_s[lat], result.latch_velocity_rad_s[lat]
+        out["worst_t_latch_s"] = float(t[np.argmax(np.abs(t - deploy_time_s))])
+        out["worst_latch_velocity_rad_s"] = float(v.max())
+        out["t_latch_range_s"] = [float(t.min()), float(t.max())]
+        out["latch_velocity_range_rad_s"] = [float(v.min()), float(v.max())]
+    # the worst draw: unlatched first (stopped farthest short), else by the criterion's score
+    score = np.where(lat, np.maximum(np.abs(np.nan_to_num(result.t_latch_s) - deploy_time_s) / 0.5,
+                                     np.nan_to_num(result.latch_velocity_rad_s) / 0.1),
+                     10.0 + (np.pi - result.phi_end_rad))
+    w = int(np.argmax(score))
+    out["worst_draw"] = {"index": w, "latched": bool(lat[w]),
+                         "t_latch_s": None if not lat[w] else float(result.t_latch_s[w]),
+                         "latch_velocity_rad_s": None if not lat[w] else float(result.latch_velocity_rad_s[w]),
+                         "phi_end_deg": float(np.degrees(result.phi_end_rad[w])),
+                         **{k: np.asarray(v)[w].tolist() for k, v in result.parameters.items()}}
+    return out
+
+
+def run_axes(make_controller, case, axes, draws: int, seed: int, geometry, device="cpu", log=print) -> dict:
+    """{axis: summary} for each axis; `make_controller()` gives a fresh controller per axis."""
+    from envs import mismatch as mm
+    from envs.evaluate import evaluate_draws
+
+    out = {}
+    for name in axes:
+        m = mm.axis(name)
+        res = evaluate_draws(make_controller(), case, m, draws=draws, seed=seed, device=device, geometry=geometry)
+        out[name] = {"ranges": m.as_dict(), **summarize(res, geometry.deploy_time_s)}
+        if log:
+            log(format_row(name, out[name]))
+    return out
+
+
+HEADER = (f"{'axis':<15} {'success':>8} {'target':>7} {'unlatched':>9} {'worst t_latch s':>15} "
+          f"{'worst v_latch rad/s':>19}")
+
+
+def format_row(name: str, s: dict) -> str:
+    t = "-" if s["worst_t_latch_s"] is None else f"{s['worst_t_latch_s']:.3f}"
+    v = "-" if s["worst_latch_velocity_rad_s"] is None else f"{s['worst_latch_velocity_rad_s']:.4f}"
+    return (f"{name:<15} {100 * s['success_rate']:>7.1f}% {100 * s['target_rate']:>6.1f}% {s['unlatched']:>9d} "
+            f"{t:>15} {v:>19}")
+
+
+def machine() -> str:
+    return f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()})"
+
+
+def _policy_case(meta: dict):
+    """The policy's case (its nominal friction; the draws replace its [mismatch], if any)."""
+    from pathlib import Path
+
+    from envs.cases import load_case, load_case_file
+
+    case_file = meta.get("case_file")
+    if case_file and Path(case_file).is_file():
+        return load_case_file(case_file, paper_form=bool(meta.get("paper_form", False)))
+    return load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
+
+
+def main_robustness(args) -> None:
+    """truss-eval with --mismatch or --baseline (train/evaluate.py hands over here)."""
+    from kernels.geometry import load_section
+    from train.baselines import BASELINES, PolicyController, make_controller
+
+    if args.baseline is not None and args.policy is not None:
+        raise UsageError("give --policy or --baseline, not both")
+    if args.baseline is None and args.policy is None:
+        raise UsageError("--policy or --baseline is required")
+    if args.baseline is not None and args.baseline not in BASELINES:
+        raise UsageError(f"--baseline: unknown baseline {args.baseline!r} (known: {', '.join(BASELINES)})")
+    if args.structure != "section":
+        raise UsageError("--mismatch and --baseline evaluate the section only (--structure section)")
+    axes = parse_axes(args.mismatch or "axes")
+    if isinstance(args.draws, bool) or args.draws < 1:
+        raise UsageError(f"--draws must be >= 1, got {args.draws}")
+    if args.json:
+        check_writable(args.json, "--json")
+    g = load_section()
+    if args.baseline is not None:
+        from envs.cases import load_case
+
+        case = load_case(3)
+        make_controller(args.baseline, g, args.open_loop_csv)  # a missing or bad schedule fails here
+        factory = lambda: make_controller(args.baseline, g, args.open_loop_csv)  # noqa: E731
+        label = f"baseline {args.baseline}"
+    else:
+        from train.evaluate import check_section_inputs, load_policy
+
+        module, meta = load_policy(args.policy, args.device)
+        check_section_inputs(meta, "--policy")
+        case = _policy_case(meta)
+        factory = lambda: PolicyController(module, meta["inputs"], g.u_max_nm)  # noqa: E731
+        label = f"policy {args.policy}"
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"{label}: {args.draws} draws per axis, seed {args.seed}; {machine()}, {date}")
+    print(HEADER)
+    results = run_axes(factory, case, axes, args.draws, args.seed, g, device=args.device)
+    if args.json:
+        with atomic_write(args.json) as f:
+            json.dump({"controller": label, "draws": args.draws, "seed": args.seed, "machine": machine(),
+                       "date": date, "axes": results}, f, indent=1)
+        print(f"json: {args.json}")
