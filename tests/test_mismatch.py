@@ -279,3 +279,18 @@ def test_success_is_the_projects_criterion():
     assert r.latched[0] and r.t_latch_s[0] < 6.0 and not r.success()[0]  # early
     assert r.success(time_tol_s=10.0, velocity_rad_s=10.0)[0]
     assert math.isfinite(r.latch_velocity_rad_s[0])
+
+
+def test_a_case_file_with_mismatches_trains(tmp_path):
+    from train import train as truss_train
+
+    out = tmp_path / "run"
+    assert truss_train.main(["--case-file", "assets/curriculum/case3-robust-mismatch.toml", "--num-envs", "16",
+                             "--iterations", "1", "--steps-per-env", "8", "--out", str(out), "--quiet"]) == 0
+    assert (out / "exported" / "policy.pt").is_file()
+    case = load_case_file("assets/curriculum/case3-robust-mismatch.toml")
+    # the evaluation's "all" ranges, but half the episodes delayed (so that both are trained)
+    trained, evaluated = case.mismatch.combine(mm.Mismatch(delay_probability=1.0)).as_dict(), mm.axis("all").as_dict()
+    assert trained.keys() == evaluated.keys()
+    for key, value in evaluated.items():
+        assert np.allclose(trained[key], value, rtol=1e-3), key

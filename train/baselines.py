@@ -64,9 +64,10 @@ class OpenLoop:
         self.dt = control_dt_s
 
     def __call__(self, obs):
-        k = torch.round(obs[:, 2] / self.dt).long()
+        k = torch.round(obs[:, 2] / self.dt).long().cpu()
         inside = k < self.torque.shape[0]
-        return torch.where(inside, self.torque[k.clamp(max=self.torque.shape[0] - 1)], torch.zeros(()))
+        u = torch.where(inside, self.torque[k.clamp(max=self.torque.shape[0] - 1)], torch.zeros(()))
+        return u.to(obs.device)
 
 
 def read_schedule(path: str | Path) -> np.ndarray:
@@ -134,7 +135,7 @@ class Tracking:
         return (torch.from_numpy(out[:, k].copy()) for k in range(3))
 
     def __call__(self, obs):
-        obs = obs.double().cpu()
+        device, obs = obs.device, obs.double().cpu()
         phi, phidot, t = obs[:, 0], obs[:, 1], obs[:, 2]
         if self.phi0 is None:  # the first observation: at rest, the fold angle it starts from
             self.phi0 = phi.clone()
@@ -156,7 +157,7 @@ class Tracking:
         e_dot = 6 * self.amp * s_now * (1 - s_now) / self.t_end - phidot
         q = m * (a_r + self.kp * e + self.kd * e_dot) + 0.5 * dm * v_r * v_r + c_rate * v_r
         u = q / (2.0 + dpsi)
-        return torch.clamp(u, 0.0, self.g.u_max_nm).float()
+        return torch.clamp(u, 0.0, self.g.u_max_nm).float().to(device)
 
 
 # --- the open-loop optimum ----------------------------------------------------------------------
