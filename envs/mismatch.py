@@ -116,14 +116,16 @@ EVAL_AXES = {
 
 
 def axis(name: str) -> Mismatch:
-    """An evaluation axis by name, or "all" of them together."""
+    """An evaluation axis by name, "all" of them together, or "nominal" (none)."""
+    if name == "nominal":
+        return Mismatch()
     if name == "all":
         out = Mismatch()
         for m in EVAL_AXES.values():
             out = out.combine(m)
         return out
     if name not in EVAL_AXES:
-        raise ConfigError(f"unknown mismatch axis {name!r} (known: all, {', '.join(EVAL_AXES)})")
+        raise ConfigError(f"unknown mismatch axis {name!r} (known: all, nominal, {', '.join(EVAL_AXES)})")
     return EVAL_AXES[name]
 
 

@@ -1,6 +1,6 @@
 """truss-eval --mismatch / --baseline: success over random draws of the model-to-real mismatches.
 
-    truss-eval --policy P --mismatch all|mass|phi0|friction|hinge-friction|noise|delay|torque-limit|axes
+    truss-eval --policy P --mismatch all|mass|phi0|friction|hinge-friction|noise|delay|torque-limit|nominal|axes
                [--draws 1000] [--seed 0] [--json F]
     truss-eval --baseline open-loop|tracking-true|tracking-nominal --mismatch axes ...
 
@@ -23,6 +23,7 @@ import numpy as np
 from train.cli import UsageError, atomic_write, check_writable
 
 AXES = ("mass", "phi0", "friction", "hinge-friction", "noise", "delay", "torque-limit", "all")
+EXTRA_AXES = ("nominal",)  # no mismatch: the nominal model (one draw tells all)
 TARGET_TIME_TOL_S, TARGET_VELOCITY_RAD_S = 0.3, 0.05
 
 
@@ -46,8 +47,8 @@ def wanted(args) -> bool:
 def parse_axes(text: str) -> list[str]:
     names = list(AXES) if text == "axes" else [t.strip() for t in text.split(",") if t.strip()]
     for name in names:
-        if name not in AXES:
-            raise UsageError(f"--mismatch: unknown axis {name!r} (known: {', '.join(AXES)}, axes)")
+        if name not in AXES + EXTRA_AXES:
+            raise UsageError(f"--mismatch: unknown axis {name!r} (known: {', '.join(AXES + EXTRA_AXES)}, axes)")
     if not names:
         raise UsageError("--mismatch is empty")
     return names
