@@ -3,6 +3,8 @@
     truss-eval --policy RUNDIR/exported/policy.pt2 --friction-nms 0.0005,0.001,0.0015
                [--plots DIR] [--json FILE] [--mcap FILE [--mcap-envs 0,1]] [--device cpu]
     truss-eval --structure ring --sections 24 --policy P ...     (the full ring)
+    truss-eval --policy P|--baseline B --mismatch AXIS [--draws 1000] [--seed 0] [--json F]
+                                                  (random model-to-real mismatches: train/robustness.py)
 
 For each friction: latch time, latch velocity, peak torque and control energy (the work of the
 three hinge torques). --plots writes what the paper plots: phi and phidot against time, the
@@ -21,6 +23,7 @@ from pathlib import Path
 
 from kernels.configfile import ConfigError
 
+from train import robustness
 from train.cli import (UsageError, atomic_write, check_device, check_distinct, check_output_dir, check_writable,
                        parse_float_list, read_json, run_main)
 
@@ -150,7 +153,7 @@ def file_sha256(path) -> str:
 def _parse(argv):
     p = argparse.ArgumentParser(prog="truss-eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True,
+    p.add_argument("--policy", default=None,
                    help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it")
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--sections", default="24", help="ring: number of sections")
@@ -167,7 +170,9 @@ def _parse(argv):
                    help="ring: each hinge's friction times a factor uniform in 1 +- S (default 0)")
     p.add_argument("--capstan-mu-scale", default="1,1", metavar="LOW,HIGH",
                    help="ring: each ring's real mu_p, uniform in [LOW, HIGH] times the design's (default 1,1)")
-    p.add_argument("--seed", type=int, default=0, help="ring: the ensemble's seed (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the random rings (ring ensemble) or of the mismatch draws (default 0)")
+    robustness.add_arguments(p)
     return p.parse_args(argv)
 
 
@@ -188,6 +193,10 @@ def check_outputs(args) -> None:
 
 def _body(argv):
     args = _parse(argv)
+    if robustness.wanted(args):
+        return robustness.main_robustness(args)
+    if args.policy is None:
+        raise UsageError("--policy is required")
     check_device(args.device)
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")
