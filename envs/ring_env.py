@@ -403,7 +403,8 @@ class RingSectionActor(PaperActor):
     def as_jit(self) -> nn.Module:
         return RingPolicyExport(self)
 
-    def as_onnx(self, verbose: bool) -> nn.Module:
+    def as_onnx(self, verbose: bool = False) -> nn.Module:
+        # rsl-rl 5.5.1 calls as_onnx(verbose=...), 5.5.2 as_onnx(): the project allows both
         return RingPolicyOnnx(self)
 
 

@@ -1,0 +1,28 @@
+"""CI installs and tests the project exactly as the README tells a newcomer to."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def readme_commands():
+    """The README's two commands: the first indented block under the title."""
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"\n\n((?:    \S.*\n)+)", text).group(1)
+    return [line.strip() for line in block.splitlines()]
+
+
+def test_ci_runs_the_readmes_install_and_test_commands_in_a_fresh_virtual_environment():
+    install_and_train, test = readme_commands()
+    install = install_and_train.split(" && ")[0]
+    assert install == "pip install torch==2.13.0 -e '.[test]'"
+    script = (ROOT / ".ci" / "run").read_text()
+    lines = [ln.strip() for ln in script.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    venv = next(i for i, ln in enumerate(lines) if "python3 -m venv" in ln)
+    activate = next(i for i, ln in enumerate(lines) if re.match(r"(source|\.) .*bin/activate", ln))
+    installed = next(i for i, ln in enumerate(lines) if install in ln)
+    tested = next(i for i, ln in enumerate(lines) if ln == test)
+    # a new environment, entered before the install, and the tests run with its python3
+    assert venv < activate < installed < tested
+    assert not [ln for ln in lines if "pip install" in ln and install not in ln], "one install, the README's"
