@@ -8,47 +8,68 @@ paper_form=True)` does not. Every key is validated (kernels.configfile) before a
 from __future__ import annotations
 
 import copy
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
 from envs.actor import OUTPUTS
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
 CASE_NUMBERS = tuple(range(1, 10))
 
+# Bounds on what a case, train.toml or a flag may ask for: where the model holds and float32
+# training stays finite (a typo such as 1e308 is refused naming the key, not trained on as NaN).
+# Friction: at 0.01 N m s even the full torque u_max at every step latches a section only at
+# 13.6 s of the 15 s episode (nothing to train beyond), and there one RK4 step per control period
+# still matches 256 substeps (tests/test_train_robustness.py); it fails from about 0.06 N m s,
+# where c (2 + psi'^2) dt / M(phi0) reaches RK4's stability limit 2.785. The cases use 0 to 0.0015.
+FRICTION_MAX_NMS = 0.01
+# Reward weights: the cases use up to 8 (Q, R) and 1000 (latch velocity); 1e6 x the largest
+# squared error (pi^2, a few (rad/s)^2) x scale 1e3 x 300 steps keeps returns near 1e13, finite in float32.
+WEIGHT_MAX = 1e6
+SCALE_RANGE = (1e-6, 1e3)
+# The command a is clipped to [0, 1]: a mean or std head spanning more than (0, 20) only saturates.
+ACTOR_SCALE_MAX = 10.0
+STEPS_PER_ENV_MAX = 10_000  # an episode is 300 control steps
+HIDDEN_DIM_MAX, HIDDEN_LAYERS_MAX = 4096, 16
+ITERATIONS_MAX = 10_000_000
+
 _NONNEG = Field(float, low=0.0)
 _POS = Field(float, low=0.0, low_open=True)
+_WEIGHT = Field(float, low=0.0, high=WEIGHT_MAX)
+_FRICTION = Field(float, low=0.0, high=FRICTION_MAX_NMS)
+_ACTOR_SCALE = Field(float, low=0.0, high=ACTOR_SCALE_MAX, low_open=True)
 _OPT = dict(required=False)
 
 CASE_SCHEMA = {
     "case": {
         "number": Field(int, choices=CASE_NUMBERS),
         "cost": Field(int, choices=(1, 2, 3)),
-        "friction_nms": _NONNEG,
+        "friction_nms": _FRICTION,
         "test_friction_nms": Field(list),
         "trained_as": Field(int, choices=CASE_NUMBERS, **_OPT),
     },
     "reward": {
         "q1": Field(list, **_OPT, default=[0.0, 0.0]),
         "q2": Field(list, **_OPT, default=[0.0, 0.0]),
-        "r1": Field(float, low=0.0, **_OPT, default=0.0),
-        "r2": Field(float, low=0.0, **_OPT, default=0.0),
+        "r1": Field(float, low=0.0, high=WEIGHT_MAX, **_OPT, default=0.0),
+        "r2": Field(float, low=0.0, high=WEIGHT_MAX, **_OPT, default=0.0),
         "t_switch_s": Field(float, low=0.0, **_OPT, default=1e9),
         "constant": Field(str, choices=("one", "indicator"), **_OPT, default="one"),
-        "latch_velocity_weight": Field(float, low=0.0, **_OPT, default=0.0),
+        "latch_velocity_weight": Field(float, low=0.0, high=WEIGHT_MAX, **_OPT, default=0.0),
         # section env: an env still unlatched when a full episode ends pays the latch penalty at
         # this velocity (0: not charged); the ring env charges its own (envs/ring_env.py)
-        "unlatched_velocity_rad_s": Field(float, low=0.0, **_OPT, default=0.0),
-        "scale": _POS,
+        "unlatched_velocity_rad_s": Field(float, low=0.0, high=100.0, **_OPT, default=0.0),
+        "scale": Field(float, low=SCALE_RANGE[0], high=SCALE_RANGE[1]),
     },
     "actor": {
         "mean_output": Field(str, choices=OUTPUTS),
-        "mean_scale": _POS,
+        "mean_scale": _ACTOR_SCALE,
         "std_output": Field(str, choices=OUTPUTS),
-        "std_scale": _POS,
-        "init_std": Field(float, low=0.0, low_open=True, **_OPT, default=None),
+        "std_scale": _ACTOR_SCALE,
+        "init_std": Field(float, low=0.0, high=ACTOR_SCALE_MAX, low_open=True, **_OPT, default=None),
     },
     "observation": {
         "actor_time": Field(bool, **_OPT, default=False),
@@ -57,20 +78,47 @@ CASE_SCHEMA = {
 
 TRAIN_SCHEMA = {
     "ppo": {
-        "learning_rate": _POS, "schedule": Field(str, choices=("adaptive", "fixed")), "desired_kl": _POS,
-        "num_learning_epochs": Field(int, low=1), "num_mini_batches": Field(int, low=1),
-        "clip_param": _POS, "gamma": Field(float, low=0.0, high=1.0), "lam": Field(float, low=0.0, high=1.0),
-        "entropy_coef": _NONNEG, "value_loss_coef": _POS, "max_grad_norm": _POS,
+        "learning_rate": Field(float, low=0.0, high=1.0, low_open=True),
+        "schedule": Field(str, choices=("adaptive", "fixed")),
+        "desired_kl": Field(float, low=0.0, high=1.0, low_open=True),
+        "num_learning_epochs": Field(int, low=1, high=1000),
+        "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.train)
+        "clip_param": Field(float, low=0.0, high=10.0, low_open=True),
+        "gamma": Field(float, low=0.0, high=1.0), "lam": Field(float, low=0.0, high=1.0),
+        "entropy_coef": Field(float, low=0.0, high=100.0),
+        "value_loss_coef": Field(float, low=0.0, high=1000.0, low_open=True),
+        "max_grad_norm": Field(float, low=0.0, high=1e6, low_open=True),
         "use_clipped_value_loss": Field(bool),
     },
     "runner": {
-        "num_steps_per_env": Field(int, low=1), "eval_interval": Field(int, low=1),
-        "save_interval": Field(int, low=1), "critic_hidden_dims": Field(list),
+        "num_steps_per_env": Field(int, low=1, high=STEPS_PER_ENV_MAX),
+        "eval_interval": Field(int, low=1, high=ITERATIONS_MAX),
+        "save_interval": Field(int, low=1, high=ITERATIONS_MAX), "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),
     },
-    "curriculum": {"low_nms": _NONNEG, "high_nms": _NONNEG, "widen_iterations": Field(int, low=1),
-                   "critic_friction": Field(bool)},
+    "curriculum": {"low_nms": _FRICTION, "high_nms": _FRICTION,
+                   "widen_iterations": Field(int, low=1, high=ITERATIONS_MAX), "critic_friction": Field(bool)},
 }
+
+
+def read_config(path: str | Path) -> dict:
+    """read_toml, and a file that is not UTF-8 text (binary, UTF-16) named in one line; a UTF-8
+    byte-order mark (what some editors write) is accepted."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start}: {err.reason})") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read ({err.strerror})") from None
+    if "\x00" in text:
+        raise ConfigError(f"{path}: not a text file (it holds NUL bytes)")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
 
 
 @dataclass
@@ -108,7 +156,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def load_case_file(path: str | Path, paper_form: bool = False) -> Case:
     path = Path(path)
-    data = read_toml(path)
+    data = read_config(path)
     variant = data.pop("variant", {})
     if not isinstance(variant, dict):
         raise ConfigError(f"{path}: [variant] must be a table, got {variant!r}")
@@ -120,19 +168,34 @@ def load_case_file(path: str | Path, paper_form: bool = False) -> Case:
              f.choices, required=False) for k, f in fs.items()} for s, fs in CASE_SCHEMA.items()},
              f"{path} [variant]")
     merged = data if paper_form or not variant else _merge(data, variant)
-    v = validate(merged, CASE_SCHEMA, str(path))
+    return case_from_table(merged, str(path), paper_form or not variant,
+                           None if (paper_form or not variant) else note)
+
+
+def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: str | None) -> Case:
+    """A case from its tables with the variant applied (a run.json's "case"), every value checked."""
+    if not isinstance(merged, dict):
+        raise ConfigError(f"{source}: a case must be a table of tables, got {merged!r}")
+    v = validate(merged, CASE_SCHEMA, source)
     for key in ("q1", "q2"):
-        if len(v["reward"][key]) != 2 or min(v["reward"][key]) < 0:
-            raise ConfigError(f"{path}: reward.{key} must be two weights >= 0, got {v['reward'][key]!r}")
+        if len(v["reward"][key]) != 2 or min(v["reward"][key]) < 0 or max(v["reward"][key]) > WEIGHT_MAX:
+            raise ConfigError(f"{source}: reward.{key} must be two weights in [0, {WEIGHT_MAX:g}], "
+                              f"got {v['reward'][key]!r}")
     tests = v["case"]["test_friction_nms"]
-    if not tests or min(tests) < 0:
-        raise ConfigError(f"{path}: case.test_friction_nms must be frictions >= 0, got {tests!r}")
+    if not tests or min(tests) < 0 or max(tests) > FRICTION_MAX_NMS:
+        raise ConfigError(f"{source}: case.test_friction_nms must be frictions in [0, {FRICTION_MAX_NMS:g}] "
+                          f"N m s, got {tests!r}")
     if v["case"]["cost"] == 3 and "q1" not in merged.get("reward", {}):
-        raise ConfigError(f"{path}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
+        raise ConfigError(f"{source}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
+    actor = v["actor"]
+    if actor["init_std"] is not None and actor["std_output"] == "tanh_scaled" \
+            and actor["init_std"] >= 2 * actor["std_scale"]:
+        raise ConfigError(f"{source}: actor.init_std must lie inside the std head's range (0, 2 x std_scale = "
+                          f"{2 * actor['std_scale']:g}), got {actor['init_std']!r}")
     return Case(number=v["case"]["number"], cost=v["case"]["cost"], friction_nms=v["case"]["friction_nms"],
                 test_friction_nms=tests, reward=v["reward"], actor=v["actor"], observation=v["observation"],
-                trained_as=v["case"]["trained_as"], paper_form=paper_form or not variant,
-                variant_note=None if (paper_form or not variant) else note, source=str(path), raw=merged)
+                trained_as=v["case"]["trained_as"], paper_form=paper_form, variant_note=variant_note,
+                source=source, raw=copy.deepcopy(merged))
 
 
 def load_case(number, paper_form: bool = False) -> Case:
@@ -140,18 +203,27 @@ def load_case(number, paper_form: bool = False) -> Case:
 
 
 def load_train_settings(path: str | Path = TRAIN_FILE, overrides: dict | None = None) -> dict:
-    data = read_toml(path)
+    data = read_config(path)
     if overrides:
         data = _merge(data, overrides)
-    v = validate(data, TRAIN_SCHEMA, str(path))
+    return check_train_settings(data, str(path))
+
+
+def check_train_settings(data: dict, source: str) -> dict:
+    """train.toml's tables (or a run.json's "settings"), every value checked."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the training settings must be a table of tables, got {data!r}")
+    v = validate(data, TRAIN_SCHEMA, source)
     c = v["curriculum"]
     if c["low_nms"] > c["high_nms"]:
-        raise ConfigError(f"{path}: curriculum.low_nms must be <= curriculum.high_nms, got {c['low_nms']!r}")
+        raise ConfigError(f"{source}: curriculum.low_nms must be <= curriculum.high_nms, got {c['low_nms']!r}")
     dims = v["runner"]["critic_hidden_dims"]
-    if not dims or any(d < 1 or d != int(d) for d in dims):
-        raise ConfigError(f"{path}: runner.critic_hidden_dims must be positive integers, got {dims!r}")
+    if not 1 <= len(dims) <= HIDDEN_LAYERS_MAX or any(d < 1 or d > HIDDEN_DIM_MAX or d != int(d) for d in dims):
+        raise ConfigError(f"{source}: runner.critic_hidden_dims must be 1 to {HIDDEN_LAYERS_MAX} integers in "
+                          f"[1, {HIDDEN_DIM_MAX}], got {dims!r}")
     v["runner"]["critic_hidden_dims"] = [int(d) for d in dims]
     return v
 
 
-__all__ = ["Case", "ConfigError", "load_case", "load_case_file", "load_train_settings", "check_value"]
+__all__ = ["Case", "ConfigError", "case_from_table", "check_train_settings", "load_case", "load_case_file",
+           "load_train_settings", "check_value", "FRICTION_MAX_NMS"]

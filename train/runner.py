@@ -14,6 +14,7 @@ import contextlib
 import io
 import os
 import signal
+import threading
 import time
 
 import torch
@@ -24,10 +25,13 @@ class NonFiniteError(ValueError):
     """A NaN or inf in the state, action or reward: the run stops before it reaches the optimizer."""
 
 
-class Interrupted(Exception):
-    def __init__(self, signum: int):
+class Interrupted(BaseException):
+    """A SIGINT or SIGTERM stopped the run; `phase` says where (a BaseException, as
+    KeyboardInterrupt: no `except Exception` on the way swallows it)."""
+
+    def __init__(self, signum: int, phase: str = "training"):
         super().__init__(signal.Signals(signum).name)
-        self.signum = signum
+        self.signum, self.phase = signum, phase
 
 
 def check_finite(name: str, tensor: torch.Tensor, it: int, step: int) -> None:
@@ -45,6 +49,7 @@ class TrussRunner(OnPolicyRunner):
             super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.hooks = hooks
         self.stop_signal: int | None = None
+        self._deferring = False
         # rsl-rl stores `git diff` of the repositories listed here in the run dir: this project's
         # own checkout, not the one that rsl-rl happens to be installed in
         self.logger.git_status_repos = [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
@@ -53,15 +58,30 @@ class TrussRunner(OnPolicyRunner):
         if self.stop_signal is not None:  # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after the current iteration", flush=True)
+        print(f"\n{signal.Signals(signum).name}: stopping at the next safe point (after the current iteration)",
+              flush=True)
 
-    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+    @contextlib.contextmanager
+    def deferred_signals(self):
+        """SIGINT and SIGTERM only set stop_signal (the loop stops after the iteration, the
+        trainer after its evaluation or export); a second one stops at once."""
+        if self._deferring or threading.current_thread() is not threading.main_thread():
+            yield
+            return
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self._deferring = True
         try:
-            self._learn(num_learning_iterations)
+            yield
         finally:
+            self._deferring = False
             for s, h in handlers.items():
                 signal.signal(s, h)
+
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        try:
+            with self.deferred_signals():
+                self._learn(num_learning_iterations)
+        finally:
             if self.logger.writer is not None:
                 self.logger.writer.flush()
                 self.logger.writer.close()

@@ -10,21 +10,33 @@ RUNDIR gets TensorBoard logs, `checkpoint_latest.pt` (every --checkpoint-interva
 on SIGINT/SIGTERM), `model_best.pt` (the best policy by a deterministic evaluation after each
 iteration), `run.json` (the command's settings), `summary.json`, and `exported/policy.pt`
 (TorchScript), `exported/policy.onnx` and `exported/policy.json` for the best policy.
+
+One run owns its directory: without --out each run gets a new one (runs/caseN-<time>, -2, -3 ...
+for runs started in the same second), and a run holds a lock on it (.truss-train.lock) for its
+life, so a second truss-train given the same --out or --resume refuses. A run that fails or is
+stopped before its first checkpoint removes the directory it created: there is nothing to resume.
+--resume RUNDIR continues with the run's own settings (run.json); it takes --iterations (a new
+total, to extend the run) and --quiet, and refuses any other flag.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import datetime
 import json
 import math
 import os
+import shutil
+import signal
 import sys
+import tempfile
 import time
+import warnings
 from pathlib import Path
 
-from train.cli import UsageError, parse_float_list, run_main
+from train.cli import UsageError, atomic_write, parse_float_list, run_main
 
 T_START = time.time()
 
@@ -48,8 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control-weight", type=float, default=None, help="set the control weights R1 = R2 (cost 2, 3)")
     p.add_argument("--init-from", default=None, help="start from this checkpoint's actor and critic (fine-tuning)")
     p.add_argument("--until-success", action="store_true", help="stop at the first policy that meets the success criterion")
-    p.add_argument("--checkpoint-interval", type=int, default=10, help="iterations between checkpoint_latest.pt writes")
-    p.add_argument("--resume", default=None, metavar="RUNDIR", help="continue an interrupted run from its checkpoint")
+    p.add_argument("--checkpoint-interval", type=int, default=None,
+                   help="iterations between checkpoint_latest.pt writes (default: assets/train.toml runner.save_interval)")
+    p.add_argument("--resume", default=None, metavar="RUNDIR",
+                   help="continue an interrupted run from its checkpoint (takes --iterations and --quiet only)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a setting of assets/train.toml (TOML value), e.g. --set ppo.entropy_coef=0")
     p.add_argument("--quiet", action="store_true", help="no progress line per iteration")
@@ -59,49 +73,123 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def validate_args(args) -> None:
-    """Every flag checked before any work: one-line errors naming the flag and the value."""
-    from envs.cases import CASE_NUMBERS
+SEED_MAX = 2**32 - 1  # numpy's and most tools' seeds; torch takes 64 bits but seeds seed + rank
+MEMORY_SHARE = 0.9  # of the memory available now that the envs and a rollout may take
+# Bytes per env, estimated from the peak RSS of short CPU runs (docs/training-memory.md): a fixed
+# part (state arrays, torch views, the env's buffers) and, per rollout step, the PPO storage and
+# update, which grows with the ring's sections (a section env counts as one).
+BYTES_PER_ENV = 4096
+BYTES_PER_ENV_STEP = 300
+BYTES_PER_SECTION_STEP = 70
 
-    if args.resume is not None:
-        return
-    from envs.cases import load_case, load_case_file
 
+def validate_args(args):
+    """Every flag of a new run checked before any work: one-line errors naming the flag and the
+    value. Returns the case and the training settings."""
+    from envs.cases import CASE_NUMBERS, load_case, load_case_file, load_train_settings
+
+    if args.case is not None and args.case_file is not None:
+        raise UsageError(f"give --case or --case-file, not both (got --case {args.case} and "
+                         f"--case-file {args.case_file})")
     if args.case_file is not None:
-        args.case = load_case_file(args.case_file).number  # fails here on any bad key or value
-    if args.case is None:
-        raise UsageError("--case is required (1-9)")
-    if args.case not in CASE_NUMBERS:
-        raise UsageError(f"unknown case {args.case} (known: 1-9)")
-    load_case(args.case, paper_form=args.paper_form)
-    if args.num_envs is None or args.num_envs < 1:
-        raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
-    if args.iterations < 1:
-        raise UsageError(f"--iterations must be >= 1, got {args.iterations}")
-    if args.steps_per_env is not None and args.steps_per_env < 1:
-        raise UsageError(f"--steps-per-env must be >= 1, got {args.steps_per_env}")
-    if args.checkpoint_interval < 1:
-        raise UsageError(f"--checkpoint-interval must be >= 1, got {args.checkpoint_interval}")
-    for flag in ("friction_nms", "control_weight"):
-        v = getattr(args, flag)
-        if v is not None and not (math.isfinite(v) and v >= 0):
-            raise UsageError(f"--{flag.replace('_', '-')} must be finite and >= 0, got {v!r}")
-    if args.friction_curriculum is not None:
-        values = parse_float_list(args.friction_curriculum, "--friction-curriculum")
-        if len(values) not in (2, 3) or values[0] < 0 or values[1] < values[0]:
-            raise UsageError(f"--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH, "
-                             f"got {args.friction_curriculum!r}")
-        if len(values) == 3 and (values[2] < 1 or values[2] != int(values[2])):
-            raise UsageError(f"--friction-curriculum ITERS must be an integer >= 1, got {values[2]!r}")
+        case = load_case_file(args.case_file, paper_form=args.paper_form)  # any bad key or value fails here
+        args.case = case.number
+    else:
+        if args.case is None:
+            raise UsageError("--case is required (1-9)")
+        if args.case not in CASE_NUMBERS:
+            raise UsageError(f"unknown case {args.case} (known: 1-9)")
+        case = load_case(args.case, paper_form=args.paper_form)
+    settings = load_train_settings(overrides=parse_overrides(args.set))  # unknown keys and bad values fail here
+    check_run_values(args, case, settings)
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")
-    if args.device != "cpu" and not args.device.startswith("cuda"):
-        raise UsageError(f"--device must be cpu or cuda[:N], got {args.device!r}")
-    from envs.cases import load_train_settings
+    if args.out is not None:
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out is not a directory: {args.out}")
+        if out.is_dir() and any(p.name != RunDir.LOCK for p in out.iterdir()):
+            raise UsageError(f"--out directory is not empty: {args.out} (use --resume to continue a run)")
+    return case, settings
 
-    load_train_settings(overrides=parse_overrides(args.set))  # unknown keys and bad values fail here
-    if args.out is not None and Path(args.out).exists() and any(Path(args.out).iterdir()):
-        raise UsageError(f"--out directory is not empty: {args.out} (use --resume to continue a run)")
+
+def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
+    """The numbers of a run (new or resumed), against the bounds where the model holds and
+    training stays finite, and what the run's memory will need."""
+    from envs.cases import FRICTION_MAX_NMS, ITERATIONS_MAX, STEPS_PER_ENV_MAX, WEIGHT_MAX
+
+    if args.num_envs is None or args.num_envs < 1:
+        raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
+    if not 1 <= args.iterations <= ITERATIONS_MAX:
+        raise UsageError(f"--iterations must lie in [1, {ITERATIONS_MAX}], got {args.iterations}")
+    if args.steps_per_env is not None and not 1 <= args.steps_per_env <= STEPS_PER_ENV_MAX:
+        raise UsageError(f"--steps-per-env must lie in [1, {STEPS_PER_ENV_MAX}], got {args.steps_per_env}")
+    if args.checkpoint_interval is not None and args.checkpoint_interval < 1:
+        raise UsageError(f"--checkpoint-interval must be >= 1, got {args.checkpoint_interval}")
+    if not 0 <= args.seed <= SEED_MAX:
+        raise UsageError(f"--seed must lie in [0, {SEED_MAX}], got {args.seed}")
+    for flag, high, unit in (("friction_nms", FRICTION_MAX_NMS, " N m s"), ("control_weight", WEIGHT_MAX, "")):
+        v = getattr(args, flag)
+        if v is not None and not (math.isfinite(v) and 0 <= v <= high):
+            raise UsageError(f"--{flag.replace('_', '-')} must be finite and in [0, {high:g}]{unit}, got {v!r}")
+    if args.friction_curriculum is not None:
+        values = parse_float_list(args.friction_curriculum, "--friction-curriculum")
+        if len(values) not in (2, 3) or not 0 <= values[0] <= values[1] <= FRICTION_MAX_NMS:
+            raise UsageError(f"--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH <= "
+                             f"{FRICTION_MAX_NMS:g} N m s, got {args.friction_curriculum!r}")
+        if len(values) == 3 and not (1 <= values[2] <= ITERATIONS_MAX and values[2] == int(values[2])):
+            raise UsageError(f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], "
+                             f"got {values[2]!r}")
+    check_device(args.device)
+    steps = args.steps_per_env or settings["runner"]["num_steps_per_env"]
+    batches = settings["ppo"]["num_mini_batches"]
+    if batches > args.num_envs * steps:
+        raise UsageError(f"ppo.num_mini_batches = {batches} is more than the {args.num_envs * steps} samples of "
+                         f"an iteration (--num-envs {args.num_envs} x {steps} steps per env)")
+    check_memory(args.num_envs, steps, sections, args.device, int(os.environ.get("WORLD_SIZE", "1")))
+
+
+def check_device(device: str) -> None:
+    """cpu, or a CUDA GPU that this machine has."""
+    if device == "cpu":
+        return
+    kind, _, index = device.partition(":")
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise UsageError(f"--device must be cpu or cuda[:N], got {device!r}")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UsageError(f"--device {device}: no CUDA GPU is available on this machine (use --device cpu)")
+    if index and int(index) >= torch.cuda.device_count():
+        raise UsageError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+
+
+def available_memory_bytes(device: str) -> int | None:
+    """Free memory on the device the envs live on: the GPU's, or MemAvailable of /proc/meminfo."""
+    if device.startswith("cuda"):
+        import torch
+
+        return int(torch.cuda.mem_get_info(torch.device(device))[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None  # not Linux: no check
+
+
+def check_memory(num_envs: int, steps: int, sections: int, device: str, processes: int = 1) -> None:
+    """Refuse, before allocating, a run whose envs and rollout cannot fit in memory."""
+    need = num_envs * (BYTES_PER_ENV + steps * (BYTES_PER_ENV_STEP + BYTES_PER_SECTION_STEP * sections))
+    if device == "cpu":
+        need *= processes  # torchrun's CPU processes share the machine's memory
+    free = available_memory_bytes(device)
+    if free is not None and need > MEMORY_SHARE * free:
+        what = f"{num_envs} rings of {sections} sections" if sections > 1 else f"{num_envs} envs"
+        raise UsageError(f"--num-envs {num_envs}: {what} with {steps} steps per iteration need about "
+                         f"{need / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}")
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -182,15 +270,173 @@ class TrainingHooks:
                 t.first_success = mark
                 stop = t.args.until_success
         t.append_history(it, episode_logs, evaluated)
-        if (it + 1) % t.args.checkpoint_interval == 0 or it + 1 == total_it or stop:
+        if (it + 1) % t.checkpoint_interval == 0 or it + 1 == total_it or stop:
             t.save_latest()
         if not t.args.quiet:
             print(t.progress_line(it, total_it, episode_logs, evaluated), flush=True)
         return t.agree_on_stop(stop)
 
 
+class RunDir:
+    """The run directory one run owns: created (or taken empty) and locked for the run's life."""
+
+    LOCK = ".truss-train.lock"
+
+    def __init__(self, path: Path, created: list[Path], fresh: bool, fd: int):
+        self.path, self.created, self.fresh, self.fd = path, created, fresh, fd
+
+    @classmethod
+    def claim(cls, out: str | Path | None, default: Path, fresh: bool) -> RunDir:
+        """--out (made if missing, else it must be empty unless resuming), or a new directory
+        named after `default` (-2, -3, ... when another run took that name in the same second)."""
+        if out is None:
+            for n in range(1, 10_000):
+                path = default if n == 1 else default.with_name(f"{default.name}-{n}")
+                created = cls._missing_parents(path)
+                try:
+                    path.mkdir(parents=True)
+                    break
+                except FileExistsError:
+                    continue
+                except OSError as err:
+                    raise UsageError(f"cannot create the run directory {path}: {err.strerror}") from None
+        else:
+            path = Path(out)
+            created = cls._missing_parents(path)
+            try:
+                path.mkdir(parents=True)
+            except FileExistsError:
+                created = []
+                if not path.is_dir():
+                    raise UsageError(f"--out is not a directory: {out}") from None
+            except OSError as err:
+                raise UsageError(f"--out {out}: cannot create the run directory: {err.strerror}") from None
+        fd = cls._lock(path, "--out" if fresh else "--resume")
+        run = cls(path, created, fresh, fd)
+        if fresh and any(p.name != cls.LOCK for p in path.iterdir()):
+            run.release()
+            raise UsageError(f"--out directory is not empty: {path} (use --resume to continue a run)")
+        return run
+
+    @staticmethod
+    def _missing_parents(path: Path) -> list[Path]:
+        """path and those of its parents that do not exist yet (innermost first)."""
+        missing = []
+        for p in (path, *path.parents):
+            if p.exists() or p == Path(p.anchor) or str(p) == ".":
+                break
+            missing.append(p)
+        return missing
+
+    @classmethod
+    def _lock(cls, path: Path, flag: str) -> int:
+        import fcntl
+
+        lock = path / cls.LOCK
+        for _ in range(10):
+            try:
+                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as err:
+                raise UsageError(f"{flag} {path}: cannot write in the run directory: {err.strerror}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise UsageError(f"{flag} {path}: the run directory is in use by another truss-train "
+                                 f"(process {holder})") from None
+            try:  # the holder before us may have removed the file: lock the one at the path
+                same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+                return fd
+            os.close(fd)
+        raise UsageError(f"{flag} {path}: could not lock the run directory")
+
+    def has_checkpoint(self) -> bool:
+        return (self.path / "checkpoint_latest.pt").is_file()
+
+    def abandon(self) -> bool:
+        """A new run that ends before its first checkpoint leaves nothing: what it created goes.
+        Returns whether the directory was cleared."""
+        if not self.fresh or self.has_checkpoint():
+            return False
+        if self.created:
+            shutil.rmtree(self.path, ignore_errors=True)
+            for parent in self.created[1:]:  # parents made for it, while no other run uses them
+                with contextlib.suppress(OSError):
+                    parent.rmdir()
+        else:  # an empty directory the user gave: empty again
+            for p in self.path.iterdir():
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+        self.fresh = False
+        self.release()
+        return True
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            (self.path / self.LOCK).unlink()
+        os.close(self.fd)
+        self.fd = None
+
+
+def init_warp_quietly() -> None:
+    """wp.init() without the line Warp's native code writes to stderr on a machine without the
+    NVIDIA driver ("Could not find or load the NVIDIA CUDA driver"): a CPU run needs none, and
+    --device cuda is refused there before this. Anything else it writes still reaches stderr."""
+    import warp as wp
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode(errors="replace")
+    for line in text.splitlines(keepends=True):
+        if "Could not find or load the NVIDIA CUDA driver" not in line:
+            sys.stderr.write(line)
+    sys.stderr.flush()
+
+
+@contextlib.contextmanager
+def quiet_export():
+    """torch.onnx's export logs one line per torchvision operator it cannot register and warns
+    about its own internals (FutureWarning, DeprecationWarning): noise between the progress
+    lines and the result table, nothing the user can act on."""
+    import logging
+
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.filterwarnings("ignore", message=".*TorchScript.*")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
 class Trainer:
-    def __init__(self, args, run_settings: dict | None = None):
+    def __init__(self, args, run_settings: dict | None = None, rundir: RunDir | None = None,
+                 checkpoint: dict | None = None):
+        """A new run (run_settings None: args checked by validate_args), or a resumed one
+        (run_settings: the run's run.json, checkpoint: its checkpoint_latest.pt, loaded)."""
         import torch
 
         import kernels  # noqa: F401
@@ -205,11 +451,19 @@ class Trainer:
             args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         torch.set_num_threads(1) if args.device == "cpu" else None  # tiny networks: threads only cost
         torch.manual_seed(args.seed + self.rank)
-        self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
-                     else load_case(args.case, paper_form=args.paper_form))
+        if run_settings is not None:
+            self.case, self.settings = run_settings["_case"], run_settings["_settings"]
+        else:
+            self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
+                         else load_case(args.case, paper_form=args.paper_form))
+            self.settings = load_train_settings(overrides=parse_overrides(args.set))
+            # the run record keeps absolute paths: --resume works from any directory
+            for flag in ("case_file", "init_from"):
+                if getattr(args, flag, None):
+                    setattr(args, flag, str(Path(getattr(args, flag)).resolve()))
         if args.control_weight is not None:
             self.case.reward["r1"] = self.case.reward["r2"] = args.control_weight
-        self.settings = load_train_settings(overrides=parse_overrides(args.set))
+        self.checkpoint_interval = args.checkpoint_interval or self.settings["runner"]["save_interval"]
         self.train_friction = self.case.friction_nms if args.friction_nms is None else args.friction_nms
         self.curriculum = None
         if args.friction_curriculum is not None:
@@ -218,9 +472,22 @@ class Trainer:
             self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
         self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
                                 self.curriculum[1]] if self.curriculum else [self.train_friction])
-        self.rundir = Path(args.out) if args.out else self.default_rundir()
+        self.run_dir = None  # the claim on the directory (rank 0 only)
         if self.is_main:
-            self.rundir.mkdir(parents=True, exist_ok=True)
+            self.run_dir = rundir or RunDir.claim(args.out, self.default_rundir(), fresh=run_settings is None)
+            self.rundir = self.run_dir.path
+        else:
+            self.rundir = Path(args.out) if args.out else self.default_rundir()
+        try:
+            self._build(args, run_settings, checkpoint)
+        except BaseException:
+            if self.run_dir is not None:  # a start that fails leaves no directory behind
+                self.run_dir.abandon()
+                self.run_dir.release()
+            raise
+
+    def _build(self, args, run_settings, checkpoint) -> None:
+        init_warp_quietly()
         self.env = self.make_env()
         self.cfg = self.make_rsl_rl_config()
         from train.runner import TrussRunner
@@ -233,12 +500,17 @@ class Trainer:
         self.first_success = None  # the first evaluation that met the success criterion
         self.first_deadline = None  # the first that latched within t_d +- 0.5 s at every friction
         self.initial_evaluation = None
-        if args.init_from:
-            self.load_initial_weights(torch.load(args.init_from, weights_only=False, map_location=args.device))
+        if checkpoint is not None:
+            self.restore(checkpoint)  # the checkpoint has every weight: --init-from is not read again
+        elif args.init_from:
+            self.load_initial_weights(args.init_from)
         if not self.is_main:
             return
-        with (self.rundir / "run.json").open("w") as f:
-            json.dump(run_settings or self.run_record(), f, indent=1, default=str)
+        record = {k: v for k, v in (run_settings or self.run_record()).items() if not k.startswith("_")}
+        if run_settings is not None:
+            record["args"] = {**record["args"], "iterations": args.iterations}  # a resume may extend the run
+        with atomic_write(self.rundir / "run.json") as f:
+            json.dump(record, f, indent=1, default=str)
 
     # what a structure (section, ring) defines -------------------------------------------------
     def default_rundir(self) -> Path:
@@ -255,10 +527,15 @@ class Trainer:
     def make_rsl_rl_config(self) -> dict:
         return rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
 
-    def load_initial_weights(self, loaded: dict) -> None:
+    def load_initial_weights(self, path) -> None:
         """--init-from: the actor and critic (with their normalizers), not the optimizer."""
-        self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
-        self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        loaded = check_init_from(path, bool(self.case.observation.get("actor_time")), "section")
+        try:
+            self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+            self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(f"--init-from: {path} does not fit this case's actor and critic "
+                             f"({first_line(err)})") from None
 
     def run_record(self) -> dict:
         return {"args": vars(self.args), "case": self.case.raw, "variant_note": self.case.variant_note,
@@ -306,27 +583,33 @@ class Trainer:
     def save_latest(self) -> None:
         self.runner.save(str(self.rundir / "checkpoint_latest.pt"), infos=self.infos())
 
-    def restore(self, path: Path) -> None:
+    def restore(self, loaded: dict) -> None:
+        """The whole run's state from a checkpoint (checked by load_checkpoint)."""
         import torch
 
-        loaded = torch.load(path, weights_only=False, map_location=self.args.device)
-        self.runner.alg.load(loaded, None, strict=True)
+        where = self.rundir / "checkpoint_latest.pt"
+        try:
+            self.runner.alg.load(loaded, None, strict=True)
+            info = loaded["infos"]
+            self.env.load_state_dict(info["env_state"])
+            torch.set_rng_state(info["torch_rng"])
+            if info["cuda_rng"] is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(info["cuda_rng"])
+            self.env_steps, self.run_time = info["env_steps"], info["run_time"]
+            self.best, self.first_success = info["best"], info["first_success"]
+            self.first_deadline, self.initial_evaluation = info["first_deadline"], info["initial_evaluation"]
+            self.runner.logger.cur_reward_sum.copy_(info["logger_sums"][0])
+            self.runner.logger.cur_episode_length.copy_(info["logger_sums"][1])
+        except (RuntimeError, KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
+            raise UsageError(f"--resume: {where} does not fit the run of its run.json ({first_line(err)})") from None
         self.runner.current_learning_iteration = loaded["iter"]
-        info = loaded["infos"]
-        self.env.load_state_dict(info["env_state"])
-        torch.set_rng_state(info["torch_rng"])
-        if info["cuda_rng"] is not None:
-            torch.cuda.set_rng_state_all(info["cuda_rng"])
-        self.env_steps, self.run_time = info["env_steps"], info["run_time"]
-        self.best, self.first_success, self.first_deadline = info["best"], info["first_success"], info["first_deadline"]
-        self.initial_evaluation = info["initial_evaluation"]
-        self.runner.logger.cur_reward_sum.copy_(info["logger_sums"][0])
-        self.runner.logger.cur_episode_length.copy_(info["logger_sums"][1])
         history = self.rundir / "history.csv"  # rows after the checkpoint (a kill -9) are redone
         if history.is_file():
             lines = history.read_text().splitlines(keepends=True)
-            keep = [lines[0]] + [ln for ln in lines[1:] if int(ln.split(",")[0]) <= loaded["iter"]]
-            history.write_text("".join(keep))
+            keep = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0].isdigit()
+                                 and int(ln.split(",")[0]) <= loaded["iter"]]
+            with atomic_write(history) as f:
+                f.write("".join(keep))
 
     HISTORY_COLUMNS = ("iteration", "episodes", "env_steps", "train_time_s", "mean_return", "eval_score",
                        "eval_t_latch_s", "eval_latch_velocity_rad_s", "eval_success")
@@ -377,10 +660,27 @@ class Trainer:
 
     # the run ---------------------------------------------------------------------------------
     def run(self, iterations_total: int) -> dict:
+        """Train to iterations_total and export. A SIGINT or SIGTERM, from the first evaluation
+        to the export, stops at the next safe point (train.runner.Interrupted); a failure before
+        the first checkpoint removes the run directory; the lock is given back at the end."""
+        try:
+            with self.runner.deferred_signals():
+                return self._run(iterations_total)
+        except BaseException:
+            if self.run_dir is not None:
+                self.run_dir.abandon()
+            raise
+        finally:
+            if self.run_dir is not None:
+                self.run_dir.release()
+
+    def _run(self, iterations_total: int) -> dict:
         from train.runner import Interrupted
 
         if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
             self.initial_evaluation = self.evaluate_current()
+        if self.runner.stop_signal is not None:
+            raise Interrupted(self.runner.stop_signal, "the first evaluation")
         self.start_iteration = self.runner.current_learning_iteration
         self.resume_time = time.time()
         remaining = iterations_total - self.start_iteration
@@ -388,15 +688,18 @@ class Trainer:
               f"{f' per process x {self.world}' if self.world > 1 else ''} on "
               f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
               flush=True)
-        try:
-            if remaining > 0:
-                self.runner.learn(remaining)
-        except Interrupted as stop:
-            print(f"error: interrupted by {stop} after iteration {self.runner.current_learning_iteration}; "
-                  f"checkpoint {self.rundir / 'checkpoint_latest.pt'}; continue with truss-train --resume {self.rundir}",
-                  file=sys.stderr, flush=True)
-            raise SystemExit(130 if stop.signum == 2 else 143) from None
+        if remaining > 0:
+            self.runner.learn(remaining)
         return self.finish()
+
+    def interrupted_message(self, stop) -> str:
+        """The one line for a run stopped by a signal: what is kept and how to go on."""
+        if self.run_dir is not None and not self.run_dir.has_checkpoint():
+            return (f"error: interrupted by {stop} during {stop.phase}, before the first checkpoint; "
+                    f"removed the run directory {self.rundir} (nothing to resume)")
+        return (f"error: interrupted by {stop} during {stop.phase} after iteration "
+                f"{self.runner.current_learning_iteration}; checkpoint {self.rundir / 'checkpoint_latest.pt'}; "
+                f"continue with truss-train --resume {self.rundir}")
 
     def summary_record(self) -> dict:
         return {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
@@ -428,11 +731,33 @@ class Trainer:
             self.runner.alg.actor.load_state_dict(best["actor_state_dict"])
             tests = sorted(set(self.case.test_friction_nms) | set(self.eval_frictions))
             summary["test"] = self.evaluate_current(tests)
-            self.export(self.rundir / "exported")
-        with (self.rundir / "summary.json").open("w") as f:
+            self.export_atomically(self.rundir / "exported")
+        with atomic_write(self.rundir / "summary.json") as f:
             json.dump(summary, f, indent=1, default=float)
         self.print_summary(summary)
         return summary
+
+    def export_atomically(self, out_dir: Path) -> None:
+        """Export into a fresh directory beside out_dir and put it in place whole: a crash or a
+        signal during the export never leaves a part of one (--resume exports again)."""
+        from train.runner import Interrupted
+
+        tmp = Path(tempfile.mkdtemp(prefix=".exported-", dir=self.rundir))
+        try:
+            with quiet_export():
+                self.export(tmp)
+            if self.runner.stop_signal is not None:
+                raise Interrupted(self.runner.stop_signal, "the export")
+            os.chmod(tmp, 0o755)
+            if out_dir.exists():
+                old = Path(tempfile.mkdtemp(prefix=".exported-old-", dir=self.rundir))
+                os.replace(out_dir, old / "exported")
+                os.replace(tmp, out_dir)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, out_dir)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def print_summary(self, s: dict) -> None:
         fd, fs = s["first_deadline"], s["first_success"]
@@ -451,30 +776,227 @@ class Trainer:
                       f"{'yes' if d['success'] else 'no':>3}")
 
 
+def first_line(err: BaseException, limit: int = 100) -> str:
+    text = str(err).strip().splitlines()
+    return (text[0] if text else type(err).__name__)[:limit]
+
+
+def load_checkpoint(path, flag: str) -> dict:
+    """A truss-train checkpoint (model_best.pt, checkpoint_latest.pt), or one line naming the
+    file and what was expected: a TorchScript export, an empty, truncated or foreign file."""
+    import zipfile
+
+    import torch
+
+    path = Path(path)
+    expected = "a truss-train checkpoint (RUNDIR/model_best.pt or checkpoint_latest.pt)"
+    if not path.is_file():
+        raise UsageError(f"{flag}: checkpoint not found: {path}")
+    if path.stat().st_size == 0:
+        raise UsageError(f"{flag}: {path} is empty; expected {expected}")
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                if any(n.endswith("constants.pkl") or "/code/" in n for n in z.namelist()):
+                    raise UsageError(f"{flag}: {path} is a TorchScript export (exported/policy.pt); expected "
+                                     f"{expected}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            saved = torch.load(path, weights_only=False, map_location="cpu")
+    except UsageError:
+        raise
+    except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
+        raise UsageError(f"{flag}: {path} is damaged, truncated or not a checkpoint ({first_line(err, 60)}); "
+                         f"expected {expected}") from None
+    if not isinstance(saved, dict) or not all(isinstance(saved.get(k), dict)
+                                              for k in ("actor_state_dict", "critic_state_dict")):
+        raise UsageError(f"{flag}: {path} holds no actor_state_dict and critic_state_dict; expected {expected}")
+    return saved
+
+
+def check_init_from(path, actor_time: bool, structure: str = "ring") -> dict:
+    """--init-from: a checkpoint whose actor takes the case's inputs (before any simulation).
+    Section training takes a section run's; ring training a section run's or a ring run's."""
+    saved = load_checkpoint(path, "--init-from")
+    actor = saved["actor_state_dict"]
+    if structure == "section" and "context.weight" in actor:
+        raise UsageError(f"--init-from: {path} is a ring run's checkpoint; section training takes a section "
+                         f"run's (RUNDIR/model_best.pt)")
+    w = actor.get("mlp.shared.0.weight")
+    want = 2 + int(actor_time)
+    if not hasattr(w, "shape") or len(w.shape) != 2 or w.shape[1] != want:
+        got = w.shape[1] if hasattr(w, "shape") and len(w.shape) == 2 else None
+        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got "
+                         f"{got}: {path}")
+    return saved
+
+
+RESUME_FLAGS = ("resume", "iterations", "quiet")
+RUN_KEYS = ("args", "case", "paper_form", "variant_note", "settings")
+
+
+def given_flags(argv) -> set[str]:
+    """The flags the command line names (argparse fills in defaults for the rest)."""
+    p = build_parser()
+    for action in p._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(p.parse_args(argv)))
+
+
+def read_run_record(rundir) -> dict:
+    """RUNDIR/run.json, checked: valid JSON, every key a run record has, values of the flags' types."""
+    rundir = Path(rundir)
+    path = rundir / "run.json"
+    if not rundir.is_dir():
+        raise UsageError(f"--resume: no run directory {rundir}")
+    if not path.is_file():
+        raise UsageError(f"--resume: no run.json in {rundir} (not a truss-train run directory)")
+    try:
+        record = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise UsageError(f"--resume: {path} is not UTF-8 text") from None
+    except json.JSONDecodeError as err:
+        raise UsageError(f"--resume: {path} is not valid JSON ({err})") from None
+    if not isinstance(record, dict):
+        raise UsageError(f"--resume: {path} must hold a JSON object, got {type(record).__name__}")
+    for key in RUN_KEYS:
+        if key not in record:
+            raise UsageError(f"--resume: {path} has no key {key!r} (not a complete truss-train run record)")
+    if not isinstance(record["args"], dict):
+        raise UsageError(f"--resume: {path}: args must be an object")
+    for action in build_parser()._actions:
+        if action.dest == "help":
+            continue
+        if action.dest not in record["args"]:
+            raise UsageError(f"--resume: {path} has no key 'args.{action.dest}'")
+        value = record["args"][action.dest]
+        kind = bool if action.const is True else list if action.dest == "set" else action.type or str
+        if not ((value is None and action.default is None) or _is_kind(value, kind)):
+            raise UsageError(f"--resume: {path}: args.{action.dest} must be {kind.__name__}, got {value!r}")
+    return record
+
+
+def _is_kind(value, kind) -> bool:
+    if kind is bool or isinstance(value, bool):
+        return kind is bool and isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, (int, float))
+    if kind is list:
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    return isinstance(value, kind)
+
+
+def resume(trainer_class, args, given=frozenset(("resume",))) -> dict:
+    """--resume RUNDIR: the run's own arguments, case and settings (run.json), from its last
+    checkpoint; --iterations sets a new total (to extend the run), --quiet silences it."""
+    extra = sorted(set(given) - set(RESUME_FLAGS))
+    if extra:
+        flags = ", ".join("--" + f.replace("_", "-") for f in extra)
+        raise UsageError(f"--resume continues a run with the settings of its run.json and takes only --iterations "
+                         f"and --quiet; got {flags}")
+    rundir = Path(args.resume)
+    record = read_run_record(rundir)
+    run_dir = RunDir.claim(rundir, rundir, fresh=False)  # no other truss-train may write in it meanwhile
+    try:
+        resumed, checkpoint = resumed_run(args, given, rundir, record)
+    except BaseException:
+        run_dir.release()
+        raise
+    return start(trainer_class, resumed, run_settings=record, rundir=run_dir, checkpoint=checkpoint)
+
+
+def resumed_run(args, given, rundir: Path, record: dict):
+    """The resumed run's arguments, case, settings and checkpoint, every part checked."""
+    from envs.cases import case_from_table, case_path, check_train_settings
+
+    resumed = argparse.Namespace(**record["args"])
+    resumed.resume, resumed.out = None, str(rundir)
+    where = rundir / "run.json"
+    source = resumed.case_file or (str(case_path(resumed.case)) if resumed.case in range(1, 10) else str(where))
+    record["_case"] = case_from_table(record["case"], f"{where} [case]", bool(record["paper_form"]),
+                                      record["variant_note"] if isinstance(record["variant_note"], str) else None)
+    record["_case"].source = source
+    record["_settings"] = check_train_settings(record["settings"], f"{where} [settings]")
+    ring = record.get("ring")
+    sections = ring.get("sections", 1) if isinstance(ring, dict) else 1
+    if isinstance(sections, bool) or not isinstance(sections, int) or sections < 1:
+        raise UsageError(f"--resume: {where}: ring.sections must be an integer >= 1, got {sections!r}")
+    ckpt_path = rundir / "checkpoint_latest.pt"
+    if not ckpt_path.is_file():
+        raise UsageError(f"--resume: no checkpoint_latest.pt in {rundir}")
+    checkpoint = load_checkpoint(ckpt_path, "--resume")
+    done = checkpoint.get("iter")
+    if isinstance(done, bool) or not isinstance(done, int) or done < 0 or not isinstance(checkpoint.get("infos"), dict):
+        raise UsageError(f"--resume: {ckpt_path} has no iteration count and run state; expected a "
+                         f"checkpoint_latest.pt of truss-train")
+    if "iterations" in given:
+        if args.iterations < done:
+            raise UsageError(f"--iterations {args.iterations}: the run has done {done} iterations already "
+                             f"(give a larger total to extend it)")
+        resumed.iterations = args.iterations
+    if "quiet" in given:
+        resumed.quiet = True
+    check_run_values(resumed, record["_case"], record["_settings"], sections)
+    return resumed, checkpoint
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """While a run starts (before its own handlers): SIGINT or SIGTERM stop it at once, cleanly
+    (a start that stops leaves no run directory)."""
+    from train.runner import Interrupted
+
+    def handler(signum, _frame):
+        raise Interrupted(signum, "the start")
+
+    if threading_main():
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    else:
+        old = {}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
 def _body(argv):
     args = build_parser().parse_args(argv)
     from train.train_ring import main_ring, wants_ring
 
     if wants_ring(args):
-        return main_ring(args)
-    validate_args(args)
+        return main_ring(args, given_flags(argv))
     if args.resume is not None:
-        return resume(Trainer, args.resume)
-    return Trainer(args).run(args.iterations)
+        return resume(Trainer, args, given_flags(argv))
+    case, _ = validate_args(args)
+    if args.init_from is not None:
+        check_init_from(args.init_from, bool(case.observation.get("actor_time")), "section")
+    return start(Trainer, args)
 
 
-def resume(trainer_class, rundir) -> int:
-    """--resume RUNDIR: the run's own arguments and settings (run.json), from its last checkpoint."""
-    rundir = Path(rundir)
-    ckpt = rundir / "checkpoint_latest.pt"
-    if not (rundir / "run.json").is_file() or not ckpt.is_file():
-        raise UsageError(f"--resume: no run.json and checkpoint_latest.pt in {rundir}")
-    saved = json.loads((rundir / "run.json").read_text())
-    resumed = argparse.Namespace(**saved["args"])
-    resumed.resume, resumed.out = None, str(rundir)
-    trainer = trainer_class(resumed, run_settings=saved)
-    trainer.restore(ckpt)
-    return trainer.run(resumed.iterations)
+def start(trainer_class, args, **resumed) -> dict:
+    """Build the trainer (it claims the run directory) and train. A signal while it starts ends
+    it with one line and no directory left; later ones stop it at the next safe point."""
+    from train.runner import Interrupted
+
+    with stop_on_signals():
+        try:
+            trainer = trainer_class(args, **resumed)
+        except Interrupted as stop:
+            kept = "the run is as its last checkpoint left it" if resumed else "nothing was saved"
+            print(f"error: interrupted by {stop} during {stop.phase}; {kept}", file=sys.stderr, flush=True)
+            raise SystemExit(130 if stop.signum == signal.SIGINT else 143) from None
+        try:
+            return trainer.run(args.iterations)
+        except Interrupted as stop:
+            print(trainer.interrupted_message(stop), file=sys.stderr, flush=True)
+            raise SystemExit(130 if stop.signum == signal.SIGINT else 143) from None
 
 
 def main(argv=None) -> int:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from kernels.configfile import ConfigError
 from train.cli import UsageError
-from train.train import Trainer, resume, rsl_rl_config, validate_args
+from train.train import Trainer, check_init_from, resume, rsl_rl_config, start, validate_args
 
 
 def wants_ring(args) -> bool:
@@ -35,8 +35,9 @@ def wants_ring(args) -> bool:
     if structure not in ("section", "ring"):
         raise UsageError(f"--structure must be section or ring, got {structure!r}")
     if args.resume is not None:
-        run = Path(args.resume) / "run.json"
-        return run.is_file() and json.loads(run.read_text()).get("args", {}).get("structure") == "ring"
+        from train.train import read_run_record
+
+        return read_run_record(args.resume)["args"].get("structure") == "ring"
     if structure == "section":
         for flag in ("sections", "motor_layout"):
             if getattr(args, flag, None) is not None:
@@ -62,32 +63,16 @@ def ring_params(args):
         raise UsageError(f"--sections/--motor-layout: {err}") from None
 
 
-def check_init_from(path, actor_time: bool) -> None:
-    """A section or ring checkpoint whose actor fits (before any simulation)."""
-    import torch
-
-    try:
-        saved = torch.load(path, weights_only=False, map_location="cpu")
-        actor = saved["actor_state_dict"]
-    except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
-        raise UsageError(f"--init-from: not an rsl-rl checkpoint: {path} ({str(err).splitlines()[0][:80]})") from None
-    w = actor.get("mlp.shared.0.weight")
-    want = 2 + int(actor_time)
-    if w is None or w.shape[1] != want:
-        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got "
-                         f"{None if w is None else w.shape[1]}: {path}")
-
-
 class RingTrainer(Trainer):
     """Trainer on RingDeployEnv with the ring actor-critic; evaluation, export and summary of the ring."""
 
-    def __init__(self, args, run_settings: dict | None = None):
+    def __init__(self, args, run_settings: dict | None = None, **kwargs):
         from kernels.geometry import load_section
 
         self.geometry = load_section()
         self.params = ring_params(args)
-        self.init_kind = None
-        super().__init__(args, run_settings)
+        self.init_kind = run_settings.get("init_kind") if run_settings else None
+        super().__init__(args, run_settings, **kwargs)
 
     def default_rundir(self) -> Path:
         return Path(f"runs/ring{self.params.sections}-case{self.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
@@ -109,11 +94,17 @@ class RingTrainer(Trainer):
         cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
         return cfg
 
-    def load_initial_weights(self, loaded: dict) -> None:
+    def load_initial_weights(self, path) -> None:
         """A section checkpoint (or a ring one) into the ring actor-critic."""
         from envs.ring_env import load_section_checkpoint
+        from train.train import first_line
 
-        self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+        loaded = check_init_from(path, bool(self.case.observation.get("actor_time")), "ring")
+        try:
+            self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(f"--init-from: {path} does not fit this ring's actor and critic "
+                             f"({first_line(err)})") from None
 
     def run_record(self) -> dict:
         return {**super().run_record(), "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
@@ -166,15 +157,15 @@ class RingTrainer(Trainer):
         return out_dir
 
 
-def main_ring(args):
+def main_ring(args, given=frozenset()):
     """truss-train's ring branch: check everything, then train (or resume a ring run)."""
     if args.resume is not None:
-        return resume(RingTrainer, args.resume)
-    validate_args(args)
-    ring_params(args)
-    if args.init_from is not None:
-        from envs.cases import load_case, load_case_file
+        return resume(RingTrainer, args, given or {"resume"})
+    case, settings = validate_args(args)
+    params = ring_params(args)
+    from train.train import check_run_values
 
-        case = load_case_file(args.case_file) if args.case_file else load_case(args.case, paper_form=args.paper_form)
-        check_init_from(args.init_from, bool(case.observation.get("actor_time")))
-    return RingTrainer(args).run(args.iterations)
+    check_run_values(args, case, settings, params.sections)  # the memory of rings of this many sections
+    if args.init_from is not None:
+        check_init_from(args.init_from, bool(case.observation.get("actor_time")), "ring")
+    return start(RingTrainer, args)
