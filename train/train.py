@@ -83,9 +83,9 @@ BYTES_PER_ENV_STEP = 300
 BYTES_PER_SECTION_STEP = 70
 
 
-def validate_args(args):
+def validate_args(args, sections: int = 1):
     """Every flag of a new run checked before any work: one-line errors naming the flag and the
-    value. Returns the case and the training settings."""
+    value. Returns the case and the training settings (sections: of each ring env, for memory)."""
     from envs.cases import CASE_NUMBERS, load_case, load_case_file, load_train_settings
 
     if args.case is not None and args.case_file is not None:
@@ -101,13 +101,16 @@ def validate_args(args):
             raise UsageError(f"unknown case {args.case} (known: 1-9)")
         case = load_case(args.case, paper_form=args.paper_form)
     settings = load_train_settings(overrides=parse_overrides(args.set))  # unknown keys and bad values fail here
-    check_run_values(args, case, settings)
+    check_run_values(args, case, settings, sections)
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")
     if args.out is not None:
         out = Path(args.out)
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out is not a directory: {args.out}")
+        holder = RunDir.holder(out)
+        if holder is not None:
+            raise UsageError(f"--out {args.out}: the run directory is in use by another truss-train (process {holder})")
         if out.is_dir() and any(p.name != RunDir.LOCK for p in out.iterdir()):
             raise UsageError(f"--out directory is not empty: {args.out} (use --resume to continue a run)")
     return case, settings
@@ -355,6 +358,23 @@ class RunDir:
                 return fd
             os.close(fd)
         raise UsageError(f"{flag} {path}: could not lock the run directory")
+
+    @classmethod
+    def holder(cls, path: Path) -> str | None:
+        """The process id of the truss-train that holds path's lock, or None."""
+        import fcntl
+
+        try:
+            fd = os.open(Path(path) / cls.LOCK, os.O_RDONLY)
+        except OSError:
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            return None
+        except OSError:
+            return os.read(fd, 32).decode(errors="replace").strip() or "?"
+        finally:
+            os.close(fd)
 
     def has_checkpoint(self) -> bool:
         return (self.path / "checkpoint_latest.pt").is_file()
@@ -806,8 +826,8 @@ def load_checkpoint(path, flag: str) -> dict:
     except UsageError:
         raise
     except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
-        raise UsageError(f"{flag}: {path} is damaged, truncated or not a checkpoint ({first_line(err, 60)}); "
-                         f"expected {expected}") from None
+        raise UsageError(f"{flag}: {path} cannot be read as a checkpoint (damaged, truncated or another kind of "
+                         f"file: {type(err).__name__}); expected {expected}") from None
     if not isinstance(saved, dict) or not all(isinstance(saved.get(k), dict)
                                               for k in ("actor_state_dict", "critic_state_dict")):
         raise UsageError(f"{flag}: {path} holds no actor_state_dict and critic_state_dict; expected {expected}")

@@ -161,11 +161,8 @@ def main_ring(args, given=frozenset()):
     """truss-train's ring branch: check everything, then train (or resume a ring run)."""
     if args.resume is not None:
         return resume(RingTrainer, args, given or {"resume"})
-    case, settings = validate_args(args)
     params = ring_params(args)
-    from train.train import check_run_values
-
-    check_run_values(args, case, settings, params.sections)  # the memory of rings of this many sections
+    case, _ = validate_args(args, params.sections)  # memory: rings of this many sections
     if args.init_from is not None:
         check_init_from(args.init_from, bool(case.observation.get("actor_time")), "ring")
     return start(RingTrainer, args)
