@@ -831,6 +831,12 @@ def load_checkpoint(path, flag: str) -> dict:
     if not isinstance(saved, dict) or not all(isinstance(saved.get(k), dict)
                                               for k in ("actor_state_dict", "critic_state_dict")):
         raise UsageError(f"{flag}: {path} holds no actor_state_dict and critic_state_dict; expected {expected}")
+    for part in ("actor_state_dict", "critic_state_dict"):
+        for key, value in saved[part].items():
+            if not isinstance(value, torch.Tensor):
+                raise UsageError(f"{flag}: {path}: {part} {key!r} is not a tensor; expected {expected}")
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise UsageError(f"{flag}: {path}: {part} {key!r} holds NaN or inf (a damaged checkpoint)")
     return saved
 
 
