@@ -104,7 +104,7 @@ def validate_args(args, sections: int = 1):
     check_run_values(args, case, settings, sections)
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")
-    if args.out is not None:
+    if args.out is not None and int(os.environ.get("RANK", "0")) == 0:  # rank 0 alone writes there
         out = Path(args.out)
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out is not a directory: {args.out}")
@@ -922,11 +922,14 @@ def resume(trainer_class, args, given=frozenset(("resume",))) -> dict:
                          f"and --quiet; got {flags}")
     rundir = Path(args.resume)
     record = read_run_record(rundir)
-    run_dir = RunDir.claim(rundir, rundir, fresh=False)  # no other truss-train may write in it meanwhile
+    run_dir = None
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 alone writes in the run
+        run_dir = RunDir.claim(rundir, rundir, fresh=False)  # no other truss-train may write in it meanwhile
     try:
         resumed, checkpoint = resumed_run(args, given, rundir, record)
     except BaseException:
-        run_dir.release()
+        if run_dir is not None:
+            run_dir.release()
         raise
     return start(trainer_class, resumed, run_settings=record, rundir=run_dir, checkpoint=checkpoint)
 
