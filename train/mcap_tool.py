@@ -56,6 +56,11 @@ def _readable_prefix(path: Path) -> tuple[int, float | None]:
     return count, None if last is None else last / 1e9
 
 
+def _short(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:160] if text else ""
+
+
 def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
     """Channels, counts, times, metadata and (decoded) state messages; UsageError on a bad file."""
     from mcap.exceptions import McapError
@@ -79,7 +84,7 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
                          f"killed); {count} complete message(s){until} are readable")
     try:
         with path.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
             summary = reader.get_summary()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             if summary is not None and summary.statistics is not None:
@@ -91,7 +96,7 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             else:  # no summary section: count in one pass
                 counts, names, start, end = {}, {}, None, None
                 f.seek(0)
-                for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
                     counts[channel.topic] = counts.get(channel.topic, 0) + 1
                     names[channel.topic] = schema.name if schema else ""
                     start = message.log_time if start is None else min(start, message.log_time)
@@ -102,21 +107,24 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             topics = [t for t, name, _ in channels if name in ("truss.SectionState", "truss.RingState")]
             if decode_states and topics:
                 f.seek(0)
-                for _, _, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                        topics=topics, log_time_order=True):
+                reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+                for _, _, _, msg in reader.iter_decoded_messages(topics=topics, log_time_order=True):
                     log.states.setdefault(int(msg.env), []).append(msg)
     except (McapError, ValueError, EOFError, OSError) as err:
-        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {err})") from None
+        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {_short(err)})") from None
+    except Exception as err:  # noqa: BLE001  (a damaged chunk fails in zstd or protobuf, past mcap's checks)
+        raise UsageError(f"{path}: damaged MCAP file, a chunk or message does not decode "
+                         f"({type(err).__name__}: {_short(err)})") from None
     return log
 
 
-def _geometry(config: dict):
+def _geometry(config: dict, path: Path):
     from kernels.geometry import SectionGeometry
 
     try:
         return SectionGeometry(**json.loads(config["geometry"]))
-    except (KeyError, TypeError, ValueError) as err:
-        raise UsageError(f"the log's config metadata has no usable geometry ({err})") from None
+    except (KeyError, TypeError, ValueError, RecursionError) as err:
+        raise UsageError(f"{path}: the log's config metadata has no usable geometry ({_short(err)})") from None
 
 
 def recompute_latches(log: LogContents) -> list[dict]:
@@ -126,7 +134,7 @@ def recompute_latches(log: LogContents) -> list[dict]:
     structure = config.get("structure")
     if structure not in ("section", "ring"):
         raise UsageError(f"{log.path}: no truss config metadata (structure {structure!r}): not a truss-deploy log")
-    geometry = _geometry(config)
+    geometry = _geometry(config, log.path)
     dtype = config.get("sim_dtype", "float64")
     out = []
     if structure == "section":
@@ -217,7 +225,14 @@ def _parse(argv):
 def _body(argv):
     args = _parse(argv)
     log = read_log(args.file)
-    print(format_summary(log, recompute_latches(log)))
+    try:
+        text = format_summary(log, recompute_latches(log))
+    except UsageError:
+        raise
+    except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
+        raise UsageError(f"{log.path}: the logged state cannot be re-run "
+                         f"({type(err).__name__}: {_short(err)})") from None
+    print(text)
 
 
 def main(argv=None) -> int:
