@@ -21,11 +21,9 @@ CASE_NUMBERS = tuple(range(1, 10))
 
 # Bounds on what a case, train.toml or a flag may ask for: where the model holds and float32
 # training stays finite (a typo such as 1e308 is refused naming the key, not trained on as NaN).
-# Friction: at 0.01 N m s even the full torque u_max at every step latches a section only at
-# 13.6 s of the 15 s episode (nothing to train beyond), and there one RK4 step per control period
-# still matches 256 substeps (tests/test_train_robustness.py); it fails from about 0.06 N m s,
-# where c (2 + psi'^2) dt / M(phi0) reaches RK4's stability limit 2.785. The cases use 0 to 0.0015.
-FRICTION_MAX_NMS = 0.01
+# Friction: at most kernels.section.max_friction_nms (where one RK4 substep of the hinge is stable,
+# 0.0056 N m s at section.toml's one substep per control period; docs/integrator-bounds.md),
+# checked in case_from_table and check_train_settings (it depends on section.toml).
 # Reward weights: the cases use up to 8 (Q, R) and 1000 (latch velocity); 1e6 x the largest
 # squared error (pi^2, a few (rad/s)^2) x scale 1e3 x 300 steps keeps returns near 1e13, finite in float32.
 WEIGHT_MAX = 1e6
@@ -39,7 +37,6 @@ ITERATIONS_MAX = 10_000_000
 _NONNEG = Field(float, low=0.0)
 _POS = Field(float, low=0.0, low_open=True)
 _WEIGHT = Field(float, low=0.0, high=WEIGHT_MAX)
-_FRICTION = Field(float, low=0.0, high=FRICTION_MAX_NMS)
 _ACTOR_SCALE = Field(float, low=0.0, high=ACTOR_SCALE_MAX, low_open=True)
 _OPT = dict(required=False)
 
@@ -47,7 +44,7 @@ CASE_SCHEMA = {
     "case": {
         "number": Field(int, choices=CASE_NUMBERS),
         "cost": Field(int, choices=(1, 2, 3)),
-        "friction_nms": _FRICTION,
+        "friction_nms": _NONNEG,
         "test_friction_nms": Field(list),
         "trained_as": Field(int, choices=CASE_NUMBERS, **_OPT),
     },
@@ -96,7 +93,7 @@ TRAIN_SCHEMA = {
         "save_interval": Field(int, low=1, high=ITERATIONS_MAX), "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),
     },
-    "curriculum": {"low_nms": _FRICTION, "high_nms": _FRICTION,
+    "curriculum": {"low_nms": _NONNEG, "high_nms": _NONNEG,
                    "widen_iterations": Field(int, low=1, high=ITERATIONS_MAX), "critic_friction": Field(bool)},
 }
 
@@ -182,9 +179,9 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
             raise ConfigError(f"{source}: reward.{key} must be two weights in [0, {WEIGHT_MAX:g}], "
                               f"got {v['reward'][key]!r}")
     tests = v["case"]["test_friction_nms"]
-    if not tests or min(tests) < 0 or max(tests) > FRICTION_MAX_NMS:
-        raise ConfigError(f"{source}: case.test_friction_nms must be frictions in [0, {FRICTION_MAX_NMS:g}] "
-                          f"N m s, got {tests!r}")
+    if not tests or min(tests) < 0:
+        raise ConfigError(f"{source}: case.test_friction_nms must be frictions >= 0, got {tests!r}")
+    check_frictions(source, ("case.friction_nms", [v["case"]["friction_nms"]]), ("case.test_friction_nms", tests))
     if v["case"]["cost"] == 3 and "q1" not in merged.get("reward", {}):
         raise ConfigError(f"{source}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
     actor = v["actor"]
@@ -196,6 +193,24 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
                 test_friction_nms=tests, reward=v["reward"], actor=v["actor"], observation=v["observation"],
                 trained_as=v["case"]["trained_as"], paper_form=paper_form, variant_note=variant_note,
                 source=source, raw=copy.deepcopy(merged))
+
+
+def friction_limit_nms() -> float:
+    """The largest hinge friction [N m s] the section integrator holds for (assets/section.toml's substeps)."""
+    from kernels.geometry import load_section
+    from kernels.section import max_friction_nms
+
+    return float(max_friction_nms(load_section()))
+
+
+def check_frictions(source: str, *named) -> None:
+    """ConfigError naming the first (name, values) pair with a friction above friction_limit_nms."""
+    limit = friction_limit_nms()
+    for name, values in named:
+        for value in values:
+            if value > limit:
+                raise ConfigError(f"{source}: {name} must be <= {limit:.4g} N m s (above it one RK4 step of the "
+                                  f"hinge is unstable), got {value!r}")
 
 
 def load_case(number, paper_form: bool = False) -> Case:
@@ -215,6 +230,7 @@ def check_train_settings(data: dict, source: str) -> dict:
         raise ConfigError(f"{source}: the training settings must be a table of tables, got {data!r}")
     v = validate(data, TRAIN_SCHEMA, source)
     c = v["curriculum"]
+    check_frictions(source, ("curriculum.low_nms", [c["low_nms"]]), ("curriculum.high_nms", [c["high_nms"]]))
     if c["low_nms"] > c["high_nms"]:
         raise ConfigError(f"{source}: curriculum.low_nms must be <= curriculum.high_nms, got {c['low_nms']!r}")
     dims = v["runner"]["critic_hidden_dims"]
@@ -226,4 +242,4 @@ def check_train_settings(data: dict, source: str) -> dict:
 
 
 __all__ = ["Case", "ConfigError", "case_from_table", "check_train_settings", "load_case", "load_case_file",
-           "load_train_settings", "check_value", "FRICTION_MAX_NMS"]
+           "load_train_settings", "check_value", "friction_limit_nms"]

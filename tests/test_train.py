@@ -169,7 +169,7 @@ def test_the_curriculum_variants_of_the_docs_load(path):
     (["--case", "3", "--num-envs", "8", "--set", "ppo.learning_rat=0.1"], "unknown key ppo.learning_rat"),
     (["--case", "3", "--num-envs", "8", "--set", "ppo.gamma=2"], "ppo.gamma must be <= 1"),
     (["--case", "3", "--num-envs", "8", "--friction-curriculum", "0.002,0.001"], "--friction-curriculum"),
-    (["--case", "3", "--num-envs", "8", "--friction-nms", "-1"], "--friction-nms must be finite and in [0, 0.01] N m s, got -1.0"),
+    (["--case", "3", "--num-envs", "8", "--friction-nms", "-1"], "--friction-nms must be finite and in [0, 0.005604] N m s, got -1.0"),
 ])
 def test_bad_input_fails_before_any_work(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)

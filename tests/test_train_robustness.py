@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from envs.cases import FRICTION_MAX_NMS, load_case
+from envs.cases import friction_limit_nms, load_case
 from train import train as truss_train
 from train.train import RunDir
 
@@ -132,7 +132,8 @@ def case_file(tmp_path, name, old, new):
 
 
 REFUSED = [
-    (["--friction-nms", "1e308"], "--friction-nms must be finite and in [0, 0.01] N m s, got 1e+308"),
+    (["--friction-nms", "1e308"], "--friction-nms must be finite and in [0, 0.005604] N m s, got 1e+308"),
+    (["--friction-nms", "0.006"], "--friction-nms must be finite and in [0, 0.005604] N m s, got 0.006"),
     (["--control-weight", "1e308"], "--control-weight must be finite and in [0, 1e+06], got 1e+308"),
     (["--set", "ppo.num_mini_batches=1000"], "ppo.num_mini_batches = 1000 is more than the 16 samples"),
     (["--num-envs", "1", "--steps-per-env", "3"], "ppo.num_mini_batches = 4 is more than the 3 samples"),
@@ -140,11 +141,11 @@ REFUSED = [
     (["--friction-curriculum", "0.0005,0.0015,1e300"], "--friction-curriculum ITERS must be an integer in"),
     (["--set", "runner.critic_hidden_dims=[1e308]"], "runner.critic_hidden_dims must be 1 to 16 integers"),
     (["--set", "ppo.learning_rate=1e308"], "ppo.learning_rate must be <= 1"),
-    (["--set", "curriculum.high_nms=1e308"], "curriculum.high_nms must be <= 0.01"),
+    (["--set", "curriculum.high_nms=1e308"], "curriculum.high_nms must be <= 0.005604 N m s"),
     (["--seed", str(2**70)], f"--seed must lie in [0, {2**32 - 1}], got {2**70}"),
     (["--seed", "-1"], "--seed must lie in"),
     (["--num-envs", "300000000"], "--num-envs 300000000: 300000000 envs with 4 steps per iteration need about"),
-    (["--device", "cuda:abc"], "--device must be cpu or cuda[:N], got 'cuda:abc'"),
+    (["--device", "cuda:abc"], "--device must be cpu, cuda or cuda:N, got 'cuda:abc'"),
     (["--iterations", "100000000"], "--iterations must lie in [1, 10000000]"),
 ]
 
@@ -167,7 +168,7 @@ def test_values_that_would_fail_later_are_refused_before_any_work(tmp_path, caps
     ("std_scale = 0.1", "std_scale = 1e308", "actor.std_scale must be <= 10, got 1e+308"),
     ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 1e308", "actor.init_std must be <= 10, got 1e+308"),
     ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 0.5", "actor.init_std must lie inside the std head's range"),
-    ("friction_nms = 0.001", "friction_nms = 1e308", "case.friction_nms must be <= 0.01, got 1e+308"),
+    ("friction_nms = 0.001", "friction_nms = 1e308", "case.friction_nms must be <= 0.005604 N m s"),
     ("test_friction_nms = [0.001]", "test_friction_nms = [0.001, 1e308]", "case.test_friction_nms must be"),
     ("r1 = 1.0", "r1 = 1e308", "reward.r1 must be <= 1e+06, got 1e+308"),
     ("q2 = [1.0, 8.0]", "q2 = [1.0, 1e308]", "reward.q2 must be two weights in [0, 1e+06]"),
@@ -191,7 +192,7 @@ def test_case_and_case_file_together_are_refused(tmp_path, capsys):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
 def test_cuda_without_a_gpu_is_refused_in_one_line(tmp_path, capsys):
     assert truss_train.main(TINY + ["--device", "cuda", "--out", str(tmp_path / "r")]) == 2
-    assert "--device cuda: no CUDA GPU is available on this machine" in one_error_line(capsys)
+    assert "--device cuda: no CUDA GPU is available here" in one_error_line(capsys)
     assert not (tmp_path / "r").exists()
 
 
@@ -219,24 +220,17 @@ def test_the_memory_estimate_scales_with_envs_steps_and_sections(monkeypatch):
     assert 10.9e3 < per_env < 25e3  # measured 10.9 kB per section env at 24 steps
 
 
-def test_the_friction_bound_is_where_one_rk4_step_still_holds_and_a_section_still_latches():
-    """At FRICTION_MAX_NMS the full torque latches within the 15 s episode, and one RK4 step per
-    control period gives the latch of 256 substeps."""
-    from envs.section_env import SectionDeployEnv
+def test_training_takes_the_integrators_friction_bound(tmp_path, capsys):
+    """The bound of kernels.section (docs/integrator-bounds.md), for the flag, the curriculum and a case file."""
     from kernels.geometry import load_section
+    from kernels.section import max_friction_nms
 
-    def latch(substeps):
-        g = dataclasses.replace(load_section(), substeps=substeps)
-        env = SectionDeployEnv(load_case(3), 1, friction_nms=FRICTION_MAX_NMS, geometry=g)
-        for _ in range(g.episode_steps):
-            _, _, _, extras = env.step(torch.ones(1, 1))
-            if "/deploy/latch_time_s" in extras.get("log", {}):
-                return float(extras["log"]["/deploy/latch_time_s"]), float(extras["log"]["/deploy/latch_velocity_rad_s"])
-        return None
-
-    one, fine = latch(1), latch(256)
-    assert one is not None and fine is not None and one[0] < 15.0
-    assert one[0] == pytest.approx(fine[0], abs=2e-3) and one[1] == pytest.approx(fine[1], rel=1e-3)
+    limit = max_friction_nms(load_section())
+    assert friction_limit_nms() == limit and 0.0015 < limit < 0.0062
+    argv = TINY + ["--iterations", "1", "--out", str(tmp_path / "run"), "--quiet"]
+    assert truss_train.main(argv + ["--friction-curriculum", f"0,{limit * 1.01}"]) == 2
+    assert "--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH <= 0.005604" in one_error_line(capsys)
+    assert truss_train.main(argv + ["--friction-nms", repr(float(limit))]) == 0  # the bound itself trains
 
 
 # --- 2. a failed or stopped start leaves no dead end ----------------------------------------------

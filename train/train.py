@@ -36,7 +36,7 @@ import time
 import warnings
 from pathlib import Path
 
-from train.cli import UsageError, atomic_write, parse_float_list, run_main
+from train.cli import UsageError, atomic_write, check_device, init_warp, parse_float_list, run_main
 
 T_START = time.time()
 
@@ -119,7 +119,7 @@ def validate_args(args, sections: int = 1):
 def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
     """The numbers of a run (new or resumed), against the bounds where the model holds and
     training stays finite, and what the run's memory will need."""
-    from envs.cases import FRICTION_MAX_NMS, ITERATIONS_MAX, STEPS_PER_ENV_MAX, WEIGHT_MAX
+    from envs.cases import ITERATIONS_MAX, STEPS_PER_ENV_MAX, WEIGHT_MAX, friction_limit_nms
 
     if args.num_envs is None or args.num_envs < 1:
         raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
@@ -131,15 +131,16 @@ def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
         raise UsageError(f"--checkpoint-interval must be >= 1, got {args.checkpoint_interval}")
     if not 0 <= args.seed <= SEED_MAX:
         raise UsageError(f"--seed must lie in [0, {SEED_MAX}], got {args.seed}")
-    for flag, high, unit in (("friction_nms", FRICTION_MAX_NMS, " N m s"), ("control_weight", WEIGHT_MAX, "")):
+    limit = friction_limit_nms()  # where one RK4 substep of the hinge is stable (kernels/section.py)
+    for flag, high, unit in (("friction_nms", limit, " N m s"), ("control_weight", WEIGHT_MAX, "")):
         v = getattr(args, flag)
         if v is not None and not (math.isfinite(v) and 0 <= v <= high):
-            raise UsageError(f"--{flag.replace('_', '-')} must be finite and in [0, {high:g}]{unit}, got {v!r}")
+            raise UsageError(f"--{flag.replace('_', '-')} must be finite and in [0, {high:.4g}]{unit}, got {v!r}")
     if args.friction_curriculum is not None:
         values = parse_float_list(args.friction_curriculum, "--friction-curriculum")
-        if len(values) not in (2, 3) or not 0 <= values[0] <= values[1] <= FRICTION_MAX_NMS:
+        if len(values) not in (2, 3) or not 0 <= values[0] <= values[1] <= limit:
             raise UsageError(f"--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH <= "
-                             f"{FRICTION_MAX_NMS:g} N m s, got {args.friction_curriculum!r}")
+                             f"{limit:.4g} N m s, got {args.friction_curriculum!r}")
         if len(values) == 3 and not (1 <= values[2] <= ITERATIONS_MAX and values[2] == int(values[2])):
             raise UsageError(f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], "
                              f"got {values[2]!r}")
@@ -150,21 +151,6 @@ def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
         raise UsageError(f"ppo.num_mini_batches = {batches} is more than the {args.num_envs * steps} samples of "
                          f"an iteration (--num-envs {args.num_envs} x {steps} steps per env)")
     check_memory(args.num_envs, steps, sections, args.device, int(os.environ.get("WORLD_SIZE", "1")))
-
-
-def check_device(device: str) -> None:
-    """cpu, or a CUDA GPU that this machine has."""
-    if device == "cpu":
-        return
-    kind, _, index = device.partition(":")
-    if kind != "cuda" or (index and not index.isdigit()):
-        raise UsageError(f"--device must be cpu or cuda[:N], got {device!r}")
-    import torch
-
-    if not torch.cuda.is_available():
-        raise UsageError(f"--device {device}: no CUDA GPU is available on this machine (use --device cpu)")
-    if index and int(index) >= torch.cuda.device_count():
-        raise UsageError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
 
 
 def available_memory_bytes(device: str) -> int | None:
@@ -409,49 +395,6 @@ class RunDir:
         self.fd = None
 
 
-def init_warp_quietly() -> None:
-    """wp.init() without the line Warp's native code writes to stderr on a machine without the
-    NVIDIA driver ("Could not find or load the NVIDIA CUDA driver"): a CPU run needs none, and
-    --device cuda is refused there before this. Anything else it writes still reaches stderr."""
-    import warp as wp
-
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            wp.init()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        tmp.seek(0)
-        text = tmp.read().decode(errors="replace")
-    for line in text.splitlines(keepends=True):
-        if "Could not find or load the NVIDIA CUDA driver" not in line:
-            sys.stderr.write(line)
-    sys.stderr.flush()
-
-
-@contextlib.contextmanager
-def quiet_export():
-    """torch.onnx's export logs one line per torchvision operator it cannot register and warns
-    about its own internals (FutureWarning, DeprecationWarning): noise between the progress
-    lines and the result table, nothing the user can act on."""
-    import logging
-
-    logger = logging.getLogger("torch.onnx")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)
-            warnings.filterwarnings("ignore", message=".*TorchScript.*")
-            yield
-    finally:
-        logger.setLevel(level)
-
-
 class Trainer:
     def __init__(self, args, run_settings: dict | None = None, rundir: RunDir | None = None,
                  checkpoint: dict | None = None):
@@ -507,7 +450,7 @@ class Trainer:
             raise
 
     def _build(self, args, run_settings, checkpoint) -> None:
-        init_warp_quietly()
+        init_warp()  # without Warp's CUDA-driver line on a CPU machine
         self.env = self.make_env()
         self.cfg = self.make_rsl_rl_config()
         from train.runner import TrussRunner
@@ -760,11 +703,12 @@ class Trainer:
     def export_atomically(self, out_dir: Path) -> None:
         """Export into a fresh directory beside out_dir and put it in place whole: a crash or a
         signal during the export never leaves a part of one (--resume exports again)."""
+        from train.export import quiet_torch
         from train.runner import Interrupted
 
         tmp = Path(tempfile.mkdtemp(prefix=".exported-", dir=self.rundir))
         try:
-            with quiet_export():
+            with quiet_torch():  # the exporters' log lines and warnings are not the user's business
                 self.export(tmp)
             if self.runner.stop_signal is not None:
                 raise Interrupted(self.runner.stop_signal, "the export")

@@ -134,11 +134,12 @@ class RingTrainer(Trainer):
                 **super().summary_record(), "init_from": self.args.init_from, "init_kind": self.init_kind}
 
     def export(self, out_dir: Path) -> Path:
-        """TorchScript, ONNX and policy.json of the current actor (input: the ring observation)."""
-        out_dir.mkdir(parents=True, exist_ok=True)
-        self.runner.export_policy_to_jit(str(out_dir), "policy.pt")
-        self.runner.export_policy_to_onnx(str(out_dir), "policy.onnx")
+        """A torch.export program, ONNX, TorchScript and policy.json of the current actor (input:
+        the ring observation)."""
+        from train.export import export_runner, ring_example_inputs
+
         n, g = self.params.sections, self.geometry
+        export_runner(self.runner, out_dir, ring_example_inputs(n, self.env.actor_time))
         inputs = [name for k in range(n) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         inputs += ["t_s"] if self.env.actor_time else []
         description = {
@@ -152,7 +153,8 @@ class RingTrainer(Trainer):
             "phi0_deg": round(math.degrees(g.phi0_rad), 9), "case": self.case.number,
             "paper_form": self.case.paper_form, "cost": self.case.cost, "best_iteration": self.best["iteration"],
             "best_score": self.best["score"], "train_friction_nms": self.train_friction,
-            "init_from": self.args.init_from, "curriculum": self.curriculum}
+            "init_from": self.args.init_from, "curriculum": self.curriculum,
+            "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"}}
         (out_dir / "policy.json").write_text(json.dumps(description, indent=1, default=float) + "\n")
         return out_dir
 
