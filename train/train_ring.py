@@ -26,7 +26,7 @@ from pathlib import Path
 
 from kernels.configfile import ConfigError
 from train.cli import UsageError
-from train.train import Trainer, resume, rsl_rl_config, validate_args
+from train.train import Trainer, check_init_from, resume, rsl_rl_config, start, validate_args
 
 
 def wants_ring(args) -> bool:
@@ -35,8 +35,9 @@ def wants_ring(args) -> bool:
     if structure not in ("section", "ring"):
         raise UsageError(f"--structure must be section or ring, got {structure!r}")
     if args.resume is not None:
-        run = Path(args.resume) / "run.json"
-        return run.is_file() and json.loads(run.read_text()).get("args", {}).get("structure") == "ring"
+        from train.train import read_run_record
+
+        return read_run_record(args.resume)["args"].get("structure") == "ring"
     if structure == "section":
         for flag in ("sections", "motor_layout"):
             if getattr(args, flag, None) is not None:
@@ -62,32 +63,16 @@ def ring_params(args):
         raise UsageError(f"--sections/--motor-layout: {err}") from None
 
 
-def check_init_from(path, actor_time: bool) -> None:
-    """A section or ring checkpoint whose actor fits (before any simulation)."""
-    import torch
-
-    try:
-        saved = torch.load(path, weights_only=False, map_location="cpu")
-        actor = saved["actor_state_dict"]
-    except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
-        raise UsageError(f"--init-from: not an rsl-rl checkpoint: {path} ({str(err).splitlines()[0][:80]})") from None
-    w = actor.get("mlp.shared.0.weight")
-    want = 2 + int(actor_time)
-    if w is None or w.shape[1] != want:
-        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got "
-                         f"{None if w is None else w.shape[1]}: {path}")
-
-
 class RingTrainer(Trainer):
     """Trainer on RingDeployEnv with the ring actor-critic; evaluation, export and summary of the ring."""
 
-    def __init__(self, args, run_settings: dict | None = None):
+    def __init__(self, args, run_settings: dict | None = None, **kwargs):
         from kernels.geometry import load_section
 
         self.geometry = load_section()
         self.params = self.make_params(args)
-        self.init_kind = None
-        super().__init__(args, run_settings)
+        self.init_kind = run_settings.get("init_kind") if run_settings else None
+        super().__init__(args, run_settings, **kwargs)
 
     def make_params(self, args):
         return ring_params(args)
@@ -112,11 +97,17 @@ class RingTrainer(Trainer):
         cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
         return cfg
 
-    def load_initial_weights(self, loaded: dict) -> None:
+    def load_initial_weights(self, path) -> None:
         """A section checkpoint (or a ring one) into the ring actor-critic."""
         from envs.ring_env import load_section_checkpoint
+        from train.train import first_line
 
-        self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+        loaded = check_init_from(path, bool(self.case.observation.get("actor_time")), "ring")
+        try:
+            self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(f"--init-from: {path} does not fit this ring's actor and critic "
+                             f"({first_line(err)})") from None
 
     def run_record(self) -> dict:
         return {**super().run_record(), "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
@@ -146,11 +137,12 @@ class RingTrainer(Trainer):
                 **super().summary_record(), "init_from": self.args.init_from, "init_kind": self.init_kind}
 
     def export(self, out_dir: Path) -> Path:
-        """TorchScript, ONNX and policy.json of the current actor (input: the ring observation)."""
-        out_dir.mkdir(parents=True, exist_ok=True)
-        self.runner.export_policy_to_jit(str(out_dir), "policy.pt")
-        self.runner.export_policy_to_onnx(str(out_dir), "policy.onnx")
+        """A torch.export program, ONNX, TorchScript and policy.json of the current actor (input:
+        the ring observation)."""
+        from train.export import export_runner, ring_example_inputs
+
         n, g = self.params.sections, self.geometry
+        export_runner(self.runner, out_dir, ring_example_inputs(n, self.env.actor_time))
         inputs = [name for k in range(n) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         inputs += ["t_s"] if self.env.actor_time else []
         description = {
@@ -164,9 +156,22 @@ class RingTrainer(Trainer):
             "phi0_deg": round(math.degrees(g.phi0_rad), 9), "case": self.case.number,
             "paper_form": self.case.paper_form, "cost": self.case.cost, "best_iteration": self.best["iteration"],
             "best_score": self.best["score"], "train_friction_nms": self.train_friction,
-            "init_from": self.args.init_from, "curriculum": self.curriculum}
+            "init_from": self.args.init_from, "curriculum": self.curriculum,
+            "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"}}
         (out_dir / "policy.json").write_text(json.dumps(description, indent=1, default=float) + "\n")
         return out_dir
+
+
+def check_ring_control_init(path, sections: int) -> None:
+    """--init-from with --ring-control: a ring-control run's checkpoint for a ring of this size."""
+    from train.train import load_checkpoint
+
+    actor = load_checkpoint(path, "--init-from")["actor_state_dict"]
+    w = actor.get("mlp.0.weight")
+    got = w.shape[1] if hasattr(w, "shape") and len(w.shape) == 2 else None
+    if got != 2 * sections + 1:
+        raise UsageError(f"--init-from: expected a ring-control run's checkpoint (an MLP on {2 * sections + 1} "
+                         f"inputs: every section's phi, phidot and t), got {got} inputs: {path}")
 
 
 class RingControlTrainer(RingTrainer):
@@ -175,11 +180,11 @@ class RingControlTrainer(RingTrainer):
     reward; the actor and critic are rsl-rl MLPs on the whole ring; the best policy is the one
     with the lowest mean ring_score over a fixed ensemble of randomized rings."""
 
-    def __init__(self, args, run_settings: dict | None = None):
+    def __init__(self, args, run_settings: dict | None = None, **kwargs):
         from envs.ring_control import ensemble_rings, load_ring_control
 
         self.control = load_ring_control(args.ring_control)
-        super().__init__(args, run_settings)
+        super().__init__(args, run_settings, **kwargs)
         c = self.control
         self.ensemble = ensemble_rings(c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params,
                                        c.eval_seed)
@@ -265,20 +270,24 @@ class RingControlTrainer(RingTrainer):
         return out_dir
 
 
-def main_ring(args):
+def main_ring(args, given=frozenset()):
     """truss-train's ring branch: check everything, then train (or resume a ring run)."""
+    from train.train import read_run_record
+
     if args.resume is not None:
-        return resume(RingTrainer, args.resume)
-    validate_args(args)
-    ring_params(args)
-    if getattr(args, "ring_control", None):
+        control = read_run_record(args.resume)["args"].get("ring_control")
+        return resume(RingControlTrainer if control else RingTrainer, args, given or {"resume"})
+    if args.ring_control is not None:
         from envs.ring_control import load_ring_control
 
-        load_ring_control(args.ring_control)
-        return RingControlTrainer(args).run(args.iterations)
+        load_ring_control(args.ring_control)  # every key, before any work
+        sections = ring_params(args).sections
+        validate_args(args, sections)
+        if args.init_from is not None:
+            check_ring_control_init(args.init_from, sections)
+        return start(RingControlTrainer, args)
+    params = ring_params(args)
+    case, _ = validate_args(args, params.sections)  # memory: rings of this many sections
     if args.init_from is not None:
-        from envs.cases import load_case, load_case_file
-
-        case = load_case_file(args.case_file) if args.case_file else load_case(args.case, paper_form=args.paper_form)
-        check_init_from(args.init_from, bool(case.observation.get("actor_time")))
-    return RingTrainer(args).run(args.iterations)
+        check_init_from(args.init_from, bool(case.observation.get("actor_time")), "ring")
+    return start(RingTrainer, args)
