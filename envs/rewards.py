@@ -1,4 +1,4 @@
-"""The paper's three cost functions, as rewards to maximize (MODEL.md section 2).
+"""The paper's three cost functions, as rewards to maximize (docs/model.md sections 3.3-3.4).
 
 All inputs are per-env tensors after the control step: t_s is the time at the end of the step,
 latched says phi has reached phi_d, u_n = u / u_max is the normalized torque that was applied.

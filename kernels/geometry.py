@@ -1,4 +1,4 @@
-"""The section's geometry and defaults (MODEL.md section 1, Table 1), read from assets/section.toml."""
+"""The section's geometry and defaults (docs/model.md sections 1.1-1.2), read from assets/section.toml."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Independent multibody reference of a small closed ring of sections in Newton (MODEL.md section 3).
+"""Independent multibody reference of a small closed ring of sections in Newton (docs/model.md section 4.2).
 
 Section k spans verticals k and k+1 (mod N) and is built from the same six V rods and joints as
 the single-section reference (`kernels.newton_section.add_section_rods`), placed in its own frame:

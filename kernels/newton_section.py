@@ -1,4 +1,4 @@
-"""Independent multibody reference of one section in Newton (MODEL.md section 4).
+"""Independent multibody reference of one section in Newton (docs/model.md section 4.1).
 
 The section is built from eight rigid rods and their joints, not from the reduced
 one-degree-of-freedom equation of `kernels.section`, and simulated with Newton's `SolverSteel`:
@@ -46,7 +46,7 @@ SPIN_INERTIA_KG_M2 = 1.0e-8
 LATCH_TOL_RAD = 1.0e-5
 
 # Near straight the three Vs nearly decouple and small closure errors become large angle errors
-# (MODEL.md section 4): the multibody's hinge rate is read as a latch velocity only this far
+# (docs/model.md section 4.1): the multibody's hinge rate is read as a latch velocity only this far
 # [rad] below phi_d.
 EARLY_LATCH_RAD = 0.05
 
@@ -70,7 +70,7 @@ def _tf(p) -> wp.transform:
 
 
 def section_points(geometry: SectionGeometry, phi_rad: float) -> dict[str, np.ndarray]:
-    """Joint points of the section at fold angle phi [m]: A0, B0, A1, B1, Ht, Hb, Hd (MODEL.md section 1)."""
+    """Joint points of the section at fold angle phi [m]: A0, B0, A1, B1, Ht, Hb, Hd (docs/model.md section 1.1)."""
     a, b, h = geometry.horizontal_half_m, geometry.diagonal_half_m, geometry.height_m
     w = 2.0 * a * math.sin(0.5 * phi_rad)
     hy = -a * math.cos(0.5 * phi_rad)
@@ -95,7 +95,7 @@ def add_section_rods(builder, geometry: SectionGeometry, phi0_rad: float, fricti
                      phi_min_rad: float | None = None) -> dict:
     """Add the six V rods of one section at the phi0 pose between two vertical bodies.
 
-    The section's own frame (MODEL.md section 1: x along the bay, y radial toward the ring axis,
+    The section's own frame (docs/model.md section 1.1: x along the bay, y radial toward the ring axis,
     z up, left vertical at the origin) is placed in the world by `rotation` and `origin_m`.
     `left` and `right` are (body, body origin in the world [m]) of the two verticals, body -1
     with origin 0 for the world. Every body keeps world-aligned axes, so its joint frames are

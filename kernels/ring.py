@@ -1,4 +1,4 @@
-"""The full ring truss, batched over many rings (MODEL.md section 3).
+"""The full ring truss, batched over many rings (docs/model.md section 2).
 
 N sections close a ring: section k spans verticals k and k+1 (mod N). The synchronizing joints
 keep the polygon equiangular, so section k always points along e_k = (cos 2 pi k/N, sin 2 pi k/N)

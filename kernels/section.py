@@ -1,4 +1,4 @@
-"""One ring-truss section, batched over many environments (MODEL.md section 1).
+"""One ring-truss section, batched over many environments (docs/model.md section 1).
 
 The reduced model has one degree of freedom, the fold angle phi of the top and bottom V
 (the diagonal V's angle psi follows from it). Lagrange's equation for it is
@@ -517,7 +517,7 @@ ROD_NAMES = ("vertical_left", "vertical_right", "top_left", "top_right",
 def rod_endpoints(geometry: SectionGeometry, phi_rad) -> np.ndarray:
     """Rod endpoints of the section at fold angle(s) phi: shape (..., 8, 2, 3) [m], rods in ROD_NAMES order.
 
-    Frame of MODEL.md: x along the bay, z along the height, y radial toward the ring axis; the V
+    Frame of docs/model.md section 1.1: x along the bay, z along the height, y radial toward the ring axis; the V
     hinges fold outward (-y). The left vertical stands at x = 0.
     """
     a, b, h = geometry.horizontal_half_m, geometry.diagonal_half_m, geometry.height_m

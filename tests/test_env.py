@@ -1,4 +1,4 @@
-"""The section VecEnv against rsl-rl's contract and MODEL.md section 2's rewards."""
+"""The section VecEnv against rsl-rl's contract and the rewards of docs/model.md section 3.3."""
 
 import dataclasses
 import math

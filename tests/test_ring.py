@@ -1,4 +1,4 @@
-"""The ring truss simulator (MODEL.md section 3), against references that do not share its formulas.
+"""The ring truss simulator (docs/model.md section 2), against references that do not share its formulas.
 
 - The symmetric ring: a regular polygon of N sections at one fold angle, rebuilt here from its
   rod endpoint positions, differentiated by complex step, a one-degree-of-freedom Lagrangian

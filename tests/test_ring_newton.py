@@ -1,7 +1,7 @@
 """The ring kernel against an independent multibody model of a small ring in Newton.
 
 Newton's ring (kernels/newton_ring.py) is built from rods, guides and loop closures and solved by
-SolverSteel; the ring kernel (kernels/ring.py) is the reduced formulation of MODEL.md section 3.
+SolverSteel; the ring kernel (kernels/ring.py) is the reduced formulation of docs/model.md section 2.
 Under equal torques at every V hinge (a cable with no capstan loss) the floating ring opens
 symmetrically, which a one-degree-of-freedom closed form checks as well; under unequal friction
 the sections part, and the closure couples them.

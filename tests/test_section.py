@@ -1,6 +1,6 @@
 """The single-section simulator, against references that do not share its formulas.
 
-The reference here rebuilds the section from its rod endpoint positions (MODEL.md section 1),
+The reference here rebuilds the section from its rod endpoint positions (docs/model.md section 1.3),
 differentiates them numerically (complex step), forms the Lagrangian dynamics and integrates
 them with scipy's solve_ivp to rtol 1e-11, one control step at a time.
 """
@@ -142,7 +142,7 @@ def test_latch_is_plastic_whatever_the_torque():
     assert state.latched.numpy()[0] == 1
     assert state.phi_rad.numpy()[0] == np.float32(math.pi) and state.phidot_rad_s.numpy()[0] == 0.0
     t_latch = state.t_latch_s.numpy()[0]
-    assert 1.5 < t_latch < 2.5  # MODEL.md: full torque latches after about 2.1 s at 3.4 rad/s
+    assert 1.5 < t_latch < 2.5  # the paper's figure: full torque latches after about 2.1 s at 3.4 rad/s
     assert 3.0 < state.phidot_latch_rad_s.numpy()[0] < 3.8
     for _ in range(20):  # a latched hinge stays put
         section.step(model, state, control)
