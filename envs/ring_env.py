@@ -5,7 +5,11 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   [phi_0, phidot_0, phi_1, phidot_1, ..] (2 N values; t_s appended if the case gives the actor
   time); "critic": the same pairs and t / episode_s.
 - action: the motor command a_m in [0, 1] per motor (RingParams.motors of them); the
-  motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring).
+  motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring). With `nominal_tension_n` (a
+  whole-ring controller, envs.ring_control) the action is relative to a nominal tension,
+  T_m = clip(T_nom (1 + a_m), 0, T_max), and the actor's observation always ends with t_s.
+- rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
+  the model's per-ring cable terms) are drawn anew at its every reset.
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
   phidot_k, latch flag and u_n,k = r_p T_k / u_max (the torque of the tension T_k arriving at its
   top pulley, in units of the section's u_max), then averaged over the sections (`reduce="mean"`,
@@ -245,8 +249,8 @@ class RingDeployEnv(DeploymentEpisodes):
         self.episode_limit[done] = self.max_episode_length
 
     _STATE_NAMES = ("phi", "phidot", "hinge_mode", "t_latch", "v_latch", "latch_group", "tension", "step_count",
-                    "base_pos", "base_vel", "command", "friction", "cable_terms", "capstan_mu", "phi0", "episode_length_buf",
-                    "episode_limit", "ring_done")
+                    "base_pos", "base_vel", "command", "friction", "cable_terms", "capstan_mu", "phi0",
+                    "episode_length_buf", "episode_limit", "ring_done")
 
     def state_dict(self) -> dict:
         """Everything needed to continue these rings exactly (checkpoints, resume)."""
