@@ -157,18 +157,29 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
     design = tmp_path / "m3.toml"
     design.write_text((RING_CONTROL_DIR / "m2-capstan.toml").read_text().replace("motors = 2", "motors = 3")
                       .replace("rings_per_friction = 8", "rings_per_friction = 2"))
+
+    def train(out, iterations, *extra):
+        cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3",
+               "--ring-control", str(design), "--num-envs", "16", "--iterations", str(iterations),
+               "--out", str(out), "--quiet", *extra]
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3",
-           "--ring-control", str(design), "--num-envs", "16", "--iterations", "2", "--out", str(run), "--quiet"]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    done = train(run, 2)
     assert done.returncode == 0, done.stderr[-2000:]
     meta = json.loads((run / "exported" / "policy.json").read_text())
     assert meta["controller"] == "mlp" and meta["motors"] == 3 and meta["ring_params"]["grading"] == "capstan"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["test"]["ensemble"]["rings"] == 2 * 3
+    # fine-tuning starts from a ring-control checkpoint of the same ring, and refuses another kind
+    done = train(tmp_path / "ft", 1, "--init-from", str(run / "model_best.pt"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    done = train(tmp_path / "ft2", 1, "--init-from", str(run / "exported" / "policy.json"))
+    assert done.returncode == 2 and done.stderr.strip().splitlines()[-1].startswith("error: --init-from")
+    assert not (tmp_path / "ft2").exists()
     out = tmp_path / "eval.json"
     cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6",
-           "--policy", str(run / "exported" / "policy.pt"), "--rings-per-friction", "3", "--hinge-scatter", "0.1",
+           "--policy", str(run / "exported" / "policy.pt2"), "--rings-per-friction", "3", "--hinge-scatter", "0.1",
            "--capstan-mu-scale", "0.7,1.3", "--json", str(out)]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]

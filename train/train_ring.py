@@ -227,9 +227,17 @@ class RingControlTrainer(RingTrainer):
         cfg["critic"] = dict(mlp)
         return cfg
 
-    def load_initial_weights(self, loaded: dict) -> None:
-        self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
-        self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+    def load_initial_weights(self, path) -> None:
+        """A ring-control run's checkpoint of the same design (check_ring_control_init)."""
+        from train.train import first_line, load_checkpoint
+
+        check_ring_control_init(path, self.params.sections)
+        loaded = load_checkpoint(path, "--init-from")
+        try:
+            self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+            self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(f"--init-from: {path} does not fit this design's controller ({first_line(err)})") from None
         self.init_kind = "ring-control"
 
     def run_record(self) -> dict:
