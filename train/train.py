@@ -810,6 +810,7 @@ def check_init_from(path, actor_time: bool, structure: str = "ring") -> dict:
 
 
 RESUME_FLAGS = ("resume", "iterations", "quiet")
+LATER_FLAGS = ("time_limit_s", "ring_control")  # flags a run.json of an earlier version lacks
 RUN_KEYS = ("args", "case", "paper_form", "variant_note", "settings")
 
 
@@ -846,7 +847,7 @@ def read_run_record(rundir) -> dict:
         if action.dest == "help":
             continue
         if action.dest not in record["args"]:
-            if action.default in (None, False):  # a flag newer than the run: it was not given
+            if action.dest in LATER_FLAGS:  # a run recorded before the flag existed did not give it
                 record["args"][action.dest] = action.default
                 continue
             raise UsageError(f"--resume: {path} has no key 'args.{action.dest}'")
