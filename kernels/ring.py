@@ -49,9 +49,9 @@ the hinges' work by the capstan loss.
 A latch's record is bounded by the ring's state: its time lies in the control step that latched
 it, and its rate is at most what the ring's energy allows (its kinetic energy at the step's
 start plus the cable's work on the hinges since, less friction and impacts; see latch_record
-and energy_scale):
-in float32 a hinge creeping into the latch zone, or whipped near straight where the closure is
-ill-conditioned, would otherwise get a record after the episode or thousands of rad/s.
+and energy_scale). In float32 a hinge creeping into the latch zone, or whipped near straight
+where the closure is ill-conditioned, would otherwise get a record after the episode or
+thousands of rad/s.
 
 In Newton's manner the data are plain: a `RingModel`, a `RingState`, a `RingControl`, and
 `ring_step()` advancing every ring by one control period (capturable in a CUDA graph). Kernels
