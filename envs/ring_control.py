@@ -7,10 +7,15 @@ policy network and the evaluation ensemble on which the best policy is chosen. T
 
 The policy (`policy` table) is a plain rsl-rl MLP on the whole ring's observation (every
 section's [phi_k, phidot_k] and t, normalized by rsl-rl's empirical normalization) with one
-Gaussian output a_m per motor: the motor tension relative to a nominal one,
-T_m = clip(T_nom (1 + a_m), 0, T_max). The tensions a deployment in about 10 s needs are a few
+Gaussian output a_m per motor: the log of the motor tension over a nominal one,
+T_m = min(T_nom exp(a_m), T_max). The tensions a deployment in about 10 s needs are a few
 percent of T_max: a policy whose output starts near zero then starts from a ring that deploys,
-and explores in units of T_nom.
+explores in proportion to the tension, and never reaches a zero tension where a clip would
+leave it no gradient (with T = T_nom (1 + a), PPO drove one motor's tension into the clip at
+zero and the ring stopped deploying for good: docs/ring-results.md).
+
+A `[ppo]` table replaces keys of assets/train.toml's for this controller (its horizon is the
+whole 300-step episode: the charges for a section left unlatched come at its end).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs.cases import TRAIN_SCHEMA
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
 
@@ -63,6 +69,8 @@ SCHEMA = {
         "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
     },
+    "ppo": {k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False)
+            for k, f in TRAIN_SCHEMA["ppo"].items()},
     "evaluation": {
         "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),
         "friction_nms": Field(list, **_OPT, default=None),
@@ -162,6 +170,7 @@ class RingControlConfig:
     eval_friction_nms: list[float]
     eval_seed: int
     design: dict = field(default_factory=dict)  # RingParams fields the file sets (sections, motors, ...)
+    ppo: dict = field(default_factory=dict)  # PPO settings the file sets over assets/train.toml
 
 
 def _range(values, where: str) -> tuple[float, float]:
@@ -208,7 +217,8 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
     return RingControlConfig(path, v, randomization, ring_reward,
                              case_reward, rew["unlatched_velocity_rad_s"], [int(d) for d in dims], pol["activation"],
                              pol["nominal_tension_n"], pol["init_std"], ev["rings_per_friction"],
-                             [float(c) for c in eval_f], ev["seed"], design)
+                             [float(c) for c in eval_f], ev["seed"], design,
+                             {k: val for k, val in v["ppo"].items() if val is not None})
 
 
 def design_capstan_mu(params) -> float:

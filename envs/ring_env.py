@@ -6,8 +6,8 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   time); "critic": the same pairs and t / episode_s.
 - action: the motor command a_m in [0, 1] per motor (RingParams.motors of them); the
   motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring). With `nominal_tension_n` (a
-  whole-ring controller, envs.ring_control) the action is relative to a nominal tension,
-  T_m = clip(T_nom (1 + a_m), 0, T_max), and the actor's observation always ends with t_s.
+  whole-ring controller, envs.ring_control) the action is the log of the tension over a nominal
+  one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s.
 - rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
   the model's per-ring cable terms) are drawn anew at its every reset.
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
@@ -286,8 +286,9 @@ class RingDeployEnv(DeploymentEpisodes):
 
     def step(self, actions: torch.Tensor):
         a = actions.reshape(self.num_envs, self.num_actions)
-        if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom (1 + a)
-            a = self.nominal_tension_n / self.params.tension_max_n * (1.0 + a)
+        if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom exp(a)
+            top = math.log(self.params.tension_max_n / self.nominal_tension_n)
+            a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
         was_latched = self.hinge_mode == ring.MODE_LATCHED
         ring.ring_step(self.model, self.state, self.control)

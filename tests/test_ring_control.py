@@ -109,16 +109,26 @@ def test_drawn_cables_reach_the_kernel_as_the_same_design_with_another_mu():
 
 
 # --- the action and the reward --------------------------------------------------------------------
-def test_the_action_is_a_tension_about_the_nominal_one():
+def test_the_action_is_the_log_of_the_tension_over_the_nominal_one():
     import dataclasses
 
     params = dataclasses.replace(ring.load_ring(), sections=6, motors=3)
     env = RingDeployEnv(load_case(3), 4, params=params, nominal_tension_n=0.25)
-    env.step(torch.tensor([[0.0, -1.0, 1.0], [-3.0, 100.0, 0.5], [0.0] * 3, [0.0] * 3]))
+    env.step(torch.tensor([[0.0, -1.0, 1.0], [-30.0, 100.0, 0.5], [0.0] * 3, [0.0] * 3]))
     t_max = params.tension_max_n
-    assert torch.allclose(env.command[0].double(), torch.tensor([0.25, 0.0, 0.5], dtype=torch.float64) / t_max)
-    assert torch.allclose(env.command[1].double(), torch.tensor([0.0, t_max, 0.375], dtype=torch.float64) / t_max)
+    expected = 0.25 * torch.tensor([[1.0, math.exp(-1.0), math.exp(1.0)],
+                                    [math.exp(-30.0), t_max / 0.25, math.exp(0.5)]], dtype=torch.float64)
+    assert torch.allclose(env.command[:2].double(), expected / t_max, rtol=1e-5)
+    assert bool(torch.all(env.command[1] > 0))  # never a zero tension, where the policy would have no gradient
     assert env.get_observations()["policy"].shape == (4, 2 * 6 + 1)  # every section and t
+
+
+def test_a_ppo_table_replaces_train_toml_keys_and_is_checked(tmp_path):
+    c = load_ring_control(write(tmp_path, MINIMAL + "[ppo]\ngamma = 0.998\n"))
+    assert c.ppo == {"gamma": 0.998}
+    with pytest.raises(ConfigError) as err:
+        load_ring_control(write(tmp_path, MINIMAL + "[ppo]\ngamma = 2.0\n"))
+    assert "ppo.gamma" in str(err.value)
 
 
 def test_the_latch_charge_saturates_but_keeps_a_gradient():

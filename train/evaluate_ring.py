@@ -158,7 +158,7 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
     """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
     reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
     hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
-    labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom (1 + a) (a
+    labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom exp(a) (a
     whole-ring controller, envs.ring_control), not the command T / T_max; capstan_mu: each
     ring's real mu_p (R,) (default the ring file's)."""
     import torch

@@ -221,6 +221,7 @@ class RingControlTrainer(RingTrainer):
     def make_rsl_rl_config(self) -> dict:
         c = self.control
         cfg = rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
+        cfg["algorithm"].update(c.ppo)
         mlp = {"class_name": "MLPModel", "hidden_dims": c.hidden_dims, "activation": c.activation,
                "obs_normalization": True}
         cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
@@ -271,7 +272,7 @@ class RingControlTrainer(RingTrainer):
         meta = json.loads((out_dir / "policy.json").read_text())
         meta.update(controller="mlp", nominal_tension_n=self.control.nominal_tension_n,
                     tension="see output", ring_params=dataclasses.asdict(self.params),
-                    output="a per motor: tension T_m = clip(nominal_tension_n * (1 + a_m), 0, tension_max_n)",
+                    output="a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)",
                     observed_section="the whole ring", ring_control=str(Path(self.args.ring_control).resolve()),
                     motors=self.params.num_motors)
         (out_dir / "policy.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
