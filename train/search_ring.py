@@ -180,15 +180,6 @@ def ring_draws(nominal_nms: float, rings: int, spread: float, scatter: float, mu
     return Rings(friction, mu if mu_spread > 0 else None)
 
 
-def kernel_takes_capstan_mu() -> bool:
-    """Whether make_ring_model takes a real mu_p per ring (the M-motor ring kernel does)."""
-    import inspect
-
-    from kernels.ring import make_ring_model
-
-    return "capstan_mu" in inspect.signature(make_ring_model).parameters
-
-
 class RingBatch:
     """`members` profiles, each on the same E rings: one kernel launch per control step for all."""
 
@@ -521,7 +512,7 @@ def _parse(argv):
     p.add_argument("--friction-spread", type=float, default=0.05, help="per-ring friction draw: +-this share")
     p.add_argument("--hinge-scatter", type=float, default=0.0, help="per-hinge friction factor: +-this share")
     p.add_argument("--mu-spread", type=float, default=0.0,
-                   help="per-ring real cable mu_p: +-this share of the ring file's (needs the M-motor kernel)")
+                   help="per-ring real cable mu_p: +-this share of the ring file's")
     p.add_argument("--reduce", choices=("worst", "mean"), default="worst", help="over a profile's ensemble")
     p.add_argument("--eval-rings", type=int, default=0, help="also evaluate the best profile on R fresh random rings")
     p.add_argument("--shortest-deadline", default=None, metavar="LO,HI", help="bisect t_d in [LO, HI]")
@@ -552,9 +543,6 @@ def _check(args, geometry, params) -> None:
     for name in ("friction_spread", "hinge_scatter", "mu_spread"):
         v = getattr(args, name)
         need(fin(v) and 0 <= v < 1, f"--{name.replace('_', '-')} must lie in [0, 1), got {v!r}")
-    need(args.mu_spread == 0 or kernel_takes_capstan_mu(),
-         "--mu-spread needs a ring kernel with a mu_p per ring (make_ring_model capstan_mu=); "
-         "this one has one per model")
     need(args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
          f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
     need(fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
