@@ -689,10 +689,20 @@ class Trainer:
                                     "train_friction_nms": self.train_friction, "curriculum": self.curriculum})
 
     def finish(self) -> dict:
-        if self.world > 1:
-            print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
-        if not self.is_main:
-            return {}
+        if self.world == 1:
+            return self.finish_main()
+        import torch
+
+        print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
+        summary = self.finish_main() if self.is_main else {}
+        # the other ranks wait for rank 0's export and leave the process group together: a rank
+        # that exits with the group alive aborts (gloo), and torchrun then stops rank 0 mid-export
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+        return summary
+
+    def finish_main(self) -> dict:
+        """Rank 0's end of a run: the best policy tested, exported, summarized."""
         best_path = self.rundir / "model_best.pt"
         summary = self.summary_record()
         if best_path.is_file():
