@@ -48,8 +48,11 @@ def expected_clipped(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     std = torch.clamp(std, min=1e-6)
     alpha = -mean / std
     beta = (1.0 - mean) / std
-    return (mean * (_normal_cdf(beta) - _normal_cdf(alpha)) + std * (_normal_pdf(alpha) - _normal_pdf(beta))
-            + (1.0 - _normal_cdf(beta)))
+    return (
+        mean * (_normal_cdf(beta) - _normal_cdf(alpha))
+        + std * (_normal_pdf(alpha) - _normal_pdf(beta))
+        + (1.0 - _normal_cdf(beta))
+    )
 
 
 class ExpectedClippedCommand(nn.Module):
@@ -90,20 +93,30 @@ def output_activation(kind: str, scale: float) -> nn.Module:
 class TwoHeadNet(nn.Module):
     """A shared layer and two heads, output stacked as [..., 2, 1]."""
 
-    def __init__(self, input_dim, shared_dim, head_dim, activation, mean_output, mean_scale,
-                 std_output, std_scale, init_std):
+    def __init__(
+        self, input_dim, shared_dim, head_dim, activation, mean_output, mean_scale, std_output, std_scale, init_std
+    ):
         super().__init__()
         self.shared = nn.Sequential(nn.Linear(input_dim, shared_dim), resolve_nn_activation(activation))
-        self.mean_head = nn.Sequential(nn.Linear(shared_dim, head_dim), resolve_nn_activation(activation),
-                                       nn.Linear(head_dim, 1), output_activation(mean_output, mean_scale))
-        self.std_head = nn.Sequential(nn.Linear(shared_dim, head_dim), resolve_nn_activation(activation),
-                                      nn.Linear(head_dim, 1), output_activation(std_output, std_scale))
+        self.mean_head = nn.Sequential(
+            nn.Linear(shared_dim, head_dim),
+            resolve_nn_activation(activation),
+            nn.Linear(head_dim, 1),
+            output_activation(mean_output, mean_scale),
+        )
+        self.std_head = nn.Sequential(
+            nn.Linear(shared_dim, head_dim),
+            resolve_nn_activation(activation),
+            nn.Linear(head_dim, 1),
+            output_activation(std_output, std_scale),
+        )
         # Start from a mid-range command and the requested spread, whatever the state: the mean
         # head's last layer is shrunk, the std head's last layer is set to give init_std.
         with torch.no_grad():
             self.mean_head[2].weight.mul_(0.1)
-            self.mean_head[2].bias.fill_(_inverse(mean_output, mean_scale, 0.5 if mean_output == "tanh_scaled"
-                                                  else 0.3))
+            self.mean_head[2].bias.fill_(
+                _inverse(mean_output, mean_scale, 0.5 if mean_output == "tanh_scaled" else 0.3)
+            )
             self.std_head[2].weight.zero_()
             self.std_head[2].bias.fill_(_inverse(std_output, std_scale, init_std))
 
@@ -123,16 +136,40 @@ def _inverse(kind: str, scale: float, y: float) -> float:
 class PaperActor(MLPModel):
     """rsl-rl actor with the paper's two-head network (select it as "envs.actor:PaperActor")."""
 
-    def __init__(self, obs, obs_groups, obs_set, output_dim, shared_dim: int = 32, head_dim: int = 16,
-                 activation: str = "tanh", mean_output: str = "tanh_scaled", mean_scale: float = 0.5,
-                 std_output: str = "tanh_scaled", std_scale: float = 0.1, init_std: float = 0.1,
-                 obs_normalization: bool = True, distribution_cfg: dict | None = None):
+    def __init__(
+        self,
+        obs,
+        obs_groups,
+        obs_set,
+        output_dim,
+        shared_dim: int = 32,
+        head_dim: int = 16,
+        activation: str = "tanh",
+        mean_output: str = "tanh_scaled",
+        mean_scale: float = 0.5,
+        std_output: str = "tanh_scaled",
+        std_scale: float = 0.1,
+        init_std: float = 0.1,
+        obs_normalization: bool = True,
+        distribution_cfg: dict | None = None,
+    ):
         if output_dim != 1:
             raise ValueError(f"the paper's actor commands one torque, got output_dim = {output_dim}")
         distribution_cfg = distribution_cfg or {
-            "class_name": "envs.actor:ClippedCommandGaussian", "std_type": "scalar", "init_std": init_std}
-        super().__init__(obs, obs_groups, obs_set, output_dim, hidden_dims=(shared_dim,),
-                         activation=activation, obs_normalization=obs_normalization,
-                         distribution_cfg=distribution_cfg)
-        self.mlp = TwoHeadNet(self.obs_dim, shared_dim, head_dim, activation, mean_output, mean_scale,
-                              std_output, std_scale, init_std)
+            "class_name": "envs.actor:ClippedCommandGaussian",
+            "std_type": "scalar",
+            "init_std": init_std,
+        }
+        super().__init__(
+            obs,
+            obs_groups,
+            obs_set,
+            output_dim,
+            hidden_dims=(shared_dim,),
+            activation=activation,
+            obs_normalization=obs_normalization,
+            distribution_cfg=distribution_cfg,
+        )
+        self.mlp = TwoHeadNet(
+            self.obs_dim, shared_dim, head_dim, activation, mean_output, mean_scale, std_output, std_scale, init_std
+        )

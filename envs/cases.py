@@ -10,13 +10,14 @@ model and a real truss (envs/mismatch.py; none by default). Every key is validat
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
+import tomllib
+
 from envs.actor import OUTPUTS
 from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
@@ -85,7 +86,8 @@ TRAIN_SCHEMA = {
         "num_learning_epochs": Field(int, low=1, high=1000),
         "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.train)
         "clip_param": Field(float, low=0.0, high=10.0, low_open=True),
-        "gamma": Field(float, low=0.0, high=1.0), "lam": Field(float, low=0.0, high=1.0),
+        "gamma": Field(float, low=0.0, high=1.0),
+        "lam": Field(float, low=0.0, high=1.0),
         "entropy_coef": Field(float, low=0.0, high=100.0),
         "value_loss_coef": Field(float, low=0.0, high=1000.0, low_open=True),
         "max_grad_norm": Field(float, low=0.0, high=1e6, low_open=True),
@@ -94,11 +96,16 @@ TRAIN_SCHEMA = {
     "runner": {
         "num_steps_per_env": Field(int, low=1, high=STEPS_PER_ENV_MAX),
         "eval_interval": Field(int, low=1, high=ITERATIONS_MAX),
-        "save_interval": Field(int, low=1, high=ITERATIONS_MAX), "critic_hidden_dims": Field(list),
+        "save_interval": Field(int, low=1, high=ITERATIONS_MAX),
+        "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),
     },
-    "curriculum": {"low_nms": _NONNEG, "high_nms": _NONNEG,
-                   "widen_iterations": Field(int, low=1, high=ITERATIONS_MAX), "critic_friction": Field(bool)},
+    "curriculum": {
+        "low_nms": _NONNEG,
+        "high_nms": _NONNEG,
+        "widen_iterations": Field(int, low=1, high=ITERATIONS_MAX),
+        "critic_friction": Field(bool),
+    },
 }
 
 
@@ -166,12 +173,16 @@ def load_case_file(path: str | Path, paper_form: bool = False) -> Case:
     if note is not None and not isinstance(note, str):
         raise ConfigError(f"{path}: variant.note must be a string, got {note!r}")
     # the variant's tables are checked against the same schema as the printed form
-    validate(_merge({s: {} for s in CASE_SCHEMA}, variant), {s: {k: Field(f.kind, f.low, f.high, f.low_open,
-             f.choices, required=False) for k, f in fs.items()} for s, fs in CASE_SCHEMA.items()},
-             f"{path} [variant]")
+    validate(
+        _merge({s: {} for s in CASE_SCHEMA}, variant),
+        {
+            s: {k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in fs.items()}
+            for s, fs in CASE_SCHEMA.items()
+        },
+        f"{path} [variant]",
+    )
     merged = data if paper_form or not variant else _merge(data, variant)
-    return case_from_table(merged, str(path), paper_form or not variant,
-                           None if (paper_form or not variant) else note)
+    return case_from_table(merged, str(path), paper_form or not variant, None if (paper_form or not variant) else note)
 
 
 def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: str | None) -> Case:
@@ -181,8 +192,9 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
     v = validate(merged, CASE_SCHEMA, source)
     for key in ("q1", "q2"):
         if len(v["reward"][key]) != 2 or min(v["reward"][key]) < 0 or max(v["reward"][key]) > WEIGHT_MAX:
-            raise ConfigError(f"{source}: reward.{key} must be two weights in [0, {WEIGHT_MAX:g}], "
-                              f"got {v['reward'][key]!r}")
+            raise ConfigError(
+                f"{source}: reward.{key} must be two weights in [0, {WEIGHT_MAX:g}], got {v['reward'][key]!r}"
+            )
     tests = v["case"]["test_friction_nms"]
     if not tests or min(tests) < 0:
         raise ConfigError(f"{source}: case.test_friction_nms must be frictions >= 0, got {tests!r}")
@@ -190,15 +202,30 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
     if v["case"]["cost"] == 3 and "q1" not in merged.get("reward", {}):
         raise ConfigError(f"{source}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
     actor = v["actor"]
-    if actor["init_std"] is not None and actor["std_output"] == "tanh_scaled" \
-            and actor["init_std"] >= 2 * actor["std_scale"]:
-        raise ConfigError(f"{source}: actor.init_std must lie inside the std head's range (0, 2 x std_scale = "
-                          f"{2 * actor['std_scale']:g}), got {actor['init_std']!r}")
-    return Case(number=v["case"]["number"], cost=v["case"]["cost"], friction_nms=v["case"]["friction_nms"],
-                test_friction_nms=tests, reward=v["reward"], actor=v["actor"], observation=v["observation"],
-                trained_as=v["case"]["trained_as"], paper_form=paper_form, variant_note=variant_note,
-                source=source, raw=copy.deepcopy(merged),
-                mismatch=from_table(merged.get("mismatch"), source))
+    if (
+        actor["init_std"] is not None
+        and actor["std_output"] == "tanh_scaled"
+        and actor["init_std"] >= 2 * actor["std_scale"]
+    ):
+        raise ConfigError(
+            f"{source}: actor.init_std must lie inside the std head's range (0, 2 x std_scale = "
+            f"{2 * actor['std_scale']:g}), got {actor['init_std']!r}"
+        )
+    return Case(
+        number=v["case"]["number"],
+        cost=v["case"]["cost"],
+        friction_nms=v["case"]["friction_nms"],
+        test_friction_nms=tests,
+        reward=v["reward"],
+        actor=v["actor"],
+        observation=v["observation"],
+        trained_as=v["case"]["trained_as"],
+        paper_form=paper_form,
+        variant_note=variant_note,
+        source=source,
+        raw=copy.deepcopy(merged),
+        mismatch=from_table(merged.get("mismatch"), source),
+    )
 
 
 def friction_limit_nms() -> float:
@@ -215,8 +242,10 @@ def check_frictions(source: str, *named) -> None:
     for name, values in named:
         for value in values:
             if value > limit:
-                raise ConfigError(f"{source}: {name} must be <= {limit:.4g} N m s (above it one RK4 step of the "
-                                  f"hinge is unstable), got {value!r}")
+                raise ConfigError(
+                    f"{source}: {name} must be <= {limit:.4g} N m s (above it one RK4 step of the "
+                    f"hinge is unstable), got {value!r}"
+                )
 
 
 def load_case(number, paper_form: bool = False) -> Case:
@@ -241,11 +270,22 @@ def check_train_settings(data: dict, source: str) -> dict:
         raise ConfigError(f"{source}: curriculum.low_nms must be <= curriculum.high_nms, got {c['low_nms']!r}")
     dims = v["runner"]["critic_hidden_dims"]
     if not 1 <= len(dims) <= HIDDEN_LAYERS_MAX or any(d < 1 or d > HIDDEN_DIM_MAX or d != int(d) for d in dims):
-        raise ConfigError(f"{source}: runner.critic_hidden_dims must be 1 to {HIDDEN_LAYERS_MAX} integers in "
-                          f"[1, {HIDDEN_DIM_MAX}], got {dims!r}")
+        raise ConfigError(
+            f"{source}: runner.critic_hidden_dims must be 1 to {HIDDEN_LAYERS_MAX} integers in "
+            f"[1, {HIDDEN_DIM_MAX}], got {dims!r}"
+        )
     v["runner"]["critic_hidden_dims"] = [int(d) for d in dims]
     return v
 
 
-__all__ = ["Case", "ConfigError", "case_from_table", "check_train_settings", "load_case", "load_case_file",
-           "load_train_settings", "check_value", "friction_limit_nms"]
+__all__ = [
+    "Case",
+    "ConfigError",
+    "case_from_table",
+    "check_train_settings",
+    "load_case",
+    "load_case_file",
+    "load_train_settings",
+    "check_value",
+    "friction_limit_nms",
+]

@@ -19,9 +19,16 @@ class DeploymentEpisodes:
         r = case.reward
         f = lambda x: torch.tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
         self.reward_fn = COSTS[case.cost]
-        self.reward_args = dict(deploy_time_s=geometry.deploy_time_s, phi_d_rad=geometry.phi_latch_rad,
-                                q1=f(r["q1"]), q2=f(r["q2"]), r1=f(r["r1"]), r2=f(r["r2"]),
-                                t_switch_s=r["t_switch_s"], constant=r["constant"])
+        self.reward_args = dict(
+            deploy_time_s=geometry.deploy_time_s,
+            phi_d_rad=geometry.phi_latch_rad,
+            q1=f(r["q1"]),
+            q2=f(r["q2"]),
+            r1=f(r["r1"]),
+            r2=f(r["r2"]),
+            t_switch_s=r["t_switch_s"],
+            constant=r["constant"],
+        )
         self.reward_scale = r["scale"]
         self.latch_velocity_weight = r["latch_velocity_weight"]
         self.unlatched_velocity_rad_s = r["unlatched_velocity_rad_s"]
@@ -32,14 +39,18 @@ class DeploymentEpisodes:
         a large w, a policy that never latches would otherwise pay less than one that latches hard."""
         terms = latch_penalty(just_latched, v_latch, self.latch_velocity_weight)
         if self.unlatched_velocity_rad_s:
-            terms = terms + latch_penalty(unlatched_at_end, torch.full_like(terms, self.unlatched_velocity_rad_s),
-                                          self.latch_velocity_weight)
+            terms = terms + latch_penalty(
+                unlatched_at_end, torch.full_like(terms, self.unlatched_velocity_rad_s), self.latch_velocity_weight
+            )
         return terms
 
     def _desynchronize(self) -> None:
         """Cut each env's first episode at a random length (see the section env's docstring)."""
-        self.episode_limit.copy_(torch.randint(1, self.max_episode_length + 1, (self.num_envs,),
-                                               generator=self.generator, device=self.device))
+        self.episode_limit.copy_(
+            torch.randint(
+                1, self.max_episode_length + 1, (self.num_envs,), generator=self.generator, device=self.device
+            )
+        )
 
     def set_friction_range(self, low_nms: float, high_nms: float) -> None:
         """Draw each env's friction uniformly from [low, high] at its next reset."""

@@ -36,8 +36,19 @@ class Deployment:
     reward: np.ndarray
 
     def summary(self) -> dict:
-        return {k: getattr(self, k) for k in ("friction_nms", "latched", "t_latch_s", "latch_velocity_rad_s",
-                                              "peak_torque_nm", "control_energy_j", "episode_return", "success")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "friction_nms",
+                "latched",
+                "t_latch_s",
+                "latch_velocity_rad_s",
+                "peak_torque_nm",
+                "control_energy_j",
+                "episode_return",
+                "success",
+            )
+        }
 
 
 def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
@@ -57,14 +68,21 @@ def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
 
 
 @torch.no_grad()
-def evaluate(policy, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None,
-             on_step=None) -> list[Deployment]:
+def evaluate(
+    policy, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
+) -> list[Deployment]:
     """One deterministic episode per friction. `on_step(k, t_s, phi, phidot, torque_nm, reward,
     latched)` (arrays over the envs) is called at t = 0 and after every control step, as it runs."""
     frictions = [float(c) for c in frictions_nms]
-    env = SectionDeployEnv(case, len(frictions), device=device, geometry=geometry, friction_nms=frictions,
-                           phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
-                           auto_reset=False)
+    env = SectionDeployEnv(
+        case,
+        len(frictions),
+        device=device,
+        geometry=geometry,
+        friction_nms=frictions,
+        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+        auto_reset=False,
+    )
     g = env.geometry
     steps = env.max_episode_length
     n = len(frictions)
@@ -95,9 +113,21 @@ def evaluate(policy, case: Case, frictions_nms, device="cpu", geometry=None, phi
     for i, c in enumerate(frictions):
         psi = psi_rad(g, phi[:, i])
         energy = float(np.sum(torque[:, i] * (2 * np.diff(phi[:, i]) + np.diff(psi))))
-        d = Deployment(c, not math.isnan(t_latch[i]), float(t_latch[i]), float(v_latch[i]),
-                       float(torque[:, i].max()), energy, float(reward[:, i].sum()), False, t,
-                       phi[:, i].copy(), phidot[:, i].copy(), torque[:, i].copy(), reward[:, i].copy())
+        d = Deployment(
+            c,
+            not math.isnan(t_latch[i]),
+            float(t_latch[i]),
+            float(v_latch[i]),
+            float(torque[:, i].max()),
+            energy,
+            float(reward[:, i].sum()),
+            False,
+            t,
+            phi[:, i].copy(),
+            phidot[:, i].copy(),
+            torque[:, i].copy(),
+            reward[:, i].copy(),
+        )
         d.success = deployment_score(d, case.cost, g.deploy_time_s) <= 1.0
         out.append(d)
     return out
@@ -116,16 +146,21 @@ class DrawResults:
     phi_end_rad: np.ndarray  # the fold angle at the episode's end (phi_d once latched)
     parameters: dict  # what each draw drew: name -> array over the draws (or (draws, k))
 
-    def success(self, time_tol_s: float = SUCCESS_TIME_TOL_S, velocity_rad_s: float = SUCCESS_VELOCITY_RAD_S,
-                deploy_time_s: float = 10.0) -> np.ndarray:
+    def success(
+        self,
+        time_tol_s: float = SUCCESS_TIME_TOL_S,
+        velocity_rad_s: float = SUCCESS_VELOCITY_RAD_S,
+        deploy_time_s: float = 10.0,
+    ) -> np.ndarray:
         t = np.where(self.latched, self.t_latch_s, np.inf)
         v = np.where(self.latched, self.latch_velocity_rad_s, np.inf)
         return self.latched & (np.abs(t - deploy_time_s) <= time_tol_s) & (v <= velocity_rad_s)
 
 
 @torch.no_grad()
-def evaluate_draws(controller, case: Case, mismatch, draws: int = 1000, seed: int = 0, device="cpu",
-                   geometry=None) -> DrawResults:
+def evaluate_draws(
+    controller, case: Case, mismatch, draws: int = 1000, seed: int = 0, device="cpu", geometry=None
+) -> DrawResults:
     """One episode per draw, all draws in one batch of envs seeded with `seed`.
 
     `controller(obs)` maps the measured observation [draws, 3] = (phi_rad, phidot_rad_s, t_s) to
@@ -135,12 +170,15 @@ def evaluate_draws(controller, case: Case, mismatch, draws: int = 1000, seed: in
     """
     if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
         raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
-    env = SectionDeployEnv(case, draws, device=device, seed=seed, geometry=geometry, mismatch=mismatch,
-                           auto_reset=False)
+    env = SectionDeployEnv(
+        case, draws, device=device, seed=seed, geometry=geometry, mismatch=mismatch, auto_reset=False
+    )
     g = env.geometry
-    parameters = {"friction_nms": env.friction.cpu().numpy().copy(),
-                  "hinge_friction_nms": env.hinge_friction_nms().cpu().numpy(),
-                  "phi0_rad": env.phi0.cpu().numpy().copy()}
+    parameters = {
+        "friction_nms": env.friction.cpu().numpy().copy(),
+        "hinge_friction_nms": env.hinge_friction_nms().cpu().numpy(),
+        "phi0_rad": env.phi0.cpu().numpy().copy(),
+    }
     if env.draws is not None:
         parameters.update({k: v.cpu().numpy().copy() for k, v in env.draws.state_dict().items()})
     if hasattr(controller, "reset"):

@@ -73,12 +73,19 @@ class Mismatch:
 
     def combine(self, other: "Mismatch") -> "Mismatch":
         """Every range of both (the other's where both set one)."""
-        return dataclasses.replace(self, **{f.name: getattr(other, f.name) for f in dataclasses.fields(other)
-                                            if getattr(other, f.name) != f.default})
+        return dataclasses.replace(
+            self,
+            **{
+                f.name: getattr(other, f.name) for f in dataclasses.fields(other) if getattr(other, f.name) != f.default
+            },
+        )
 
     def as_dict(self) -> dict:
-        return {f.name: (list(v) if isinstance(v, tuple) else v)
-                for f in dataclasses.fields(self) if (v := getattr(self, f.name)) != f.default}
+        return {
+            f.name: (list(v) if isinstance(v, tuple) else v)
+            for f in dataclasses.fields(self)
+            if (v := getattr(self, f.name)) != f.default
+        }
 
 
 def _range(where: str, value, low: float, high: float, unit: str):

@@ -36,8 +36,9 @@ def cost2(t_s, latched, u_n, deploy_time_s, r1, **_):
     return indicator(t_s, latched, deploy_time_s) - r1 * u_n * u_n
 
 
-def cost3(t_s, latched, u_n, deploy_time_s, phi, phidot, phi0_rad, phi_d_rad, q1, q2, r1, r2,
-          t_switch_s, constant, **_):
+def cost3(
+    t_s, latched, u_n, deploy_time_s, phi, phidot, phi0_rad, phi_d_rad, q1, q2, r1, r2, t_switch_s, constant, **_
+):
     """1 - e^T Q e - R u_n^2 with e the error to the parabolic reference; Q, R switch at t_p.
 
     constant = "one" is the paper's printed form; "indicator" replaces the +1 by Cost 1's +-1;

@@ -69,8 +69,9 @@ SCHEMA = {
         "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
     },
-    "ppo": {k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False)
-            for k, f in TRAIN_SCHEMA["ppo"].items()},
+    "ppo": {
+        k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA["ppo"].items()
+    },
     "evaluation": {
         "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),
         "friction_nms": Field(list, **_OPT, default=None),
@@ -90,14 +91,18 @@ class RingRandomization:
     def __post_init__(self):
         lo, hi = self.friction_nms
         if not (0.0 <= lo <= hi <= 0.1):
-            raise ConfigError(f"rings.friction_nms must be [low, high] with 0 <= low <= high <= 0.1 N m s, "
-                              f"got {list(self.friction_nms)}")
+            raise ConfigError(
+                f"rings.friction_nms must be [low, high] with 0 <= low <= high <= 0.1 N m s, "
+                f"got {list(self.friction_nms)}"
+            )
         if not (math.isfinite(self.hinge_scatter) and 0.0 <= self.hinge_scatter < 1.0):
             raise ConfigError(f"rings.hinge_scatter must lie in [0, 1), got {self.hinge_scatter!r}")
         lo, hi = self.capstan_mu_scale
         if not (0.0 <= lo <= hi <= 10.0):
-            raise ConfigError(f"rings.capstan_mu_scale must be [low, high] with 0 <= low <= high <= 10, "
-                              f"got {list(self.capstan_mu_scale)}")
+            raise ConfigError(
+                f"rings.capstan_mu_scale must be [low, high] with 0 <= low <= high <= 10, "
+                f"got {list(self.capstan_mu_scale)}"
+            )
 
     @property
     def highest_friction_nms(self) -> float:
@@ -106,17 +111,24 @@ class RingRandomization:
 
     @property
     def varies(self) -> bool:
-        return (self.friction_nms[0] != self.friction_nms[1] or self.hinge_scatter > 0
-                or self.capstan_mu_scale[0] != self.capstan_mu_scale[1])
+        return (
+            self.friction_nms[0] != self.friction_nms[1]
+            or self.hinge_scatter > 0
+            or self.capstan_mu_scale[0] != self.capstan_mu_scale[1]
+        )
 
-    def draw_friction(self, generator: torch.Generator, rings: int, sections: int, device,
-                      friction_nms: torch.Tensor | None = None) -> torch.Tensor:
+    def draw_friction(
+        self, generator: torch.Generator, rings: int, sections: int, device, friction_nms: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(rings, sections, 3) hinge frictions [N m s]: a friction per ring (or the given (rings,)),
         each hinge's times its own factor."""
         u = lambda *shape: torch.rand(*shape, generator=generator, device=device, dtype=torch.float64)  # noqa: E731
         lo, hi = self.friction_nms
-        per_ring = (lo + (hi - lo) * u(rings) if friction_nms is None
-                    else torch.as_tensor(friction_nms, dtype=torch.float64, device=device))
+        per_ring = (
+            lo + (hi - lo) * u(rings)
+            if friction_nms is None
+            else torch.as_tensor(friction_nms, dtype=torch.float64, device=device)
+        )
         factor = 1.0 + self.hinge_scatter * (2.0 * u(rings, sections, 3) - 1.0)
         return per_ring.reshape(-1, 1, 1) * factor
 
@@ -147,7 +159,7 @@ class RingReward:
         vc = self.latch_velocity_cap_rad_s
         if not math.isfinite(vc):
             return v
-        return vc * torch.sqrt(-torch.expm1(-(v / vc) ** 2))
+        return vc * torch.sqrt(-torch.expm1(-((v / vc) ** 2)))
 
     @property
     def active(self) -> bool:
@@ -184,14 +196,17 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
     path = Path(path)
     v = validate(read_toml(path), SCHEMA, str(path))
     rings, rew, pol, ev = v["rings"], v["reward"], v["policy"], v["evaluation"]
-    randomization = RingRandomization(_range(rings["friction_nms"], f"{path}: rings.friction_nms"),
-                                      rings["hinge_scatter"],
-                                      _range(rings["capstan_mu_scale"], f"{path}: rings.capstan_mu_scale"))
+    randomization = RingRandomization(
+        _range(rings["friction_nms"], f"{path}: rings.friction_nms"),
+        rings["hinge_scatter"],
+        _range(rings["capstan_mu_scale"], f"{path}: rings.capstan_mu_scale"),
+    )
     dims = pol["hidden_dims"]
     if not dims or any(d != int(d) or not 1 <= d <= 4096 for d in dims):
         raise ConfigError(f"{path}: policy.hidden_dims must be integers in [1, 4096], got {dims}")
-    eval_f = ev["friction_nms"] or sorted({randomization.friction_nms[0], sum(randomization.friction_nms) / 2,
-                                            randomization.friction_nms[1]})
+    eval_f = ev["friction_nms"] or sorted(
+        {randomization.friction_nms[0], sum(randomization.friction_nms) / 2, randomization.friction_nms[1]}
+    )
     if any(not 0.0 <= c <= 0.1 for c in eval_f):
         raise ConfigError(f"{path}: evaluation.friction_nms must lie in [0, 0.1] N m s, got {eval_f}")
     design = {k: val for k, val in v["design"].items() if val is not None}
@@ -210,15 +225,29 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
     if rew["control_weight"] is not None:
         case_reward["r1"] = case_reward["r2"] = rew["control_weight"]
     if rew["latch_velocity_cap_rad_s"] >= rew["unlatched_velocity_rad_s"]:
-        raise ConfigError(f"{path}: reward.latch_velocity_cap_rad_s ({rew['latch_velocity_cap_rad_s']:g}) must be "
-                          f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
-                          f"unlatched must cost more than any latch")
+        raise ConfigError(
+            f"{path}: reward.latch_velocity_cap_rad_s ({rew['latch_velocity_cap_rad_s']:g}) must be "
+            f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
+            f"unlatched must cost more than any latch"
+        )
     ring_reward = RingReward(rew["latch_time_weight"], rew["spread_weight"], rew["latch_velocity_cap_rad_s"])
-    return RingControlConfig(path, v, randomization, ring_reward,
-                             case_reward, rew["unlatched_velocity_rad_s"], [int(d) for d in dims], pol["activation"],
-                             pol["nominal_tension_n"], pol["init_std"], ev["rings_per_friction"],
-                             [float(c) for c in eval_f], ev["seed"], design,
-                             {k: val for k, val in v["ppo"].items() if val is not None})
+    return RingControlConfig(
+        path,
+        v,
+        randomization,
+        ring_reward,
+        case_reward,
+        rew["unlatched_velocity_rad_s"],
+        [int(d) for d in dims],
+        pol["activation"],
+        pol["nominal_tension_n"],
+        pol["init_std"],
+        ev["rings_per_friction"],
+        [float(c) for c in eval_f],
+        ev["seed"],
+        design,
+        {k: val for k, val in v["ppo"].items() if val is not None},
+    )
 
 
 def design_capstan_mu(params) -> float:
@@ -235,8 +264,9 @@ class RingEnsemble:
     capstan_mu: np.ndarray  # (R,) each ring's real mu_p
 
 
-def ensemble_rings(randomization: RingRandomization, frictions_nms, rings_per_friction: int, params,
-                   seed: int) -> RingEnsemble:
+def ensemble_rings(
+    randomization: RingRandomization, frictions_nms, rings_per_friction: int, params, seed: int
+) -> RingEnsemble:
     """rings_per_friction rings at each friction, each hinge's friction scattered by the
     randomization's factor (kernels.ring.friction_scatter_nms) and each cable's mu_p drawn from
     its range about the design's, all from one seed."""

@@ -99,8 +99,14 @@ def section_factors(params: ring.RingParams) -> np.ndarray:
     return (ring.pulley_radii(params) / params.pulley_radius_m * ring.cable_layout(params)[1]).mean(axis=1)
 
 
-def ring_features(phi: torch.Tensor, phidot: torch.Tensor, groups: torch.Tensor, factors: torch.Tensor,
-                  phi_latch_rad: float, latched_tol_rad: float = LATCHED_TOL_RAD):
+def ring_features(
+    phi: torch.Tensor,
+    phidot: torch.Tensor,
+    groups: torch.Tensor,
+    factors: torch.Tensor,
+    phi_latch_rad: float,
+    latched_tol_rad: float = LATCHED_TOL_RAD,
+):
     """Per ring and motor, from the sections' phi, phidot (B, N); a section is free below
     phi_latch - latched_tol:
 
@@ -126,14 +132,16 @@ def ring_features(phi: torch.Tensor, phidot: torch.Tensor, groups: torch.Tensor,
     mean_phidot = torch.where(valid, phidot3, zero3).sum(dim=-1) / denom
     feats = torch.stack([slow_phi, slow_phidot, mean_phi, mean_phidot, fast_phi, fast_phidot], dim=-1)
     done = (count == 0).unsqueeze(-1)
-    rest = torch.tensor([phi_latch_rad, 0.0, phi_latch_rad, 0.0, phi_latch_rad, 0.0], dtype=phi.dtype,
-                        device=phi.device)
+    rest = torch.tensor(
+        [phi_latch_rad, 0.0, phi_latch_rad, 0.0, phi_latch_rad, 0.0], dtype=phi.dtype, device=phi.device
+    )
     feats = torch.where(done, rest.expand_as(feats), feats)
     return feats, factors[slow], slow
 
 
-def motor_command(a: torch.Tensor, factor: torch.Tensor, u_max_nm: float, pulley_radius_m: float,
-                  tension_max_n: float) -> torch.Tensor:
+def motor_command(
+    a: torch.Tensor, factor: torch.Tensor, u_max_nm: float, pulley_radius_m: float, tension_max_n: float
+) -> torch.Tensor:
     """From a section command a (u = u_max clip(a, 0, 1)) at a section of capstan factor f to the
     motor command: T = clip(u / (r_p f), 0, T_max), returned as T / T_max."""
     u = u_max_nm * torch.clamp(a, 0.0, 1.0)
@@ -145,13 +153,26 @@ def motor_command(a: torch.Tensor, factor: torch.Tensor, u_max_nm: float, pulley
 class RingDeployEnv(DeploymentEpisodes):
     """Many rings deployed in parallel under one case's reward (an rsl_rl.env.VecEnv)."""
 
-    def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
-                 geometry: SectionGeometry | None = None, params: ring.RingParams | None = None,
-                 friction_nms=None, phi0_range_rad=None, auto_reset: bool = True, desync: bool = False,
-                 reduce: str = "mean", unlatched_velocity_rad_s: float = UNLATCHED_VELOCITY_RAD_S,
-                 dtype=wp.float32, randomization: RingRandomization | None = None,
-                 ring_reward: RingReward | None = None, nominal_tension_n: float | None = None,
-                 capstan_mu=None):
+    def __init__(
+        self,
+        case: Case,
+        num_envs: int,
+        device: str = "cpu",
+        seed: int = 0,
+        geometry: SectionGeometry | None = None,
+        params: ring.RingParams | None = None,
+        friction_nms=None,
+        phi0_range_rad=None,
+        auto_reset: bool = True,
+        desync: bool = False,
+        reduce: str = "mean",
+        unlatched_velocity_rad_s: float = UNLATCHED_VELOCITY_RAD_S,
+        dtype=wp.float32,
+        randomization: RingRandomization | None = None,
+        ring_reward: RingReward | None = None,
+        nominal_tension_n: float | None = None,
+        capstan_mu=None,
+    ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if reduce not in REDUCTIONS:
@@ -172,12 +193,19 @@ class RingDeployEnv(DeploymentEpisodes):
         self.max_episode_length = g.episode_steps
         self.dt = g.control_dt_s
         self.reduce = reduce
-        self.cfg = {"case": case.raw, "num_envs": num_envs, "structure": "ring", "sections": n,
-                    "motor_layout": self.params.motor_layout, "reduce": reduce}
+        self.cfg = {
+            "case": case.raw,
+            "num_envs": num_envs,
+            "structure": "ring",
+            "sections": n,
+            "motor_layout": self.params.motor_layout,
+            "reduce": reduce,
+        }
 
         friction = case.friction_nms if friction_nms is None else friction_nms
-        self.model = ring.make_ring_model(g, self.params, num_envs, friction, dtype=dtype, device=self.wp_device,
-                                          capstan_mu=capstan_mu)
+        self.model = ring.make_ring_model(
+            g, self.params, num_envs, friction, dtype=dtype, device=self.wp_device, capstan_mu=capstan_mu
+        )
         self.state = ring.make_ring_state(self.model)
         self.control = ring.make_ring_control(self.model)
         self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
@@ -228,13 +256,17 @@ class RingDeployEnv(DeploymentEpisodes):
         if n == 0:
             return
         lo, hi = self.phi0_range_rad
-        self.phi0[done] = (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device)
-                           ).to(self.phi0.dtype).unsqueeze(-1)
+        self.phi0[done] = (
+            (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device))
+            .to(self.phi0.dtype)
+            .unsqueeze(-1)
+        )
         if self.randomization is not None:
             rnd = self.randomization
             per_ring = self._uniform(n, *self.friction_range_nms) if self.friction_range_nms is not None else None
-            self.friction[done] = rnd.draw_friction(self.generator, n, self.num_sections, self.device,
-                                                    per_ring).to(self.friction.dtype)
+            self.friction[done] = rnd.draw_friction(self.generator, n, self.num_sections, self.device, per_ring).to(
+                self.friction.dtype
+            )
             if rnd.capstan_mu_scale != (1.0, 1.0):
                 mu = design_capstan_mu(self.params) * rnd.draw_capstan_scale(self.generator, n, self.device)
                 terms = torch.as_tensor(ring.cable_terms(self.params, mu.cpu().numpy()), device=self.device)
@@ -248,9 +280,26 @@ class RingDeployEnv(DeploymentEpisodes):
         self.episode_length_buf[done] = 0
         self.episode_limit[done] = self.max_episode_length
 
-    _STATE_NAMES = ("phi", "phidot", "hinge_mode", "t_latch", "v_latch", "latch_group", "tension", "step_count",
-                    "base_pos", "base_vel", "command", "friction", "cable_terms", "capstan_mu", "phi0",
-                    "episode_length_buf", "episode_limit", "ring_done")
+    _STATE_NAMES = (
+        "phi",
+        "phidot",
+        "hinge_mode",
+        "t_latch",
+        "v_latch",
+        "latch_group",
+        "tension",
+        "step_count",
+        "base_pos",
+        "base_vel",
+        "command",
+        "friction",
+        "cable_terms",
+        "capstan_mu",
+        "phi0",
+        "episode_length_buf",
+        "episode_limit",
+        "ring_done",
+    )
 
     def state_dict(self) -> dict:
         """Everything needed to continue these rings exactly (checkpoints, resume)."""
@@ -297,14 +346,22 @@ class RingDeployEnv(DeploymentEpisodes):
         t = self.t_s.unsqueeze(-1)
         phi, phidot = self.phi.to(torch.float32), self.phidot.to(torch.float32)
         u_n = self.tension.to(torch.float32) * self.torque_scale
-        per_section = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=phi, phidot=phidot,
-                                     phi0_rad=self.phi0.to(torch.float32), **self.reward_args)
+        per_section = self.reward_fn(
+            t_s=t,
+            latched=latched,
+            u_n=u_n,
+            phi=phi,
+            phidot=phidot,
+            phi0_rad=self.phi0.to(torch.float32),
+            **self.reward_args,
+        )
         time_outs = self.episode_length_buf >= self.episode_limit
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:
             v_latch = self.ring_reward.charged_velocity(self.v_latch.to(torch.float32))
-            per_section = per_section + self._latch_terms(latched & ~was_latched, v_latch,
-                                                          full.unsqueeze(-1) & ~latched)
+            per_section = per_section + self._latch_terms(
+                latched & ~was_latched, v_latch, full.unsqueeze(-1) & ~latched
+            )
         reward = per_section.mean(dim=-1) if self.reduce == "mean" else per_section.min(dim=-1).values
         if self.ring_reward.active:
             reward = reward + self._ring_figure_terms(latched & ~was_latched, latched, full)
@@ -327,7 +384,7 @@ class RingDeployEnv(DeploymentEpisodes):
         finished = (all_latched & ~self.ring_done) | (full & ~all_latched)
         spread = t_latch.max(dim=-1).values - t_latch.min(dim=-1).values
         self.ring_done |= all_latched
-        return out - rr.spread_weight * finished.float() * spread ** 2
+        return out - rr.spread_weight * finished.float() * spread**2
 
     def episode_statistics(self, done: torch.Tensor) -> dict:
         """Latch times and velocities of the rings that finish now: over all their sections (the
@@ -337,9 +394,11 @@ class RingDeployEnv(DeploymentEpisodes):
         t_d = self.geometry.deploy_time_s
         timing_ok = latched & ((t_latch - t_d).abs() <= SUCCESS_TIME_TOL_S)
         ok = timing_ok & (v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
-        log = {"/deploy/latched": latched.all(dim=-1).float().mean(),
-               "/deploy/success": ok.all(dim=-1).float().mean(),
-               "/ring/sections_latched": latched.float().mean()}
+        log = {
+            "/deploy/latched": latched.all(dim=-1).float().mean(),
+            "/deploy/success": ok.all(dim=-1).float().mean(),
+            "/ring/sections_latched": latched.float().mean(),
+        }
         if bool(latched.any()):
             log["/deploy/latch_time_s"] = t_latch[latched].mean()
             log["/deploy/latch_velocity_rad_s"] = v_latch[latched].mean()
@@ -352,8 +411,9 @@ class RingDeployEnv(DeploymentEpisodes):
             log["/ring/latch_time_spread_s"] = (t_hi - t_lo)[some].mean()
             log["/ring/latch_velocity_spread_rad_s"] = (v_hi - v_lo)[some].mean()
             log["/ring/worst_latch_velocity_rad_s"] = v_hi[some].mean()
-            log["/ring/worst_timing_error_s"] = torch.where(latched, (t_latch - t_d).abs(), -inf).max(
-                dim=-1).values[some].mean()
+            log["/ring/worst_timing_error_s"] = (
+                torch.where(latched, (t_latch - t_d).abs(), -inf).max(dim=-1).values[some].mean()
+            )
             log["/ring/worst_section"] = torch.mode(worst[some]).values.float()
         return log
 
@@ -363,8 +423,10 @@ def _ring_buffers(module: nn.Module, sections: int, motor_of_section, pulley_fac
     motor = torch.as_tensor(motor_of_section, dtype=torch.long)
     factor = torch.as_tensor(pulley_factor, dtype=torch.float32)
     if motor.shape != (sections,) or factor.shape != (sections,):
-        raise ValueError(f"motor_of_section and pulley_factor need {sections} values, got "
-                         f"{tuple(motor.shape)} and {tuple(factor.shape)}")
+        raise ValueError(
+            f"motor_of_section and pulley_factor need {sections} values, got "
+            f"{tuple(motor.shape)} and {tuple(factor.shape)}"
+        )
     motors = int(motor.max()) + 1
     module.register_buffer("groups", torch.stack([motor == m for m in range(motors)]), persistent=False)
     module.register_buffer("factors", factor, persistent=False)
@@ -373,10 +435,15 @@ def _ring_buffers(module: nn.Module, sections: int, motor_of_section, pulley_fac
 def ring_actor_kwargs(geometry: SectionGeometry, params: ring.RingParams) -> dict:
     """What RingSectionActor and RingCritic need to know of the ring (plain data, for a config)."""
     motor, _ = ring.cable_layout(params)
-    return {"sections": params.sections, "motor_of_section": motor.tolist(),
-            "pulley_factor": section_factors(params).tolist(), "u_max_nm": geometry.u_max_nm,
-            "pulley_radius_m": params.pulley_radius_m, "tension_max_n": params.tension_max_n,
-            "phi_latch_rad": geometry.phi_latch_rad}
+    return {
+        "sections": params.sections,
+        "motor_of_section": motor.tolist(),
+        "pulley_factor": section_factors(params).tolist(),
+        "u_max_nm": geometry.u_max_nm,
+        "pulley_radius_m": params.pulley_radius_m,
+        "tension_max_n": params.tension_max_n,
+        "phi_latch_rad": geometry.phi_latch_rad,
+    }
 
 
 class RingSectionActor(PaperActor):
@@ -389,13 +456,27 @@ class RingSectionActor(PaperActor):
     E[clip(a, 0, 1)], the very operations truss-eval applies to an exported section policy.
     """
 
-    def __init__(self, obs, obs_groups, obs_set, output_dim, sections: int = 24, motor_of_section=None,
-                 pulley_factor=None, u_max_nm: float = 2e-3, pulley_radius_m: float = 0.01,
-                 tension_max_n: float = 5.0, phi_latch_rad: float = math.pi, actor_time: bool = False, **kwargs):
+    def __init__(
+        self,
+        obs,
+        obs_groups,
+        obs_set,
+        output_dim,
+        sections: int = 24,
+        motor_of_section=None,
+        pulley_factor=None,
+        u_max_nm: float = 2e-3,
+        pulley_radius_m: float = 0.01,
+        tension_max_n: float = 5.0,
+        phi_latch_rad: float = math.pi,
+        actor_time: bool = False,
+        **kwargs,
+    ):
         self.sections, self.actor_time = int(sections), bool(actor_time)
         super().__init__(obs, obs_groups, obs_set, 1, **kwargs)
-        _ring_buffers(self, self.sections, motor_of_section or [0] * self.sections,
-                      pulley_factor or [1.0] * self.sections)
+        _ring_buffers(
+            self, self.sections, motor_of_section or [0] * self.sections, pulley_factor or [1.0] * self.sections
+        )
         if self.groups.shape[0] != output_dim:
             raise ValueError(f"the ring has {self.groups.shape[0]} motor(s), the actor {output_dim} output(s)")
         self.u_max_nm, self.pulley_radius_m = float(u_max_nm), float(pulley_radius_m)
@@ -415,11 +496,11 @@ class RingSectionActor(PaperActor):
     def _features(self, obs: TensorDict):
         x = torch.cat([obs[g] for g in self.obs_groups], dim=-1)
         n = self.sections
-        pairs = x[:, :2 * n].reshape(-1, n, 2)
+        pairs = x[:, : 2 * n].reshape(-1, n, 2)
         feats, factor, _ = ring_features(pairs[..., 0], pairs[..., 1], self.groups, self.factors, self.phi_latch_rad)
         main = feats[..., :2]
         if self.actor_time:
-            main = torch.cat([main, x[:, 2 * n:].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
+            main = torch.cat([main, x[:, 2 * n :].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
         return main, feats[..., 2:], factor
 
     def _normalize_context(self, ctx: torch.Tensor) -> torch.Tensor:
@@ -445,8 +526,9 @@ class RingSectionActor(PaperActor):
             self.distribution.update(ring_out)
             return self.distribution.sample()
         std = torch.clamp(out[..., 1], self.distribution.std_range[0], self.distribution.std_range[1])
-        return motor_command(expected_clipped(out[..., 0], std), factor, self.u_max_nm, self.pulley_radius_m,
-                             self.tension_max_n)
+        return motor_command(
+            expected_clipped(out[..., 0], std), factor, self.u_max_nm, self.pulley_radius_m, self.tension_max_n
+        )
 
     def update_normalization(self, obs) -> None:
         if self.obs_normalization:
@@ -488,12 +570,11 @@ class RingPolicyExport(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = self.sections
-        pairs = x[:, :2 * n].reshape(-1, n, 2)
-        feats, factor, _ = ring_features(pairs[:, :, 0], pairs[:, :, 1], self.groups, self.factors,
-                                         self.phi_latch_rad)
+        pairs = x[:, : 2 * n].reshape(-1, n, 2)
+        feats, factor, _ = ring_features(pairs[:, :, 0], pairs[:, :, 1], self.groups, self.factors, self.phi_latch_rad)
         main = feats[:, :, :2]
         if self.actor_time:
-            main = torch.cat([main, x[:, 2 * n:].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
+            main = torch.cat([main, x[:, 2 * n :].unsqueeze(1).expand(-1, feats.shape[1], 1)], dim=-1)
         b, m = factor.shape[0], factor.shape[1]
         # one row per (ring, motor), as a section policy is evaluated (identical rounding)
         main = ((main - self.in_mean) / self.in_div).reshape(b * m, -1)
@@ -530,13 +611,26 @@ class RingCritic(MLPModel):
     layer widened to every motor's features with zero weights to start (so a section critic
     loads into it and values the ring as it valued that section)."""
 
-    def __init__(self, obs, obs_groups, obs_set, output_dim, sections: int = 24, motor_of_section=None,
-                 pulley_factor=None, u_max_nm: float = 2e-3, pulley_radius_m: float = 0.01,
-                 tension_max_n: float = 5.0, phi_latch_rad: float = math.pi, **kwargs):
+    def __init__(
+        self,
+        obs,
+        obs_groups,
+        obs_set,
+        output_dim,
+        sections: int = 24,
+        motor_of_section=None,
+        pulley_factor=None,
+        u_max_nm: float = 2e-3,
+        pulley_radius_m: float = 0.01,
+        tension_max_n: float = 5.0,
+        phi_latch_rad: float = math.pi,
+        **kwargs,
+    ):
         self.sections = int(sections)
         super().__init__(obs, obs_groups, obs_set, output_dim, **kwargs)
-        _ring_buffers(self, self.sections, motor_of_section or [0] * self.sections,
-                      pulley_factor or [1.0] * self.sections)
+        _ring_buffers(
+            self, self.sections, motor_of_section or [0] * self.sections, pulley_factor or [1.0] * self.sections
+        )
         self.phi_latch_rad = float(phi_latch_rad)
         motors = self.groups.shape[0]
         self.context = nn.Linear(FEATURES * motors - 2, self.mlp[0].out_features, bias=False)
@@ -546,14 +640,15 @@ class RingCritic(MLPModel):
         groups = obs_groups[obs_set]
         total = sum(obs[g].shape[-1] for g in groups)
         if total != 2 * self.sections + 1:
-            raise ValueError(f"a {self.sections}-section ring's critic observation has {2 * self.sections + 1} "
-                             f"values, got {total}")
+            raise ValueError(
+                f"a {self.sections}-section ring's critic observation has {2 * self.sections + 1} values, got {total}"
+            )
         return groups, 3
 
     def _features(self, obs: TensorDict):
         x = torch.cat([obs[g] for g in self.obs_groups], dim=-1)
         n = self.sections
-        pairs = x[:, :2 * n].reshape(-1, n, 2)
+        pairs = x[:, : 2 * n].reshape(-1, n, 2)
         feats, _, _ = ring_features(pairs[..., 0], pairs[..., 1], self.groups, self.factors, self.phi_latch_rad)
         main = torch.cat([feats[:, 0, :2], x[:, -1:]], dim=-1)
         rest = feats.reshape(feats.shape[0], -1)[:, 2:]

@@ -22,7 +22,6 @@ The kernel's state arrays are Warp arrays viewed by torch with no copy.
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 import warp as wp
@@ -60,10 +59,20 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     num_actions = 1
 
-    def __init__(self, case: Case, num_envs: int, device: str = "cpu", seed: int = 0,
-                 geometry: SectionGeometry | None = None, friction_nms=None, phi0_range_rad=None,
-                 auto_reset: bool = True, desync: bool = False, critic_friction: bool = False,
-                 mismatch: Mismatch | None = None):
+    def __init__(
+        self,
+        case: Case,
+        num_envs: int,
+        device: str = "cpu",
+        seed: int = 0,
+        geometry: SectionGeometry | None = None,
+        friction_nms=None,
+        phi0_range_rad=None,
+        auto_reset: bool = True,
+        desync: bool = False,
+        critic_friction: bool = False,
+        mismatch: Mismatch | None = None,
+    ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.case = case
@@ -85,8 +94,9 @@ class SectionDeployEnv(DeploymentEpisodes):
         mm = self.mismatch
         per_env = {}  # per-env kernel arrays only where a mismatch varies them (else shared, as before)
         if mm.hinge_friction_frac:
-            per_env["hinge_friction_nms"] = np.stack([np.broadcast_to(np.asarray(friction, dtype=np.float64),
-                                                                      (num_envs,))] * 3, axis=1)
+            per_env["hinge_friction_nms"] = np.stack(
+                [np.broadcast_to(np.asarray(friction, dtype=np.float64), (num_envs,))] * 3, axis=1
+            )
             friction = 0.0
         if mm.rod_mass_frac:
             per_env["rod_mass_factors"] = np.ones((num_envs, len(section.ROD_NAMES)))
@@ -107,8 +117,9 @@ class SectionDeployEnv(DeploymentEpisodes):
             # c before the per-hinge factors; the kernel gets the top and bottom's mean and the diagonal's difference
             self.friction_base = self.friction.clone()
             self.diag_friction_delta = t(self.model.diag_friction_delta_nms)
-            self.inertia_views = [t(a) for a in (self.model.inertia_m0_kgm2, self.model.inertia_m1_kg,
-                                                 self.model.inertia_m2_kg)]
+            self.inertia_views = [
+                t(a) for a in (self.model.inertia_m0_kgm2, self.model.inertia_m1_kg, self.model.inertia_m2_kg)
+            ]
             self.rod_mass_weights = section.rod_mass_weights(g)
             self.command_prev = torch.zeros(num_envs, device=self.device)  # the delayed envs' last command [N m]
             self.noise = torch.zeros(num_envs, 2, device=self.device)  # the policy's sensor noise, this step
@@ -174,8 +185,18 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     def state_dict(self) -> dict:
         """Everything needed to continue these envs exactly (checkpoints, resume)."""
-        names = ("phi", "phidot", "latched_i32", "step_count", "t_latch", "v_latch", "friction", "phi0",
-                 "episode_length_buf", "episode_limit")
+        names = (
+            "phi",
+            "phidot",
+            "latched_i32",
+            "step_count",
+            "t_latch",
+            "v_latch",
+            "friction",
+            "phi0",
+            "episode_length_buf",
+            "episode_limit",
+        )
         out = {n: getattr(self, n).clone() for n in names}
         out["generator"] = self.generator.get_state()
         out["friction_range_nms"] = self.friction_range_nms
@@ -237,8 +258,9 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.episode_length_buf += 1
         latched = self.latched_i32 != 0
         t = self.t_s
-        reward = self.reward_fn(t_s=t, latched=latched, u_n=u_n, phi=self.phi, phidot=self.phidot,
-                                phi0_rad=self.phi0, **self.reward_args)
+        reward = self.reward_fn(
+            t_s=t, latched=latched, u_n=u_n, phi=self.phi, phidot=self.phidot, phi0_rad=self.phi0, **self.reward_args
+        )
         time_outs = self.episode_length_buf >= self.episode_limit
         full = time_outs & (self.episode_length_buf >= self.max_episode_length)  # not the cut first ones
         if self.latch_velocity_weight:

@@ -8,9 +8,10 @@ key and the value, before any simulation starts.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+import tomllib
 
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
 

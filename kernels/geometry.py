@@ -13,9 +13,18 @@ SECTION_FILE = ASSETS_DIR / "section.toml"
 _POSITIVE = Field(float, low=0.0, low_open=True)
 SECTION_SCHEMA = {
     "geometry": {"height_m": _POSITIVE, "horizontal_half_m": _POSITIVE, "diagonal_half_m": _POSITIVE},
-    "rods": {k: _POSITIVE for k in (
-        "density_kg_m3", "horizontal_outer_m", "horizontal_inner_m", "diagonal_outer_m",
-        "diagonal_inner_m", "vertical_outer_m", "vertical_inner_m")},
+    "rods": {
+        k: _POSITIVE
+        for k in (
+            "density_kg_m3",
+            "horizontal_outer_m",
+            "horizontal_inner_m",
+            "diagonal_outer_m",
+            "diagonal_inner_m",
+            "vertical_outer_m",
+            "vertical_inner_m",
+        )
+    },
     "motion": {
         "phi0_deg": Field(float, low=0.0, high=180.0, low_open=True),
         "phi_latch_deg": Field(float, low=90.0, high=180.0),
@@ -65,19 +74,28 @@ def load_section(path: str | Path = SECTION_FILE) -> SectionGeometry:
     a, b, h = g["horizontal_half_m"], g["diagonal_half_m"], g["height_m"]
     for part in ("horizontal", "diagonal", "vertical"):
         if r[f"{part}_inner_m"] >= r[f"{part}_outer_m"]:
-            raise ConfigError(f"{path}: rods.{part}_inner_m must be < rods.{part}_outer_m, "
-                              f"got {r[f'{part}_inner_m']!r}")
+            raise ConfigError(
+                f"{path}: rods.{part}_inner_m must be < rods.{part}_outer_m, got {r[f'{part}_inner_m']!r}"
+            )
     # The diagonal V must be able to span the deployed bay's diagonal (2b > sqrt(4a^2 + h^2)).
     if (2 * b) ** 2 <= 4 * a * a + h * h:
-        raise ConfigError(f"{path}: geometry.diagonal_half_m = {b!r} is too short for the deployed "
-                          f"diagonal {math.sqrt(4 * a * a + h * h) / 2:.6f} m")
+        raise ConfigError(
+            f"{path}: geometry.diagonal_half_m = {b!r} is too short for the deployed "
+            f"diagonal {math.sqrt(4 * a * a + h * h) / 2:.6f} m"
+        )
     rho = r["density_kg_m3"]
     return SectionGeometry(
-        height_m=h, horizontal_half_m=a, diagonal_half_m=b,
+        height_m=h,
+        horizontal_half_m=a,
+        diagonal_half_m=b,
         horizontal_half_mass_kg=_tube_mass(rho, a, r["horizontal_outer_m"], r["horizontal_inner_m"]),
         diagonal_half_mass_kg=_tube_mass(rho, b, r["diagonal_outer_m"], r["diagonal_inner_m"]),
         vertical_mass_kg=_tube_mass(rho, h, r["vertical_outer_m"], r["vertical_inner_m"]),
-        phi0_rad=math.radians(m["phi0_deg"]), phi_latch_rad=math.radians(m["phi_latch_deg"]),
-        deploy_time_s=m["deploy_time_s"], episode_s=m["episode_s"], control_dt_s=m["control_dt_s"],
-        substeps=m["substeps"], u_max_nm=m["u_max_nm"],
+        phi0_rad=math.radians(m["phi0_deg"]),
+        phi_latch_rad=math.radians(m["phi_latch_deg"]),
+        deploy_time_s=m["deploy_time_s"],
+        episode_s=m["episode_s"],
+        control_dt_s=m["control_dt_s"],
+        substeps=m["substeps"],
+        u_max_nm=m["u_max_nm"],
     )

@@ -48,8 +48,15 @@ def ring_vertices_m(geometry: SectionGeometry, num_sections: int, phi_rad: float
     return p - p.mean(axis=0)
 
 
-def build_ring(geometry: SectionGeometry, num_sections: int, phi0_rad: float, friction_nms=0.0,
-               phi_min_rad: float | None = None, clamped: bool = False, device: str = "cpu"):
+def build_ring(
+    geometry: SectionGeometry,
+    num_sections: int,
+    phi0_rad: float,
+    friction_nms=0.0,
+    phi_min_rad: float | None = None,
+    clamped: bool = False,
+    device: str = "cpu",
+):
     """Newton model of the ring at the symmetric phi0 pose, one world.
 
     `friction_nms` [N m s] is a scalar, one value per section (sections,), or one per hinge
@@ -73,8 +80,9 @@ def build_ring(geometry: SectionGeometry, num_sections: int, phi0_rad: float, fr
 
     def vertical(k, mass, label):
         c = base[k] + half_h
-        body = builder.add_link(xform=_tf(c), mass=mass, label=label,
-                                inertia=_rod_inertia(mass, c - half_h, c + half_h))
+        body = builder.add_link(
+            xform=_tf(c), mass=mass, label=label, inertia=_rod_inertia(mass, c - half_h, c + half_h)
+        )
         return body, c
 
     tree = []
@@ -84,24 +92,51 @@ def build_ring(geometry: SectionGeometry, num_sections: int, phi0_rad: float, fr
     else:
         v0, v0_c = vertical(0, 0.5 * g.vertical_mass_kg, "vertical_0")
         dof = newton.ModelBuilder.JointDofConfig
-        tree.append(builder.add_joint_d6(-1, v0, parent_xform=_tf(v0_c), child_xform=_tf((0, 0, 0)),
-                                         linear_axes=[dof(axis=wp.vec3(1.0, 0.0, 0.0), **free),
-                                                      dof(axis=wp.vec3(0.0, 1.0, 0.0), **free)]))
+        tree.append(
+            builder.add_joint_d6(
+                -1,
+                v0,
+                parent_xform=_tf(v0_c),
+                child_xform=_tf((0, 0, 0)),
+                linear_axes=[dof(axis=wp.vec3(1.0, 0.0, 0.0), **free), dof(axis=wp.vec3(0.0, 1.0, 0.0), **free)],
+            )
+        )
     verticals = [(v0, v0_c)]
     for k in range(1, n + 1):
         end = k == n
-        body, c = vertical(k % n, (0.5 if end else 1.0) * g.vertical_mass_kg, "vertical_0_end" if end else f"vertical_{k}")
+        body, c = vertical(
+            k % n, (0.5 if end else 1.0) * g.vertical_mass_kg, "vertical_0_end" if end else f"vertical_{k}"
+        )
         parent, parent_c = verticals[-1]
         # The guide along e_{k-1}: section k-1's chord keeps its direction; its width is the travel.
-        tree.append(builder.add_joint_prismatic(parent, body, parent_xform=_tf(c - parent_c),
-                                                child_xform=_tf((0, 0, 0)), axis=wp.vec3(*e[k - 1]), **free))
+        tree.append(
+            builder.add_joint_prismatic(
+                parent,
+                body,
+                parent_xform=_tf(c - parent_c),
+                child_xform=_tf((0, 0, 0)),
+                axis=wp.vec3(*e[k - 1]),
+                **free,
+            )
+        )
         verticals.append((body, c))
 
     rods = []
     for k in range(n):
         rotation = np.array([[e[k][0], -e[k][1], 0.0], [e[k][1], e[k][0], 0.0], [0.0, 0.0, 1.0]])
-        rods.append(add_section_rods(builder, g, phi0_rad, friction[k], left=verticals[k], right=verticals[k + 1],
-                                     rotation=rotation, origin_m=base[k], phi_min_rad=phi_min_rad))
+        rods.append(
+            add_section_rods(
+                builder,
+                g,
+                phi0_rad,
+                friction[k],
+                left=verticals[k],
+                right=verticals[k + 1],
+                rotation=rotation,
+                origin_m=base[k],
+                phi_min_rad=phi_min_rad,
+            )
+        )
         tree.extend(rods[-1]["tree"])
     builder.add_articulation(tree, label="ring")
     for r in rods:
@@ -116,10 +151,19 @@ def build_ring(geometry: SectionGeometry, num_sections: int, phi0_rad: float, fr
     return model, middle, bodies
 
 
-def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm_per_step, friction_nms=0.0,
-                         phi0_rad: float | None = None, dt_s: float = 5.0e-4, phi_min_rad: float | None = None,
-                         clamped: bool = False, stop_when: str = "all", device: str = "cpu",
-                         **solver_kwargs) -> dict:
+def simulate_ring_newton(
+    geometry: SectionGeometry,
+    num_sections: int,
+    torque_nm_per_step,
+    friction_nms=0.0,
+    phi0_rad: float | None = None,
+    dt_s: float = 5.0e-4,
+    phi_min_rad: float | None = None,
+    clamped: bool = False,
+    stop_when: str = "all",
+    device: str = "cpu",
+    **solver_kwargs,
+) -> dict:
     """Simulate the ring from rest at the symmetric phi0 pose under piecewise-constant hinge torques.
 
     Args:
@@ -158,8 +202,9 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
     torque = torque if torque.ndim == 3 else np.broadcast_to(torque, (n, torque.shape[-1]))
     if torque.shape[:-1] not in ((n,), (n, 3)):
         raise ValueError(f"torque_nm_per_step of shape {torque.shape} does not fit {n} sections")
-    model, middle, vertical_bodies = build_ring(g, n, phi0, friction_nms, phi_min_rad=phi_min_rad,
-                                                clamped=clamped, device=device)
+    model, middle, vertical_bodies = build_ring(
+        g, n, phi0, friction_nms, phi_min_rad=phi_min_rad, clamped=clamped, device=device
+    )
     track = dict(gap=0.0, drift=0.0, centroid=None)
 
     def observe(state):
@@ -171,8 +216,9 @@ def simulate_ring_newton(geometry: SectionGeometry, num_sections: int, torque_nm
 
     # Rows: 13 per section's loops, 3 for the ring's cut, up to 6 limits per section near them.
     kw = {"iterations": RING_ITERATIONS, "articulation_constraint_max": 19 * n + 3, **solver_kwargs}
-    out = run_schedule(model, middle, np.full(n, phi0), g.phi_latch_rad, torque, g.control_dt_s, dt_s,
-                       stop_when, observe, **kw)
+    out = run_schedule(
+        model, middle, np.full(n, phi0), g.phi_latch_rad, torque, g.control_dt_s, dt_s, stop_when, observe, **kw
+    )
     return {**out, "closure_gap_m": track["gap"], "centroid_drift_m": track["drift"]}
 
 

@@ -77,8 +77,13 @@ def section_points(geometry: SectionGeometry, phi_rad: float) -> dict[str, np.nd
     dy = -math.sqrt(b * b - (w * w + h * h) / 4.0)
     v = lambda x, y, z: np.array([x, y, z], dtype=np.float64)  # noqa: E731
     return {
-        "A0": v(0.0, 0.0, 0.0), "B0": v(0.0, 0.0, h), "A1": v(w, 0.0, 0.0), "B1": v(w, 0.0, h),
-        "Ht": v(w / 2, hy, h), "Hb": v(w / 2, hy, 0.0), "Hd": v(w / 2, dy, h / 2),
+        "A0": v(0.0, 0.0, 0.0),
+        "B0": v(0.0, 0.0, h),
+        "A1": v(w, 0.0, 0.0),
+        "B1": v(w, 0.0, h),
+        "Ht": v(w / 2, hy, h),
+        "Hb": v(w / 2, hy, 0.0),
+        "Hd": v(w / 2, dy, h / 2),
     }
 
 
@@ -89,10 +94,17 @@ def psi_rad(geometry: SectionGeometry, phi_rad: float) -> float:
     return 2.0 * math.asin(d / (2.0 * geometry.diagonal_half_m))
 
 
-def add_section_rods(builder, geometry: SectionGeometry, phi0_rad: float, friction_nms,
-                     left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
-                     rotation: np.ndarray | None = None, origin_m: np.ndarray | None = None,
-                     phi_min_rad: float | None = None) -> dict:
+def add_section_rods(
+    builder,
+    geometry: SectionGeometry,
+    phi0_rad: float,
+    friction_nms,
+    left: tuple[int, np.ndarray],
+    right: tuple[int, np.ndarray],
+    rotation: np.ndarray | None = None,
+    origin_m: np.ndarray | None = None,
+    phi_min_rad: float | None = None,
+) -> dict:
     """Add the six V rods of one section at the phi0 pose between two vertical bodies.
 
     The section's own frame (docs/model.md section 1.1: x along the bay, y radial toward the ring axis,
@@ -140,12 +152,20 @@ def add_section_rods(builder, geometry: SectionGeometry, phi0_rad: float, fricti
     for i, (name, p0, hinge_pt, p1) in ((0, ("top", "B0", "Ht", "B1")), (2, ("bottom", "A0", "Hb", "A1"))):
         lo, lc = rod(p0, hinge_pt, m_h, f"{name}_left")
         hi, hc = rod(hinge_pt, p1, m_h, f"{name}_right")
-        tree.append(builder.add_joint_revolute(left_body, lo, parent_xform=at(p0, left_o), child_xform=at(p0, lc),
-                                               axis=wp.vec3(*z_axis), **free))
+        tree.append(
+            builder.add_joint_revolute(
+                left_body, lo, parent_xform=at(p0, left_o), child_xform=at(p0, lc), axis=wp.vec3(*z_axis), **free
+            )
+        )
         # The interior angle grows as the relative rotation about +z shrinks: axis -z gives q = phi - phi0.
-        middle[name] = builder.add_joint_revolute(lo, hi, parent_xform=at(hinge_pt, lc),
-                                                  child_xform=at(hinge_pt, hc), axis=wp.vec3(*-z_axis),
-                                                  **middle_hinge("phi", friction[i]))
+        middle[name] = builder.add_joint_revolute(
+            lo,
+            hi,
+            parent_xform=at(hinge_pt, lc),
+            child_xform=at(hinge_pt, hc),
+            axis=wp.vec3(*-z_axis),
+            **middle_hinge("phi", friction[i]),
+        )
         tree.append(middle[name])
         closing.append((hi, hc, p1))
 
@@ -157,19 +177,31 @@ def add_section_rods(builder, geometry: SectionGeometry, phi0_rad: float, fricti
     upper, upc = rod("Hd", "B1", m_d, "diagonal_upper")
     # Universal joint: first axis y fixed in the vertical, second the fold axis carried by it.
     dof = newton.ModelBuilder.JointDofConfig
-    tree.append(builder.add_joint_d6(left_body, lower, parent_xform=at("A0", left_o), child_xform=at("A0", loc),
-                                     angular_axes=[dof(axis=wp.vec3(*y_axis), **free),
-                                                   dof(axis=wp.vec3(*fold), **free)]))
+    tree.append(
+        builder.add_joint_d6(
+            left_body,
+            lower,
+            parent_xform=at("A0", left_o),
+            child_xform=at("A0", loc),
+            angular_axes=[dof(axis=wp.vec3(*y_axis), **free), dof(axis=wp.vec3(*fold), **free)],
+        )
+    )
     # The relative rotation of the halves about chord x y is pi - psi: the axis y x chord gives q = psi - psi0.
-    middle["diagonal"] = builder.add_joint_revolute(lower, upper, parent_xform=at("Hd", loc),
-                                                    child_xform=at("Hd", upc), axis=wp.vec3(*fold),
-                                                    **middle_hinge("psi", friction[1]))
+    middle["diagonal"] = builder.add_joint_revolute(
+        lower,
+        upper,
+        parent_xform=at("Hd", loc),
+        child_xform=at("Hd", upc),
+        axis=wp.vec3(*fold),
+        **middle_hinge("psi", friction[1]),
+    )
     tree.append(middle["diagonal"])
 
     def closures():
         for body, centre, point in closing:
-            builder.add_joint_revolute(right_body, body, parent_xform=at(point, right_o),
-                                       child_xform=at(point, centre), axis=wp.vec3(*z_axis))
+            builder.add_joint_revolute(
+                right_body, body, parent_xform=at(point, right_o), child_xform=at(point, centre), axis=wp.vec3(*z_axis)
+            )
         builder.add_joint_ball(right_body, upper, parent_xform=at("B1", right_o), child_xform=at("B1", upc))
 
     return dict(tree=tree, middle=middle, closures=closures)
@@ -181,11 +213,21 @@ def add_section(builder, geometry: SectionGeometry, phi0_rad: float, friction_nm
     g = geometry
     w0 = float(g.width_m(phi0_rad))
     vr_c = np.array([w0, 0.0, 0.5 * g.height_m])
-    vr = builder.add_link(xform=_tf(vr_c), mass=g.vertical_mass_kg, label="vertical_right",
-                          inertia=_rod_inertia(g.vertical_mass_kg, vr_c - [0, 0, g.height_m / 2],
-                                               vr_c + [0, 0, g.height_m / 2]))
-    guide = builder.add_joint_prismatic(-1, vr, parent_xform=_tf(vr_c), child_xform=_tf((0, 0, 0)),
-                                        axis=wp.vec3(1.0, 0.0, 0.0), limit_lower=-math.inf, limit_upper=math.inf)
+    vr = builder.add_link(
+        xform=_tf(vr_c),
+        mass=g.vertical_mass_kg,
+        label="vertical_right",
+        inertia=_rod_inertia(g.vertical_mass_kg, vr_c - [0, 0, g.height_m / 2], vr_c + [0, 0, g.height_m / 2]),
+    )
+    guide = builder.add_joint_prismatic(
+        -1,
+        vr,
+        parent_xform=_tf(vr_c),
+        child_xform=_tf((0, 0, 0)),
+        axis=wp.vec3(1.0, 0.0, 0.0),
+        limit_lower=-math.inf,
+        limit_upper=math.inf,
+    )
     rods = add_section_rods(builder, g, phi0_rad, friction_nms, left=(-1, np.zeros(3)), right=(vr, vr_c))
     builder.add_articulation([guide, *rods["tree"]], label="section")
     rods["closures"]()
@@ -212,9 +254,18 @@ def loop_closure_gap_m(model, state) -> np.ndarray:
     return np.linalg.norm(ends[0] - ends[1], axis=-1).reshape(model.world_count, -1)
 
 
-def run_schedule(model, middle: np.ndarray, phi0_rad: np.ndarray, phi_latch_rad: float,
-                 torque_nm_per_step: np.ndarray, control_dt_s: float, dt_s: float, stop_when: str = "all",
-                 observe=None, **solver_kwargs) -> dict:
+def run_schedule(
+    model,
+    middle: np.ndarray,
+    phi0_rad: np.ndarray,
+    phi_latch_rad: float,
+    torque_nm_per_step: np.ndarray,
+    control_dt_s: float,
+    dt_s: float,
+    stop_when: str = "all",
+    observe=None,
+    **solver_kwargs,
+) -> dict:
     """Step a Newton model of sections under piecewise-constant middle-hinge torques and record phi.
 
     `middle` (units, 3) holds each section's (top, diagonal, bottom) middle-hinge joints, phi0_rad
@@ -276,13 +327,26 @@ def run_schedule(model, middle: np.ndarray, phi0_rad: np.ndarray, phi_latch_rad:
         latched = t_latch >= 0.0
         if (stop_when == "all" and latched.all()) or (stop_when == "first" and latched.any()):
             break
-    return dict(t_s=control_dt_s * np.arange(num_steps + 1), phi_rad=phi, phidot_rad_s=phidot,
-                t_latch_s=t_latch, phi_early_rad=phi_early, phidot_early_rad_s=phidot_early)
+    return dict(
+        t_s=control_dt_s * np.arange(num_steps + 1),
+        phi_rad=phi,
+        phidot_rad_s=phidot,
+        t_latch_s=t_latch,
+        phi_early_rad=phi_early,
+        phidot_early_rad_s=phidot_early,
+    )
 
 
-def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, friction_nms=0.0,
-                            phi0_rad=None, dt_s: float = 5.0e-4, stop_when: str = "all",
-                            device: str = "cpu", **solver_kwargs) -> dict:
+def simulate_section_newton(
+    geometry: SectionGeometry,
+    torque_nm_per_step,
+    friction_nms=0.0,
+    phi0_rad=None,
+    dt_s: float = 5.0e-4,
+    stop_when: str = "all",
+    device: str = "cpu",
+    **solver_kwargs,
+) -> dict:
     """Simulate sections from rest under piecewise-constant torque schedules, one Newton world each.
 
     Args:
@@ -313,8 +377,9 @@ def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, frict
     torque = np.atleast_2d(np.asarray(torque_nm_per_step, dtype=np.float64))
     num_worlds = torque.shape[0]
     friction = np.broadcast_to(np.asarray(friction_nms, dtype=np.float64), (num_worlds,))
-    phi0 = np.broadcast_to(np.asarray(g.phi0_rad if phi0_rad is None else phi0_rad, dtype=np.float64),
-                           (num_worlds,)).copy()
+    phi0 = np.broadcast_to(
+        np.asarray(g.phi0_rad if phi0_rad is None else phi0_rad, dtype=np.float64), (num_worlds,)
+    ).copy()
     if not (np.all(friction >= 0.0) and np.all((phi0 > 0.0) & (phi0 < g.phi_latch_rad))):
         raise ValueError("friction_nms must be >= 0 and phi0_rad inside (0, phi_d)")
 
@@ -333,6 +398,16 @@ def simulate_section_newton(geometry: SectionGeometry, torque_nm_per_step, frict
     def observe(state):
         gap[:] = np.maximum(gap, loop_closure_gap_m(model, state).max(axis=1))
 
-    out = run_schedule(model, np.asarray(middle), phi0, g.phi_latch_rad, torque, g.control_dt_s, dt_s,
-                       stop_when, observe, **solver_kwargs)
+    out = run_schedule(
+        model,
+        np.asarray(middle),
+        phi0,
+        g.phi_latch_rad,
+        torque,
+        g.control_dt_s,
+        dt_s,
+        stop_when,
+        observe,
+        **solver_kwargs,
+    )
     return {**out, "closure_gap_m": gap}

@@ -58,7 +58,6 @@ In Newton's manner the data are plain: a `RingModel`, a `RingState`, a `RingCont
 are built per (scalar type, N); one thread per ring, its per-section scratch in local memory.
 """
 
-
 import functools
 import math
 from dataclasses import dataclass
@@ -152,8 +151,9 @@ def motors_of_layout(layout) -> int:
     if isinstance(layout, str) and layout.isdecimal() and int(layout) >= 1:
         return int(layout)
     if layout not in MOTOR_LAYOUTS:
-        raise ConfigError(f"motor_layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {layout!r} "
-                          f"(or give motors = M)")
+        raise ConfigError(
+            f"motor_layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {layout!r} (or give motors = M)"
+        )
     return MOTOR_LAYOUTS.index(layout) + 1
 
 
@@ -239,8 +239,10 @@ class RingParams:
         if bad:
             raise ConfigError(f"pulley_radii_m must be finite and > 0, got {bad[0]!r}")
         if self.grading == "custom" and len(radii) not in (3 * n // m, 3 * n):
-            raise ConfigError(f"grading 'custom' needs pulley_radii_m of 3 N/M = {3 * n // m} (one cable, "
-                              f"repeated) or 3 N = {3 * n} values, got {len(radii)}")
+            raise ConfigError(
+                f"grading 'custom' needs pulley_radii_m of 3 N/M = {3 * n // m} (one cable, "
+                f"repeated) or 3 N = {3 * n} values, got {len(radii)}"
+            )
 
     @property
     def num_motors(self) -> int:
@@ -268,12 +270,20 @@ def load_ring(path: str | Path = RING_FILE) -> RingParams:
             raise ConfigError("give ring.motors or its old form ring.motor_layout, not both")
         motors = motors_of_layout(r["motor_layout"]) if r["motor_layout"] is not None else (r["motors"] or 1)
         return RingParams(
-            sections=r["sections"], support=r["support"], motors=motors,
-            pulley_radius_m=c["pulley_radius_m"], wrap_angle_rad=math.radians(c["wrap_angle_deg"]),
-            capstan_mu=c["capstan_mu"], tension_max_n=c["tension_max_n"], grading=c["grading"],
-            design_capstan_mu=c["design_capstan_mu"], pulley_radii_m=tuple(c["pulley_radii_m"]),
-            friction_nms=h["friction_nms"], phi_min_rad=math.radians(h["phi_min_deg"]),
-            substeps=v["integration"]["substeps"])
+            sections=r["sections"],
+            support=r["support"],
+            motors=motors,
+            pulley_radius_m=c["pulley_radius_m"],
+            wrap_angle_rad=math.radians(c["wrap_angle_deg"]),
+            capstan_mu=c["capstan_mu"],
+            tension_max_n=c["tension_max_n"],
+            grading=c["grading"],
+            design_capstan_mu=c["design_capstan_mu"],
+            pulley_radii_m=tuple(c["pulley_radii_m"]),
+            friction_nms=h["friction_nms"],
+            phi_min_rad=math.radians(h["phi_min_deg"]),
+            substeps=v["integration"]["substeps"],
+        )
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
 
@@ -356,8 +366,15 @@ def ring_vertices(geometry: SectionGeometry, params: RingParams, phi_k, p0) -> n
     return np.concatenate([p0[..., None, :], p0[..., None, :] + np.cumsum(steps, axis=-2)], axis=-2)
 
 
-RING_ROD_NAMES = ("vertical", "top_left", "top_right", "bottom_left", "bottom_right",
-                  "diagonal_lower", "diagonal_upper")
+RING_ROD_NAMES = (
+    "vertical",
+    "top_left",
+    "top_right",
+    "bottom_left",
+    "bottom_right",
+    "diagonal_lower",
+    "diagonal_upper",
+)
 
 
 def ring_rod_endpoints(geometry: SectionGeometry, params: RingParams, phi_k, p0) -> np.ndarray:
@@ -454,8 +471,13 @@ def _build(dtype, n: int):
     tiny = dtype(1e-280 if dtype == wp.float64 else 1e-30)
 
     @wp.func
-    def loads_of(i: int, command: wp.array2d(dtype=dtype), friction_nms: wp.array3d(dtype=dtype),
-                 cable_terms: wp.array3d(dtype=dtype), p: Params):
+    def loads_of(
+        i: int,
+        command: wp.array2d(dtype=dtype),
+        friction_nms: wp.array3d(dtype=dtype),
+        cable_terms: wp.array3d(dtype=dtype),
+        p: Params,
+    ):
         """Ring i's loads for this step: each section's motor tension T = clip(a, 0, 1) T_max
         (a cable can only pull), its cable arms and friction."""
         ld = Loads()
@@ -1248,9 +1270,20 @@ def _build(dtype, n: int):
     return Params, step_kernel, reset_kernel, diagnostics_kernel, vec, ivec, vec2
 
 
-DIAGNOSTIC_NAMES = ("kinetic_energy_j", "momentum_x_kg_m_s", "momentum_y_kg_m_s", "closure_x_m",
-                    "closure_y_m", "base_acc_x_m_s2", "base_acc_y_m_s2", "closure_force_x_n",
-                    "closure_force_y_n", "hinge_power_w", "friction_power_w", "motor_power_w")
+DIAGNOSTIC_NAMES = (
+    "kinetic_energy_j",
+    "momentum_x_kg_m_s",
+    "momentum_y_kg_m_s",
+    "closure_x_m",
+    "closure_y_m",
+    "base_acc_x_m_s2",
+    "base_acc_y_m_s2",
+    "closure_force_x_n",
+    "closure_force_y_n",
+    "hinge_power_w",
+    "friction_power_w",
+    "motor_power_w",
+)
 
 
 # --- data --------------------------------------------------------------------------------
@@ -1304,10 +1337,22 @@ class RingState:
     step_count: wp.array
 
     def arrays(self):
-        return [self.phi_rad, self.phidot_rad_s, self.hinge_mode, self.t_latch_s,
-                self.phidot_latch_rad_s, self.latch_group, self.tension_n, self.base_pos_m,
-                self.base_vel_m_s, self.motor_work_j, self.hinge_work_j, self.friction_loss_j,
-                self.impact_loss_j, self.step_count]
+        return [
+            self.phi_rad,
+            self.phidot_rad_s,
+            self.hinge_mode,
+            self.t_latch_s,
+            self.phidot_latch_rad_s,
+            self.latch_group,
+            self.tension_n,
+            self.base_pos_m,
+            self.base_vel_m_s,
+            self.motor_work_j,
+            self.hinge_work_j,
+            self.friction_loss_j,
+            self.impact_loss_j,
+            self.step_count,
+        ]
 
 
 @dataclass
@@ -1326,8 +1371,10 @@ def _friction_array(friction_nms, num_rings: int, n: int) -> np.ndarray:
     try:
         f = np.broadcast_to(f, (num_rings, n, 3))
     except ValueError:
-        raise ValueError(f"friction_nms of shape {np.shape(friction_nms)} does not fit "
-                         f"(rings, sections, hinges) = ({num_rings}, {n}, 3)") from None
+        raise ValueError(
+            f"friction_nms of shape {np.shape(friction_nms)} does not fit "
+            f"(rings, sections, hinges) = ({num_rings}, {n}, 3)"
+        ) from None
     bad = ~np.isfinite(f) | (f < 0.0)
     if bad.any():
         raise ValueError(f"friction_nms must be finite and >= 0, got {f[bad][0]}")
@@ -1363,8 +1410,15 @@ def cable_terms(params: RingParams, capstan_mu) -> np.ndarray:
     return _cable_terms(pulley_radii(params), cable_layout(params, mu)[1])
 
 
-def make_ring_model(geometry: SectionGeometry, params: RingParams, num_rings: int, friction_nms=None,
-                    dtype=wp.float32, device: str = "cpu", capstan_mu=None) -> RingModel:
+def make_ring_model(
+    geometry: SectionGeometry,
+    params: RingParams,
+    num_rings: int,
+    friction_nms=None,
+    dtype=wp.float32,
+    device: str = "cpu",
+    capstan_mu=None,
+) -> RingModel:
     """A model of `num_rings` rings.
 
     friction_nms [N m s]: a scalar (default: the ring file's), one per ring (R,), one per section
@@ -1424,9 +1478,11 @@ def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
     phi0 = np.asarray(phi0_rad, dtype=np.float64)
     bad = ~np.isfinite(phi0) | (phi0 < params.phi_min_rad) | (phi0 >= geometry.phi_latch_rad)
     if bad.any():
-        raise ValueError(f"phi0 must lie in [phi_min, phi_latch) = [{math.degrees(params.phi_min_rad):g}, "
-                         f"{math.degrees(geometry.phi_latch_rad):g}) deg, got "
-                         f"{math.degrees(phi0[bad].flat[0]):g} deg")
+        raise ValueError(
+            f"phi0 must lie in [phi_min, phi_latch) = [{math.degrees(params.phi_min_rad):g}, "
+            f"{math.degrees(geometry.phi_latch_rad):g}) deg, got "
+            f"{math.degrees(phi0[bad].flat[0]):g} deg"
+        )
 
 
 def _phi0_array(model: RingModel, phi0_rad) -> wp.array:
@@ -1438,8 +1494,9 @@ def _phi0_array(model: RingModel, phi0_rad) -> wp.array:
         phi0 = np.broadcast_to(phi0.reshape(-1, 1), (r, 1))
     elif phi0.shape != (r, n):
         raise ValueError(f"phi0_rad must be a scalar, ({r},) or ({r}, {n}), got shape {phi0.shape}")
-    return wp.array(np.ascontiguousarray(phi0, dtype=wp.dtype_to_numpy(model.dtype)), dtype=model.dtype,
-                    device=model.device)
+    return wp.array(
+        np.ascontiguousarray(phi0, dtype=wp.dtype_to_numpy(model.dtype)), dtype=model.dtype, device=model.device
+    )
 
 
 def make_ring_state(model: RingModel, phi0_rad=None) -> RingState:
@@ -1449,25 +1506,41 @@ def make_ring_state(model: RingModel, phi0_rad=None) -> RingState:
     vec2 = _build(dtype, n)[6]
     z2 = lambda dt: wp.zeros((r, n), dtype=dt, device=device)  # noqa: E731
     z1 = lambda dt: wp.zeros(r, dtype=dt, device=device)  # noqa: E731
-    state = RingState(z2(dtype), z2(dtype), z2(wp.int32), z2(dtype), z2(dtype), z2(wp.int32), z2(dtype),
-                      z1(vec2), z1(vec2), z1(dtype), z1(dtype), z1(dtype), z1(dtype), z1(wp.int32))
+    state = RingState(
+        z2(dtype),
+        z2(dtype),
+        z2(wp.int32),
+        z2(dtype),
+        z2(dtype),
+        z2(wp.int32),
+        z2(dtype),
+        z1(vec2),
+        z1(vec2),
+        z1(dtype),
+        z1(dtype),
+        z1(dtype),
+        z1(dtype),
+        z1(wp.int32),
+    )
     mask = wp.ones(r, dtype=wp.int32, device=device)
     ring_reset(model, state, mask, _phi0_array(model, phi0_rad))
     return state
 
 
 def make_ring_control(model: RingModel) -> RingControl:
-    return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype,
-                                device=model.device))
+    return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype, device=model.device))
 
 
 def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
     """Advance every ring by one control period, in place (no allocation, no host sync)."""
     kernel = _build(model.dtype, model.num_sections)[1]
-    wp.launch(kernel, dim=model.num_rings,
-              inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.command,
-                      *state.arrays()],
-              device=model.device, block_dim=CUDA_BLOCK_DIM)
+    wp.launch(
+        kernel,
+        dim=model.num_rings,
+        inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.command, *state.arrays()],
+        device=model.device,
+        block_dim=CUDA_BLOCK_DIM,
+    )
 
 
 def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.array) -> None:
@@ -1479,8 +1552,9 @@ def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.
     kernel = _build(model.dtype, model.num_sections)[2]
     if phi0_rad.ndim == 1:
         phi0_rad = phi0_rad.reshape((phi0_rad.shape[0], 1))
-    wp.launch(kernel, dim=model.num_rings, inputs=[model.kernel_params, mask, phi0_rad, *state.arrays()],
-              device=model.device)
+    wp.launch(
+        kernel, dim=model.num_rings, inputs=[model.kernel_params, mask, phi0_rad, *state.arrays()], device=model.device
+    )
 
 
 def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -> dict:
@@ -1491,9 +1565,23 @@ def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -
     r, n = model.num_rings, model.num_sections
     acc = wp.zeros((r, n), dtype=model.dtype, device=model.device)
     out = wp.zeros((r, len(DIAGNOSTIC_NAMES)), dtype=model.dtype, device=model.device)
-    wp.launch(kernel, dim=r, inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.command,
-                                     state.phi_rad, state.phidot_rad_s, state.hinge_mode,
-                                     state.base_vel_m_s, acc, out], device=model.device)
+    wp.launch(
+        kernel,
+        dim=r,
+        inputs=[
+            model.kernel_params,
+            model.friction_nms,
+            model.cable_terms,
+            control.command,
+            state.phi_rad,
+            state.phidot_rad_s,
+            state.hinge_mode,
+            state.base_vel_m_s,
+            acc,
+            out,
+        ],
+        device=model.device,
+    )
     vals = out.numpy().astype(np.float64)
     result = {name: vals[:, j] for j, name in enumerate(DIAGNOSTIC_NAMES)}
     result["phiddot_rad_s2"] = acc.numpy().astype(np.float64)
@@ -1501,8 +1589,7 @@ def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -
 
 
 # --- open-loop rollout -------------------------------------------------------------------
-def tension_per_step(times_s, tension_n, control_dt_s: float, tension_max_n: float,
-                     num_motors: int = 1) -> np.ndarray:
+def tension_per_step(times_s, tension_n, control_dt_s: float, tension_max_n: float, num_motors: int = 1) -> np.ndarray:
     """The motor tension in force at the start of every control step, shape (steps, motors).
 
     Rows (t_s, tension_n) hold from each row's time to the next; the first row is at t = 0 and
@@ -1514,21 +1601,34 @@ def tension_per_step(times_s, tension_n, control_dt_s: float, tension_max_n: flo
     if tens.ndim == 1:
         tens = np.repeat(tens[:, None], num_motors, axis=1)
     if t.ndim != 1 or t.size < 2 or tens.shape != (t.size, num_motors):
-        raise ValueError(f"the schedule needs >= 2 rows of t_s and {num_motors} tension(s), got "
-                         f"t_s {t.shape} and tension_n {np.shape(tension_n)}")
+        raise ValueError(
+            f"the schedule needs >= 2 rows of t_s and {num_motors} tension(s), got "
+            f"t_s {t.shape} and tension_n {np.shape(tension_n)}"
+        )
     if not np.all(np.isfinite(t)) or t[0] != 0.0 or np.any(np.diff(t) <= 0):
         raise ValueError(f"t_s must start at 0 and increase, got {t.tolist()[:6]}")
     bad = ~np.isfinite(tens) | (tens < 0.0) | (tens > tension_max_n)
     if bad.any():
-        raise ValueError(f"tension_n must lie in [0, {tension_max_n:g}] N (a cable can only pull, "
-                         f"up to T_max), got {float(tens[bad][0])!r}")
+        raise ValueError(
+            f"tension_n must lie in [0, {tension_max_n:g}] N (a cable can only pull, "
+            f"up to T_max), got {float(tens[bad][0])!r}"
+        )
     n_steps = int(math.floor(t[-1] / control_dt_s + 1e-9))
     starts = np.arange(n_steps) * control_dt_s
     return tens[np.searchsorted(t, starts + 1e-12, side="right") - 1]
 
 
-def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension_n, friction_nms=None,
-                 phi0_rad=None, device: str = "cpu", dtype=wp.float64, on_state=None) -> dict:
+def ring_rollout(
+    geometry: SectionGeometry,
+    params: RingParams,
+    times_s,
+    tension_n,
+    friction_nms=None,
+    phi0_rad=None,
+    device: str = "cpu",
+    dtype=wp.float64,
+    on_state=None,
+) -> dict:
     """One ring, open loop, under a motor-tension schedule (see tension_per_step).
 
     Returns, one row per control step boundary from t = 0 (steps + 1 rows): t_s, phi_rad,
@@ -1537,8 +1637,7 @@ def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension
     phidot_latch_rad_s (NaN if unlatched) and latch_group (-1); the works at the end [J].
     `on_state(step, state, control)`, if given, is called at t = 0 and after every step (logging).
     """
-    per_step = tension_per_step(times_s, tension_n, geometry.control_dt_s, params.tension_max_n,
-                                params.num_motors)
+    per_step = tension_per_step(times_s, tension_n, geometry.control_dt_s, params.tension_max_n, params.num_motors)
     model = make_ring_model(geometry, params, 1, friction_nms, dtype=dtype, device=device)
     if phi0_rad is not None and np.ndim(phi0_rad) > 0:  # one angle per section
         phi0_rad = np.asarray(phi0_rad, dtype=np.float64).reshape(1, -1)
@@ -1567,8 +1666,10 @@ def ring_rollout(geometry: SectionGeometry, params: RingParams, times_s, tension
     t_latch = np.where(latched, state.t_latch_s.numpy()[0], np.nan)
     v_latch = np.where(latched, state.phidot_latch_rad_s.numpy()[0], np.nan)
     return {
-        "t_s": np.arange(steps + 1) * geometry.control_dt_s, **rows,
-        "t_latch_s": t_latch, "phidot_latch_rad_s": v_latch,
+        "t_s": np.arange(steps + 1) * geometry.control_dt_s,
+        **rows,
+        "t_latch_s": t_latch,
+        "phidot_latch_rad_s": v_latch,
         "latch_group": state.latch_group.numpy()[0].copy(),
         "motor_work_j": float(state.motor_work_j.numpy()[0]),
         "hinge_work_j": float(state.hinge_work_j.numpy()[0]),

@@ -24,8 +24,6 @@ fast fold is split further). Every array is a Warp array: `wp.to_torch` views it
 Everything runs in float32 or float64.
 """
 
-
-
 import functools
 import math
 from dataclasses import dataclass
@@ -137,8 +135,14 @@ def _build(dtype):
         )
 
     @wp.func
-    def env_params(p: Params, i: int, m_0: wp.array(dtype=dtype), m_1: wp.array(dtype=dtype),
-                   m_2: wp.array(dtype=dtype), dc_diag: wp.array(dtype=dtype)):
+    def env_params(
+        p: Params,
+        i: int,
+        m_0: wp.array(dtype=dtype),
+        m_1: wp.array(dtype=dtype),
+        m_2: wp.array(dtype=dtype),
+        dc_diag: wp.array(dtype=dtype),
+    ):
         """Env i's copy of the constants; an array of length 1 is shared by every env."""
         q = p
         q.m_0 = m_0[wp.min(i, m_0.shape[0] - 1)]
@@ -226,9 +230,16 @@ def _build(dtype):
         phidot_latch_rad_s[i] = dtype(0.0)
 
     @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
-    def inertia_kernel(p_shared: Params, env: int, m_0: wp.array(dtype=dtype), m_1: wp.array(dtype=dtype),
-                       m_2: wp.array(dtype=dtype), dc_diag_nms: wp.array(dtype=dtype),
-                       phi: wp.array(dtype=dtype), out: wp.array2d(dtype=dtype)):
+    def inertia_kernel(
+        p_shared: Params,
+        env: int,
+        m_0: wp.array(dtype=dtype),
+        m_1: wp.array(dtype=dtype),
+        m_2: wp.array(dtype=dtype),
+        dc_diag_nms: wp.array(dtype=dtype),
+        phi: wp.array(dtype=dtype),
+        out: wp.array2d(dtype=dtype),
+    ):
         i = wp.tid()
         m, dm, dpsi = inertia_terms(phi[i], env_params(p_shared, env, m_0, m_1, m_2, dc_diag_nms))
         out[i, 0] = m
@@ -359,8 +370,7 @@ class SectionState:
     phidot_latch_rad_s: wp.array
 
     def arrays(self):
-        return [self.phi_rad, self.phidot_rad_s, self.latched, self.step_count,
-                self.t_latch_s, self.phidot_latch_rad_s]
+        return [self.phi_rad, self.phidot_rad_s, self.latched, self.step_count, self.t_latch_s, self.phidot_latch_rad_s]
 
 
 @dataclass
@@ -399,8 +409,9 @@ def max_torque_nm(geometry: SectionGeometry) -> float:
     return MAX_TORQUE_U_MAX * geometry.u_max_nm
 
 
-def check_friction(friction_nms, geometry: SectionGeometry, name: str = "friction_nms",
-                   substeps: int | None = None) -> None:
+def check_friction(
+    friction_nms, geometry: SectionGeometry, name: str = "friction_nms", substeps: int | None = None
+) -> None:
     """ValueError naming the first friction that is not finite, negative or above max_friction_nms."""
     friction = np.atleast_1d(np.asarray(friction_nms, dtype=np.float64))
     bad = ~np.isfinite(friction) | (friction < 0.0)
@@ -408,8 +419,10 @@ def check_friction(friction_nms, geometry: SectionGeometry, name: str = "frictio
         raise ValueError(f"{name} must be finite and >= 0, got {friction[bad][0]}")
     limit = max_friction_nms(geometry, substeps)
     if (friction > limit).any():
-        raise ValueError(f"{name} must be <= {limit:.4g} N m s (above it an RK4 step of the hinge is "
-                         f"unstable; more substeps allow more), got {friction[friction > limit][0]:g}")
+        raise ValueError(
+            f"{name} must be <= {limit:.4g} N m s (above it an RK4 step of the hinge is "
+            f"unstable; more substeps allow more), got {friction[friction > limit][0]:g}"
+        )
 
 
 def _rows(values, n, k, name):
@@ -419,9 +432,15 @@ def _rows(values, n, k, name):
     return np.broadcast_to(arr, (n, k))
 
 
-def make_model(geometry: SectionGeometry, num_envs: int, friction_nms=0.001,
-               dtype=wp.float32, device: str = "cpu", hinge_friction_nms=None,
-               rod_mass_factors=None) -> SectionModel:
+def make_model(
+    geometry: SectionGeometry,
+    num_envs: int,
+    friction_nms=0.001,
+    dtype=wp.float32,
+    device: str = "cpu",
+    hinge_friction_nms=None,
+    rod_mass_factors=None,
+) -> SectionModel:
     """A model of `num_envs` sections.
 
     `friction_nms`: c at each of the three V hinges, a scalar or one value per env. Or
@@ -447,10 +466,18 @@ def make_model(geometry: SectionGeometry, num_envs: int, friction_nms=0.001,
     if rod_mass_factors is not None:
         factors = _rows(rod_mass_factors, num_envs, len(ROD_NAMES), "rod_mass_factors")
         m = inertia_coefficients(geometry, factors)
-        inertia = {k: _as_array(v, num_envs, dtype, device, "rod_mass_factors")
-                   for k, v in zip(("inertia_m0_kgm2", "inertia_m1_kg", "inertia_m2_kg"), m)}
-    return SectionModel(geometry, _as_array(friction, num_envs, dtype, device, "friction_nms"),
-                        dtype, device, diag_friction_delta_nms=delta, **inertia)
+        inertia = {
+            k: _as_array(v, num_envs, dtype, device, "rod_mass_factors")
+            for k, v in zip(("inertia_m0_kgm2", "inertia_m1_kg", "inertia_m2_kg"), m)
+        }
+    return SectionModel(
+        geometry,
+        _as_array(friction, num_envs, dtype, device, "friction_nms"),
+        dtype,
+        device,
+        diag_friction_delta_nms=delta,
+        **inertia,
+    )
 
 
 def make_state(model: SectionModel, phi0_rad=None) -> SectionState:
@@ -459,8 +486,9 @@ def make_state(model: SectionModel, phi0_rad=None) -> SectionState:
     phi0 = model.geometry.phi0_rad if phi0_rad is None else phi0_rad
     check_phi0(phi0)
     z = lambda dt: wp.zeros(n, dtype=dt, device=device)  # noqa: E731
-    state = SectionState(_as_array(phi0, n, dtype, device, "phi0_rad"), z(dtype), z(wp.int32),
-                         z(wp.int32), z(dtype), z(dtype))
+    state = SectionState(
+        _as_array(phi0, n, dtype, device, "phi0_rad"), z(dtype), z(wp.int32), z(wp.int32), z(dtype), z(dtype)
+    )
     state.t_latch_s.fill_(-1.0)
     return state
 
@@ -479,27 +507,30 @@ def check_phi0(phi0_rad) -> None:
 def step(model: SectionModel, state: SectionState, control: SectionControl) -> None:
     """Advance every env by one control period, in place (capturable in a CUDA graph)."""
     kernel = _build(model.dtype)[1]
-    wp.launch(kernel, dim=model.num_envs,
-              inputs=[model.params(), model.friction_nms, *model.env_arrays(), control.torque_nm,
-                      *state.arrays()],
-              device=model.device)
+    wp.launch(
+        kernel,
+        dim=model.num_envs,
+        inputs=[model.params(), model.friction_nms, *model.env_arrays(), control.torque_nm, *state.arrays()],
+        device=model.device,
+    )
 
 
 def reset(model: SectionModel, state: SectionState, mask: wp.array, phi0_rad: wp.array) -> None:
     """Put the envs where `mask` (int32) is nonzero back at rest at `phi0_rad` (per env)."""
     kernel = _build(model.dtype)[2]
-    wp.launch(kernel, dim=model.num_envs, inputs=[mask, phi0_rad, *state.arrays()],
-              device=model.device)
+    wp.launch(kernel, dim=model.num_envs, inputs=[mask, phi0_rad, *state.arrays()], device=model.device)
 
 
 def inertia_terms(model: SectionModel, phi_rad, env: int = 0) -> np.ndarray:
     """[M, dM/dphi, dpsi/dphi] of env `env` at each angle of `phi_rad`, shape (n, 3) (for checks and plots)."""
     kernel = _build(model.dtype)[3]
-    phi = wp.array(np.asarray(phi_rad, dtype=wp.dtype_to_numpy(model.dtype)).ravel(),
-                   dtype=model.dtype, device=model.device)
+    phi = wp.array(
+        np.asarray(phi_rad, dtype=wp.dtype_to_numpy(model.dtype)).ravel(), dtype=model.dtype, device=model.device
+    )
     out = wp.zeros((phi.shape[0], 3), dtype=model.dtype, device=model.device)
-    wp.launch(kernel, dim=phi.shape[0], inputs=[model.params(), int(env), *model.env_arrays(), phi, out],
-              device=model.device)
+    wp.launch(
+        kernel, dim=phi.shape[0], inputs=[model.params(), int(env), *model.env_arrays(), phi, out], device=model.device
+    )
     return out.numpy()
 
 
@@ -510,8 +541,16 @@ def psi_rad(geometry: SectionGeometry, phi_rad):
     return 2.0 * np.arcsin(d / (2.0 * geometry.diagonal_half_m))
 
 
-ROD_NAMES = ("vertical_left", "vertical_right", "top_left", "top_right",
-             "bottom_left", "bottom_right", "diagonal_lower", "diagonal_upper")
+ROD_NAMES = (
+    "vertical_left",
+    "vertical_right",
+    "top_left",
+    "top_right",
+    "bottom_left",
+    "bottom_right",
+    "diagonal_lower",
+    "diagonal_upper",
+)
 
 
 def rod_endpoints(geometry: SectionGeometry, phi_rad) -> np.ndarray:

@@ -44,11 +44,15 @@ def test_tracking_told_the_friction_latches_at_10_s_gently(c):
 
 def test_tracking_not_told_assumes_the_nominal_friction():
     # at the nominal friction both are the same controller; away from it only the told one keeps 10 s
-    same = [evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.001), draws=1).t_latch_s[0]
-            for n in ("tracking-true", "tracking-nominal")]
+    same = [
+        evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.001), draws=1).t_latch_s[0]
+        for n in ("tracking-true", "tracking-nominal")
+    ]
     assert same[0] == same[1]
-    told, blind = (evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.002), draws=1).t_latch_s[0]
-                   for n in ("tracking-true", "tracking-nominal"))
+    told, blind = (
+        evaluate_draws(B.make_controller(n, G), CASE, at_friction(0.002), draws=1).t_latch_s[0]
+        for n in ("tracking-true", "tracking-nominal")
+    )
     assert abs(told - 10.0) < abs(blind - 10.0)
 
 
@@ -102,8 +106,12 @@ def test_policy_controller_feeds_the_policy_its_inputs():
 # --- the command line --------------------------------------------------------------------------
 def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
     out = tmp_path / "r.json"
-    assert truss_eval.main(["--baseline", "tracking-true", "--mismatch", "friction,delay", "--draws", "16",
-                            "--json", str(out)]) == 0
+    assert (
+        truss_eval.main(
+            ["--baseline", "tracking-true", "--mismatch", "friction,delay", "--draws", "16", "--json", str(out)]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "friction" in text and "delay" in text and "success" in text
     data = json.loads(out.read_text())
@@ -115,14 +123,17 @@ def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
     assert "machine" in data and "date" in data
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--baseline", "pid", "--mismatch", "all"], "unknown baseline 'pid'"),
-    (["--baseline", "open-loop", "--mismatch", "gravity"], "unknown axis 'gravity'"),
-    (["--baseline", "open-loop", "--mismatch", "all", "--draws", "0"], "--draws must be >= 1"),
-    (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
-    (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
-    (["--mismatch", "all"], "--policy or --baseline is required"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--baseline", "pid", "--mismatch", "all"], "unknown baseline 'pid'"),
+        (["--baseline", "open-loop", "--mismatch", "gravity"], "unknown axis 'gravity'"),
+        (["--baseline", "open-loop", "--mismatch", "all", "--draws", "0"], "--draws must be >= 1"),
+        (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
+        (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
+        (["--mismatch", "all"], "--policy or --baseline is required"),
+    ],
+)
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):
     out = tmp_path / "r.json"
     assert truss_eval.main([*argv, "--json", str(out)]) == 2

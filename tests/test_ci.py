@@ -26,3 +26,12 @@ def test_ci_runs_the_readmes_install_and_test_commands_in_a_fresh_virtual_enviro
     # a new environment, entered before the install, and the tests run with its python3
     assert venv < activate < installed < tested
     assert not [ln for ln in lines if "pip install" in ln and install not in ln], "one install, the README's"
+
+
+def test_ci_checks_lint_and_format_with_the_pyproject_settings_before_the_tests():
+    _, test = readme_commands()
+    lines = [ln.strip() for ln in (ROOT / ".ci" / "run").read_text().splitlines()]
+    tested = lines.index(test)
+    assert lines.index("ruff check .") < tested and lines.index("ruff format --check .") < tested
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert "line-length = 120" in pyproject and '"I"' in pyproject, "ruff: line length 120, import sorting"

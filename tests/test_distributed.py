@@ -14,8 +14,24 @@ TORCHRUN = shutil.which("torchrun")
 @pytest.mark.skipif(TORCHRUN is None, reason="torchrun not on PATH")
 def test_two_process_run_keeps_ranks_identical_and_only_rank_0_writes(tmp_path):
     out = tmp_path / "run"
-    cmd = [TORCHRUN, "--nproc_per_node=2", "--master_port=29517", "-m", "train.train", "--case", "3",
-           "--num-envs", "32", "--iterations", "4", "--steps-per-env", "8", "--out", str(out), "--quiet"]
+    cmd = [
+        TORCHRUN,
+        "--nproc_per_node=2",
+        "--master_port=29517",
+        "-m",
+        "train.train",
+        "--case",
+        "3",
+        "--num-envs",
+        "32",
+        "--iterations",
+        "4",
+        "--steps-per-env",
+        "8",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert done.returncode == 0, done.stderr[-3000:]

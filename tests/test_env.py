@@ -80,9 +80,16 @@ def test_cost3_reward_matches_the_printed_formula_and_the_variant():
     phidot = torch.tensor([0.4, 0.2, 0.1])
     u_n = torch.tensor([0.2, 0.1, 0.05])
     latched = torch.tensor([False, False, False])
-    args = dict(deploy_time_s=10.0, phi_d_rad=math.pi, phi0_rad=torch.full((3,), math.radians(10)),
-                q1=torch.tensor([1.0, 1.0]), q2=torch.tensor([1.0, 8.0]), r1=torch.tensor(1.0), r2=torch.tensor(1.0),
-                t_switch_s=8.0)
+    args = dict(
+        deploy_time_s=10.0,
+        phi_d_rad=math.pi,
+        phi0_rad=torch.full((3,), math.radians(10)),
+        q1=torch.tensor([1.0, 1.0]),
+        q2=torch.tensor([1.0, 8.0]),
+        r1=torch.tensor(1.0),
+        r2=torch.tensor(1.0),
+        t_switch_s=8.0,
+    )
     phi_ref, phidot_ref = parabolic_reference(t, args["phi0_rad"], math.pi, 10.0)
     q_phidot = torch.tensor([1.0, 8.0, 8.0])
     expected = 1 - (phi - phi_ref) ** 2 - q_phidot * (phidot - phidot_ref) ** 2 - u_n**2

@@ -10,9 +10,9 @@ output paths (any mix of unwritable, clashing and input paths: refused before wo
 import contextlib
 import io
 import string
-import tomllib
 
 import pytest
+import tomllib
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -43,8 +43,11 @@ def assert_clean_refusal(code, err):
         assert len(lines) == 1, err
 
 
-cells = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers().map(str),
-                  st.text(alphabet=string.printable, max_size=8))
+cells = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers().map(str),
+    st.text(alphabet=string.printable, max_size=8),
+)
 rows = st.lists(st.lists(cells, min_size=0, max_size=4).map(",".join), max_size=6)
 
 
@@ -70,11 +73,27 @@ def test_rollout_survives_binary_input(tmp_path_factory, data):
     assert_clean_refusal(code, err)
 
 
-flag_values = st.one_of(st.integers(-5, 20).map(str), st.floats(allow_nan=True).map(repr),
-                        st.sampled_from(["", "abc", "0", "-1", "nan", "3,4", "0.001,0.0005", "1e9"]))
-train_flags = st.sampled_from(["--case", "--num-envs", "--iterations", "--seed", "--friction-curriculum",
-                               "--friction-nms", "--control-weight", "--init-from", "--steps-per-env",
-                               "--checkpoint-interval", "--set", "--device"])
+flag_values = st.one_of(
+    st.integers(-5, 20).map(str),
+    st.floats(allow_nan=True).map(repr),
+    st.sampled_from(["", "abc", "0", "-1", "nan", "3,4", "0.001,0.0005", "1e9"]),
+)
+train_flags = st.sampled_from(
+    [
+        "--case",
+        "--num-envs",
+        "--iterations",
+        "--seed",
+        "--friction-curriculum",
+        "--friction-nms",
+        "--control-weight",
+        "--init-from",
+        "--steps-per-env",
+        "--checkpoint-interval",
+        "--set",
+        "--device",
+    ]
+)
 
 
 @FAST
@@ -84,8 +103,11 @@ def test_train_flags_are_validated_before_any_work(tmp_path_factory, monkeypatch
     argv = [x for pair in pairs for x in pair] + ["--out", str(d / "run")]
     started = []
     # a valid combination would train: stop right where the work would begin
-    monkeypatch.setattr(truss_train.Trainer, "__init__", lambda self, *a, **k: started.append(1) or
-                        (_ for _ in ()).throw(KeyboardInterrupt()))
+    monkeypatch.setattr(
+        truss_train.Trainer,
+        "__init__",
+        lambda self, *a, **k: started.append(1) or (_ for _ in ()).throw(KeyboardInterrupt()),
+    )
     code, _, err = run_cli(truss_train.main, argv)
     if started:
         assert code == 130
@@ -94,9 +116,20 @@ def test_train_flags_are_validated_before_any_work(tmp_path_factory, monkeypatch
         assert not (d / "run").exists()
 
 
-case_keys = st.sampled_from([("case", "cost"), ("case", "friction_nms"), ("reward", "q1"), ("reward", "scale"),
-                             ("actor", "mean_output"), ("actor", "std_scale"), ("case", "number"),
-                             ("reward", "constant"), ("observation", "actor_time"), ("reward", "nonsense")])
+case_keys = st.sampled_from(
+    [
+        ("case", "cost"),
+        ("case", "friction_nms"),
+        ("reward", "q1"),
+        ("reward", "scale"),
+        ("actor", "mean_output"),
+        ("actor", "std_scale"),
+        ("case", "number"),
+        ("reward", "constant"),
+        ("observation", "actor_time"),
+        ("reward", "nonsense"),
+    ]
+)
 toml_values = st.sampled_from(["-1", "0", "nan", "inf", '"text"', "[1.0]", "[1.0, -2.0]", "true", "99", "1e-3"])
 
 
@@ -111,8 +144,9 @@ def test_case_files_fail_only_with_config_errors(tmp_path_factory, edits):
     for section, table in base.items():
         if section == "variant":
             continue
-        text += f"[{section}]\n" + "".join(f"{k} = {tomllib_dump(v)}\n" for k, v in table.items()
-                                             if not any(e[0] == (section, k) for e in edits))
+        text += f"[{section}]\n" + "".join(
+            f"{k} = {tomllib_dump(v)}\n" for k, v in table.items() if not any(e[0] == (section, k) for e in edits)
+        )
         text += "".join(f"{k} = {v}\n" for (s, k), v in edits if s == section)
     for (section, key), value in edits:
         if section not in base:
@@ -134,8 +168,12 @@ def tomllib_dump(v):
 
 
 @FAST
-@given(pairs=st.lists(st.tuples(st.sampled_from(["--friction-nms", "--mcap-envs", "--structure", "--device"]),
-                                flag_values), max_size=3))
+@given(
+    pairs=st.lists(
+        st.tuples(st.sampled_from(["--friction-nms", "--mcap-envs", "--structure", "--device"]), flag_values),
+        max_size=3,
+    )
+)
 def test_eval_flags_without_a_policy_file(tmp_path_factory, pairs):
     d = tmp_path_factory.mktemp("eval")
     argv = ["--policy", str(d / "missing.pt"), "--json", str(d / "e.json")] + [x for p in pairs for x in p]
@@ -164,8 +202,18 @@ def test_the_fuzzers_can_fail():
 
 
 @FAST
-@given(pairs=st.lists(st.tuples(st.sampled_from(["--sizes", "--steps", "--repeats", "--sections", "--structure",
-                                                 "--device", "--iterations"]), flag_values), min_size=1, max_size=3))
+@given(
+    pairs=st.lists(
+        st.tuples(
+            st.sampled_from(
+                ["--sizes", "--steps", "--repeats", "--sections", "--structure", "--device", "--iterations"]
+            ),
+            flag_values,
+        ),
+        min_size=1,
+        max_size=3,
+    )
+)
 def test_bench_flags_are_validated(monkeypatch, pairs):
     from train import bench
 
@@ -181,13 +229,22 @@ def test_bench_flags_are_validated(monkeypatch, pairs):
 
 
 @FAST
-@given(body=rows, pairs=st.lists(st.tuples(st.sampled_from(["--sections", "--friction-nms", "--phi0-deg"]),
-                                           flag_values), max_size=2))
+@given(
+    body=rows,
+    pairs=st.lists(st.tuples(st.sampled_from(["--sections", "--friction-nms", "--phi0-deg"]), flag_values), max_size=2),
+)
 def test_ring_rollout_survives_any_tension_csv_and_flags(tmp_path_factory, body, pairs):
     d = tmp_path_factory.mktemp("ring")
     (d / "in.csv").write_text("\n".join(["t_s,tension_n", *body]) + "\n")
-    argv = ["--structure", "ring", "--tension-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
-            *[x for p in pairs for x in p]]
+    argv = [
+        "--structure",
+        "ring",
+        "--tension-csv",
+        str(d / "in.csv"),
+        "--out",
+        str(d / "o.csv"),
+        *[x for p in pairs for x in p],
+    ]
     code, _, err = run_cli(truss_rollout.main, argv)
     assert_clean_refusal(code, err)
     assert (d / "o.csv").exists() == (code == 0)
@@ -206,8 +263,11 @@ def finite_table(path):
 
 
 @FAST
-@given(torques=st.lists(absurd, min_size=1, max_size=3), friction=absurd,
-       phi0=st.one_of(st.none(), st.floats(min_value=1e-300, max_value=179.999999)))
+@given(
+    torques=st.lists(absurd, min_size=1, max_size=3),
+    friction=absurd,
+    phi0=st.one_of(st.none(), st.floats(min_value=1e-300, max_value=179.999999)),
+)
 def test_rollout_absurd_numbers_give_finite_tables_or_a_refusal(tmp_path_factory, torques, friction, phi0):
     d = tmp_path_factory.mktemp("absurd")
     rows = [f"{0.3 * k!r},{u!r}" for k, u in enumerate(torques)] + [f"{0.3 * len(torques) + 0.3!r},0"]
@@ -227,8 +287,18 @@ def test_rollout_absurd_numbers_give_finite_tables_or_a_refusal(tmp_path_factory
 def test_ring_rollout_absurd_numbers_give_finite_tables_or_a_refusal(tmp_path_factory, tension, friction):
     d = tmp_path_factory.mktemp("absurd_ring")
     (d / "in.csv").write_text(f"t_s,tension_n\n0,{tension!r}\n0.5,0\n")
-    argv = ["--structure", "ring", "--sections", "4", "--tension-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
-            "--friction-nms", repr(friction)]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        "4",
+        "--tension-csv",
+        str(d / "in.csv"),
+        "--out",
+        str(d / "o.csv"),
+        "--friction-nms",
+        repr(friction),
+    ]
     code, out, err = run_cli(truss_rollout.main, argv)
     assert_clean_refusal(code, err)
     if code == 0:
@@ -241,21 +311,28 @@ big_flags = st.sampled_from(["1e308", "-1e308", "1.5", "1_0", "99999999999999999
 
 
 @FAST
-@given(pairs=st.lists(st.tuples(st.sampled_from(["--sizes", "--steps", "--repeats", "--sections", "--iterations"]),
-                                big_flags), min_size=1, max_size=3),
-       structure=st.sampled_from(["section", "ring", "training"]))
+@given(
+    pairs=st.lists(
+        st.tuples(st.sampled_from(["--sizes", "--steps", "--repeats", "--sections", "--iterations"]), big_flags),
+        min_size=1,
+        max_size=3,
+    ),
+    structure=st.sampled_from(["section", "ring", "training"]),
+)
 def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, structure):
     from train import bench
 
     seen = []
-    monkeypatch.setattr(bench, "bench_warp_section", lambda n, d, steps, repeats, g: seen.append((n, steps, repeats))
-                        or (1.0, 0))
+    monkeypatch.setattr(
+        bench, "bench_warp_section", lambda n, d, steps, repeats, g: seen.append((n, steps, repeats)) or (1.0, 0)
+    )
     monkeypatch.setattr(bench, "bench_torch_section", lambda *a, **k: (1.0, 0))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: 1.0)
     import train.bench_ring
 
-    monkeypatch.setattr(train.bench_ring, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats))
-                        or 1.0)
+    monkeypatch.setattr(
+        train.bench_ring, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats)) or 1.0
+    )
     code, out, err = run_cli(bench.main, ["--structure", structure, *[x for p in pairs for x in p]])
     assert_clean_refusal(code, err)
     given_ = dict(pairs)  # argparse keeps a repeated flag's last value, as dict() does
@@ -295,16 +372,25 @@ def constant_policy_file(folder, inputs=("phi_rad", "phidot_rad_s")):
     return folder / "policy.pt"
 
 
-json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10, 100), st.floats(allow_nan=False),
-                                     st.text(max_size=12)),
-                           lambda inner: st.one_of(st.lists(inner, max_size=4),
-                                                   st.dictionaries(st.text(max_size=8), inner, max_size=4)),
-                           max_leaves=12)
-meta_fields = st.fixed_dictionaries({}, optional={
-    "inputs": st.one_of(json_values, st.sampled_from([["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"],
-                                                      ["phi_rad"], []])),
-    "case": st.one_of(json_values, st.integers(0, 10)), "paper_form": json_values, "case_file": json_values,
-    "u_max_nm": st.one_of(json_values, st.floats()), "structure": st.sampled_from(["ring", "section", 3])})
+json_values = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-10, 100), st.floats(allow_nan=False), st.text(max_size=12)),
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
+    max_leaves=12,
+)
+meta_fields = st.fixed_dictionaries(
+    {},
+    optional={
+        "inputs": st.one_of(
+            json_values,
+            st.sampled_from([["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"], ["phi_rad"], []]),
+        ),
+        "case": st.one_of(json_values, st.integers(0, 10)),
+        "paper_form": json_values,
+        "case_file": json_values,
+        "u_max_nm": st.one_of(json_values, st.floats()),
+        "structure": st.sampled_from(["ring", "section", 3]),
+    },
+)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -315,8 +401,18 @@ def test_eval_survives_any_policy_json(tmp_path_factory, meta, structure):
     d = tmp_path_factory.mktemp("meta")
     policy = constant_policy_file(d)
     (d / "policy.json").write_text(json.dumps(meta))
-    argv = ["--structure", structure, "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001",
-            "--mcap", str(d / "e.mcap")]
+    argv = [
+        "--structure",
+        structure,
+        "--sections",
+        "4",
+        "--policy",
+        str(policy),
+        "--friction-nms",
+        "0.001",
+        "--mcap",
+        str(d / "e.mcap"),
+    ]
     code, _, err = run_cli(truss_eval.main, argv)
     assert_clean_refusal(code, err)
     assert (d / "e.mcap").exists() == (code == 0)
@@ -341,8 +437,10 @@ def test_eval_survives_a_damaged_policy_file(tmp_path_factory, cut, flips):
 def good_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("good_log")
     (d / "in.csv").write_text("t_s,torque_nm\n0,0.002\n2.5,0\n")
-    assert truss_rollout.main(["--torque-csv", str(d / "in.csv"), "--out", str(d / "o.csv"),
-                               "--mcap", str(d / "o.mcap")]) == 0
+    assert (
+        truss_rollout.main(["--torque-csv", str(d / "in.csv"), "--out", str(d / "o.csv"), "--mcap", str(d / "o.mcap")])
+        == 0
+    )
     return d / "o.mcap"
 
 
@@ -361,13 +459,20 @@ def test_mcap_summary_names_a_damaged_log(tmp_path_factory, good_log, flips):
 
 
 # --- output paths: checked before work, nothing left behind ---------------------------------------
-path_kinds = st.sampled_from(["ok", "ok2", "input", "dir", "missing_dir", "under_file", "/proc/x.csv", "/sys/x",
-                              "/dev/null", "", "."])
+path_kinds = st.sampled_from(
+    ["ok", "ok2", "input", "dir", "missing_dir", "under_file", "/proc/x.csv", "/sys/x", "/dev/null", "", "."]
+)
 
 
 def place(d, kind, inp):
-    return {"ok": str(d / "o.csv"), "ok2": str(d / "o2.mcap"), "input": str(inp), "dir": str(d),
-            "missing_dir": str(d / "no" / "o.csv"), "under_file": str(inp / "o.csv")}.get(kind, kind)
+    return {
+        "ok": str(d / "o.csv"),
+        "ok2": str(d / "o2.mcap"),
+        "input": str(inp),
+        "dir": str(d),
+        "missing_dir": str(d / "no" / "o.csv"),
+        "under_file": str(inp / "o.csv"),
+    }.get(kind, kind)
 
 
 @FAST

@@ -59,25 +59,74 @@ def finished(tmp_path_factory):
 
 
 # --- absurd but finite numbers -------------------------------------------------------------------
-absurd = st.sampled_from(["1e308", "-1e308", "1e-308", "5e-324", "1e30", "-1e30", "1e-30", "0", "-0.0",
-                          str(2**63), str(2**64 + 1), str(-2**63), "3", "1"])
-flags = st.sampled_from(["--friction-nms", "--control-weight", "--seed", "--num-envs", "--steps-per-env",
-                         "--iterations", "--checkpoint-interval", "--friction-curriculum"])
-set_keys = st.sampled_from(["ppo.learning_rate", "ppo.desired_kl", "ppo.num_learning_epochs", "ppo.num_mini_batches",
-                            "ppo.clip_param", "ppo.gamma", "ppo.lam", "ppo.entropy_coef", "ppo.value_loss_coef",
-                            "ppo.max_grad_norm", "runner.num_steps_per_env", "runner.eval_interval",
-                            "runner.save_interval", "curriculum.low_nms", "curriculum.high_nms",
-                            "curriculum.widen_iterations"])
-case_keys = st.sampled_from([("scale = 0.1", "scale"), ("r1 = 1.0", "r1"), ("r2 = 1.0", "r2"),
-                             ("friction_nms = 0.001", "friction_nms"), ("std_scale = 0.1", "std_scale"),
-                             ("mean_scale = 0.5", "mean_scale"), ("t_switch_s = 8.0", "t_switch_s")])
+absurd = st.sampled_from(
+    [
+        "1e308",
+        "-1e308",
+        "1e-308",
+        "5e-324",
+        "1e30",
+        "-1e30",
+        "1e-30",
+        "0",
+        "-0.0",
+        str(2**63),
+        str(2**64 + 1),
+        str(-(2**63)),
+        "3",
+        "1",
+    ]
+)
+flags = st.sampled_from(
+    [
+        "--friction-nms",
+        "--control-weight",
+        "--seed",
+        "--num-envs",
+        "--steps-per-env",
+        "--iterations",
+        "--checkpoint-interval",
+        "--friction-curriculum",
+    ]
+)
+set_keys = st.sampled_from(
+    [
+        "ppo.learning_rate",
+        "ppo.desired_kl",
+        "ppo.num_learning_epochs",
+        "ppo.num_mini_batches",
+        "ppo.clip_param",
+        "ppo.gamma",
+        "ppo.lam",
+        "ppo.entropy_coef",
+        "ppo.value_loss_coef",
+        "ppo.max_grad_norm",
+        "runner.num_steps_per_env",
+        "runner.eval_interval",
+        "runner.save_interval",
+        "curriculum.low_nms",
+        "curriculum.high_nms",
+        "curriculum.widen_iterations",
+    ]
+)
+case_keys = st.sampled_from(
+    [
+        ("scale = 0.1", "scale"),
+        ("r1 = 1.0", "r1"),
+        ("r2 = 1.0", "r2"),
+        ("friction_nms = 0.001", "friction_nms"),
+        ("std_scale = 0.1", "std_scale"),
+        ("mean_scale = 0.5", "mean_scale"),
+        ("t_switch_s = 8.0", "t_switch_s"),
+    ]
+)
 
 
 def argv_with(base, flag, value):
     argv = list(base)
     if flag in argv:
         i = argv.index(flag)
-        del argv[i:i + 2]
+        del argv[i : i + 2]
     if flag == "--friction-curriculum":
         value = f"0,{value}"
     return argv + [flag, value]
@@ -119,8 +168,21 @@ def test_absurd_case_values_train_or_are_refused_naming_the_file_and_key(tmp_pat
     d = tmp_path_factory.mktemp("case")
     path = d / "case.toml"
     path.write_text(CASE3.replace(old, f"{name} = {float(value)!r}"))
-    code, _, err = run_cli(["--case-file", str(path), "--num-envs", "4", "--steps-per-env", "4", "--iterations",
-                            "1", "--out", str(d / "run"), "--quiet"])
+    code, _, err = run_cli(
+        [
+            "--case-file",
+            str(path),
+            "--num-envs",
+            "4",
+            "--steps-per-env",
+            "4",
+            "--iterations",
+            "1",
+            "--out",
+            str(d / "run"),
+            "--quiet",
+        ]
+    )
     lines = error_lines(err)
     if code != 0:
         assert code == 2 and len(lines) == 1, err
@@ -138,7 +200,7 @@ def test_a_damaged_checkpoint_resumes_or_is_named_in_one_line(finished, tmp_path
     data = bytearray(ckpt.read_bytes())
     for where, xor in flips:
         data[min(int(where * len(data)), len(data) - 1)] ^= xor
-    ckpt.write_bytes(bytes(data[:max(int(cut * len(data)), 0)] if cut < 0.999 else data))
+    ckpt.write_bytes(bytes(data[: max(int(cut * len(data)), 0)] if cut < 0.999 else data))
     code, _, err = run_cli(["--resume", str(run), "--quiet"])
     lines = error_lines(err)
     if code != 0:
@@ -146,8 +208,15 @@ def test_a_damaged_checkpoint_resumes_or_is_named_in_one_line(finished, tmp_path
     assert (run / "run.json").is_file(), "a refused resume keeps the run"
 
 
-json_values = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70), st.floats(allow_nan=False),
-                        st.text(max_size=5), st.lists(st.integers(0, 3), max_size=2), st.just({}))
+json_values = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=False),
+    st.text(max_size=5),
+    st.lists(st.integers(0, 3), max_size=2),
+    st.just({}),
+)
 
 
 def paths_of(record, prefix=()):
@@ -225,9 +294,19 @@ def test_concurrent_claims_never_share_a_directory(tmp_path_factory, n, with_out
 
 # --- a signal at any point -------------------------------------------------------------------------
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(where=st.sampled_from([("make_env", 1), ("evaluate_current", 1), ("evaluate_current", 2),
-                              ("evaluate_current", 3), ("save_latest", 1), ("export", 1)]),
-       sig=st.sampled_from([signal.SIGINT, signal.SIGTERM]))
+@given(
+    where=st.sampled_from(
+        [
+            ("make_env", 1),
+            ("evaluate_current", 1),
+            ("evaluate_current", 2),
+            ("evaluate_current", 3),
+            ("save_latest", 1),
+            ("export", 1),
+        ]
+    ),
+    sig=st.sampled_from([signal.SIGINT, signal.SIGTERM]),
+)
 def test_a_signal_anywhere_leaves_nothing_or_a_resumable_run(tmp_path_factory, where, sig):
     name, nth = where
     out = tmp_path_factory.mktemp("signal") / "run"

@@ -29,10 +29,8 @@ import warp as wp
 
 from kernels import section
 from kernels.geometry import load_section
-from train import bench
+from train import bench, mcap_tool, rollout
 from train import evaluate as truss_eval
-from train import mcap_tool
-from train import rollout
 from train.cli import atomic_write
 
 REPO = Path(__file__).resolve().parent.parent
@@ -105,30 +103,69 @@ def copy_policy(exported, dest: Path) -> Path:
 
 # --- 5. --device ------------------------------------------------------------------------------
 NO_GPU = not (torch.cuda.is_available() and wp.is_cuda_available())
-DEVICES = [("cuda:abc", "must be cpu, cuda or cuda:N"), ("gpu", "must be cpu, cuda or cuda:N"),
-           ("cuda:99", "cuda:99")]
+DEVICES = [("cuda:abc", "must be cpu, cuda or cuda:N"), ("gpu", "must be cpu, cuda or cuda:N"), ("cuda:99", "cuda:99")]
 if NO_GPU:
     DEVICES.append(("cuda", "no CUDA GPU is available here"))
 
 
 @pytest.mark.parametrize("device,message", DEVICES)
-def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torque_csv, exported, device,
-                                                                     message):
+def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torque_csv, exported, device, message):
     before = files_in(tmp_path)
-    code, _, err = run(rollout.main, ["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
-                                      "--mcap", str(tmp_path / "o.mcap"), "--device", device])
+    code, _, err = run(
+        rollout.main,
+        [
+            "--torque-csv",
+            str(torque_csv),
+            "--out",
+            str(tmp_path / "o.csv"),
+            "--mcap",
+            str(tmp_path / "o.mcap"),
+            "--device",
+            device,
+        ],
+    )
     assert_one_line_error(code, err, "--device", message)
     (tmp_path / "ten.csv").write_text(TENSION_CSV)
-    code, _, err = run(rollout.main, ["--structure", "ring", "--sections", "4", "--tension-csv",
-                                      str(tmp_path / "ten.csv"), "--out", str(tmp_path / "o.csv"),
-                                      "--mcap", str(tmp_path / "o.mcap"), "--device", device])
+    code, _, err = run(
+        rollout.main,
+        [
+            "--structure",
+            "ring",
+            "--sections",
+            "4",
+            "--tension-csv",
+            str(tmp_path / "ten.csv"),
+            "--out",
+            str(tmp_path / "o.csv"),
+            "--mcap",
+            str(tmp_path / "o.mcap"),
+            "--device",
+            device,
+        ],
+    )
     assert_one_line_error(code, err, "--device", message)
     policy = copy_policy(exported, tmp_path / "p") / "policy.pt"
     before = files_in(tmp_path)
     for structure in ("section", "ring"):
-        code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy", str(policy),
-                                             "--device", device, "--json", str(tmp_path / "e.json"),
-                                             "--mcap", str(tmp_path / "e.mcap"), "--plots", str(tmp_path / "pl")])
+        code, _, err = run(
+            truss_eval.main,
+            [
+                "--structure",
+                structure,
+                "--sections",
+                "4",
+                "--policy",
+                str(policy),
+                "--device",
+                device,
+                "--json",
+                str(tmp_path / "e.json"),
+                "--mcap",
+                str(tmp_path / "e.mcap"),
+                "--plots",
+                str(tmp_path / "pl"),
+            ],
+        )
         assert_one_line_error(code, err, "--device", message)
     code, _, err = run(bench.main, ["--device", device, "--json", str(tmp_path / "b.json")])
     assert_one_line_error(code, err, "--device", message)
@@ -136,19 +173,47 @@ def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torq
 
 
 def run_quietly(argv, cwd):
-    return subprocess.run([sys.executable, "-W", "default", *argv], cwd=cwd, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-W", "default", *argv],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        timeout=300,
+    )
 
 
 def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
     """A fresh process each (Warp initializes once per process): stderr stays empty."""
-    done = run_quietly(["-m", "train.rollout", "--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
-                        "--mcap", str(tmp_path / "o.mcap")], tmp_path)
+    done = run_quietly(
+        [
+            "-m",
+            "train.rollout",
+            "--torque-csv",
+            str(torque_csv),
+            "--out",
+            str(tmp_path / "o.csv"),
+            "--mcap",
+            str(tmp_path / "o.mcap"),
+        ],
+        tmp_path,
+    )
     assert done.returncode == 0 and done.stderr == "", done.stderr
     policy = copy_policy(exported, tmp_path / "p")
     for name in ("policy.pt2", "policy.pt"):  # TorchScript's loader is deprecated in torch 2.13: not shown
-        done = run_quietly(["-m", "train.evaluate", "--policy", str(policy / name), "--friction-nms", "0.001",
-                            "--json", str(tmp_path / f"{name}.json")], tmp_path)
+        done = run_quietly(
+            [
+                "-m",
+                "train.evaluate",
+                "--policy",
+                str(policy / name),
+                "--friction-nms",
+                "0.001",
+                "--json",
+                str(tmp_path / f"{name}.json"),
+            ],
+            tmp_path,
+        )
         assert done.returncode == 0 and done.stderr == "", done.stderr
         assert "latch s" in done.stdout
 
@@ -173,8 +238,9 @@ def test_truss_eval_reads_the_program_as_it_reads_torchscript(tmp_path, exported
     results = {}
     for name in ("policy.pt2", "policy.pt"):
         js = tmp_path / f"{name}.json"
-        code, _, err = run(truss_eval.main, ["--policy", str(policy / name), "--friction-nms", "0.0005,0.0015",
-                                             "--json", str(js)])
+        code, _, err = run(
+            truss_eval.main, ["--policy", str(policy / name), "--friction-nms", "0.0005,0.0015", "--json", str(js)]
+        )
         assert code == 0, err
         results[name] = [{k: v for k, v in d.items()} for d in json.loads(js.read_text())["deployments"]]
     assert results["policy.pt2"] == results["policy.pt"]
@@ -229,8 +295,20 @@ def test_eval_output_paths_are_checked_before_work(tmp_path, exported, case, str
     p = copy_policy(exported, tmp_path / "p")
     argv = [a.replace("{p}", str(p)).replace("{d}", str(tmp_path)) for a in argv]
     before = files_in(tmp_path)
-    code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy",
-                                         str(p / "policy.pt"), "--friction-nms", "0.001", *argv])
+    code, _, err = run(
+        truss_eval.main,
+        [
+            "--structure",
+            structure,
+            "--sections",
+            "4",
+            "--policy",
+            str(p / "policy.pt"),
+            "--friction-nms",
+            "0.001",
+            *argv,
+        ],
+    )
     assert_one_line_error(code, err, flag, message)
     assert files_in(tmp_path) == before
 
@@ -281,14 +359,23 @@ def test_the_friction_bound_is_where_the_hinge_rk4_step_is_stable():
         section.make_model(G, 1, 1e308)
 
 
-@pytest.mark.parametrize("cell,message", [
-    ("1e30", "torque_nm must be <= 0.2"), ("1e308", "torque_nm must be <= 0.2"), ("10", "torque_nm must be <= 0.2"),
-    ("0_002", "not a number"), ("0x10", "not a number"), ("1e400", "values must be finite")])
+@pytest.mark.parametrize(
+    "cell,message",
+    [
+        ("1e30", "torque_nm must be <= 0.2"),
+        ("1e308", "torque_nm must be <= 0.2"),
+        ("10", "torque_nm must be <= 0.2"),
+        ("0_002", "not a number"),
+        ("0x10", "not a number"),
+        ("1e400", "values must be finite"),
+    ],
+)
 def test_torque_tables_outside_the_model_are_refused(tmp_path, cell, message):
     inp = tmp_path / "in.csv"
     inp.write_text(f"t_s,torque_nm\n0,0.001\n0.5,{cell}\n1,0\n")
-    code, _, err = run(rollout.main, ["--torque-csv", str(inp), "--out", str(tmp_path / "o.csv"),
-                                      "--mcap", str(tmp_path / "o.mcap")])
+    code, _, err = run(
+        rollout.main, ["--torque-csv", str(inp), "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")]
+    )
     assert_one_line_error(code, err, str(inp), "line 3", message)
     assert files_in(tmp_path) == ["in.csv"]
 
@@ -301,21 +388,41 @@ def test_the_torque_bound_itself_runs(tmp_path):
     assert np.all(np.isfinite(np.genfromtxt(tmp_path / "o.csv", delimiter=",", skip_header=1)))
 
 
-@pytest.mark.parametrize("value,message", [("1e308", "must be <= 0.0056"), ("0.01", "must be <= 0.0056"),
-                                           ("0_001", "0_001")])
+@pytest.mark.parametrize(
+    "value,message", [("1e308", "must be <= 0.0056"), ("0.01", "must be <= 0.0056"), ("0_001", "0_001")]
+)
 def test_friction_outside_the_model_is_refused_everywhere(tmp_path, torque_csv, exported, value, message):
     (tmp_path / "ten.csv").write_text(TENSION_CSV)
     policy = copy_policy(exported, tmp_path / "p") / "policy.pt2"
     before = files_in(tmp_path)
     commands = [
-        (rollout.main, ["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"),
-                        "--mcap", str(tmp_path / "o.mcap")]),
-        (rollout.main, ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"),
-                        "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")]),
-        (truss_eval.main, ["--policy", str(policy), "--mcap", str(tmp_path / "e.mcap"),
-                           "--plots", str(tmp_path / "pl")]),
-        (truss_eval.main, ["--structure", "ring", "--sections", "4", "--policy", str(policy),
-                           "--mcap", str(tmp_path / "e.mcap")]),
+        (
+            rollout.main,
+            ["--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")],
+        ),
+        (
+            rollout.main,
+            [
+                "--structure",
+                "ring",
+                "--sections",
+                "4",
+                "--tension-csv",
+                str(tmp_path / "ten.csv"),
+                "--out",
+                str(tmp_path / "o.csv"),
+                "--mcap",
+                str(tmp_path / "o.mcap"),
+            ],
+        ),
+        (
+            truss_eval.main,
+            ["--policy", str(policy), "--mcap", str(tmp_path / "e.mcap"), "--plots", str(tmp_path / "pl")],
+        ),
+        (
+            truss_eval.main,
+            ["--structure", "ring", "--sections", "4", "--policy", str(policy), "--mcap", str(tmp_path / "e.mcap")],
+        ),
     ]
     for main, argv in commands:
         friction = value if main is rollout.main else f"0.001,{value}"
@@ -324,12 +431,18 @@ def test_friction_outside_the_model_is_refused_everywhere(tmp_path, torque_csv, 
     assert files_in(tmp_path) == before
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--iterations", "-1", "--structure", "training"], "--iterations must lie in [1,"),
-    (["--steps", "0"], "--steps must lie in [1,"), (["--repeats", "0"], "--repeats must lie in [1,"),
-    (["--sizes", "1.5"], "--sizes must be comma-separated whole numbers, got '1.5'"),
-    (["--sizes", "4096,0"], "--sizes must lie in [1,"), (["--sections", "2.5", "--structure", "ring"], "--sections"),
-    (["--structure", "ring", "--sizes", "10000000"], "exceed")])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--iterations", "-1", "--structure", "training"], "--iterations must lie in [1,"),
+        (["--steps", "0"], "--steps must lie in [1,"),
+        (["--repeats", "0"], "--repeats must lie in [1,"),
+        (["--sizes", "1.5"], "--sizes must be comma-separated whole numbers, got '1.5'"),
+        (["--sizes", "4096,0"], "--sizes must lie in [1,"),
+        (["--sections", "2.5", "--structure", "ring"], "--sections"),
+        (["--structure", "ring", "--sizes", "10000000"], "exceed"),
+    ],
+)
 def test_bench_numbers_are_refused_not_rounded(monkeypatch, argv, message):
     monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite bad input"))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite bad input"))
@@ -364,16 +477,27 @@ def damage(folder: Path, kind: str) -> Path:
     else:
         name, how = kind.split()
         data = (folder / name).read_bytes()
-        (folder / name).write_bytes({"truncated": data[: len(data) // 3], "empty": b"",
-                                     "random": np.random.default_rng(0).bytes(4096)}[how])
+        (folder / name).write_bytes(
+            {"truncated": data[: len(data) // 3], "empty": b"", "random": np.random.default_rng(0).bytes(4096)}[how]
+        )
         return folder / name
     return meta
 
 
-DAMAGE = ["policy.json a list", "policy.json malformed", "policy.json UTF-16", "policy.json unknown inputs",
-          "policy.json an input the module does not take", "policy.json case 99",
-          "policy.pt truncated", "policy.pt empty", "policy.pt random",
-          "policy.pt2 truncated", "policy.pt2 empty", "policy.pt2 random"]
+DAMAGE = [
+    "policy.json a list",
+    "policy.json malformed",
+    "policy.json UTF-16",
+    "policy.json unknown inputs",
+    "policy.json an input the module does not take",
+    "policy.json case 99",
+    "policy.pt truncated",
+    "policy.pt empty",
+    "policy.pt random",
+    "policy.pt2 truncated",
+    "policy.pt2 empty",
+    "policy.pt2 random",
+]
 
 
 @pytest.mark.parametrize("structure", ["section", "ring"])
@@ -382,8 +506,21 @@ def test_a_damaged_policy_is_named_in_one_line(tmp_path, exported, kind, structu
     folder = copy_policy(exported, tmp_path / "p")
     named = damage(folder, kind)
     policy = folder / ("policy.pt2" if "policy.pt2" in kind else "policy.pt")
-    code, _, err = run(truss_eval.main, ["--structure", structure, "--sections", "4", "--policy", str(policy),
-                                         "--friction-nms", "0.001", "--mcap", str(tmp_path / "e.mcap")])
+    code, _, err = run(
+        truss_eval.main,
+        [
+            "--structure",
+            structure,
+            "--sections",
+            "4",
+            "--policy",
+            str(policy),
+            "--friction-nms",
+            "0.001",
+            "--mcap",
+            str(tmp_path / "e.mcap"),
+        ],
+    )
     assert_one_line_error(code, err, str(named))
     assert not (tmp_path / "e.mcap").exists()
 
@@ -394,7 +531,7 @@ def test_a_corrupted_mcap_chunk_is_named_in_one_line(tmp_path, torque_csv):
     good = log.read_bytes()
     for where in (len(good) // 3, len(good) // 2, 100, len(good) - 200):
         bad = bytearray(good)
-        bad[where:where + 64] = bytes(b ^ 0x5A for b in bad[where:where + 64])
+        bad[where : where + 64] = bytes(b ^ 0x5A for b in bad[where : where + 64])
         path = tmp_path / f"bad{where}.mcap"
         path.write_bytes(bytes(bad))
         code, _, err = run(mcap_tool.main, ["summary", str(path)])
@@ -450,35 +587,70 @@ def test_a_ring_program_evaluates_on_the_ring_as_its_torchscript(tmp_path):
     torch.manual_seed(0)
     params, case = dataclasses.replace(ring.load_ring(), sections=4), load_case(3)
     obs = RingDeployEnv(case, 2, params=params).get_observations()
-    actor = RingSectionActor(obs, {"actor": ["policy"]}, "actor", 1, **ring_actor_kwargs(G, params),
-                             **{k: v for k, v in case.actor.items() if v is not None})
+    actor = RingSectionActor(
+        obs,
+        {"actor": ["policy"]},
+        "actor",
+        1,
+        **ring_actor_kwargs(G, params),
+        **{k: v for k, v in case.actor.items() if v is not None},
+    )
     module = RingPolicyExport(actor)
     export_program(module, ring_example_inputs(4, False), tmp_path / "policy.pt2")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.script(module).save(str(tmp_path / "policy.pt"))
     inputs = [name for k in range(4) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
-    (tmp_path / "policy.json").write_text(json.dumps({"structure": "ring", "sections": 4, "motor_layout": "one",
-                                                      "inputs": inputs, "case": 3, "u_max_nm": G.u_max_nm}))
+    (tmp_path / "policy.json").write_text(
+        json.dumps(
+            {
+                "structure": "ring",
+                "sections": 4,
+                "motor_layout": "one",
+                "inputs": inputs,
+                "case": 3,
+                "u_max_nm": G.u_max_nm,
+            }
+        )
+    )
     reports = []
     for name in ("policy.pt2", "policy.pt"):
         js = tmp_path / f"{name}.json"
-        code, _, err = run(truss_eval.main, ["--structure", "ring", "--sections", "4", "--policy",
-                                             str(tmp_path / name), "--friction-nms", "0.001", "--json", str(js)])
+        code, _, err = run(
+            truss_eval.main,
+            [
+                "--structure",
+                "ring",
+                "--sections",
+                "4",
+                "--policy",
+                str(tmp_path / name),
+                "--friction-nms",
+                "0.001",
+                "--json",
+                str(js),
+            ],
+        )
         assert code == 0, err
         reports.append(json.loads(js.read_text())["deployments"])
     assert reports[0] == reports[1] and reports[0][0]["sections"] == 4
 
 
-@pytest.mark.parametrize("history,plotted", [
-    (b"\xef\xbb\xbfiteration,episodes,mean_return\n1,10,5.0\n2,20,7.5\n", True),  # a spreadsheet's save
-    (b"iteration,episodes\n1,10\n", False), (b"\xff\xfe\x00garbage", False)])
+@pytest.mark.parametrize(
+    "history,plotted",
+    [
+        (b"\xef\xbb\xbfiteration,episodes,mean_return\n1,10,5.0\n2,20,7.5\n", True),  # a spreadsheet's save
+        (b"iteration,episodes\n1,10\n", False),
+        (b"\xff\xfe\x00garbage", False),
+    ],
+)
 def test_the_reward_plot_reads_a_bom_history_and_names_a_damaged_one(tmp_path, exported, history, plotted):
     run_dir = tmp_path / "run"
     policy = copy_policy(exported, run_dir / "exported") / "policy.pt2"
     (run_dir / "history.csv").write_bytes(history)
-    code, out, err = run(truss_eval.main, ["--policy", str(policy), "--friction-nms", "0.001",
-                                           "--plots", str(tmp_path / "plots")])
+    code, out, err = run(
+        truss_eval.main, ["--policy", str(policy), "--friction-nms", "0.001", "--plots", str(tmp_path / "plots")]
+    )
     assert code == 0, err
     assert (tmp_path / "plots" / "reward_vs_episode.png").exists() == plotted
     if not plotted:  # the evaluation stands; one note names the damaged log
@@ -493,9 +665,11 @@ def test_shared_path_checks_create_nothing_and_name_the_flag(tmp_path):
     target = tmp_path / "a" / "b" / "run"
     assert check_output_dir(target, "--out") == target and not (tmp_path / "a").exists()
     (tmp_path / "file").write_text("x")
-    for bad, message in ((tmp_path / "file", "is a file, not a directory"),
-                         (tmp_path / "file" / "run", "is a file, not a directory"),
-                         (Path("/proc/run"), "cannot write in /proc")):
+    for bad, message in (
+        (tmp_path / "file", "is a file, not a directory"),
+        (tmp_path / "file" / "run", "is a file, not a directory"),
+        (Path("/proc/run"), "cannot write in /proc"),
+    ):
         with pytest.raises(UsageError, match=message) as err:
             check_output_dir(bad, "--out")
         assert str(err.value).startswith("--out")
@@ -517,7 +691,7 @@ def test_shared_readers_name_the_file(tmp_path):
         read_json(tmp_path / "r.json", "run.json")
     with pytest.raises(ConfigError, match="run.json not found"):
         read_json(tmp_path / "missing.json", "run.json")
-    (tmp_path / "b.json").write_bytes(b"\xef\xbb\xbf{\"a\": 1}")
+    (tmp_path / "b.json").write_bytes(b'\xef\xbb\xbf{"a": 1}')
     assert read_json(tmp_path / "b.json") == {"a": 1}
     (tmp_path / "u16.csv").write_text("t_s,x\n0,1\n", encoding="utf-16")
     with pytest.raises(ConfigError, match="u16.csv: not a readable CSV"):

@@ -25,8 +25,7 @@ from envs.evaluate import evaluate
 from kernels.geometry import load_section
 from kernels.section import ROD_NAMES, rod_endpoints
 from train import evaluate as truss_eval
-from train import mcap_tool
-from train import rollout
+from train import mcap_tool, rollout
 from train.mcap_log import SECTION_SPACING_M, RingLogger, SectionLogger
 
 REPO = Path(__file__).resolve().parent.parent
@@ -110,8 +109,12 @@ def test_rollout_log_holds_every_step_as_state_scene_and_frames(section_log, geo
     path, result, torque = section_log
     msgs = read_messages(path)
     steps = len(result["t_s"])
-    assert {t: len(m) for t, m in msgs.items()} == {"/tf": steps, "/env0/scene": steps, "/env0/state": steps,
-                                                   "/latch": 1}
+    assert {t: len(m) for t, m in msgs.items()} == {
+        "/tf": steps,
+        "/env0/scene": steps,
+        "/env0/state": steps,
+        "/latch": 1,
+    }
     times = np.array([t for t, _ in msgs["/env0/state"]])
     np.testing.assert_array_equal(times, np.round(result["t_s"] * 1e9).astype(np.int64))  # sim time, ns
     states = [m for _, m in msgs["/env0/state"]]
@@ -128,7 +131,7 @@ def test_rollout_log_holds_every_step_as_state_scene_and_frames(section_log, geo
 
 def test_latch_event_and_the_recomputed_latch_equal_the_rollouts(section_log):
     path, result, _ = section_log
-    (_, event), = read_messages(path)["/latch"]
+    ((_, event),) = read_messages(path)["/latch"]
     assert event.t_latch_s == result["t_latch_s"] and event.latch_velocity_rad_s == result["phidot_latch_rad_s"]
     (row,) = mcap_tool.recompute_latches(mcap_tool.read_log(path))  # from /env0/state alone
     assert row["t_latch_s"] == result["t_latch_s"]
@@ -168,7 +171,10 @@ def test_evaluation_log_recomputes_the_evaluators_latches(eval_log):
     assert not rows[2]["latched"]
     ((_, event),) = msgs["/latch"]
     assert (event.env, event.t_latch_s, event.latch_velocity_rad_s) == (
-        0, deployments[0].t_latch_s, deployments[0].latch_velocity_rad_s)
+        0,
+        deployments[0].t_latch_s,
+        deployments[0].latch_velocity_rad_s,
+    )
     offsets = [t.translation.x for t in msgs["/tf"][0][1].transforms]
     assert offsets == [0.0, SECTION_SPACING_M], "logged envs stand side by side"
 
@@ -216,8 +222,18 @@ def write_policy(folder: Path) -> Path:
 def test_truss_eval_streams_the_chosen_envs(tmp_path, capsys):
     policy = write_policy(tmp_path / "policy")
     out = tmp_path / "eval.mcap"
-    argv = ["--policy", str(policy), "--friction-nms", ",".join(map(str, FRICTIONS)), "--mcap", str(out),
-            "--mcap-envs", "1,0", "--json", str(tmp_path / "eval.json")]
+    argv = [
+        "--policy",
+        str(policy),
+        "--friction-nms",
+        ",".join(map(str, FRICTIONS)),
+        "--mcap",
+        str(out),
+        "--mcap-envs",
+        "1,0",
+        "--json",
+        str(tmp_path / "eval.json"),
+    ]
     assert truss_eval.main(argv) == 0
     reported = json.loads((tmp_path / "eval.json").read_text())["deployments"]
     rows = {r["env"]: r for r in mcap_tool.recompute_latches(mcap_tool.read_log(out))}
@@ -273,8 +289,16 @@ def test_truss_eval_refuses_envs_it_does_not_have(tmp_path, capsys, monkeypatch)
     policy = write_policy(tmp_path / "policy")
     monkeypatch.setattr(envs.evaluate, "evaluate", lambda *a, **k: pytest.fail("simulated despite bad input"))
     out = tmp_path / "eval.mcap"
-    argv = ["--policy", str(policy), "--friction-nms", "0.0005,0.001,0.0015", "--mcap", str(out),
-            "--mcap-envs", "0,5,9"]
+    argv = [
+        "--policy",
+        str(policy),
+        "--friction-nms",
+        "0.0005,0.001,0.0015",
+        "--mcap",
+        str(out),
+        "--mcap-envs",
+        "0,5,9",
+    ]
     assert truss_eval.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: --mcap-envs index 5 out of range: 3 env(s), one per friction, indices 0..2"], err
@@ -295,9 +319,23 @@ def start_long_rollout(tmp_path):
     inp = tmp_path / "long.csv"
     inp.write_text("t_s,torque_nm\n0,0.0001\n3600,0\n")
     log = tmp_path / "long.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "train.rollout", "--torque-csv", str(inp), "--out",
-                             str(tmp_path / "long.csv.out"), "--mcap", str(log)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "train.rollout",
+            "--torque-csv",
+            str(inp),
+            "--out",
+            str(tmp_path / "long.csv.out"),
+            "--mcap",
+            str(log),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     # the first flush comes after step 0, the next ones every second: wait for a few of them
     while not (log.exists() and log.stat().st_size > 200_000):
@@ -357,8 +395,10 @@ def test_summary_prints_channels_duration_and_latches(section_log, eval_log, cap
     assert "904 messages on 4 channels" in out and "duration 15.000 s" in out
     lines = [ln.split() for ln in out.splitlines()]
     assert ["/env0/state", "truss.SectionState", "301"] in lines and ["/latch", "truss.LatchEvent", "1"] in lines
-    assert (f"env 0: latch time {result['t_latch_s']:.6f} s, latch velocity "
-            f"{result['phidot_latch_rad_s']:.6f} rad/s (step 126)") in out
+    assert (
+        f"env 0: latch time {result['t_latch_s']:.6f} s, latch velocity "
+        f"{result['phidot_latch_rad_s']:.6f} rad/s (step 126)"
+    ) in out
     path, deployments = eval_log
     assert mcap_tool.main(["summary", str(path)]) == 0
     out = capsys.readouterr().out
@@ -377,8 +417,14 @@ def test_summary_refuses_bad_files_in_one_line(tmp_path, section_log, capsys):
         w = Writer(f)
         w.start()
         w.finish()
-    cases = {"missing.mcap": "file not found", "text.mcap": "not an MCAP file", "empty.mcap": "not an MCAP file",
-             "cut.mcap": "truncated MCAP file", "foreign.mcap": "not a truss-deploy log", ".": "not a file"}
+    cases = {
+        "missing.mcap": "file not found",
+        "text.mcap": "not an MCAP file",
+        "empty.mcap": "not an MCAP file",
+        "cut.mcap": "truncated MCAP file",
+        "foreign.mcap": "not a truss-deploy log",
+        ".": "not a file",
+    }
     for name, message in cases.items():
         assert mcap_tool.main(["summary", str(tmp_path / name)]) == 2, name
         err = capsys.readouterr().err.strip().splitlines()
@@ -443,7 +489,10 @@ def test_ring_latches_recomputed_from_the_state_series(ring_log):
         assert r["latched"] == latched[e, s]
         if r["latched"]:  # float64 stored exactly: the re-run step gives the simulator's own figures
             assert (r["t_latch_s"], r["latch_velocity_rad_s"], r["group"]) == (
-                t_latch[e, s], v_latch[e, s], group[e, s])
+                t_latch[e, s],
+                v_latch[e, s],
+                group[e, s],
+            )
     events = {(m.env, m.section): m for _, m in read_messages(path)["/latch"]}
     assert set(events) == {(int(e), int(s)) for e, s in zip(*np.nonzero(latched))}
     for (e, s), m in events.items():

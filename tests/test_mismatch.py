@@ -50,8 +50,12 @@ def test_nominal_per_env_arrays_compute_exactly_the_shared_model(dtype):
     friction = RNG.uniform(0.0, 0.002, n)
     u = schedule(n)
     shared = run(section.make_model(G, n, friction, dtype=dtype), u)
-    per_env = run(section.make_model(G, n, dtype=dtype, hinge_friction_nms=np.stack([friction] * 3, axis=1),
-                                     rod_mass_factors=np.ones((n, 8))), u)
+    per_env = run(
+        section.make_model(
+            G, n, dtype=dtype, hinge_friction_nms=np.stack([friction] * 3, axis=1), rod_mass_factors=np.ones((n, 8))
+        ),
+        u,
+    )
     assert (shared[2] > 0).sum() >= 2  # some latch inside the episode
     for a, b in zip(shared, per_env):
         assert np.array_equal(a, b)
@@ -90,8 +94,12 @@ def test_envs_with_different_masses_and_hinges_in_one_launch_run_as_each_alone()
     u = schedule(n)
     batch = run(section.make_model(G, n, dtype=wp.float64, hinge_friction_nms=hinges, rod_mass_factors=factors), u)
     for i in range(n):
-        alone = run(section.make_model(G, 1, dtype=wp.float64, hinge_friction_nms=hinges[i:i + 1],
-                                       rod_mass_factors=factors[i:i + 1]), u[:, i:i + 1])
+        alone = run(
+            section.make_model(
+                G, 1, dtype=wp.float64, hinge_friction_nms=hinges[i : i + 1], rod_mass_factors=factors[i : i + 1]
+            ),
+            u[:, i : i + 1],
+        )
         np.testing.assert_array_equal(batch[0][:, i], alone[0][:, 0])
 
 
@@ -155,20 +163,28 @@ def write_case(tmp_path, table: str):
 
 
 def test_mismatch_table_is_read(tmp_path):
-    case = load_case_file(write_case(tmp_path, "rod_mass_frac = 0.1\nphi0_deg = [5, 15]\n"
-                                               "friction_nms = [0.0003, 0.002]\ndelay_probability = 0.5\n"))
-    assert case.mismatch == mm.Mismatch(rod_mass_frac=0.1, phi0_deg=(5.0, 15.0), friction_nms=(0.0003, 0.002),
-                                        delay_probability=0.5)
+    case = load_case_file(
+        write_case(
+            tmp_path,
+            "rod_mass_frac = 0.1\nphi0_deg = [5, 15]\nfriction_nms = [0.0003, 0.002]\ndelay_probability = 0.5\n",
+        )
+    )
+    assert case.mismatch == mm.Mismatch(
+        rod_mass_frac=0.1, phi0_deg=(5.0, 15.0), friction_nms=(0.0003, 0.002), delay_probability=0.5
+    )
 
 
-@pytest.mark.parametrize("table, message", [
-    ("mass = 0.1", "unknown key mismatch.mass"),
-    ("rod_mass_frac = 0.8", "rod_mass_frac must be <= 0.5"),
-    ("phi0_deg = [15, 5]", "phi0_deg must be"),
-    ("friction_nms = [0.001]", "friction_nms must be"),
-    ("delay_probability = 2", "delay_probability must be <= 1"),
-    ("phi_noise_rad = -1e-3", "phi_noise_rad must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ("mass = 0.1", "unknown key mismatch.mass"),
+        ("rod_mass_frac = 0.8", "rod_mass_frac must be <= 0.5"),
+        ("phi0_deg = [15, 5]", "phi0_deg must be"),
+        ("friction_nms = [0.001]", "friction_nms must be"),
+        ("delay_probability = 2", "delay_probability must be <= 1"),
+        ("phi_noise_rad = -1e-3", "phi_noise_rad must be >= 0"),
+    ],
+)
 def test_bad_mismatch_table_is_one_clear_error(tmp_path, table, message):
     with pytest.raises(ConfigError, match=message):
         load_case_file(write_case(tmp_path, table))
@@ -285,8 +301,24 @@ def test_a_case_file_with_mismatches_trains(tmp_path):
     from train import train as truss_train
 
     out = tmp_path / "run"
-    assert truss_train.main(["--case-file", "assets/curriculum/case3-robust-mismatch.toml", "--num-envs", "16",
-                             "--iterations", "1", "--steps-per-env", "8", "--out", str(out), "--quiet"]) == 0
+    assert (
+        truss_train.main(
+            [
+                "--case-file",
+                "assets/curriculum/case3-robust-mismatch.toml",
+                "--num-envs",
+                "16",
+                "--iterations",
+                "1",
+                "--steps-per-env",
+                "8",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert (out / "exported" / "policy.pt").is_file()
     case = load_case_file("assets/curriculum/case3-robust-mismatch.toml")
     # the evaluation's "all" ranges, but half the episodes delayed (so that both are trained)

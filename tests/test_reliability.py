@@ -39,7 +39,9 @@ def uninterrupted(tmp_path_factory):
 def test_same_seed_same_command_same_policy_bitwise(uninterrupted, tmp_path):
     """On the CPU every step is deterministic: the same seed gives the same bits."""
     assert truss_train.main(BASE + ["--iterations", "12", "--out", str(tmp_path / "again"), "--quiet"]) == 0
-    assert_same_state(actor_state(uninterrupted / "checkpoint_latest.pt"), actor_state(tmp_path / "again" / "checkpoint_latest.pt"))
+    assert_same_state(
+        actor_state(uninterrupted / "checkpoint_latest.pt"), actor_state(tmp_path / "again" / "checkpoint_latest.pt")
+    )
 
 
 def wait_for_iteration(proc, n, timeout_s=120):
@@ -55,8 +57,13 @@ def wait_for_iteration(proc, n, timeout_s=120):
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tmp_path, sig, code):
     out = tmp_path / "run"
-    proc = subprocess.Popen(train_cmd(out, 12), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        train_cmd(out, 12),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     wait_for_iteration(proc, 5)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
@@ -71,8 +78,12 @@ def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tm
     events = EventAccumulator(str(out))
     events.Reload()
     assert len(events.Scalars("Loss/learning_rate")) == stopped
-    resumed = subprocess.run([sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
-                             capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run(
+        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert torch.load(out / "checkpoint_latest.pt", weights_only=False)["iter"] == 12
     assert_same_state(actor_state(uninterrupted / "checkpoint_latest.pt"), actor_state(out / "checkpoint_latest.pt"))
@@ -82,16 +93,25 @@ def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tm
 
 def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(train_cmd(out, 200), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        train_cmd(out, 200),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     wait_for_iteration(proc, 7)
     proc.kill()
     proc.wait()
     saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)  # never a torn file
     assert saved["iter"] >= 7 - 2  # --checkpoint-interval 2
     assert not [p for p in out.iterdir() if ".tmp" in p.name] or True  # a torn temporary may remain, never the latest
-    resumed = subprocess.run([sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
-                             capture_output=True, text=True, timeout=600)
+    resumed = subprocess.run(
+        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert resumed.returncode == 0, resumed.stderr
     rows = (out / "history.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == list(range(1, 201))

@@ -78,8 +78,12 @@ def symmetric_inertia(phi, n, eps=1e-20):
 def symmetric_rhs(t, y, n, tension, friction):
     phi, phidot = y
     e = 1e-5
-    dm = (-symmetric_inertia(phi + 2 * e, n) + 8 * symmetric_inertia(phi + e, n)
-          - 8 * symmetric_inertia(phi - e, n) + symmetric_inertia(phi - 2 * e, n)) / (12 * e)
+    dm = (
+        -symmetric_inertia(phi + 2 * e, n)
+        + 8 * symmetric_inertia(phi + e, n)
+        - 8 * symmetric_inertia(phi - e, n)
+        + symmetric_inertia(phi - 2 * e, n)
+    ) / (12 * e)
     dpsi = np.imag(psi_of(phi + 1e-20j)) / 1e-20
     q = n * (tension * RING.pulley_radius_m * (2 + dpsi) - friction * (2 + dpsi**2) * phidot)
     return [phidot, (q - 0.5 * dm * phidot**2) / symmetric_inertia(phi, n)]
@@ -92,8 +96,16 @@ def symmetric_reference(tension_per_step, n, friction):
         if latch is None:
             event = lambda t, y, *_: y[0] - math.pi  # noqa: E731
             event.terminal, event.direction = True, 1
-            sol = solve_ivp(symmetric_rhs, (k * DT, (k + 1) * DT), y, args=(n, tension, friction),
-                            rtol=1e-11, atol=1e-13, method="DOP853", events=event)
+            sol = solve_ivp(
+                symmetric_rhs,
+                (k * DT, (k + 1) * DT),
+                y,
+                args=(n, tension, friction),
+                rtol=1e-11,
+                atol=1e-13,
+                method="DOP853",
+                events=event,
+            )
             if sol.t_events[0].size:
                 latch = (sol.t_events[0][0], sol.y_events[0][0][1])
                 y = np.array([math.pi, 0.0])
@@ -261,8 +273,9 @@ def test_energy_balance_before_latching():
         end = int(np.argmin(free)) - 1 if not free.all() else len(free) - 1
         assert end > 20, "the check must cover most of the deployment"
         phi, phidot = run["phi_rad"], run["phidot_rad_s"]
-        kinetic = [kinetic_energy(p, phi[s], phidot[s], run["base_pos_m"][s], run["base_vel_m_s"][s])
-                   for s in range(end + 1)]
+        kinetic = [
+            kinetic_energy(p, phi[s], phidot[s], run["base_pos_m"][s], run["base_vel_m_s"][s]) for s in range(end + 1)
+        ]
         # exact works of the step-wise constant tension: r_p T_pulley * (angle increment)
         motor, factor = ring.cable_layout(p)
         t_motor = run["tension_n"][:end, 0]  # (steps,): one motor, tension at section 0 = motor's
@@ -296,8 +309,7 @@ def test_capstan_loss_shapes_the_deployment_and_the_fold_stop_holds():
     run = rollout(RING, np.full((90, 1), 0.3))
     p = RING
     decay = math.exp(-p.capstan_mu * p.wrap_angle_rad)
-    np.testing.assert_allclose(run["tension_n"][0], 0.3 * p.tension_max_n * decay ** (3 * np.arange(24)),
-                               rtol=1e-12)
+    np.testing.assert_allclose(run["tension_n"][0], 0.3 * p.tension_max_n * decay ** (3 * np.arange(24)), rtol=1e-12)
     phi = run["phi_rad"]
     assert np.max(np.ptp(phi, axis=1)) > 1.0  # sections deploy differently
     assert phi[10, 0] > phi[10, 12]
@@ -334,8 +346,9 @@ def test_group_latch_near_full_deployment():
     # every plastic latch dissipates; the floating ring keeps zero momentum through them all
     assert np.all(np.diff(run["impact_loss_j"]) >= -1e-9)
     for s in range(0, 41, 5):
-        mom = linear_momentum(p, run["phi_rad"][s], run["phidot_rad_s"][s], run["base_pos_m"][s],
-                              run["base_vel_m_s"][s])
+        mom = linear_momentum(
+            p, run["phi_rad"][s], run["phidot_rad_s"][s], run["base_pos_m"][s], run["base_vel_m_s"][s]
+        )
         assert np.linalg.norm(mom) < 5e-7  # RK4 error; the rods carry sum m abs(v) up to 0.35 kg m/s
 
 
@@ -382,8 +395,7 @@ def test_batch_and_reset():
     for _ in range(10):
         ring.ring_step(model, state, control)
     for i in range(3):
-        alone = rollout(p, np.tile(commands[i], (10, 1)), friction=friction[i : i + 1],
-                        phi0=[0.2, 0.3, 0.4][i])
+        alone = rollout(p, np.tile(commands[i], (10, 1)), friction=friction[i : i + 1], phi0=[0.2, 0.3, 0.4][i])
         np.testing.assert_array_equal(state.phi_rad.numpy()[i], alone["phi_rad"][-1])
     before = state.phi_rad.numpy().copy()
     mask = wp.array([0, 1, 0], dtype=wp.int32)
@@ -450,8 +462,7 @@ def test_rollout_csv_command(tmp_path):
     schedule = tmp_path / "in.csv"
     schedule.write_text("t_s,tension_n\n0,1.0\n0.5,0.4\n1.0,0.4\n")
     out = tmp_path / "out.csv"
-    rc = rollout_cli.main(["--structure", "ring", "--sections", "6", "--tension-csv", str(schedule),
-                           "--out", str(out)])
+    rc = rollout_cli.main(["--structure", "ring", "--sections", "6", "--tension-csv", str(schedule), "--out", str(out)])
     assert rc == 0
     lines = out.read_text().splitlines()
     assert lines[0].split(",") == ring_csv_columns(6)
@@ -461,11 +472,15 @@ def test_rollout_csv_command(tmp_path):
     row = np.array(lines[12].split(","), dtype=float)  # t = 0.55 s: the second row's tension
     assert row[13] == pytest.approx(0.4)
     schedule.write_text("t_s,tension_n\n0,1.0\n1.0,-0.4\n")
-    assert rollout_cli.main(["--structure", "ring", "--sections", "6", "--tension-csv", str(schedule),
-                             "--out", str(out)]) == 2
+    assert (
+        rollout_cli.main(["--structure", "ring", "--sections", "6", "--tension-csv", str(schedule), "--out", str(out)])
+        == 2
+    )
     schedule.write_text("t_s,tension_n\n0,1.0\n1.0,0.4\n")
-    assert rollout_cli.main(["--structure", "ring", "--sections", "2", "--tension-csv", str(schedule),
-                             "--out", str(out)]) == 2
+    assert (
+        rollout_cli.main(["--structure", "ring", "--sections", "2", "--tension-csv", str(schedule), "--out", str(out)])
+        == 2
+    )
 
 
 def test_bench_ring_reports_a_rate():
@@ -599,8 +614,9 @@ def test_energy_balance_with_graded_pulleys_and_two_motors():
     end = int(np.argmin(free)) - 1 if not free.all() else len(free) - 1
     assert end > 20, "the check must cover most of the deployment"
     phi, phidot = run["phi_rad"], run["phidot_rad_s"]
-    kinetic = [kinetic_energy(p, phi[s], phidot[s], run["base_pos_m"][s], run["base_vel_m_s"][s])
-               for s in range(end + 1)]
+    kinetic = [
+        kinetic_energy(p, phi[s], phidot[s], run["base_pos_m"][s], run["base_vel_m_s"][s]) for s in range(end + 1)
+    ]
     motor, _ = ring.cable_layout(p)
     t_motor = command[:end][:, motor] * p.tension_max_n  # (steps, N)
     dtheta = np.diff(phi[: end + 1], axis=0)
@@ -617,8 +633,11 @@ def test_energy_balance_with_graded_pulleys_and_two_motors():
 
 
 def test_designs_that_do_not_fit_are_refused_in_one_line():
-    with pytest.raises(ConfigError, match=r"^motors = 5 \(evenly spaced, motor j at vertical j N/M\) needs a "
-                                          r"number of sections divisible by 5, got 24$"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^motors = 5 \(evenly spaced, motor j at vertical j N/M\) needs a "
+        r"number of sections divisible by 5, got 24$",
+    ):
         params(sections=24, motors=5)
     with pytest.raises(ConfigError, match=r"^motors must be an integer >= 1, got 0$"):
         params(motors=0)

@@ -12,8 +12,14 @@ import pytest
 import torch
 
 from envs.cases import load_case
-from envs.ring_control import (RING_CONTROL_DIR, RingRandomization, RingReward, design_capstan_mu, ensemble_rings,
-                               load_ring_control)
+from envs.ring_control import (
+    RING_CONTROL_DIR,
+    RingRandomization,
+    RingReward,
+    design_capstan_mu,
+    ensemble_rings,
+    load_ring_control,
+)
 from envs.ring_env import RingDeployEnv
 from kernels import ring
 from kernels.configfile import ConfigError
@@ -53,17 +59,22 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
     assert c.eval_friction_nms == [0.0005, 0.001, 0.0015]
 
 
-@pytest.mark.parametrize("text, says", [
-    (MINIMAL + "[policy]\nwidth = 3\n", "unknown key policy.width"),
-    ("[rings]\nfriction_nms = [0.002, 0.001]\n", "low <= high"),
-    ("[rings]\nfriction_nms = [0.001, 1.0]\n", "<= 0.1 N m s"),
-    (MINIMAL + "hinge_scatter = 0.95\n", "hinge_scatter must be <= 0.9"),
-    (MINIMAL + "[reward]\nlatch_velocity_cap_rad_s = 20.0\nunlatched_velocity_rad_s = 10.0\n",
-     "must cost more than any latch"),
-    (MINIMAL + "[reward]\ntracking_weights = [1.0]\n", "[q_phi, q_phidot]"),
-    (MINIMAL + "[policy]\nhidden_dims = [64.5]\n", "integers in [1, 4096]"),
-    (MINIMAL + "[policy]\nnominal_tension_n = 1e308\n", "nominal_tension_n must be <= 100"),
-])
+@pytest.mark.parametrize(
+    "text, says",
+    [
+        (MINIMAL + "[policy]\nwidth = 3\n", "unknown key policy.width"),
+        ("[rings]\nfriction_nms = [0.002, 0.001]\n", "low <= high"),
+        ("[rings]\nfriction_nms = [0.001, 1.0]\n", "<= 0.1 N m s"),
+        (MINIMAL + "hinge_scatter = 0.95\n", "hinge_scatter must be <= 0.9"),
+        (
+            MINIMAL + "[reward]\nlatch_velocity_cap_rad_s = 20.0\nunlatched_velocity_rad_s = 10.0\n",
+            "must cost more than any latch",
+        ),
+        (MINIMAL + "[reward]\ntracking_weights = [1.0]\n", "[q_phi, q_phidot]"),
+        (MINIMAL + "[policy]\nhidden_dims = [64.5]\n", "integers in [1, 4096]"),
+        (MINIMAL + "[policy]\nnominal_tension_n = 1e308\n", "nominal_tension_n must be <= 100"),
+    ],
+)
 def test_bad_files_are_refused_with_the_key_named(tmp_path, text, says):
     with pytest.raises(ConfigError, match=None) as err:
         load_ring_control(write(tmp_path, text))
@@ -98,8 +109,13 @@ def test_drawn_cables_reach_the_kernel_as_the_same_design_with_another_mu():
     import dataclasses
 
     params = dataclasses.replace(ring.load_ring(), sections=6, motors=2, grading="capstan")
-    env = RingDeployEnv(load_case(3), 8, params=params, randomization=RingRandomization(
-        (0.001, 0.001), 0.0, (0.5, 1.5)), nominal_tension_n=0.25)
+    env = RingDeployEnv(
+        load_case(3),
+        8,
+        params=params,
+        randomization=RingRandomization((0.001, 0.001), 0.0, (0.5, 1.5)),
+        nominal_tension_n=0.25,
+    )
     # every ring's cable is the design's graded cable with its own real mu_p, within +-50 % of 0.01
     mu = env.capstan_mu.numpy()
     assert np.all((mu >= 0.005) & (mu <= 0.015)) and np.ptp(mu) > 0
@@ -116,8 +132,9 @@ def test_the_action_is_the_log_of_the_tension_over_the_nominal_one():
     env = RingDeployEnv(load_case(3), 4, params=params, nominal_tension_n=0.25)
     env.step(torch.tensor([[0.0, -1.0, 1.0], [-30.0, 100.0, 0.5], [0.0] * 3, [0.0] * 3]))
     t_max = params.tension_max_n
-    expected = 0.25 * torch.tensor([[1.0, math.exp(-1.0), math.exp(1.0)],
-                                    [math.exp(-30.0), t_max / 0.25, math.exp(0.5)]], dtype=torch.float64)
+    expected = 0.25 * torch.tensor(
+        [[1.0, math.exp(-1.0), math.exp(1.0)], [math.exp(-30.0), t_max / 0.25, math.exp(0.5)]], dtype=torch.float64
+    )
     assert torch.allclose(env.command[:2].double(), expected / t_max, rtol=1e-5)
     assert bool(torch.all(env.command[1] > 0))  # never a zero tension, where the policy would have no gradient
     assert env.get_observations()["policy"].shape == (4, 2 * 6 + 1)  # every section and t
@@ -147,8 +164,13 @@ def test_latch_times_and_the_spread_are_charged_once_per_ring():
     import dataclasses
 
     params = dataclasses.replace(ring.load_ring(), sections=6)
-    env = RingDeployEnv(load_case(3), 2, params=params, nominal_tension_n=0.25,
-                        ring_reward=RingReward(latch_time_weight=1.0, spread_weight=2.0))
+    env = RingDeployEnv(
+        load_case(3),
+        2,
+        params=params,
+        nominal_tension_n=0.25,
+        ring_reward=RingReward(latch_time_weight=1.0, spread_weight=2.0),
+    )
     t_d = env.geometry.deploy_time_s
     env.episode_length_buf[:] = 210  # t = 10.5 s
     env.t_latch[:] = torch.tensor([[t_d] * 6, [t_d - 1.0] * 3 + [t_d] * 3], dtype=env.t_latch.dtype)
@@ -165,13 +187,35 @@ def test_latch_times_and_the_spread_are_charged_once_per_ring():
 # --- end to end ---------------------------------------------------------------------------------
 def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path):
     design = tmp_path / "m3.toml"
-    design.write_text((RING_CONTROL_DIR / "m2-capstan.toml").read_text().replace("motors = 2", "motors = 3")
-                      .replace("rings_per_friction = 8", "rings_per_friction = 2"))
+    design.write_text(
+        (RING_CONTROL_DIR / "m2-capstan.toml")
+        .read_text()
+        .replace("motors = 2", "motors = 3")
+        .replace("rings_per_friction = 8", "rings_per_friction = 2")
+    )
 
     def train(out, iterations, *extra):
-        cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3",
-               "--ring-control", str(design), "--num-envs", "16", "--iterations", str(iterations),
-               "--out", str(out), "--quiet", *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "train.train",
+            "--structure",
+            "ring",
+            "--sections",
+            "6",
+            "--case",
+            "3",
+            "--ring-control",
+            str(design),
+            "--num-envs",
+            "16",
+            "--iterations",
+            str(iterations),
+            "--out",
+            str(out),
+            "--quiet",
+            *extra,
+        ]
         return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
 
     run = tmp_path / "run"
@@ -188,9 +232,25 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
     assert done.returncode == 2 and done.stderr.strip().splitlines()[-1].startswith("error: --init-from")
     assert not (tmp_path / "ft2").exists()
     out = tmp_path / "eval.json"
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6",
-           "--policy", str(run / "exported" / "policy.pt2"), "--rings-per-friction", "3", "--hinge-scatter", "0.1",
-           "--capstan-mu-scale", "0.7,1.3", "--json", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "train.evaluate",
+        "--structure",
+        "ring",
+        "--sections",
+        "6",
+        "--policy",
+        str(run / "exported" / "policy.pt2"),
+        "--rings-per-friction",
+        "3",
+        "--hinge-scatter",
+        "0.1",
+        "--capstan-mu-scale",
+        "0.7,1.3",
+        "--json",
+        str(out),
+    ]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "ok %" in done.stdout
@@ -200,8 +260,19 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
 
 
 def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6", "--policy",
-           str(tmp_path / "none.pt"), "--hinge-scatter", "1.5"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "train.evaluate",
+        "--structure",
+        "ring",
+        "--sections",
+        "6",
+        "--policy",
+        str(tmp_path / "none.pt"),
+        "--hinge-scatter",
+        "1.5",
+    ]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].startswith("error:")

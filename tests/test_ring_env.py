@@ -15,8 +15,17 @@ from tensordict import TensorDict
 
 from envs.cases import load_case
 from envs.rewards import cost3, latch_penalty
-from envs.ring_env import (RingCritic, RingDeployEnv, RingPolicyExport, RingSectionActor, load_section_checkpoint,
-                           motor_groups, ring_actor_kwargs, ring_features, section_factors)
+from envs.ring_env import (
+    RingCritic,
+    RingDeployEnv,
+    RingPolicyExport,
+    RingSectionActor,
+    load_section_checkpoint,
+    motor_groups,
+    ring_actor_kwargs,
+    ring_features,
+    section_factors,
+)
 from kernels import ring
 from kernels.configfile import ConfigError
 from kernels.geometry import load_section
@@ -98,10 +107,22 @@ def test_reward_is_the_section_cost_per_section_averaged():
     g, r = GEOMETRY, CASE.reward
     t = torch.full((2, 1), 21 * 0.05)
     u_n = env.tension * PARAMS.pulley_radius_m / g.u_max_nm
-    expected = cost3(t_s=t, latched=latched, u_n=u_n, phi=env.phi, phidot=env.phidot, phi0_rad=env.phi0,
-                     deploy_time_s=10.0, phi_d_rad=g.phi_latch_rad, q1=torch.tensor(r["q1"]), q2=torch.tensor(r["q2"]),
-                     r1=torch.tensor(r["r1"]), r2=torch.tensor(r["r2"]), t_switch_s=r["t_switch_s"],
-                     constant=r["constant"])
+    expected = cost3(
+        t_s=t,
+        latched=latched,
+        u_n=u_n,
+        phi=env.phi,
+        phidot=env.phidot,
+        phi0_rad=env.phi0,
+        deploy_time_s=10.0,
+        phi_d_rad=g.phi_latch_rad,
+        q1=torch.tensor(r["q1"]),
+        q2=torch.tensor(r["q2"]),
+        r1=torch.tensor(r["r1"]),
+        r2=torch.tensor(r["r2"]),
+        t_switch_s=r["t_switch_s"],
+        constant=r["constant"],
+    )
     expected = expected + latch_penalty(latched & ~was, env.v_latch, r["latch_velocity_weight"])
     torch.testing.assert_close(reward, expected.mean(-1) * r["scale"])
     worst = RingDeployEnv(CASE, 1, params=PARAMS, reduce="min")
@@ -118,9 +139,17 @@ def test_episodes_time_out_reset_inside_step_and_log_the_sections():
     obs, reward, dones, extras = env.step(action)
     assert dones.all() and extras["time_outs"].all()
     log = extras["log"]
-    assert set(log) >= {"/deploy/latched", "/deploy/success", "/deploy/latch_time_s", "/ring/sections_latched",
-                        "/ring/latch_time_spread_s", "/ring/latch_velocity_spread_rad_s",
-                        "/ring/worst_latch_velocity_rad_s", "/ring/worst_timing_error_s", "/ring/worst_section"}
+    assert set(log) >= {
+        "/deploy/latched",
+        "/deploy/success",
+        "/deploy/latch_time_s",
+        "/ring/sections_latched",
+        "/ring/latch_time_spread_s",
+        "/ring/latch_velocity_spread_rad_s",
+        "/ring/worst_latch_velocity_rad_s",
+        "/ring/worst_timing_error_s",
+        "/ring/worst_section",
+    }
     assert 0 <= float(log["/ring/latch_time_spread_s"]) < 15 and 0 <= float(log["/ring/worst_section"]) < N
     np.testing.assert_allclose(obs["policy"][:, 0::2].numpy(), math.radians(10), rtol=1e-6)
     assert (env.episode_length_buf == 0).all() and (env.hinge_mode == 0).all() and (env.t_latch == -1).all()
@@ -158,8 +187,21 @@ def test_ring_features_pick_the_slowest_free_section():
 def section_run(tmp_path_factory):
     """A section policy from a 2-iteration truss-train --case 3 (a real export, not a good policy)."""
     out = tmp_path_factory.mktemp("section") / "case3"
-    argv = ["--case", "3", "--num-envs", "16", "--iterations", "2", "--steps-per-env", "8", "--seed", "2",
-            "--out", str(out), "--quiet"]
+    argv = [
+        "--case",
+        "3",
+        "--num-envs",
+        "16",
+        "--iterations",
+        "2",
+        "--steps-per-env",
+        "8",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert truss_train.main(argv) == 0
     return out
 
@@ -167,9 +209,24 @@ def section_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ring_eval(section_run, tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
-    argv = ["--structure", "ring", "--sections", str(N), "--policy", str(section_run / "exported" / "policy.pt"),
-            "--friction-nms", "0.0008,0.0012", "--json", str(d / "eval.json"), "--plots", str(d / "plots"),
-            "--mcap", str(d / "eval.mcap"), "--mcap-envs", "0,1"]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        str(N),
+        "--policy",
+        str(section_run / "exported" / "policy.pt"),
+        "--friction-nms",
+        "0.0008,0.0012",
+        "--json",
+        str(d / "eval.json"),
+        "--plots",
+        str(d / "plots"),
+        "--mcap",
+        str(d / "eval.mcap"),
+        "--mcap-envs",
+        "0,1",
+    ]
     assert truss_eval.main(argv) == 0
     return d, json.loads((d / "eval.json").read_text())
 
@@ -219,8 +276,9 @@ def test_ring_eval_mcap_round_trip_and_the_ring_closes(ring_eval):
         for k in (0, 150, 300):
             scene = msgs[f"/env{env}/scene"][k][1]
             lines = scene_lines(scene)
-            expected = ring.ring_rod_endpoints(GEOMETRY, PARAMS, np.array(states[k].phi_rad),
-                                               np.array(states[k].base_pos_m))
+            expected = ring.ring_rod_endpoints(
+                GEOMETRY, PARAMS, np.array(states[k].phi_rad), np.array(states[k].base_pos_m)
+            )
             np.testing.assert_allclose(lines, expected, atol=1e-12)
             assert_ring_closes(lines, N)
         events = {m.section: m for _, m in msgs["/latch"] if m.env == env}
@@ -234,8 +292,25 @@ def test_ring_eval_mcap_round_trip_and_the_ring_closes(ring_eval):
 @pytest.fixture(scope="module")
 def ring_run(section_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("ring") / "ring6"
-    argv = ["--structure", "ring", "--sections", str(N), "--case", "3", "--num-envs", "8", "--iterations", "2",
-            "--steps-per-env", "8", "--init-from", str(section_run / "model_best.pt"), "--out", str(out), "--quiet"]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        str(N),
+        "--case",
+        "3",
+        "--num-envs",
+        "8",
+        "--iterations",
+        "2",
+        "--steps-per-env",
+        "8",
+        "--init-from",
+        str(section_run / "model_best.pt"),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert truss_train.main(argv) == 0
     return out, json.loads((out / "summary.json").read_text())
 
@@ -249,12 +324,23 @@ def test_ring_actor_from_a_section_checkpoint_commands_what_the_section_policy_d
     env = RingDeployEnv(CASE, 4, params=PARAMS)
     kw = ring_actor_kwargs(GEOMETRY, PARAMS)
     obs = env.get_observations()
-    actor = RingSectionActor(obs, {"actor": ["policy"]}, "actor", 1, **kw,
-                             **{k: v for k, v in CASE.actor.items() if v is not None})
-    critic = RingCritic(obs, {"critic": ["critic"]}, "critic", 1, **kw, hidden_dims=[20, 14, 10],
-                        activation="tanh", obs_normalization=True)
-    assert load_section_checkpoint(actor, critic, torch.load(section_run / "model_best.pt", weights_only=False)) \
+    actor = RingSectionActor(
+        obs, {"actor": ["policy"]}, "actor", 1, **kw, **{k: v for k, v in CASE.actor.items() if v is not None}
+    )
+    critic = RingCritic(
+        obs,
+        {"critic": ["critic"]},
+        "critic",
+        1,
+        **kw,
+        hidden_dims=[20, 14, 10],
+        activation="tanh",
+        obs_normalization=True,
+    )
+    assert (
+        load_section_checkpoint(actor, critic, torch.load(section_run / "model_best.pt", weights_only=False))
         == "section"
+    )
     gen = torch.Generator().manual_seed(0)
     phi = 0.1 + 3.0 * torch.rand(256, N, generator=gen)
     phi[::3, 2] = math.pi
@@ -278,8 +364,20 @@ def test_ring_run_exports_a_ring_policy_that_truss_eval_runs(ring_run, section_r
     assert summary["structure"] == "ring" and summary["iterations"] == 2
     assert {"model_best.pt", "checkpoint_latest.pt", "history.csv", "run.json"} <= {p.name for p in out.iterdir()}
     js = tmp_path / "cmp.json"
-    argv = ["--structure", "ring", "--sections", str(N), "--policy", str(section_run / "exported" / "policy.pt"),
-            "--ring-policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.001", "--json", str(js)]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        str(N),
+        "--policy",
+        str(section_run / "exported" / "policy.pt"),
+        "--ring-policy",
+        str(out / "exported" / "policy.pt"),
+        "--friction-nms",
+        "0.001",
+        "--json",
+        str(js),
+    ]
     assert truss_eval.main(argv) == 0
     text = capsys.readouterr().out
     assert "worst v: policy -> ring policy" in text and "ring-trained" in text
@@ -311,13 +409,16 @@ def test_ring_rollout_streams_to_mcap_and_keeps_its_csv(tmp_path, capsys):
 
 
 # --- bad input ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("argv,message", [
-    (["--sections", "2"], "--sections must lie in [3, 256], got 2"),
-    (["--motor-layout", "three"], "--motor-layout must be one of one, two, got 'three'"),
-    (["--motor-layout", "two", "--sections", "7"], "even number of sections, got 7"),
-    (["--structure", "torus"], "--structure must be section or ring, got 'torus'"),
-    (["--structure", "section", "--sections", "6"], "--sections applies to --structure ring only"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--sections", "2"], "--sections must lie in [3, 256], got 2"),
+        (["--motor-layout", "three"], "--motor-layout must be one of one, two, got 'three'"),
+        (["--motor-layout", "two", "--sections", "7"], "even number of sections, got 7"),
+        (["--structure", "torus"], "--structure must be section or ring, got 'torus'"),
+        (["--structure", "section", "--sections", "6"], "--sections applies to --structure ring only"),
+    ],
+)
 def test_truss_train_ring_refuses_bad_input(tmp_path, capsys, argv, message):
     base = ["--case", "3", "--num-envs", "4", "--iterations", "1", "--out", str(tmp_path / "run")]
     if "--structure" not in argv:
@@ -353,8 +454,18 @@ def test_truss_eval_ring_refuses_bad_input(section_run, ring_run, tmp_path, caps
 def test_negative_tension_is_refused(tmp_path, capsys):
     schedule = tmp_path / "tension.csv"
     schedule.write_text("t_s,tension_n\n0,0.3\n1.0,-0.1\n2,0\n")
-    argv = ["--structure", "ring", "--sections", str(N), "--tension-csv", str(schedule), "--out",
-            str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        str(N),
+        "--tension-csv",
+        str(schedule),
+        "--out",
+        str(tmp_path / "o.csv"),
+        "--mcap",
+        str(tmp_path / "o.mcap"),
+    ]
     assert rollout.main(argv) == 2
     assert "line 3: tension_n must be >= 0 (a cable can only pull), got -0.1" in one_error_line(capsys)
     assert not (tmp_path / "o.csv").exists() and not (tmp_path / "o.mcap").exists()

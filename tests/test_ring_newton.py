@@ -51,14 +51,22 @@ def symmetric_ring_terms(g, n, phi):
     hinge = vel(w1 / 2, 0.5 * a * math.sin(phi / 2))
     hinge_d = vel(w1 / 2, w * w1 / (4 * y_d))
     m_v, m_h, m_d = g.vertical_mass_kg, g.horizontal_half_mass_kg, g.diagonal_half_mass_kg
-    rods = [(a0, b0, m_v), (b0, hinge, m_h), (hinge, b1, m_h), (a0, hinge, m_h), (hinge, a1, m_h),
-            (a0, hinge_d, m_d), (hinge_d, b1, m_d)]
+    rods = [
+        (a0, b0, m_v),
+        (b0, hinge, m_h),
+        (hinge, b1, m_h),
+        (a0, hinge, m_h),
+        (hinge, a1, m_h),
+        (a0, hinge_d, m_d),
+        (hinge_d, b1, m_d),
+    ]
     M = sum(m / 3 * (p @ p + p @ q + q @ q) for p, q, m in rods)
     return M, w * w1 / (math.hypot(w, h) * y_d)
 
 
 def symmetric_ring_reference(g, n, torque_nm, friction_nms):
     """phi at each control instant and the latch time of the symmetric floating ring (solve_ivp)."""
+
     def rhs(t, y, u):
         phi, v = y
         M, dpsi = symmetric_ring_terms(g, n, phi)
@@ -67,12 +75,21 @@ def symmetric_ring_reference(g, n, torque_nm, friction_nms):
 
     def latch(t, y, u):
         return y[0] - g.phi_latch_rad
+
     latch.terminal, latch.direction = True, 1
 
     y, phi = [g.phi0_rad, 0.0], [g.phi0_rad]
     for k, u in enumerate(torque_nm):
-        sol = solve_ivp(rhs, (k * g.control_dt_s, (k + 1) * g.control_dt_s), y, args=(max(u, 0.0),),
-                        method="DOP853", rtol=1e-10, atol=1e-12, events=latch)
+        sol = solve_ivp(
+            rhs,
+            (k * g.control_dt_s, (k + 1) * g.control_dt_s),
+            y,
+            args=(max(u, 0.0),),
+            method="DOP853",
+            rtol=1e-10,
+            atol=1e-12,
+            events=latch,
+        )
         if sol.status == 1:
             return np.array(phi), sol.t_events[0][0]
         y = sol.y[:, -1]
@@ -144,9 +161,11 @@ def test_newton_ring_loops_stay_closed(symmetric, unequal_friction):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("motors, design", [(2, dict(capstan_mu=0.05)),
-                                            (3, dict(capstan_mu=0.05, grading="capstan", design_capstan_mu=0.02))],
-                         ids=["two-motors-uniform", "three-motors-graded"])
+@pytest.mark.parametrize(
+    "motors, design",
+    [(2, dict(capstan_mu=0.05)), (3, dict(capstan_mu=0.05, grading="capstan", design_capstan_mu=0.02))],
+    ids=["two-motors-uniform", "three-motors-graded"],
+)
 def test_several_motors_with_capstan_loss_match_newton(motors, design):
     """N = 6, a cable per motor with its own tension schedule, capstan loss mu_p = 0.05 on
     uniform pulleys or on pulleys graded for 0.02: each hinge gets its own torque
@@ -156,7 +175,8 @@ def test_several_motors_with_capstan_loss_match_newton(motors, design):
     params = R.RingParams(sections=n, motors=motors, **design)
     t = g.control_dt_s * np.arange(g.episode_steps)
     tension = (g.u_max_nm / params.pulley_radius_m) * np.stack(
-        [np.where(t < 0.5 + 0.2 * m, 1.0, 0.35 - 0.05 * m) for m in range(motors)], axis=1)
+        [np.where(t < 0.5 + 0.2 * m, 1.0, 0.35 - 0.05 * m) for m in range(motors)], axis=1
+    )
     torque = cable_torques_nm(params, tension)
     assert torque.shape == (n, 3, t.size) and np.ptp(torque[:, :, 0]) > 0.2 * torque.max()
     times = np.append(t, t[-1] + g.control_dt_s)

@@ -25,7 +25,9 @@ def test_rollout_writes_one_row_per_control_step(tmp_path, capsys):
     first = int(np.argmax(data["latched"] > 0))
     assert data["latched"][-1] == 1 and np.all(data["phi_rad"][first:] == pytest.approx(math.pi))
     printed = capsys.readouterr().out
-    result = rollout.rollout_section(rollout.sample_per_step(*rollout.read_schedule(inp, ("t_s", "torque_nm")), 0.05), 0.001)
+    result = rollout.rollout_section(
+        rollout.sample_per_step(*rollout.read_schedule(inp, ("t_s", "torque_nm")), 0.05), 0.001
+    )
     assert f"latch time {result['t_latch_s']:.4f} s" in printed
     assert (first - 1) * 0.05 < result["t_latch_s"] <= first * 0.05
 

@@ -31,8 +31,9 @@ def run_search(tmp_path, *extra, name="best"):
 @pytest.fixture(scope="module")
 def searched(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("search")
-    rc, csv, js = run_search(tmp, "--generations", "8", "--plots", str(tmp / "plots"), "--eval-rings", "3",
-                             "--hinge-scatter", "0.1")
+    rc, csv, js = run_search(
+        tmp, "--generations", "8", "--plots", str(tmp / "plots"), "--eval-rings", "3", "--hinge-scatter", "0.1"
+    )
     assert rc == 0
     return tmp, csv, json.loads(js.read_text())
 
@@ -44,19 +45,36 @@ def test_best_profile_replays_through_truss_rollout_to_the_summary_latch(searche
     nominal = summary["nominal_float64"]
     assert nominal["sections_latched"] == 6
     capsys.readouterr()
-    assert rollout.main(["--structure", "ring", "--sections", "6", "--friction-nms", "0.001",
-                         "--tension-csv", str(csv), "--out", str(tmp / "replay.csv")]) == 0
+    assert (
+        rollout.main(
+            [
+                "--structure",
+                "ring",
+                "--sections",
+                "6",
+                "--friction-nms",
+                "0.001",
+                "--tension-csv",
+                str(csv),
+                "--out",
+                str(tmp / "replay.csv"),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
-    assert (f"the last at t = {nominal['last_latch_s']:.4f} s "
-            f"(fastest latch {nominal['worst_latch_velocity_rad_s']:.4f} rad/s)") in printed
+    assert (
+        f"the last at t = {nominal['last_latch_s']:.4f} s "
+        f"(fastest latch {nominal['worst_latch_velocity_rad_s']:.4f} rad/s)"
+    ) in printed
     # per section, to rounding: the CSV holds the tension the search applied at every step
-    from kernels.geometry import load_section
-    from kernels.ring import load_ring, ring_rollout
     import dataclasses
 
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring, ring_rollout
+
     times, tension = rollout.read_schedule(csv, ("t_s", "tension_n"))
-    out = ring_rollout(load_section(), dataclasses.replace(load_ring(), sections=6), times, tension,
-                       friction_nms=0.001)
+    out = ring_rollout(load_section(), dataclasses.replace(load_ring(), sections=6), times, tension, friction_nms=0.001)
     np.testing.assert_allclose(out["t_latch_s"], nominal["t_latch_s"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["phidot_latch_rad_s"], nominal["latch_velocity_rad_s"], rtol=0, atol=1e-9)
     assert times[-1] == pytest.approx(summary["episode_s"]) and summary["episode_s"] == 15.0
@@ -76,8 +94,13 @@ def test_search_improves_on_its_first_guess_and_reports_what_it_found(searched):
     assert max(r["objective"] for r in rings) == pytest.approx(summary["best_objective"], rel=1e-9)
     # ring 0 is the nominal friction; float32 and float64 agree on a gentle latch to ~1e-4 s
     np.testing.assert_allclose(rings[0]["t_latch_s"], summary["nominal_float64"]["t_latch_s"], atol=2e-3)
-    for key in ("last_latch_s", "latch_time_spread_s", "worst_latch_velocity_rad_s", "peak_tension_n",
-                "motor_energy_j"):
+    for key in (
+        "last_latch_s",
+        "latch_time_spread_s",
+        "worst_latch_velocity_rad_s",
+        "peak_tension_n",
+        "motor_energy_j",
+    ):
         assert np.isfinite(summary["nominal_float64"][key])
 
 
@@ -95,8 +118,12 @@ def test_best_profile_is_evaluated_on_fresh_random_rings(searched):
 def test_plots_are_written(searched):
     tmp, _, _ = searched
     names = sorted(p.name for p in (tmp / "plots").iterdir())
-    assert names == ["ring_latch_per_section.png", "ring_phi_sections.png", "ring_search_history.png",
-                     "ring_search_tension.png"]
+    assert names == [
+        "ring_latch_per_section.png",
+        "ring_phi_sections.png",
+        "ring_search_history.png",
+        "ring_search_tension.png",
+    ]
 
 
 def test_section_score_is_the_papers_criterion():
@@ -114,8 +141,9 @@ def test_section_score_is_the_papers_criterion():
 
 
 def test_profile_is_piecewise_linear_through_its_knots():
-    space = search_ring.ProfileSpace(knots=3, motors=2, shared=False, episode_s=2.0, control_dt_s=0.05,
-                                     tension_max_n=5.0)
+    space = search_ring.ProfileSpace(
+        knots=3, motors=2, shared=False, episode_s=2.0, control_dt_s=0.05, tension_max_n=5.0
+    )
     x = np.array([0.0, 0.2, 0.1, 0.4, 0.4, 0.4])  # motor 0: 0 -> 1 N -> 0.5 N; motor 1: 2 N flat
     tension = space.tension_n(x)
     assert tension.shape == (40, 2)
@@ -146,8 +174,9 @@ def two_motor_ring_file(tmp_path):
     text = (ROOT / "assets" / "ring.toml").read_text()
     path = tmp_path / "ring-two.toml"
     # the ring file names the motors by layout ("one" | "two") or, in the M-motor kernel, by count
-    text = re.sub(r'^motors = 1\b', 'motors = 2', re.sub(r'motor_layout = "one"', 'motor_layout = "two"', text),
-                  flags=re.M)
+    text = re.sub(
+        r"^motors = 1\b", "motors = 2", re.sub(r'motor_layout = "one"', 'motor_layout = "two"', text), flags=re.M
+    )
     path.write_text(text)
     return path
 
@@ -160,16 +189,33 @@ def test_two_motors_one_column_per_profile(tmp_path):
     summary = json.loads(js.read_text())
     assert summary["num_motors"] == 2 and summary["profiles"] == 2 and summary["replay"].startswith("none")
     table = np.genfromtxt(csv, delimiter=",", names=True)
-    from kernels.geometry import load_section
-    from kernels.ring import load_ring, ring_rollout
     import dataclasses
 
-    out = ring_rollout(load_section(), dataclasses.replace(load_ring(ring_file), sections=6), table["t_s"],
-                       np.column_stack([table["tension_0_n"], table["tension_1_n"]]), friction_nms=0.001)
-    np.testing.assert_allclose(out["t_latch_s"], np.array(summary["nominal_float64"]["t_latch_s"], dtype=float),
-                               atol=1e-9)
-    rc, csv, _ = run_search(tmp_path, "--ring-file", str(ring_file), "--generations", "1", "--ensemble", "1",
-                            "--profiles", "shared", name="shared")
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring, ring_rollout
+
+    out = ring_rollout(
+        load_section(),
+        dataclasses.replace(load_ring(ring_file), sections=6),
+        table["t_s"],
+        np.column_stack([table["tension_0_n"], table["tension_1_n"]]),
+        friction_nms=0.001,
+    )
+    np.testing.assert_allclose(
+        out["t_latch_s"], np.array(summary["nominal_float64"]["t_latch_s"], dtype=float), atol=1e-9
+    )
+    rc, csv, _ = run_search(
+        tmp_path,
+        "--ring-file",
+        str(ring_file),
+        "--generations",
+        "1",
+        "--ensemble",
+        "1",
+        "--profiles",
+        "shared",
+        name="shared",
+    )
     assert rc == 0 and csv.read_text().splitlines()[0] == "t_s,tension_n"
 
 
@@ -210,11 +256,30 @@ def test_output_in_a_missing_directory_is_refused(tmp_path, capsys):
 
 def test_ctrl_c_writes_the_best_profile_so_far(tmp_path):
     csv, js = tmp_path / "best.csv", tmp_path / "best.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH",
-                                                                                     str(ROOT / ".warp_cache"))}
-    proc = subprocess.Popen([sys.executable, "-m", "train.search_ring", "--csv", str(csv), "--json", str(js),
-                             *SMALL, "--generations", "100000"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(ROOT / ".warp_cache")),
+    }
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "train.search_ring",
+            "--csv",
+            str(csv),
+            "--json",
+            str(js),
+            *SMALL,
+            "--generations",
+            "100000",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         for line in proc.stdout:
             if line.startswith("gen     2/"):
@@ -236,8 +301,19 @@ def test_shortest_deadline_mode_bisects_on_a_ring_that_can_succeed(tmp_path):
     text = (ROOT / "assets" / "ring.toml").read_text()
     ring_file = tmp_path / "ring-mu0.toml"
     ring_file.write_text(re.sub(r"capstan_mu = [0-9.]+", "capstan_mu = 0.0", text))
-    rc, csv, js = run_search(tmp_path, "--ring-file", str(ring_file), "--shortest-deadline", "10,20",
-                             "--deadline-tol-s", "3", "--generations", "60", "--ensemble", "1")
+    rc, csv, js = run_search(
+        tmp_path,
+        "--ring-file",
+        str(ring_file),
+        "--shortest-deadline",
+        "10,20",
+        "--deadline-tol-s",
+        "3",
+        "--generations",
+        "60",
+        "--ensemble",
+        "1",
+    )
     assert rc == 0
     summary = json.loads(js.read_text())
     assert summary["mode"] == "shortest-deadline" and summary["deadline_range_s"] == [10.0, 20.0]

@@ -30,8 +30,7 @@ def rod_points(phi):
     hb = np.array([w / 2, -A * np.cos(phi / 2), 0])
     hd = np.array([w / 2, -np.sqrt(B**2 - (w**2 + H**2) / 4), H / 2])
     mh, md, mv = G.horizontal_half_mass_kg, G.diagonal_half_mass_kg, G.vertical_mass_kg
-    return [(mv, a1, b1), (mh, b0, ht), (mh, ht, b1), (mh, a0, hb), (mh, hb, a1),
-            (md, a0, hd), (md, hd, b1)]
+    return [(mv, a1, b1), (mh, b0, ht), (mh, ht, b1), (mh, a0, hb), (mh, hb, a1), (md, a0, hd), (md, hd, b1)]
 
 
 def psi_of(phi):
@@ -73,8 +72,16 @@ def reference_rollout(torque_per_step, c, phi0):
         if latch is None:
             event = lambda t, y, *_: y[0] - math.pi  # noqa: E731
             event.terminal, event.direction = True, 1
-            sol = solve_ivp(reference_rhs, (k * dt, (k + 1) * dt), y, args=(u, c), rtol=1e-11,
-                            atol=1e-13, events=event, method="DOP853")
+            sol = solve_ivp(
+                reference_rhs,
+                (k * dt, (k + 1) * dt),
+                y,
+                args=(u, c),
+                rtol=1e-11,
+                atol=1e-13,
+                events=event,
+                method="DOP853",
+            )
             if sol.t_events[0].size:
                 latch = (sol.t_events[0][0], sol.y_events[0][0][1])
                 y = np.array([math.pi, 0.0])

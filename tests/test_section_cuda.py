@@ -39,8 +39,9 @@ def test_cuda_float32_matches_cpu_float64_over_an_episode():
     both = (s_gpu.latched.numpy() == 1) & (s_ref.latched.numpy() == 1)
     assert both.sum() > n // 4
     np.testing.assert_allclose(s_gpu.t_latch_s.numpy()[both], s_ref.t_latch_s.numpy()[both], atol=2e-4)
-    np.testing.assert_allclose(s_gpu.phidot_latch_rad_s.numpy()[both],
-                               s_ref.phidot_latch_rad_s.numpy()[both], rtol=2e-3, atol=1e-4)
+    np.testing.assert_allclose(
+        s_gpu.phidot_latch_rad_s.numpy()[both], s_ref.phidot_latch_rad_s.numpy()[both], rtol=2e-3, atol=1e-4
+    )
 
 
 def test_training_runs_on_cuda_from_a_fresh_process(tmp_path):
@@ -50,8 +51,26 @@ def test_training_runs_on_cuda_from_a_fresh_process(tmp_path):
     import sys
 
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "train.train", "--case", "3", "--num-envs", "256",
-                           "--device", "cuda", "--iterations", "2", "--quiet", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "train.train",
+            "--case",
+            "3",
+            "--num-envs",
+            "256",
+            "--device",
+            "cuda",
+            "--iterations",
+            "2",
+            "--quiet",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (out / "exported" / "policy.pt").is_file()

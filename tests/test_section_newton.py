@@ -68,8 +68,7 @@ def test_phidot_agrees_away_from_straight(runs):
     g, nw, wr = runs
     for i in range(len(FRICTIONS_NMS)):
         away = (wr["phi_rad"][i] <= g.phi_latch_rad - EARLY_LATCH_RAD) & (nw["t_s"] < wr["t_latch_s"][i])
-        np.testing.assert_allclose(nw["phidot_rad_s"][i, away], wr["phidot_rad_s"][i, away],
-                                   rtol=1e-2, atol=5e-3)
+        np.testing.assert_allclose(nw["phidot_rad_s"][i, away], wr["phidot_rad_s"][i, away], rtol=1e-2, atol=5e-3)
 
 
 def test_loops_stay_closed(runs):

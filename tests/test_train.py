@@ -65,8 +65,9 @@ def test_exported_torchscript_and_onnx_match_the_runner_policy(short_run):
     meta = json.loads((out / "exported" / "policy.json").read_text())
     assert meta["inputs"] == ["phi_rad", "phidot_rad_s"] and meta["u_max_nm"] == 0.002
     best = torch.load(out / "model_best.pt", weights_only=False)
-    from envs.actor import PaperActor
     from tensordict import TensorDict
+
+    from envs.actor import PaperActor
 
     obs = torch.stack([torch.linspace(0.17, math.pi, 64), torch.linspace(0.0, 0.8, 64)], dim=-1)
     td = TensorDict({"policy": obs}, batch_size=[64])
@@ -86,8 +87,16 @@ def test_exported_torchscript_and_onnx_match_the_runner_policy(short_run):
 def test_truss_eval_reports_and_plots(short_run, tmp_path, capsys):
     out, _ = short_run
     js, plots = tmp_path / "eval.json", tmp_path / "plots"
-    argv = ["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.0005,0.001,0.0015",
-            "--json", str(js), "--plots", str(plots)]
+    argv = [
+        "--policy",
+        str(out / "exported" / "policy.pt"),
+        "--friction-nms",
+        "0.0005,0.001,0.0015",
+        "--json",
+        str(js),
+        "--plots",
+        str(plots),
+    ]
     assert truss_eval.main(argv) == 0
     result = json.loads(js.read_text())
     assert [d["friction_nms"] for d in result["deployments"]] == [0.0005, 0.001, 0.0015]
@@ -104,13 +113,19 @@ def test_truss_eval_feeds_time_to_a_policy_whose_case_file_added_it(tmp_path):
     case_file = tmp_path / "case3_time.toml"
     case_file.write_text(open(load_case(3).source).read() + "\n[variant.observation]\nactor_time = true\n")
     out = tmp_path / "run"
-    assert truss_train.main(["--case-file", str(case_file), "--num-envs", "16", "--iterations", "2",
-                             "--out", str(out), "--quiet"]) == 0
+    assert (
+        truss_train.main(
+            ["--case-file", str(case_file), "--num-envs", "16", "--iterations", "2", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
     meta = json.loads((out / "exported" / "policy.json").read_text())
     assert meta["inputs"] == ["phi_rad", "phidot_rad_s", "t_s"] and meta["case_file"] == str(case_file.resolve())
     js = tmp_path / "eval.json"
-    assert truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.001",
-                            "--json", str(js)]) == 0
+    assert (
+        truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", "0.001", "--json", str(js)])
+        == 0
+    )
     evaluated = json.loads(js.read_text())["deployments"][0]
     kept = json.loads((out / "summary.json").read_text())["best"]["deployments"][0]
     assert evaluated["latched"] == kept["latched"]
@@ -123,9 +138,24 @@ def test_truss_eval_feeds_time_to_a_policy_whose_case_file_added_it(tmp_path):
 def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form):
     case = load_case(number, paper_form=paper_form)
     assert case.number == number and case.paper_form == (paper_form or case.variant_note is None)
-    trainer = truss_train.Trainer(truss_train.build_parser().parse_args(
-        ["--case", str(number), "--num-envs", "8", "--iterations", "1", "--steps-per-env", "4",
-         "--out", str(tmp_path / "run"), "--quiet"] + (["--paper-form"] if paper_form else [])))
+    trainer = truss_train.Trainer(
+        truss_train.build_parser().parse_args(
+            [
+                "--case",
+                str(number),
+                "--num-envs",
+                "8",
+                "--iterations",
+                "1",
+                "--steps-per-env",
+                "4",
+                "--out",
+                str(tmp_path / "run"),
+                "--quiet",
+            ]
+            + (["--paper-form"] if paper_form else [])
+        )
+    )
     trainer.runner.learn(1)
     assert trainer.runner.current_learning_iteration == 1
     assert (tmp_path / "run" / "model_best.pt").is_file()
@@ -137,8 +167,9 @@ def test_paper_form_and_variant_differ_only_where_documented():
     assert paper.reward["latch_velocity_weight"] == 0 and variant.reward["latch_velocity_weight"] == 200
     assert variant.variant_note and "indicator" in variant.variant_note and "v_latch" in variant.variant_note
     changed = ("constant", "latch_velocity_weight")
-    assert {k: v for k, v in paper.reward.items() if k not in changed} == \
-           {k: v for k, v in variant.reward.items() if k not in changed}
+    assert {k: v for k, v in paper.reward.items() if k not in changed} == {
+        k: v for k, v in variant.reward.items() if k not in changed
+    }
     assert paper.actor == variant.actor and paper.friction_nms == variant.friction_nms
 
 
@@ -153,24 +184,31 @@ def test_the_robust_curriculum_case_is_case_3_printed_with_its_documented_varian
         assert word in robust.variant_note
 
 
-@pytest.mark.parametrize("path", sorted((ASSETS_DIR.parent / "docs" / "curriculum-variants").glob("*.toml")),
-                         ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", sorted((ASSETS_DIR.parent / "docs" / "curriculum-variants").glob("*.toml")), ids=lambda p: p.stem
+)
 def test_the_curriculum_variants_of_the_docs_load(path):
     case = load_case_file(path)
     assert case.number == 3 and case.variant_note and case.reward["constant"] == "indicator"
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--case", "12", "--num-envs", "8"], "unknown case 12"),
-    (["--num-envs", "8"], "--case is required"),
-    (["--case", "3", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
-    (["--case", "3", "--num-envs", "-5"], "--num-envs must be >= 1, got -5"),
-    (["--case", "3", "--num-envs", "8", "--init-from", "nope.pt"], "--init-from checkpoint not found: nope.pt"),
-    (["--case", "3", "--num-envs", "8", "--set", "ppo.learning_rat=0.1"], "unknown key ppo.learning_rat"),
-    (["--case", "3", "--num-envs", "8", "--set", "ppo.gamma=2"], "ppo.gamma must be <= 1"),
-    (["--case", "3", "--num-envs", "8", "--friction-curriculum", "0.002,0.001"], "--friction-curriculum"),
-    (["--case", "3", "--num-envs", "8", "--friction-nms", "-1"], "--friction-nms must be finite and in [0, 0.005604] N m s, got -1.0"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--case", "12", "--num-envs", "8"], "unknown case 12"),
+        (["--num-envs", "8"], "--case is required"),
+        (["--case", "3", "--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+        (["--case", "3", "--num-envs", "-5"], "--num-envs must be >= 1, got -5"),
+        (["--case", "3", "--num-envs", "8", "--init-from", "nope.pt"], "--init-from checkpoint not found: nope.pt"),
+        (["--case", "3", "--num-envs", "8", "--set", "ppo.learning_rat=0.1"], "unknown key ppo.learning_rat"),
+        (["--case", "3", "--num-envs", "8", "--set", "ppo.gamma=2"], "ppo.gamma must be <= 1"),
+        (["--case", "3", "--num-envs", "8", "--friction-curriculum", "0.002,0.001"], "--friction-curriculum"),
+        (
+            ["--case", "3", "--num-envs", "8", "--friction-nms", "-1"],
+            "--friction-nms must be finite and in [0, 0.005604] N m s, got -1.0",
+        ),
+    ],
+)
 def test_bad_input_fails_before_any_work(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
     assert truss_train.main(argv + ["--out", str(tmp_path / "run")]) == 2

@@ -73,15 +73,27 @@ def test_the_ring_actor_exports_for_both_rsl_rl_call_forms():
 def test_runs_started_in_the_same_second_each_get_their_own_directory(tmp_path):
     default = tmp_path / "runs" / "case3-20261216-101500"
     claims = [RunDir.claim(None, default, fresh=True) for _ in range(3)]
-    assert [c.path.name for c in claims] == ["case3-20261216-101500", "case3-20261216-101500-2",
-                                             "case3-20261216-101500-3"]
+    assert [c.path.name for c in claims] == [
+        "case3-20261216-101500",
+        "case3-20261216-101500-2",
+        "case3-20261216-101500-3",
+    ]
     for c in claims:
         c.release()
 
 
 def test_three_concurrent_runs_without_out_never_share_a_directory(tmp_path):
-    procs = [subprocess.Popen(train_cmd(*TINY, "--iterations", "1", "--quiet"), cwd=tmp_path, env=subprocess_env(),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    procs = [
+        subprocess.Popen(
+            train_cmd(*TINY, "--iterations", "1", "--quiet"),
+            cwd=tmp_path,
+            env=subprocess_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(3)
+    ]
     results = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], [r[1] for r in results]
     dirs = sorted((tmp_path / "runs").iterdir())
@@ -105,15 +117,26 @@ def test_a_second_run_on_the_same_out_refuses_while_the_first_holds_it(tmp_path,
 
 def test_two_processes_on_one_out_the_second_refuses_and_history_is_one_runs(tmp_path):
     out = tmp_path / "run"
-    first = subprocess.Popen(train_cmd(*TINY, "--iterations", "12", "--out", str(out)), env=subprocess_env(),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        train_cmd(*TINY, "--iterations", "12", "--out", str(out)),
+        env=subprocess_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in first.stdout:  # the first holds the directory once it prints its first iteration
         if line.startswith("it 1/"):
             break
-    second = subprocess.run(train_cmd(*TINY, "--iterations", "3", "--out", str(out)), env=subprocess_env(),
-                            capture_output=True, text=True, timeout=300)
-    resumed = subprocess.run(train_cmd("--resume", str(out)), env=subprocess_env(),
-                             capture_output=True, text=True, timeout=300)
+    second = subprocess.run(
+        train_cmd(*TINY, "--iterations", "3", "--out", str(out)),
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    resumed = subprocess.run(
+        train_cmd("--resume", str(out)), env=subprocess_env(), capture_output=True, text=True, timeout=300
+    )
     first.communicate(timeout=300)
     assert first.returncode == 0
     for refused in (second, resumed):
@@ -157,22 +180,25 @@ def test_values_that_would_fail_later_are_refused_before_any_work(tmp_path, caps
     for flag, value in zip(extra[::2], extra[1::2]):  # the extra flag replaces TINY's
         if flag in argv:
             i = argv.index(flag)
-            del argv[i:i + 2]
+            del argv[i : i + 2]
     assert truss_train.main(argv + extra) == 2
     assert message in one_error_line(capsys)
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("old,new,message", [
-    ("scale = 0.1", "scale = 1e308", "reward.scale must be <= 1000, got 1e+308"),
-    ("std_scale = 0.1", "std_scale = 1e308", "actor.std_scale must be <= 10, got 1e+308"),
-    ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 1e308", "actor.init_std must be <= 10, got 1e+308"),
-    ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 0.5", "actor.init_std must lie inside the std head's range"),
-    ("friction_nms = 0.001", "friction_nms = 1e308", "case.friction_nms must be <= 0.005604 N m s"),
-    ("test_friction_nms = [0.001]", "test_friction_nms = [0.001, 1e308]", "case.test_friction_nms must be"),
-    ("r1 = 1.0", "r1 = 1e308", "reward.r1 must be <= 1e+06, got 1e+308"),
-    ("q2 = [1.0, 8.0]", "q2 = [1.0, 1e308]", "reward.q2 must be two weights in [0, 1e+06]"),
-])
+@pytest.mark.parametrize(
+    "old,new,message",
+    [
+        ("scale = 0.1", "scale = 1e308", "reward.scale must be <= 1000, got 1e+308"),
+        ("std_scale = 0.1", "std_scale = 1e308", "actor.std_scale must be <= 10, got 1e+308"),
+        ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 1e308", "actor.init_std must be <= 10, got 1e+308"),
+        ("std_scale = 0.1", "std_scale = 0.1\ninit_std = 0.5", "actor.init_std must lie inside the std head's range"),
+        ("friction_nms = 0.001", "friction_nms = 1e308", "case.friction_nms must be <= 0.005604 N m s"),
+        ("test_friction_nms = [0.001]", "test_friction_nms = [0.001, 1e308]", "case.test_friction_nms must be"),
+        ("r1 = 1.0", "r1 = 1e308", "reward.r1 must be <= 1e+06, got 1e+308"),
+        ("q2 = [1.0, 8.0]", "q2 = [1.0, 1e308]", "reward.q2 must be two weights in [0, 1e+06]"),
+    ],
+)
 def test_case_files_with_absurd_values_are_refused_naming_the_key(tmp_path, capsys, old, new, message):
     path = case_file(tmp_path, "mine.toml", old, new)
     argv = ["--case-file", path, "--num-envs", "4", "--iterations", "1", "--out", str(tmp_path / "run")]
@@ -198,8 +224,18 @@ def test_cuda_without_a_gpu_is_refused_in_one_line(tmp_path, capsys):
 
 def test_rings_that_cannot_fit_in_memory_are_refused_before_allocating(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(truss_train, "available_memory_bytes", lambda device: 2 * 10**9)
-    argv = ["--structure", "ring", "--sections", "24", "--case", "3", "--num-envs", "100000", "--out",
-            str(tmp_path / "r")]
+    argv = [
+        "--structure",
+        "ring",
+        "--sections",
+        "24",
+        "--case",
+        "3",
+        "--num-envs",
+        "100000",
+        "--out",
+        str(tmp_path / "r"),
+    ]
     t0 = time.time()
     assert truss_train.main(argv) == 2
     line = one_error_line(capsys)
@@ -214,7 +250,9 @@ def test_the_memory_estimate_scales_with_envs_steps_and_sections(monkeypatch):
     with pytest.raises(truss_train.UsageError, match="need about"):
         truss_train.check_memory(10**8, 24, 24, "cpu")
     # a 24-section ring at 24 steps: measured 38 kB (docs/training-memory.md); the estimate is above
-    per_ring = truss_train.BYTES_PER_ENV + 24 * (truss_train.BYTES_PER_ENV_STEP + 24 * truss_train.BYTES_PER_SECTION_STEP)
+    per_ring = truss_train.BYTES_PER_ENV + 24 * (
+        truss_train.BYTES_PER_ENV_STEP + 24 * truss_train.BYTES_PER_SECTION_STEP
+    )
     assert 38e3 < per_ring < 80e3
     per_env = truss_train.BYTES_PER_ENV + 24 * (truss_train.BYTES_PER_ENV_STEP + truss_train.BYTES_PER_SECTION_STEP)
     assert 10.9e3 < per_env < 25e3  # measured 10.9 kB per section env at 24 steps
@@ -302,7 +340,9 @@ def test_a_signal_during_the_export_keeps_the_checkpoint_and_resume_exports(tmp_
     assert not (out / "exported").exists() and not (out / "summary.json").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".exported")], "no half export left"
     assert truss_train.main(["--resume", str(out), "--quiet"]) == 0
-    assert (out / "exported" / "policy.onnx").is_file() and json.loads((out / "summary.json").read_text())["iterations"] == 2
+    assert (out / "exported" / "policy.onnx").is_file() and json.loads((out / "summary.json").read_text())[
+        "iterations"
+    ] == 2
 
 
 # --- 3. --init-from checks its file ---------------------------------------------------------------
@@ -338,8 +378,20 @@ def test_init_from_refuses_what_is_not_a_section_checkpoint(finished, tmp_path, 
 
 def test_init_from_an_actor_with_other_inputs_is_refused(finished, tmp_path, capsys):
     timed = case_file(tmp_path, "timed.toml", "[actor]", "[observation]\nactor_time = true\n\n[actor]")
-    argv = ["--case-file", timed, "--num-envs", "4", "--steps-per-env", "4", "--iterations", "1",
-            "--init-from", str(finished / "model_best.pt"), "--out", str(tmp_path / "run")]
+    argv = [
+        "--case-file",
+        timed,
+        "--num-envs",
+        "4",
+        "--steps-per-env",
+        "4",
+        "--iterations",
+        "1",
+        "--init-from",
+        str(finished / "model_best.pt"),
+        "--out",
+        str(tmp_path / "run"),
+    ]
     assert truss_train.main(argv) == 2
     assert "expected the paper's actor with 3 inputs (the case's), got 2" in one_error_line(capsys)
     assert not (tmp_path / "run").exists()
@@ -351,7 +403,9 @@ def test_init_from_a_critic_of_other_inputs_is_refused_and_leaves_no_directory(f
     critic["mlp.0.weight"] = torch.zeros(20, 4)  # a curriculum critic that also observes the friction
     torch.save({**best, "critic_state_dict": critic}, tmp_path / "wide.pt")
     out = tmp_path / "run"
-    assert truss_train.main(TINY + ["--iterations", "1", "--init-from", str(tmp_path / "wide.pt"), "--out", str(out)]) == 2
+    assert (
+        truss_train.main(TINY + ["--iterations", "1", "--init-from", str(tmp_path / "wide.pt"), "--out", str(out)]) == 2
+    )
     assert f"--init-from: {tmp_path / 'wide.pt'} does not fit this case's actor and critic" in one_error_line(capsys)
     assert not out.exists()
 
@@ -377,8 +431,21 @@ def test_resume_from_another_directory_with_relative_case_file_and_init_from(fin
     (start / "mine.toml").write_text(CASE3)
     (start / "init.pt").write_bytes((finished / "model_best.pt").read_bytes())
     monkeypatch.chdir(start)
-    argv = ["--case-file", "mine.toml", "--init-from", "init.pt", "--num-envs", "4", "--steps-per-env", "4",
-            "--iterations", "1", "--out", "run", "--quiet"]
+    argv = [
+        "--case-file",
+        "mine.toml",
+        "--init-from",
+        "init.pt",
+        "--num-envs",
+        "4",
+        "--steps-per-env",
+        "4",
+        "--iterations",
+        "1",
+        "--out",
+        "run",
+        "--quiet",
+    ]
     assert truss_train.main(argv) == 0
     saved = json.loads((start / "run" / "run.json").read_text())["args"]
     assert saved["case_file"] == str(start / "mine.toml") and saved["init_from"] == str(start / "init.pt")
@@ -423,10 +490,21 @@ def damage(run, kind):
     return record
 
 
-@pytest.mark.parametrize("kind", ["truncated checkpoint", "empty checkpoint", "checkpoint of another kind",
-                                  "run.json missing a key", "run.json missing an argument",
-                                  "run.json with a wrong type", "run.json with a bad case value",
-                                  "malformed run.json", "run.json a list", "binary run.json"])
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "truncated checkpoint",
+        "empty checkpoint",
+        "checkpoint of another kind",
+        "run.json missing a key",
+        "run.json missing an argument",
+        "run.json with a wrong type",
+        "run.json with a bad case value",
+        "malformed run.json",
+        "run.json a list",
+        "binary run.json",
+    ],
+)
 def test_resume_names_the_damaged_file_in_one_line_and_changes_nothing(finished, tmp_path, capsys, kind):
     run = copy_run(finished, tmp_path / "run")
     bad = damage(run, kind)
@@ -436,8 +514,15 @@ def test_resume_names_the_damaged_file_in_one_line_and_changes_nothing(finished,
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
 
 
-@pytest.mark.parametrize("content", [b"\x00\x01\x02binary\xff\xfe", "[case]\nnumber = 3\n".encode("utf-16"),
-                                     "[case]\nnumber = 3\n".encode("utf-16-le")], ids=["binary", "utf16", "utf16le"])
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"\x00\x01\x02binary\xff\xfe",
+        "[case]\nnumber = 3\n".encode("utf-16"),
+        "[case]\nnumber = 3\n".encode("utf-16-le"),
+    ],
+    ids=["binary", "utf16", "utf16le"],
+)
 def test_a_binary_or_utf16_case_file_is_named_in_one_line(tmp_path, capsys, content):
     path = tmp_path / "case.toml"
     path.write_bytes(content)
@@ -458,22 +543,38 @@ def test_a_case_file_with_a_byte_order_mark_loads(tmp_path):
 # --- 14. a normal CPU run prints its progress and its table, nothing else ---------------------------
 def test_a_cpu_run_prints_no_library_noise(tmp_path):
     out = tmp_path / "run"
-    done = subprocess.run(train_cmd(*TINY, "--iterations", "2", "--out", str(out)), env=subprocess_env(),
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        train_cmd(*TINY, "--iterations", "2", "--out", str(out)),
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stderr == "", done.stderr
     lines = done.stdout.strip().splitlines()
-    assert lines[0].startswith("case 3: 4 envs on cpu") and lines[1].startswith("it 1/2") and lines[2].startswith("it 2/2")
+    assert (
+        lines[0].startswith("case 3: 4 envs on cpu") and lines[1].startswith("it 1/2") and lines[2].startswith("it 2/2")
+    )
     assert lines[3] == "the success criterion was not met" and lines[4].startswith("best policy (iteration")
     assert (out / "exported" / "policy.onnx").is_file()
 
 
-@pytest.mark.parametrize("extra,saved_at", [([], [3]), (["--set", "runner.save_interval=1"], [1, 2, 3]),
-                                            (["--set", "runner.save_interval=1", "--checkpoint-interval", "2"], [2, 3])])
+@pytest.mark.parametrize(
+    "extra,saved_at",
+    [
+        ([], [3]),
+        (["--set", "runner.save_interval=1"], [1, 2, 3]),
+        (["--set", "runner.save_interval=1", "--checkpoint-interval", "2"], [2, 3]),
+    ],
+)
 def test_save_interval_of_train_toml_sets_the_checkpoint_interval(tmp_path, monkeypatch, extra, saved_at):
     saved = []
     original = truss_train.Trainer.save_latest
-    monkeypatch.setattr(truss_train.Trainer, "save_latest",
-                        lambda self: saved.append(self.runner.current_learning_iteration) or original(self))
+    monkeypatch.setattr(
+        truss_train.Trainer,
+        "save_latest",
+        lambda self: saved.append(self.runner.current_learning_iteration) or original(self),
+    )
     assert truss_train.main(TINY + ["--iterations", "3", "--out", str(tmp_path / "r"), "--quiet"] + extra) == 0
     assert saved == saved_at

@@ -26,13 +26,27 @@ def test_the_curriculum_policy_meets_its_target_over_the_whole_friction_range(tm
     """assets/curriculum/case3-robust.toml, as its header says: one policy, not told the friction,
     latches within 10 +- 0.3 s at no more than 0.05 rad/s from 0.0005 to 0.0015 N m s."""
     out = tmp_path / "robust"
-    argv = ["--case-file", str(ASSETS_DIR / "curriculum" / "case3-robust.toml"),
-            "--friction-curriculum", "0.0005,0.0015,250", "--num-envs", "1024", "--iterations", "1000",
-            "--out", str(out), "--quiet"]
+    argv = [
+        "--case-file",
+        str(ASSETS_DIR / "curriculum" / "case3-robust.toml"),
+        "--friction-curriculum",
+        "0.0005,0.0015,250",
+        "--num-envs",
+        "1024",
+        "--iterations",
+        "1000",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert truss_train.main(argv) == 0
     js = tmp_path / "eval.json"
     frictions = ",".join(f"{c:.5f}" for c in [0.0005 + 0.0001 * k for k in range(11)])
-    assert truss_eval.main(["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", frictions,
-                            "--json", str(js)]) == 0
+    assert (
+        truss_eval.main(
+            ["--policy", str(out / "exported" / "policy.pt"), "--friction-nms", frictions, "--json", str(js)]
+        )
+        == 0
+    )
     for d in json.loads(js.read_text())["deployments"]:
         assert d["latched"] and abs(d["t_latch_s"] - 10.0) <= 0.3 and d["latch_velocity_rad_s"] <= 0.05, d

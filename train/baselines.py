@@ -97,25 +97,26 @@ def crossing_profile(phi0_rad: torch.Tensor, phi_d_rad: float, t_d_s: float, v_l
     lo, hi = torch.zeros_like(span), torch.full_like(span, 1.0 / 3.0)
     for _ in range(60):
         x = 0.5 * (lo + hi)
-        s_amp = span / (1.0 - 3.0 * x * x + 2.0 * x ** 3)
+        s_amp = span / (1.0 - 3.0 * x * x + 2.0 * x**3)
         v = 6.0 * s_amp * (1.0 - x) ** 2 * x / t_d_s
         lo, hi = torch.where(v < v_latch_rad_s, x, lo), torch.where(v < v_latch_rad_s, hi, x)
     x = 0.5 * (lo + hi)
-    return span / (1.0 - 3.0 * x * x + 2.0 * x ** 3), t_d_s / (1.0 - x)
+    return span / (1.0 - 3.0 * x * x + 2.0 * x**3), t_d_s / (1.0 - x)
 
 
 class Tracking:
     """Computed-torque tracking of the parabolic profile from the measured phi0 (see the module)."""
 
-    def __init__(self, geometry, friction="true", omega_rad_s: float = 12.0, zeta: float = 1.0,
-                 v_latch_rad_s: float = 0.02):
+    def __init__(
+        self, geometry, friction="true", omega_rad_s: float = 12.0, zeta: float = 1.0, v_latch_rad_s: float = 0.02
+    ):
         import warp as wp
 
         from kernels import section
 
         self.g = geometry
         self.friction = friction
-        self.kp, self.kd = omega_rad_s ** 2, 2.0 * zeta * omega_rad_s
+        self.kp, self.kd = omega_rad_s**2, 2.0 * zeta * omega_rad_s
         self.v_latch = v_latch_rad_s
         self.model = section.make_model(geometry, 1, 0.0, dtype=wp.float64)  # the nominal rod masses
         self._inertia = section.inertia_terms
@@ -141,19 +142,22 @@ class Tracking:
             self.phi0 = phi.clone()
             self.amp, self.t_end = crossing_profile(self.phi0, self.g.phi_latch_rad, self.g.deploy_time_s, self.v_latch)
             if self.hinges is None:
-                self.hinges = torch.full((phi.shape[0], 3), float(self.friction if self.friction != "true"
-                                                                   else NOMINAL_FRICTION_NMS), dtype=torch.float64)
+                self.hinges = torch.full(
+                    (phi.shape[0], 3),
+                    float(self.friction if self.friction != "true" else NOMINAL_FRICTION_NMS),
+                    dtype=torch.float64,
+                )
         # the reference at the middle of the coming hold period: the torque holds for all of it
         tm = t + 0.5 * self.g.control_dt_s
         s = torch.clamp(tm / self.t_end, max=1.0)
-        phi_r = self.phi0 + self.amp * (3 * s ** 2 - 2 * s ** 3)
+        phi_r = self.phi0 + self.amp * (3 * s**2 - 2 * s**3)
         v_r = 6 * self.amp * s * (1 - s) / self.t_end
-        a_r = torch.where(tm < self.t_end, 6 * self.amp * (1 - 2 * s) / self.t_end ** 2, torch.zeros(()))
+        a_r = torch.where(tm < self.t_end, 6 * self.amp * (1 - 2 * s) / self.t_end**2, torch.zeros(()))
         phi_q = torch.clamp(phi_r, max=self.g.phi_latch_rad)
         m, dm, dpsi = self._terms(phi_q)
         c_rate = self.hinges[:, 0] + self.hinges[:, 2] + self.hinges[:, 1] * dpsi * dpsi
         s_now = torch.clamp(t / self.t_end, max=1.0)
-        e = self.phi0 + self.amp * (3 * s_now ** 2 - 2 * s_now ** 3) - phi
+        e = self.phi0 + self.amp * (3 * s_now**2 - 2 * s_now**3) - phi
         e_dot = 6 * self.amp * s_now * (1 - s_now) / self.t_end - phidot
         q = m * (a_r + self.kp * e + self.kd * e_dot) + 0.5 * dm * v_r * v_r + c_rate * v_r
         u = q / (2.0 + dpsi)
@@ -187,8 +191,15 @@ class BatchRollout:
         return tl, np.where(state.latched.numpy() != 0, state.phidot_latch_rad_s.numpy(), 1.0 + short)
 
 
-def optimize_open_loop(geometry, v_latch_rad_s: float = 0.02, friction_nms: float = NOMINAL_FRICTION_NMS,
-                       start_nm=None, horizon_s: float = 10.5, maxiter: int = 100, fd_step_nm: float = 1e-8) -> dict:
+def optimize_open_loop(
+    geometry,
+    v_latch_rad_s: float = 0.02,
+    friction_nms: float = NOMINAL_FRICTION_NMS,
+    start_nm=None,
+    horizon_s: float = 10.5,
+    maxiter: int = 100,
+    fd_step_nm: float = 1e-8,
+) -> dict:
     """Piecewise-constant torques u_k in [0, u_max] on the control grid up to `horizon_s` that latch
     the nominal section at t_d at `v_latch_rad_s`, with the least sum of u_k^2 (SLSQP; the latch
     time and velocity are equality constraints with forward-difference gradients from one batched
@@ -207,7 +218,7 @@ def optimize_open_loop(geometry, v_latch_rad_s: float = 0.02, friction_nms: floa
         start_nm = tracking_schedule(g, friction_nms, steps)
     x0 = np.zeros(steps)  # scaled to [0, 1]
     first = np.asarray(start_nm, dtype=np.float64)[:steps]
-    x0[:first.size] = np.clip(first, 0.0, g.u_max_nm) / g.u_max_nm
+    x0[: first.size] = np.clip(first, 0.0, g.u_max_nm) / g.u_max_nm
     h = fd_step_nm / g.u_max_nm
     cache = {}
 
@@ -216,35 +227,54 @@ def optimize_open_loop(geometry, v_latch_rad_s: float = 0.02, friction_nms: floa
         if key not in cache:
             tl, vl = roll(np.vstack([x, x + h * np.eye(x.size)]) * g.u_max_nm)
             cache.clear()
-            cache[key] = (np.array([tl[0] - g.deploy_time_s, vl[0] / v_latch_rad_s - 1.0]),
-                          np.vstack([(tl[1:] - tl[0]) / h, (vl[1:] - vl[0]) / h / v_latch_rad_s]))
+            cache[key] = (
+                np.array([tl[0] - g.deploy_time_s, vl[0] / v_latch_rad_s - 1.0]),
+                np.vstack([(tl[1:] - tl[0]) / h, (vl[1:] - vl[0]) / h / v_latch_rad_s]),
+            )
         return cache[key]
 
     t0 = time.time()
-    res = minimize(lambda x: float(x @ x) / steps, x0, jac=lambda x: 2.0 * x / steps, method="SLSQP",
-                   bounds=[(0.0, 1.0)] * steps,
-                   constraints=[{"type": "eq", "fun": lambda x: latch(x)[0], "jac": lambda x: latch(x)[1]}],
-                   options={"maxiter": maxiter, "ftol": 1e-12})
+    res = minimize(
+        lambda x: float(x @ x) / steps,
+        x0,
+        jac=lambda x: 2.0 * x / steps,
+        method="SLSQP",
+        bounds=[(0.0, 1.0)] * steps,
+        constraints=[{"type": "eq", "fun": lambda x: latch(x)[0], "jac": lambda x: latch(x)[1]}],
+        options={"maxiter": maxiter, "ftol": 1e-12},
+    )
     tl, vl = roll(res.x[None, :] * g.u_max_nm)
-    return {"torque_nm": res.x * g.u_max_nm, "t_latch_s": float(tl[0]), "latch_velocity_rad_s": float(vl[0]),
-            "target_latch_velocity_rad_s": v_latch_rad_s, "friction_nms": friction_nms,
-            "iterations": int(res.nit), "success": bool(res.success), "message": str(res.message),
-            "seconds": time.time() - t0}
+    return {
+        "torque_nm": res.x * g.u_max_nm,
+        "t_latch_s": float(tl[0]),
+        "latch_velocity_rad_s": float(vl[0]),
+        "target_latch_velocity_rad_s": v_latch_rad_s,
+        "friction_nms": friction_nms,
+        "iterations": int(res.nit),
+        "success": bool(res.success),
+        "message": str(res.message),
+        "seconds": time.time() - t0,
+    }
 
 
-def lowest_latch_velocity(geometry, targets=(0.02, 0.01, 0.005, 0.002, 0.001, 5e-4, 2e-4, 1e-4),
-                          time_tol_s: float = 1e-4, log=print, **kwargs) -> list[dict]:
+def lowest_latch_velocity(
+    geometry, targets=(0.02, 0.01, 0.005, 0.002, 0.001, 5e-4, 2e-4, 1e-4), time_tol_s: float = 1e-4, log=print, **kwargs
+) -> list[dict]:
     """`optimize_open_loop` for ever lower target velocities, each from the last one's torques;
     the results that latch within `time_tol_s` of t_d at their target (to 1 %)."""
     out, start = [], kwargs.pop("start_nm", None)
     for v in targets:
         r = optimize_open_loop(geometry, v, start_nm=start, **kwargs)
-        r["met"] = (abs(r["t_latch_s"] - geometry.deploy_time_s) <= time_tol_s
-                    and abs(r["latch_velocity_rad_s"] / v - 1.0) <= 0.01)
+        r["met"] = (
+            abs(r["t_latch_s"] - geometry.deploy_time_s) <= time_tol_s
+            and abs(r["latch_velocity_rad_s"] / v - 1.0) <= 0.01
+        )
         if log:
-            log(f"target {v:g} rad/s: latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s, "
+            log(
+                f"target {v:g} rad/s: latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s, "
                 f"rms torque {np.sqrt(np.mean(r['torque_nm'] ** 2)):.3e} N m ({r['iterations']} SLSQP iterations, "
-                f"{r['seconds']:.0f} s{'' if r['met'] else '; not met'})")
+                f"{r['seconds']:.0f} s{'' if r['met'] else '; not met'})"
+            )
         out.append(r)
         if r["met"]:
             start = r["torque_nm"]
@@ -268,7 +298,7 @@ def tracking_schedule(geometry, friction_nms: float, steps: int) -> np.ndarray:
     record.reset = ctrl.reset
     evaluate_draws(record, load_case(3), Mismatch(), draws=1, seed=0, geometry=geometry)
     out = np.zeros(steps)
-    out[:min(steps, len(torques))] = torques[:steps]
+    out[: min(steps, len(torques))] = torques[:steps]
     return out
 
 
@@ -290,15 +320,22 @@ def write_schedule(path, torque_nm, control_dt_s: float) -> None:
 
 
 def _body(argv):
-    p = argparse.ArgumentParser(prog="python3 -m train.baselines", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("optimize", "sweep"),
-                   help="optimize: one schedule at --v-latch; sweep: ever lower latch velocities")
+    p = argparse.ArgumentParser(
+        prog="python3 -m train.baselines", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "command",
+        choices=("optimize", "sweep"),
+        help="optimize: one schedule at --v-latch; sweep: ever lower latch velocities",
+    )
     p.add_argument("--out", default=str(OPEN_LOOP_FILE), help="optimize: the schedule's CSV (t_s,torque_nm)")
     p.add_argument("--v-latch", type=float, default=0.02, help="optimize: the latch velocity [rad/s] at t_d")
     p.add_argument("--maxiter", type=int, default=100)
-    p.add_argument("--start", default=None, help="optimize: the first guess, a t_s,torque_nm CSV "
-                   "(default: the nominal tracking controller's torques)")
+    p.add_argument(
+        "--start",
+        default=None,
+        help="optimize: the first guess, a t_s,torque_nm CSV (default: the nominal tracking controller's torques)",
+    )
     p.add_argument("--json", default=None, help="sweep: write the results (without the schedules) as JSON")
     args = p.parse_args(argv)
     if args.maxiter < 1:
@@ -322,11 +359,14 @@ def _body(argv):
                 json.dump([{k: v for k, v in r.items() if k != "torque_nm"} for r in results], f, indent=1)
         return
     r = optimize_open_loop(g, args.v_latch, maxiter=args.maxiter, start_nm=start)
-    print(f"latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s ({r['iterations']} SLSQP "
-          f"iterations, {r['seconds']:.0f} s; {r['message']})")
+    print(
+        f"latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s ({r['iterations']} SLSQP "
+        f"iterations, {r['seconds']:.0f} s; {r['message']})"
+    )
     if abs(r["t_latch_s"] - g.deploy_time_s) > 1e-3 or abs(r["latch_velocity_rad_s"] / args.v_latch - 1) > 0.01:
-        raise UsageError(f"the optimizer did not meet t_latch = {g.deploy_time_s} s at {args.v_latch} rad/s; "
-                         f"nothing written")
+        raise UsageError(
+            f"the optimizer did not meet t_latch = {g.deploy_time_s} s at {args.v_latch} rad/s; nothing written"
+        )
     write_schedule(args.out, r["torque_nm"], g.control_dt_s)
     print(f"wrote {args.out}")
 

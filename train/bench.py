@@ -41,8 +41,11 @@ def torch_section_step(phi, phidot, latched, torque, friction, g, substeps):
         w, w1, w2 = 2 * a * s, a * c, -0.5 * a * s
         g2 = k_diag + a * a * c * c
         d = torch.sqrt(w * w + h * h)
-        m = (2 * mh / 3) * (0.5 * a * a + 1.5 * w1 * w1) + mv * w1 * w1 + (md / 3) * (
-            2 * w1 * w1 + w * w * w1 * w1 / (8 * g2))
+        m = (
+            (2 * mh / 3) * (0.5 * a * a + 1.5 * w1 * w1)
+            + mv * w1 * w1
+            + (md / 3) * (2 * w1 * w1 + w * w * w1 * w1 / (8 * g2))
+        )
         q1 = (2 * w * w1**3 + 2 * w * w * w1 * w2) / g2 + w**3 * w1**3 / (2 * g2 * g2)
         dm = 2 * mh * w1 * w2 + 2 * mv * w1 * w2 + (md / 3) * (4 * w1 * w2 + q1 / 8)
         dpsi = w * w1 / (d * torch.sqrt(g2))
@@ -135,8 +138,9 @@ def bench_torch_section(n, device, steps, repeats, geometry):
             _sync(device)
             t0 = time.perf_counter()
             for _ in range(steps):
-                phi, phidot, latched = torch_section_step(phi, phidot, latched, torque, friction,
-                                                          geometry, geometry.substeps)
+                phi, phidot, latched = torch_section_step(
+                    phi, phidot, latched, torque, friction, geometry, geometry.substeps
+                )
             _sync(device)
             times.append(time.perf_counter() - t0)
     return n * steps / statistics.median(times[1:]), int(latched.sum())
@@ -154,8 +158,10 @@ class ZeroCostEnv:
         self.num_envs, self.device, self.cfg = num_envs, torch.device(device), {}
         self.max_episode_length = max_episode_length
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=device)
-        self._obs = TensorDict({"policy": torch.zeros(num_envs, 2, device=device),
-                                "critic": torch.zeros(num_envs, 3, device=device)}, batch_size=[num_envs])
+        self._obs = TensorDict(
+            {"policy": torch.zeros(num_envs, 2, device=device), "critic": torch.zeros(num_envs, 3, device=device)},
+            batch_size=[num_envs],
+        )
         self._zeros = torch.zeros(num_envs, device=device)
         self._extras = {"time_outs": torch.zeros(num_envs, dtype=torch.bool, device=device)}
 
@@ -177,8 +183,7 @@ def bench_training(n, device, iterations, env_kind="section"):
 
     torch.manual_seed(0)
     case = load_case(3)
-    env = (SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section"
-           else ZeroCostEnv(n, device))
+    env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section" else ZeroCostEnv(n, device)
     cfg = rsl_rl_config(case, load_train_settings(), None)
     import contextlib
     import io
@@ -207,10 +212,15 @@ MAX_ITERATIONS = 10_000
 
 
 def _parse(argv):
-    p = argparse.ArgumentParser(prog="truss-bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--structure", choices=("section", "ring", "training"), default="section",
-                   help="section kernel, ring kernel, or end-to-end PPO training throughput")
+    p = argparse.ArgumentParser(
+        prog="truss-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--structure",
+        choices=("section", "ring", "training"),
+        default="section",
+        help="section kernel, ring kernel, or end-to-end PPO training throughput",
+    )
     p.add_argument("--iterations", default="10", help="training: timed PPO iterations")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--sizes", default=None, help="comma-separated env (or ring) counts")
@@ -242,27 +252,35 @@ def _body(argv):
     args.sections = _whole(args.sections, "--sections", 3, 256)
     sizes = parse_int_list(args.sizes, "--sizes", 1, MAX_ENVS) if args.sizes else None
     if sizes and args.structure == "ring" and max(sizes) * args.sections > MAX_ENVS:
-        raise UsageError(f"--sizes {max(sizes)} rings of {args.sections} sections exceed {MAX_ENVS} sections "
-                         f"(the state one GPU is asked to hold here)")
+        raise UsageError(
+            f"--sizes {max(sizes)} rings of {args.sections} sections exceed {MAX_ENVS} sections "
+            f"(the state one GPU is asked to hold here)"
+        )
     if args.json:
         check_writable(args.json, "--json")
     from kernels.geometry import load_section
 
     geometry = load_section()
     rows = []
-    header = f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, median of {args.repeats}"
+    header = (
+        f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, "
+        f"median of {args.repeats}"
+    )
     if args.structure == "training":
         for n in sizes or [4096, 65536]:
             real = bench_training(n, device, args.iterations, "section")
             zero = bench_training(n, device, args.iterations, "zero")
-            rows.append({"envs": n, "section_env_steps_per_s": real, "zero_cost_env_steps_per_s": zero,
-                         "fraction": real / zero})
+            rows.append(
+                {"envs": n, "section_env_steps_per_s": real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero}
+            )
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
         print(f"{'envs':>10} {'section env steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
         for r in rows:
-            print(f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "
-                  f"{r['fraction']:>9.2f}")
+            print(
+                f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "
+                f"{r['fraction']:>9.2f}"
+            )
     elif args.structure == "ring":
         from train.bench_ring import bench_ring
 
@@ -288,8 +306,10 @@ def _body(argv):
         print(f"{'envs':>10} {'warp env-steps/s':>17} {'torch env-steps/s':>18} {'ratio':>7} {'latched':>8}")
         for r in rows:
             t = r.get("torch_env_steps_per_s", math.nan)
-            print(f"{r['envs']:>10} {r['warp_env_steps_per_s']:>17.3e} {t:>18.3e} "
-                  f"{r.get('ratio', math.nan):>7.1f} {r['latched']:>8}")
+            print(
+                f"{r['envs']:>10} {r['warp_env_steps_per_s']:>17.3e} {t:>18.3e} "
+                f"{r.get('ratio', math.nan):>7.1f} {r['latched']:>8}"
+            )
     if args.json:
         with atomic_write(args.json) as f:
             json.dump({"header": header, "rows": rows}, f, indent=1)

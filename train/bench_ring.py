@@ -15,8 +15,15 @@ import numpy as np
 import warp as wp
 
 
-def bench_ring(num_rings: int, sections: int, device: str = "cpu", steps: int = 10,
-               dtype=wp.float32, repeats: int = 5, substeps: int | None = None) -> float:
+def bench_ring(
+    num_rings: int,
+    sections: int,
+    device: str = "cpu",
+    steps: int = 10,
+    dtype=wp.float32,
+    repeats: int = 5,
+    substeps: int | None = None,
+) -> float:
     from kernels import ring
     from kernels.geometry import load_section
 

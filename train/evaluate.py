@@ -22,11 +22,18 @@ import sys
 from pathlib import Path
 
 from kernels.configfile import ConfigError
-
 from train import robustness
-from train.cli import (UsageError, atomic_write, check_device, check_distinct, check_output_dir, check_writable,
-                       parse_float_list, read_json, run_main)
-
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_device,
+    check_distinct,
+    check_output_dir,
+    check_writable,
+    parse_float_list,
+    read_json,
+    run_main,
+)
 
 # what a section policy may observe, in order (policy.json's "inputs")
 SECTION_INPUTS = (["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"])
@@ -36,8 +43,10 @@ PROGRAM_SUFFIX = ".pt2"
 
 def check_section_inputs(meta: dict, flag: str) -> None:
     if meta.get("inputs") not in SECTION_INPUTS:
-        raise UsageError(f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
-                         f"section policy, got {meta.get('inputs')!r}")
+        raise UsageError(
+            f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
+            f"section policy, got {meta.get('inputs')!r}"
+        )
 
 
 def read_policy_json(policy_path: str | Path, flag: str = "--policy") -> tuple[Path, dict]:
@@ -47,8 +56,9 @@ def read_policy_json(policy_path: str | Path, flag: str = "--policy") -> tuple[P
         raise UsageError(f"{flag}: no policy.json beside {policy_path} (it lists the policy's inputs)")
     meta = read_json(meta_path, "policy.json")
     if not isinstance(meta, dict):
-        raise UsageError(f"{meta_path}: policy.json must be a JSON object (inputs, case, ...), got a "
-                         f"{type(meta).__name__}")
+        raise UsageError(
+            f"{meta_path}: policy.json must be a JSON object (inputs, case, ...), got a {type(meta).__name__}"
+        )
     inputs = meta.get("inputs")
     if not (isinstance(inputs, list) and inputs and all(isinstance(v, str) for v in inputs)):
         raise UsageError(f"{meta_path}: policy.json inputs must be a list of input names, got {inputs!r}")
@@ -56,8 +66,9 @@ def read_policy_json(policy_path: str | Path, flag: str = "--policy") -> tuple[P
     from envs.cases import CASE_NUMBERS
 
     if isinstance(case, bool) or case not in CASE_NUMBERS:
-        raise UsageError(f"{meta_path}: policy.json case must be one of {', '.join(map(str, CASE_NUMBERS))}, "
-                         f"got {case!r}")
+        raise UsageError(
+            f"{meta_path}: policy.json case must be one of {', '.join(map(str, CASE_NUMBERS))}, got {case!r}"
+        )
     if not isinstance(meta.get("paper_form", False), bool):
         raise UsageError(f"{meta_path}: policy.json paper_form must be true or false, got {meta['paper_form']!r}")
     if not isinstance(meta.get("case_file"), (str, type(None))):
@@ -88,8 +99,10 @@ def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
         with quiet_torch():
             module = torch.jit.load(str(path), map_location=device)
     except Exception as err:  # noqa: BLE001
-        raise UsageError(f"{flag}: not a TorchScript file: {path} ({_first_line(err)}; an exported policy is "
-                         f"RUNDIR/exported/policy.pt2 or policy.pt)") from None
+        raise UsageError(
+            f"{flag}: not a TorchScript file: {path} ({_first_line(err)}; an exported policy is "
+            f"RUNDIR/exported/policy.pt2 or policy.pt)"
+        ) from None
     module.eval()
     return module
 
@@ -130,8 +143,9 @@ def probe_policy(module, num_inputs: int, num_outputs: int, path, flag: str = "-
         with torch.no_grad():
             y = module(x.to(device))
     except Exception as err:  # noqa: BLE001
-        raise UsageError(f"{flag}: {path} does not take the {num_inputs} inputs policy.json lists "
-                         f"({_first_line(err)})") from None
+        raise UsageError(
+            f"{flag}: {path} does not take the {num_inputs} inputs policy.json lists ({_first_line(err)})"
+        ) from None
     if not isinstance(y, torch.Tensor) or tuple(y.shape) != (2, num_outputs):
         shape = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
         raise UsageError(f"{flag}: {path} gives output {shape} for 2 observations, expected (2, {num_outputs})")
@@ -151,10 +165,14 @@ def file_sha256(path) -> str:
 
 
 def _parse(argv):
-    p = argparse.ArgumentParser(prog="truss-eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", default=None,
-                   help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it")
+    p = argparse.ArgumentParser(
+        prog="truss-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--policy",
+        default=None,
+        help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it",
+    )
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--sections", default="24", help="ring: number of sections")
     p.add_argument("--friction-nms", default="0.0005,0.001,0.0015", help="comma-separated frictions [N m s]")
@@ -164,14 +182,30 @@ def _parse(argv):
     p.add_argument("--mcap", default=None, help="log the evaluated rollouts to this MCAP file")
     p.add_argument("--mcap-envs", default="0", help="indices of the evaluated envs (frictions) to log")
     p.add_argument("--ring-policy", default=None, help="ring: a ring-trained policy to compare")
-    p.add_argument("--rings-per-friction", type=int, default=1,
-                   help="ring: rings per friction in an ensemble of randomized rings (default 1)")
-    p.add_argument("--hinge-scatter", type=float, default=0.0,
-                   help="ring: each hinge's friction times a factor uniform in 1 +- S (default 0)")
-    p.add_argument("--capstan-mu-scale", default="1,1", metavar="LOW,HIGH",
-                   help="ring: each ring's real mu_p, uniform in [LOW, HIGH] times the design's (default 1,1)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the random rings (ring ensemble) or of the mismatch draws (default 0)")
+    p.add_argument(
+        "--rings-per-friction",
+        type=int,
+        default=1,
+        help="ring: rings per friction in an ensemble of randomized rings (default 1)",
+    )
+    p.add_argument(
+        "--hinge-scatter",
+        type=float,
+        default=0.0,
+        help="ring: each hinge's friction times a factor uniform in 1 +- S (default 0)",
+    )
+    p.add_argument(
+        "--capstan-mu-scale",
+        default="1,1",
+        metavar="LOW,HIGH",
+        help="ring: each ring's real mu_p, uniform in [LOW, HIGH] times the design's (default 1,1)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the random rings (ring ensemble) or of the mismatch draws (default 0)",
+    )
     robustness.add_arguments(p)
     return p.parse_args(argv)
 
@@ -209,8 +243,12 @@ def _body(argv):
     if args.mcap:
         from train.mcap_log import parse_env_ids
 
-        mcap_envs = parse_env_ids(args.mcap_envs, len(frictions), "--mcap-envs",
-                                   what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}")
+        mcap_envs = parse_env_ids(
+            args.mcap_envs,
+            len(frictions),
+            "--mcap-envs",
+            what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
+        )
     if args.structure == "ring":
         from train.evaluate_ring import main_ring
 
@@ -239,8 +277,11 @@ def _body(argv):
         case = load_case_file(case_file, paper_form=paper_form)
     else:
         if case_file:
-            print(f"note: the policy's case file {case_file} is not here; episode returns use case "
-                  f"{meta.get('case', 3)}'s reward", file=sys.stderr)
+            print(
+                f"note: the policy's case file {case_file} is not here; episode returns use case "
+                f"{meta.get('case', 3)}'s reward",
+                file=sys.stderr,
+            )
         case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
     # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
     # may have added time to a case that does not)
@@ -250,31 +291,63 @@ def _body(argv):
         from envs.section_env import warp_device
         from train.mcap_log import SectionLogger
 
-        logger = SectionLogger(args.mcap, load_section(), mcap_envs, frictions,
-                               {"command": "truss-eval", "case_number": case.number, "paper_form": case.paper_form,
-                                "seed": 0, "case": {k: v for k, v in case.raw.items()},
-                                "policy": {"path": str(args.policy), "sha256": file_sha256(args.policy),
-                                           "policy.json": json.dumps(meta)}},
-                               sim_dtype="float32", sim_device=warp_device(args.device))
+        logger = SectionLogger(
+            args.mcap,
+            load_section(),
+            mcap_envs,
+            frictions,
+            {
+                "command": "truss-eval",
+                "case_number": case.number,
+                "paper_form": case.paper_form,
+                "seed": 0,
+                "case": {k: v for k, v in case.raw.items()},
+                "policy": {
+                    "path": str(args.policy),
+                    "sha256": file_sha256(args.policy),
+                    "policy.json": json.dumps(meta),
+                },
+            },
+            sim_dtype="float32",
+            sim_device=warp_device(args.device),
+        )
     from train.rollout import removed_on_error
 
     with removed_on_error(args.mcap):
         try:
-            deployments = evaluate(lambda obs: policy(obs), case, frictions, device=args.device,
-                                   on_step=logger.on_eval_step if logger else None)
+            deployments = evaluate(
+                lambda obs: policy(obs),
+                case,
+                frictions,
+                device=args.device,
+                on_step=logger.on_eval_step if logger else None,
+            )
         finally:
             if logger:
                 logger.close()
     print(f"policy {args.policy} (case {case.number}{', paper form' if case.paper_form else ''})")
-    print(f"{'friction N m s':>15} {'latch s':>8} {'v_latch rad/s':>14} {'peak torque N m':>16} "
-          f"{'energy J':>10} {'success':>8}")
+    print(
+        f"{'friction N m s':>15} {'latch s':>8} {'v_latch rad/s':>14} {'peak torque N m':>16} "
+        f"{'energy J':>10} {'success':>8}"
+    )
     for d in deployments:
-        print(f"{d.friction_nms:>15.5f} {d.t_latch_s:>8.3f} {d.latch_velocity_rad_s:>14.4f} "
-              f"{d.peak_torque_nm:>16.3e} {d.control_energy_j:>10.3e} {'yes' if d.success else 'no':>8}")
+        print(
+            f"{d.friction_nms:>15.5f} {d.t_latch_s:>8.3f} {d.latch_velocity_rad_s:>14.4f} "
+            f"{d.peak_torque_nm:>16.3e} {d.control_energy_j:>10.3e} {'yes' if d.success else 'no':>8}"
+        )
     if args.json:
         with atomic_write(args.json) as f:
-            json.dump({"policy": str(args.policy), "policy_sha256": file_sha256(args.policy), "case": case.number,
-                       "deployments": [d.summary() for d in deployments]}, f, indent=1, default=float)
+            json.dump(
+                {
+                    "policy": str(args.policy),
+                    "policy_sha256": file_sha256(args.policy),
+                    "case": case.number,
+                    "deployments": [d.summary() for d in deployments],
+                },
+                f,
+                indent=1,
+                default=float,
+            )
     if args.plots:
         from train.plots import plot_section_deployments, plot_training_history
 

@@ -67,7 +67,7 @@ def section_controller(module, meta: dict, geometry, params):
     u_max = float(meta["u_max_nm"])
 
     def control(obs, t_s):
-        pairs = obs["policy"][:, :2 * n].reshape(-1, n, 2)
+        pairs = obs["policy"][:, : 2 * n].reshape(-1, n, 2)
         feats, f_j, _ = ring_features(pairs[..., 0], pairs[..., 1], groups, factors, geometry.phi_latch_rad)
         x = feats[..., :2]
         if uses_time:
@@ -108,28 +108,49 @@ class RingDeployment:
     def figures(self) -> dict:
         """The ring's figures: deployment time (last latch), spreads and the worst section."""
         lat = self.latched
-        out = {"friction_nms": self.friction_nms, "sections": int(lat.size), "sections_latched": int(lat.sum()),
-               "latched": bool(lat.all()), "t_latch_s": math.nan, "first_latch_s": math.nan,
-               "latch_time_spread_s": math.nan, "latch_velocity_rad_s": math.nan, "worst_section": None,
-               "mean_latch_velocity_rad_s": math.nan, "latch_velocity_spread_rad_s": math.nan,
-               "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
-               "motor_work_j": self.motor_work_j, "episode_return": self.episode_return, "success": self.success}
+        out = {
+            "friction_nms": self.friction_nms,
+            "sections": int(lat.size),
+            "sections_latched": int(lat.sum()),
+            "latched": bool(lat.all()),
+            "t_latch_s": math.nan,
+            "first_latch_s": math.nan,
+            "latch_time_spread_s": math.nan,
+            "latch_velocity_rad_s": math.nan,
+            "worst_section": None,
+            "mean_latch_velocity_rad_s": math.nan,
+            "latch_velocity_spread_rad_s": math.nan,
+            "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
+            "motor_work_j": self.motor_work_j,
+            "episode_return": self.episode_return,
+            "success": self.success,
+        }
         if lat.any():
             t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
             worst = int(np.flatnonzero(lat)[np.argmax(v)])
-            out.update(t_latch_s=float(t.max()), first_latch_s=float(t.min()), latch_time_spread_s=float(np.ptp(t)),
-                       latch_velocity_rad_s=float(v.max()), worst_section=worst,
-                       mean_latch_velocity_rad_s=float(v.mean()),
-                       latch_velocity_spread_rad_s=float(np.ptp(v)))
+            out.update(
+                t_latch_s=float(t.max()),
+                first_latch_s=float(t.min()),
+                latch_time_spread_s=float(np.ptp(t)),
+                latch_velocity_rad_s=float(v.max()),
+                worst_section=worst,
+                mean_latch_velocity_rad_s=float(v.mean()),
+                latch_velocity_spread_rad_s=float(np.ptp(v)),
+            )
         return out
 
     def summary(self) -> dict:
         """figures() and the per-section record (None where a section did not latch)."""
         col = lambda a: [None if not math.isfinite(x) else float(x) for x in a]  # noqa: E731
-        return {**self.figures(), "per_section": {
-            "t_latch_s": col(self.t_latch_s), "latch_velocity_rad_s": col(self.latch_velocity_rad_s),
-            "latch_group": [int(g) for g in self.latch_group],
-            "final_phi_rad": [float(x) for x in self.phi_rad[-1]]}}
+        return {
+            **self.figures(),
+            "per_section": {
+                "t_latch_s": col(self.t_latch_s),
+                "latch_velocity_rad_s": col(self.latch_velocity_rad_s),
+                "latch_group": [int(g) for g in self.latch_group],
+                "final_phi_rad": [float(x) for x in self.phi_rad[-1]],
+            },
+        }
 
 
 UNLATCHED_SCORE = 1000.0
@@ -152,9 +173,19 @@ def ring_score(d: RingDeployment, cost: int, deploy_time_s: float) -> float:
     return float(np.max(np.where(timing > 1.0, timing, v / (v + 1.0))))
 
 
-def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, device: str = "cpu",
-                  phi0_rad=None, on_state=None, hinge_friction_nms=None, nominal_tension_n=None,
-                  capstan_mu=None) -> list[RingDeployment]:
+def evaluate_ring(
+    controller,
+    case,
+    frictions_nms,
+    geometry=None,
+    params=None,
+    device: str = "cpu",
+    phi0_rad=None,
+    on_state=None,
+    hinge_friction_nms=None,
+    nominal_tension_n=None,
+    capstan_mu=None,
+) -> list[RingDeployment]:
     """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
     reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
     hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
@@ -167,10 +198,18 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
     from kernels import ring
 
     frictions = [float(c) for c in frictions_nms]
-    env = RingDeployEnv(case, len(frictions), device=device, geometry=geometry, params=params,
-                        friction_nms=frictions if hinge_friction_nms is None else np.asarray(hinge_friction_nms),
-                        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
-                        auto_reset=False, nominal_tension_n=nominal_tension_n, capstan_mu=capstan_mu)
+    env = RingDeployEnv(
+        case,
+        len(frictions),
+        device=device,
+        geometry=geometry,
+        params=params,
+        friction_nms=frictions if hinge_friction_nms is None else np.asarray(hinge_friction_nms),
+        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+        auto_reset=False,
+        nominal_tension_n=nominal_tension_n,
+        capstan_mu=capstan_mu,
+    )
     g, r, n, steps = env.geometry, env.num_envs, env.num_sections, env.max_episode_length
     phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
     command, tension = np.empty((steps, r, env.num_actions)), np.empty((steps, r, n))
@@ -197,9 +236,19 @@ def evaluate_ring(controller, case, frictions_nms, geometry=None, params=None, d
     t = np.arange(steps + 1) * env.dt
     out = []
     for i, c in enumerate(frictions):
-        d = RingDeployment(c, t_latch[i], v_latch[i], group[i].copy(), float(reward[:, i].sum()), t,
-                           phi[:, i].copy(), phidot[:, i].copy(), command[:, i].copy(), tension[:, i].copy(),
-                           motor_work_j=float(work[i]))
+        d = RingDeployment(
+            c,
+            t_latch[i],
+            v_latch[i],
+            group[i].copy(),
+            float(reward[:, i].sum()),
+            t,
+            phi[:, i].copy(),
+            phidot[:, i].copy(),
+            command[:, i].copy(),
+            tension[:, i].copy(),
+            motor_work_j=float(work[i]),
+        )
         d.success = ring_score(d, case.cost, g.deploy_time_s) <= 1.0
         out.append(d)
     return out
@@ -216,13 +265,19 @@ def ensemble_figures(deployments: list[RingDeployment], cost: int, deploy_time_s
         values = [f[key] for f in figs if math.isfinite(f[key])]
         return float(reduce(values)) if values else math.nan
 
-    return {"rings": len(figs), "success_share": float(np.mean([f["success"] for f in figs])),
-            "all_latched_share": float(np.mean([f["latched"] for f in figs])),
-            "worst_latch_velocity_rad_s": over_rings("latch_velocity_rad_s", max),
-            "first_latch_s": over_rings("first_latch_s", min), "last_latch_s": over_rings("t_latch_s", max),
-            "max_spread_s": over_rings("latch_time_spread_s", max), "peak_tension_n": over_rings("peak_tension_n", max),
-            "mean_motor_work_j": float(np.mean([f["motor_work_j"] for f in figs])),
-            "score": float(np.mean(scores)), "median_score": float(np.median(scores))}
+    return {
+        "rings": len(figs),
+        "success_share": float(np.mean([f["success"] for f in figs])),
+        "all_latched_share": float(np.mean([f["latched"] for f in figs])),
+        "worst_latch_velocity_rad_s": over_rings("latch_velocity_rad_s", max),
+        "first_latch_s": over_rings("first_latch_s", min),
+        "last_latch_s": over_rings("t_latch_s", max),
+        "max_spread_s": over_rings("latch_time_spread_s", max),
+        "peak_tension_n": over_rings("peak_tension_n", max),
+        "mean_motor_work_j": float(np.mean([f["motor_work_j"] for f in figs])),
+        "score": float(np.mean(scores)),
+        "median_score": float(np.median(scores)),
+    }
 
 
 def evaluation_ensemble(args, frictions, params):
@@ -237,28 +292,42 @@ def evaluation_ensemble(args, frictions, params):
     try:
         randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
     except ConfigError as err:
-        raise UsageError(str(err).replace("rings.hinge_scatter", "--hinge-scatter").replace(
-            "rings.capstan_mu_scale", "--capstan-mu-scale").replace("rings.friction_nms", "--friction-nms")) from None
+        raise UsageError(
+            str(err)
+            .replace("rings.hinge_scatter", "--hinge-scatter")
+            .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
+            .replace("rings.friction_nms", "--friction-nms")
+        ) from None
     from kernels import section
     from kernels.geometry import load_section
 
-    section.check_friction(randomization.highest_friction_nms, load_section(),
-                           "--friction-nms times 1 + --hinge-scatter", substeps=params.substeps)
+    section.check_friction(
+        randomization.highest_friction_nms,
+        load_section(),
+        "--friction-nms times 1 + --hinge-scatter",
+        substeps=params.substeps,
+    )
     return ensemble_rings(randomization, frictions, k, params, args.seed)
 
 
 def ensemble_table(label: str, deployments: list[RingDeployment], cost: int, deploy_time_s: float) -> dict:
     """Print and return the ensemble's figures per friction and over all its rings."""
-    rows = {f"{c:g}": ensemble_figures([d for d in deployments if d.friction_nms == c], cost, deploy_time_s)
-            for c in dict.fromkeys(d.friction_nms for d in deployments)}
+    rows = {
+        f"{c:g}": ensemble_figures([d for d in deployments if d.friction_nms == c], cost, deploy_time_s)
+        for c in dict.fromkeys(d.friction_nms for d in deployments)
+    }
     rows["all"] = ensemble_figures(deployments, cost, deploy_time_s)
     print(f"{label}: every section within t_d +- 0.5 s at <= 0.1 rad/s ('ok'), over each friction's rings")
-    print(f"{'friction N m s':>15} {'rings':>6} {'ok %':>6} {'latched %':>9} {'worst v':>9} {'first s':>8} "
-          f"{'last s':>8} {'spread s':>9} {'peak T N':>9} {'energy J':>9}")
+    print(
+        f"{'friction N m s':>15} {'rings':>6} {'ok %':>6} {'latched %':>9} {'worst v':>9} {'first s':>8} "
+        f"{'last s':>8} {'spread s':>9} {'peak T N':>9} {'energy J':>9}"
+    )
     for name, f in rows.items():
-        print(f"{name:>15} {f['rings']:>6} {100 * f['success_share']:>6.1f} {100 * f['all_latched_share']:>9.1f} "
-              f"{f['worst_latch_velocity_rad_s']:>9.3f} {f['first_latch_s']:>8.2f} {f['last_latch_s']:>8.2f} "
-              f"{f['max_spread_s']:>9.2f} {f['peak_tension_n']:>9.3f} {f['mean_motor_work_j']:>9.4f}")
+        print(
+            f"{name:>15} {f['rings']:>6} {100 * f['success_share']:>6.1f} {100 * f['all_latched_share']:>9.1f} "
+            f"{f['worst_latch_velocity_rad_s']:>9.3f} {f['first_latch_s']:>8.2f} {f['last_latch_s']:>8.2f} "
+            f"{f['max_spread_s']:>9.2f} {f['peak_tension_n']:>9.3f} {f['mean_motor_work_j']:>9.4f}"
+        )
     return rows
 
 
@@ -274,8 +343,9 @@ def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     labels = list(results)
     rows = len(next(iter(results.values())))
-    fig, axes = plt.subplots(rows, len(labels), figsize=(7 * len(labels), 3.6 * rows), squeeze=False,
-                             sharex=True, sharey=True)
+    fig, axes = plt.subplots(
+        rows, len(labels), figsize=(7 * len(labels), 3.6 * rows), squeeze=False, sharex=True, sharey=True
+    )
     for col, label in enumerate(labels):
         for row, d in enumerate(results[label]):
             ax = axes[row, col]
@@ -287,10 +357,15 @@ def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
                     ax.plot(d.t_latch_s[k], 180.0, "o", color=colors[k], ms=3)
             ax.axvline(deploy_time_s, color="k", lw=0.8, ls="--")
             f = d.figures()
-            worst = (f"worst v {f['latch_velocity_rad_s']:.3f} rad/s (section {f['worst_section']}), "
-                     f"spread {f['latch_time_spread_s']:.2f} s" if f["worst_section"] is not None else "no latch")
-            ax.set_title(f"{label}, c = {d.friction_nms:g} N m s: {f['sections_latched']}/{n} latched, {worst}",
-                         fontsize=8)
+            worst = (
+                f"worst v {f['latch_velocity_rad_s']:.3f} rad/s (section {f['worst_section']}), "
+                f"spread {f['latch_time_spread_s']:.2f} s"
+                if f["worst_section"] is not None
+                else "no latch"
+            )
+            ax.set_title(
+                f"{label}, c = {d.friction_nms:g} N m s: {f['sections_latched']}/{n} latched, {worst}", fontsize=8
+            )
             ax.set_ylabel("phi_k [deg]")
             ax.grid(alpha=0.3)
         axes[-1, col].set_xlabel("t [s] (colour: section 0 dark .. N-1 light)")
@@ -323,7 +398,6 @@ def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
 # --- the command -------------------------------------------------------------------------------
 def _ring_params(sections):
     from kernels.ring import load_ring
-
     from train.rollout import MAX_SECTIONS
 
     if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
@@ -347,11 +421,14 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
         try:
             motors = motors_of_layout(layout)
         except ConfigError:
-            raise UsageError(f"{flag}: unknown motor layout {layout!r} in policy.json "
-                             f"(known: one, two or a number of motors)") from None
+            raise UsageError(
+                f"{flag}: unknown motor layout {layout!r} in policy.json (known: one, two or a number of motors)"
+            ) from None
         if meta.get("sections") != params.sections:
-            raise UsageError(f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
-                             f"sections ({path})")
+            raise UsageError(
+                f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
+                f"sections ({path})"
+            )
         try:
             if isinstance(meta.get("ring_params"), dict):  # a whole-ring controller: its own design
                 saved = meta["ring_params"]
@@ -363,8 +440,10 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             raise UsageError(f"{meta_path}: {err}") from None
         expected = [name for k in range(params.sections) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         if meta["inputs"] not in (expected, expected + ["t_s"]):
-            raise UsageError(f"{meta_path}: policy.json inputs must be phi_k_rad, phidot_k_rad_s for k = 0.."
-                             f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names")
+            raise UsageError(
+                f"{meta_path}: policy.json inputs must be phi_k_rad, phidot_k_rad_s for k = 0.."
+                f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names"
+            )
         probe_policy(module, len(meta["inputs"]), ring_params.num_motors, path, flag)
         return module, meta, "ring", ring_params
     check_section_inputs(meta, str(meta_path))
@@ -376,21 +455,29 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
 
 
 def _print_results(label, path, kind, meta, params, deployments) -> None:
-    print(f"{label} {path} ({kind}-trained, case {meta.get('case', 3)}) on a {params.sections}-section ring "
-          f"({params.support}, motor layout {params.motor_layout})"
-          + ("; observes each motor's slowest free section" if kind == "section" else ""))
-    print(f"{'friction N m s':>15} {'latched':>8} {'first s':>8} {'last s':>8} {'spread s':>9} "
-          f"{'worst v rad/s':>14} {'section':>8} {'mean v':>8} {'v spread':>9} {'ok':>3}")
+    print(
+        f"{label} {path} ({kind}-trained, case {meta.get('case', 3)}) on a {params.sections}-section ring "
+        f"({params.support}, motor layout {params.motor_layout})"
+        + ("; observes each motor's slowest free section" if kind == "section" else "")
+    )
+    print(
+        f"{'friction N m s':>15} {'latched':>8} {'first s':>8} {'last s':>8} {'spread s':>9} "
+        f"{'worst v rad/s':>14} {'section':>8} {'mean v':>8} {'v spread':>9} {'ok':>3}"
+    )
     for d in deployments:
         f = d.figures()
-        print(f"{f['friction_nms']:>15.5f} {f['sections_latched']:>4}/{f['sections']:<3} {f['first_latch_s']:>8.3f} "
-              f"{f['t_latch_s']:>8.3f} {f['latch_time_spread_s']:>9.3f} {f['latch_velocity_rad_s']:>14.4f} "
-              f"{'-' if f['worst_section'] is None else f['worst_section']:>8} {f['mean_latch_velocity_rad_s']:>8.4f} "
-              f"{f['latch_velocity_spread_rad_s']:>9.4f} {'yes' if f['success'] else 'no':>3}")
+        print(
+            f"{f['friction_nms']:>15.5f} {f['sections_latched']:>4}/{f['sections']:<3} {f['first_latch_s']:>8.3f} "
+            f"{f['t_latch_s']:>8.3f} {f['latch_time_spread_s']:>9.3f} {f['latch_velocity_rad_s']:>14.4f} "
+            f"{'-' if f['worst_section'] is None else f['worst_section']:>8} {f['mean_latch_velocity_rad_s']:>8.4f} "
+            f"{f['latch_velocity_spread_rad_s']:>9.4f} {'yes' if f['success'] else 'no':>3}"
+        )
     print("per section: latch time s / latch velocity rad/s, one column per friction")
     for k in range(params.sections):
-        cells = [("-" if not d.latched[k] else f"{d.t_latch_s[k]:7.3f} / {d.latch_velocity_rad_s[k]:.4f}")
-                 for d in deployments]
+        cells = [
+            ("-" if not d.latched[k] else f"{d.t_latch_s[k]:7.3f} / {d.latch_velocity_rad_s[k]:.4f}")
+            for d in deployments
+        ]
         print(f"{k:>6}  " + "   ".join(f"{c:>18}" for c in cells))
 
 
@@ -411,8 +498,10 @@ def main_ring(args, frictions, mcap_envs) -> None:
     if args.ring_policy:
         second = load_ring_or_section_policy(args.ring_policy, "--ring-policy", base, args.device)
         if second[3].motor_layout != params.motor_layout:
-            raise UsageError(f"--ring-policy drives motor layout {second[3].motor_layout!r}, --policy "
-                             f"{params.motor_layout!r}: compare policies on one ring")
+            raise UsageError(
+                f"--ring-policy drives motor layout {second[3].motor_layout!r}, --policy "
+                f"{params.motor_layout!r}: compare policies on one ring"
+            )
     case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
     geometry = load_section()
 
@@ -421,8 +510,11 @@ def main_ring(args, frictions, mcap_envs) -> None:
 
     ensemble = evaluation_ensemble(args, frictions, params)
     rings = ensemble.friction_nms if ensemble else frictions
-    ring_kw = {} if ensemble is None else {"hinge_friction_nms": ensemble.hinge_friction_nms,
-                                           "capstan_mu": ensemble.capstan_mu}
+    ring_kw = (
+        {}
+        if ensemble is None
+        else {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu}
+    )
 
     def kw(m):
         return {**ring_kw, "nominal_tension_n": m.get("nominal_tension_n")}
@@ -432,39 +524,87 @@ def main_ring(args, frictions, mcap_envs) -> None:
         from envs.section_env import warp_device
         from train.mcap_log import RingLogger
 
-        logger = RingLogger(args.mcap, geometry, params, mcap_envs, rings,
-                            {"command": "truss-eval --structure ring", "case_number": case.number, "seed": 0,
-                             "case": dict(case.raw), "policy": {"path": str(args.policy), "kind": kind,
-                                                                "sha256": file_sha256(args.policy),
-                                                                "policy.json": json.dumps(meta)}},
-                            num_envs=len(rings), sim_dtype="float32", sim_device=warp_device(args.device))
+        logger = RingLogger(
+            args.mcap,
+            geometry,
+            params,
+            mcap_envs,
+            rings,
+            {
+                "command": "truss-eval --structure ring",
+                "case_number": case.number,
+                "seed": 0,
+                "case": dict(case.raw),
+                "policy": {
+                    "path": str(args.policy),
+                    "kind": kind,
+                    "sha256": file_sha256(args.policy),
+                    "policy.json": json.dumps(meta),
+                },
+            },
+            num_envs=len(rings),
+            sim_dtype="float32",
+            sim_device=warp_device(args.device),
+        )
     from train.rollout import removed_on_error
 
     with removed_on_error(args.mcap):
         try:
             on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
-            results = {"policy": evaluate_ring(controller(module, meta, kind, params), case, rings, geometry,
-                                               params, args.device, on_state=on_state, **kw(meta))}
+            results = {
+                "policy": evaluate_ring(
+                    controller(module, meta, kind, params),
+                    case,
+                    rings,
+                    geometry,
+                    params,
+                    args.device,
+                    on_state=on_state,
+                    **kw(meta),
+                )
+            }
         finally:
             if logger:
                 logger.close()
     if second:
-        results["ring_policy"] = evaluate_ring(controller(second[0], second[1], second[2], second[3]), case, rings,
-                                               geometry, second[3], args.device, **kw(second[1]))
+        results["ring_policy"] = evaluate_ring(
+            controller(second[0], second[1], second[2], second[3]),
+            case,
+            rings,
+            geometry,
+            second[3],
+            args.device,
+            **kw(second[1]),
+        )
     if ensemble is not None:
-        summary = {label: ensemble_table(label, res, case.cost, geometry.deploy_time_s)
-                   for label, res in results.items()}
+        summary = {
+            label: ensemble_table(label, res, case.cost, geometry.deploy_time_s) for label, res in results.items()
+        }
         if args.json:
             with atomic_write(args.json) as f:
-                json.dump({"structure": "ring", "sections": params.sections, "ring_params": dataclasses.asdict(params),
-                           "policy": str(args.policy), "policy_sha256": file_sha256(args.policy),
-                           "policy_kind": kind, "ring_policy": args.ring_policy,
-                           "ensemble": {"rings_per_friction": args.rings_per_friction,
-                                        "hinge_scatter": args.hinge_scatter,
-                                        "capstan_mu": ensemble.capstan_mu.tolist(), "seed": args.seed},
-                           "results": summary}, f, indent=1, default=float)
+                json.dump(
+                    {
+                        "structure": "ring",
+                        "sections": params.sections,
+                        "ring_params": dataclasses.asdict(params),
+                        "policy": str(args.policy),
+                        "policy_sha256": file_sha256(args.policy),
+                        "policy_kind": kind,
+                        "ring_policy": args.ring_policy,
+                        "ensemble": {
+                            "rings_per_friction": args.rings_per_friction,
+                            "hinge_scatter": args.hinge_scatter,
+                            "capstan_mu": ensemble.capstan_mu.tolist(),
+                            "seed": args.seed,
+                        },
+                        "results": summary,
+                    },
+                    f,
+                    indent=1,
+                    default=float,
+                )
         if args.plots:
-            shown = {label: res[::args.rings_per_friction] for label, res in results.items()}
+            shown = {label: res[:: args.rings_per_friction] for label, res in results.items()}
             print("plots: " + ", ".join(str(p) for p in plot_ring(shown, Path(args.plots), geometry.deploy_time_s)))
         if args.mcap:
             print(f"mcap: {args.mcap}")
@@ -477,25 +617,40 @@ def main_ring(args, frictions, mcap_envs) -> None:
         print(f"{'friction N m s':>15} {'worst v: policy -> ring policy':>32} {'spread s: policy -> ring policy':>33}")
         for a, b in zip(results["policy"], results["ring_policy"]):
             fa, fb = a.figures(), b.figures()
-            print(f"{fa['friction_nms']:>15.5f} {fa['latch_velocity_rad_s']:>14.4f} -> "
-                  f"{fb['latch_velocity_rad_s']:<14.4f} "
-                  f"{fa['latch_time_spread_s']:>15.3f} -> {fb['latch_time_spread_s']:<15.3f}")
+            print(
+                f"{fa['friction_nms']:>15.5f} {fa['latch_velocity_rad_s']:>14.4f} -> "
+                f"{fb['latch_velocity_rad_s']:<14.4f} "
+                f"{fa['latch_time_spread_s']:>15.3f} -> {fb['latch_time_spread_s']:<15.3f}"
+            )
     if args.json:
-        doc = {"structure": "ring", "sections": params.sections, "support": params.support,
-               "motor_layout": params.motor_layout, "case": case.number, "policy": str(args.policy),
-               "policy_sha256": file_sha256(args.policy), "policy_kind": kind,
-               "observed_section": "slowest free section per motor" if kind == "section" else "ring observation",
-               "deployments": [d.summary() for d in results["policy"]]}
+        doc = {
+            "structure": "ring",
+            "sections": params.sections,
+            "support": params.support,
+            "motor_layout": params.motor_layout,
+            "case": case.number,
+            "policy": str(args.policy),
+            "policy_sha256": file_sha256(args.policy),
+            "policy_kind": kind,
+            "observed_section": "slowest free section per motor" if kind == "section" else "ring observation",
+            "deployments": [d.summary() for d in results["policy"]],
+        }
         if second:
-            doc["ring_policy"] = {"path": str(args.ring_policy), "sha256": file_sha256(args.ring_policy),
-                                  "kind": second[2], "deployments": [d.summary() for d in results["ring_policy"]]}
+            doc["ring_policy"] = {
+                "path": str(args.ring_policy),
+                "sha256": file_sha256(args.ring_policy),
+                "kind": second[2],
+                "deployments": [d.summary() for d in results["ring_policy"]],
+            }
         with atomic_write(args.json) as f:
             json.dump(doc, f, indent=1, default=float)
     if args.plots:
         named = {f"{kind}-trained": results["policy"]}
         if second:
-            named = {f"--policy ({kind}-trained)": results["policy"],
-                     f"--ring-policy ({second[2]}-trained)": results["ring_policy"]}
+            named = {
+                f"--policy ({kind}-trained)": results["policy"],
+                f"--ring-policy ({second[2]}-trained)": results["ring_policy"],
+            }
         written = plot_ring(named, Path(args.plots), geometry.deploy_time_s)
         print("plots: " + ", ".join(str(p) for p in written))
     if args.mcap:

@@ -48,8 +48,9 @@ def export_program(module, example_inputs: tuple, path: str | Path) -> Path:
     module = module.cpu().eval()
     batch = torch.export.Dim("batch", min=1, max=1 << 24)
     with quiet_torch():
-        program = torch.export.export(module, tuple(example_inputs),
-                                      dynamic_shapes=tuple({0: batch} for _ in example_inputs), strict=False)
+        program = torch.export.export(
+            module, tuple(example_inputs), dynamic_shapes=tuple({0: batch} for _ in example_inputs), strict=False
+        )
         torch.export.save(program, str(path))
     return path
 
@@ -72,8 +73,11 @@ def export_runner(runner, out_dir: str | Path, example_inputs: tuple) -> list[Pa
     except Exception as err:  # noqa: BLE001  (a torch that no longer scripts: the program stays)
         with contextlib.suppress(OSError):
             (out_dir / "policy.pt").unlink()
-        print(f"note: no TorchScript export with this torch ({type(err).__name__}); policy.pt2 and "
-              f"policy.onnx are written", file=sys.stderr)
+        print(
+            f"note: no TorchScript export with this torch ({type(err).__name__}); policy.pt2 and "
+            f"policy.onnx are written",
+            file=sys.stderr,
+        )
     return written
 
 

@@ -68,8 +68,18 @@ VERTICAL_COLOR = np.array([0.60, 0.60, 0.65, 1.0])
 LINE_COLOR = (0.15, 0.15, 0.15, 1.0)
 LINE_THICKNESS_PX = 1.5
 
-_VERSIONED = ("truss-deploy", "mcap", "mcap-protobuf-support", "foxglove-schemas-protobuf", "protobuf",
-              "zstandard", "numpy", "warp-lang", "torch", "rsl-rl-lib")
+_VERSIONED = (
+    "truss-deploy",
+    "mcap",
+    "mcap-protobuf-support",
+    "foxglove-schemas-protobuf",
+    "protobuf",
+    "zstandard",
+    "numpy",
+    "warp-lang",
+    "torch",
+    "rsl-rl-lib",
+)
 
 
 # --- the project's own messages, built at run time (no protoc step) -----------------------
@@ -85,26 +95,68 @@ def _build_messages():
         for number, spec in enumerate(fields, start=1):
             kind, fname = spec.split()
             optional, repeated = kind.startswith("?"), kind.startswith("*")
-            f = m.field.add(name=fname, number=number, type=types[kind.lstrip("?*")],
-                            label=F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL)
+            f = m.field.add(
+                name=fname,
+                number=number,
+                type=types[kind.lstrip("?*")],
+                label=F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL,
+            )
             if optional:  # proto3 presence: a synthetic oneof
                 f.proto3_optional = True
                 f.oneof_index = len(m.oneof_decl)
                 m.oneof_decl.add(name="_" + fname)
 
-    message("SectionState", ["double t_s", "uint32 step", "uint32 env", "double phi_rad", "double phidot_rad_s",
-                             "double phi_deg", "double torque_nm", "?double reward", "bool latched",
-                             "double friction_nms"])
-    message("RingState", ["double t_s", "uint32 step", "uint32 env", "*double phi_rad", "*double phidot_rad_s",
-                          "*double phi_deg", "*double tension_n", "*int32 hinge_mode", "*bool latched",
-                          "uint32 sections_latched", "*double motor_command", "*double motor_tension_n",
-                          "*double base_pos_m", "*double base_vel_m_s", "?double reward"])
-    message("LatchEvent", ["double t_latch_s", "uint32 env", "uint32 section", "double latch_velocity_rad_s",
-                           "int32 group", "uint32 step"])
+    message(
+        "SectionState",
+        [
+            "double t_s",
+            "uint32 step",
+            "uint32 env",
+            "double phi_rad",
+            "double phidot_rad_s",
+            "double phi_deg",
+            "double torque_nm",
+            "?double reward",
+            "bool latched",
+            "double friction_nms",
+        ],
+    )
+    message(
+        "RingState",
+        [
+            "double t_s",
+            "uint32 step",
+            "uint32 env",
+            "*double phi_rad",
+            "*double phidot_rad_s",
+            "*double phi_deg",
+            "*double tension_n",
+            "*int32 hinge_mode",
+            "*bool latched",
+            "uint32 sections_latched",
+            "*double motor_command",
+            "*double motor_tension_n",
+            "*double base_pos_m",
+            "*double base_vel_m_s",
+            "?double reward",
+        ],
+    )
+    message(
+        "LatchEvent",
+        [
+            "double t_latch_s",
+            "uint32 env",
+            "uint32 section",
+            "double latch_velocity_rad_s",
+            "int32 group",
+            "uint32 step",
+        ],
+    )
     pool = descriptor_pool.DescriptorPool()
     pool.Add(fdp)
-    return {m.name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"truss.{m.name}"))
-            for m in fdp.message_type}
+    return {
+        m.name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"truss.{m.name}")) for m in fdp.message_type
+    }
 
 
 MESSAGES = _build_messages()
@@ -145,10 +197,20 @@ def _fixed(fields) -> tuple[bytes, dict]:
 _XYZ = [(1, "x"), (2, "y"), (3, "z")]
 # SceneEntity.cylinders (10): CylinderPrimitive {pose {position, orientation}, size, bottom_scale,
 # top_scale, color}; SceneEntity.lines (11) LinePrimitive.points (5): Point3.
-_CYLINDER = _fixed([(10, [(1, [(1, [(1, "px"), (2, "py"), (3, "pz")]),
-                               (2, [(1, "qx"), (2, "qy"), (3, "qz"), (4, "qw")])]),
-                          (2, [(1, "sx"), (2, "sy"), (3, "sz")]), (3, "bottom"), (4, "top"),
-                          (5, [(1, "r"), (2, "g"), (3, "b"), (4, "a")])])])
+_CYLINDER = _fixed(
+    [
+        (
+            10,
+            [
+                (1, [(1, [(1, "px"), (2, "py"), (3, "pz")]), (2, [(1, "qx"), (2, "qy"), (3, "qz"), (4, "qw")])]),
+                (2, [(1, "sx"), (2, "sy"), (3, "sz")]),
+                (3, "bottom"),
+                (4, "top"),
+                (5, [(1, "r"), (2, "g"), (3, "b"), (4, "a")]),
+            ],
+        )
+    ]
+)
 _POINT = _fixed([(5, _XYZ)])
 
 
@@ -162,7 +224,7 @@ def _records(template: tuple[bytes, dict], count: int, values: dict) -> np.ndarr
     for name, offset in slots.items():
         v = values[name]
         if np.ndim(v) == 0:
-            base[offset:offset + 8] = struct.pack("<d", float(v))
+            base[offset : offset + 8] = struct.pack("<d", float(v))
         else:
             columns.append(v)
             offsets.append(offset)
@@ -170,8 +232,9 @@ def _records(template: tuple[bytes, dict], count: int, values: dict) -> np.ndarr
     out[:] = np.frombuffer(bytes(base), dtype=np.uint8)
     if columns:  # a structured view: one strided copy per slot
         names = [f"f{j}" for j in range(len(columns))]
-        view = out.view(np.dtype({"names": names, "formats": ["<f8"] * len(names), "offsets": offsets,
-                                  "itemsize": len(raw)})).reshape(count)
+        view = out.view(
+            np.dtype({"names": names, "formats": ["<f8"] * len(names), "offsets": offsets, "itemsize": len(raw)})
+        ).reshape(count)
         for name, v in zip(names, columns):
             view[name] = v
     return out
@@ -196,9 +259,13 @@ class SceneEncoder:
         self.primitives = tuple(primitives)
         self.diameters_m = np.asarray(diameters_m, dtype=np.float64)
         self.entity_id = entity_id
-        line = LinePrimitive(type=LinePrimitive.LINE_LIST, pose=Pose(orientation=Quaternion(w=1.0)),
-                             thickness=LINE_THICKNESS_PX, scale_invariant=True, color=Color(
-                                 r=LINE_COLOR[0], g=LINE_COLOR[1], b=LINE_COLOR[2], a=LINE_COLOR[3]))
+        line = LinePrimitive(
+            type=LinePrimitive.LINE_LIST,
+            pose=Pose(orientation=Quaternion(w=1.0)),
+            thickness=LINE_THICKNESS_PX,
+            scale_invariant=True,
+            color=Color(r=LINE_COLOR[0], g=LINE_COLOR[1], b=LINE_COLOR[2], a=LINE_COLOR[3]),
+        )
         self._line_head = line.SerializeToString()
 
     def encode(self, endpoints_m: np.ndarray, colors: np.ndarray, t_s: float, frame_ids) -> list[bytes]:
@@ -221,10 +288,28 @@ class SceneEncoder:
             centre = 0.5 * (p + q)
             dia = np.broadcast_to(self.diameters_m, (n_env, n_rod)).reshape(-1)
             c = np.asarray(colors, dtype=np.float64).reshape(-1, 4)
-            cyl = _records(_CYLINDER, n_env * n_rod, {
-                "px": centre[:, 0], "py": centre[:, 1], "pz": centre[:, 2], "qx": quat[:, 0], "qy": quat[:, 1],
-                "qz": quat[:, 2], "qw": quat[:, 3], "sx": dia, "sy": dia, "sz": length, "bottom": 1.0,
-                "top": 1.0, "r": c[:, 0], "g": c[:, 1], "b": c[:, 2], "a": c[:, 3]})
+            cyl = _records(
+                _CYLINDER,
+                n_env * n_rod,
+                {
+                    "px": centre[:, 0],
+                    "py": centre[:, 1],
+                    "pz": centre[:, 2],
+                    "qx": quat[:, 0],
+                    "qy": quat[:, 1],
+                    "qz": quat[:, 2],
+                    "qw": quat[:, 3],
+                    "sx": dia,
+                    "sy": dia,
+                    "sz": length,
+                    "bottom": 1.0,
+                    "top": 1.0,
+                    "r": c[:, 0],
+                    "g": c[:, 1],
+                    "b": c[:, 2],
+                    "a": c[:, 3],
+                },
+            )
             parts.append(cyl.reshape(n_env, -1))
         if "lines" in self.primitives:
             flat = e.reshape(-1, 3)
@@ -233,8 +318,12 @@ class SceneEncoder:
         secs, nanos = divmod(_ns(t_s), 1_000_000_000)
         out = []
         for i in range(n_env):
-            head = SceneEntity(timestamp=Timestamp(seconds=secs, nanos=nanos), frame_id=frame_ids[i],
-                               id=self.entity_id, frame_locked=True).SerializeToString()
+            head = SceneEntity(
+                timestamp=Timestamp(seconds=secs, nanos=nanos),
+                frame_id=frame_ids[i],
+                id=self.entity_id,
+                frame_locked=True,
+            ).SerializeToString()
             body = [head]
             for kind, part in zip([k for k in PRIMITIVES if k in self.primitives], parts):
                 if kind == "cylinders":
@@ -263,8 +352,9 @@ def _warp_dtype(name: str):
     return {"float32": wp.float32, "float64": wp.float64}[name]
 
 
-def section_latch_in_step(geometry, friction_nms, k_end, phi_rad, phidot_rad_s, torque_nm,
-                          dtype: str = "float64", device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+def section_latch_in_step(
+    geometry, friction_nms, k_end, phi_rad, phidot_rad_s, torque_nm, dtype: str = "float64", device: str = "cpu"
+) -> tuple[np.ndarray, np.ndarray]:
     """(latch time [s], latch velocity [rad/s]) of sections that latch in control step k_end (from
     t = (k_end - 1) dt to k_end dt), re-run from the state at its start under the step's torque
     with kernels.section; NaN where it does not latch. Arguments are arrays over the envs."""
@@ -274,8 +364,9 @@ def section_latch_in_step(geometry, friction_nms, k_end, phi_rad, phidot_rad_s, 
     phi = np.atleast_1d(np.asarray(phi_rad, dtype=np.float64))
     n = phi.shape[0]
     np_dtype = _NP_DTYPES[dtype]
-    model = section.make_model(geometry, n, np.broadcast_to(friction_nms, (n,)), dtype=_warp_dtype(dtype),
-                               device=device)
+    model = section.make_model(
+        geometry, n, np.broadcast_to(friction_nms, (n,)), dtype=_warp_dtype(dtype), device=device
+    )
     state = section.make_state(model, np.clip(phi, 1e-9, math.pi - 1e-12))
     state.phi_rad.assign(phi.astype(np_dtype))
     state.phidot_rad_s.assign(np.broadcast_to(phidot_rad_s, (n,)).astype(np_dtype))
@@ -284,12 +375,26 @@ def section_latch_in_step(geometry, friction_nms, k_end, phi_rad, phidot_rad_s, 
     control.torque_nm.assign(np.broadcast_to(torque_nm, (n,)).astype(np_dtype))
     section.step(model, state, control)
     latched = state.latched.numpy() != 0
-    return (np.where(latched, state.t_latch_s.numpy(), np.nan),
-            np.where(latched, state.phidot_latch_rad_s.numpy(), np.nan))
+    return (
+        np.where(latched, state.t_latch_s.numpy(), np.nan),
+        np.where(latched, state.phidot_latch_rad_s.numpy(), np.nan),
+    )
 
 
-def ring_latch_in_step(geometry, params, friction_nms, k_end, phi_rad, phidot_rad_s, hinge_mode, base_pos_m,
-                       base_vel_m_s, motor_command, dtype: str = "float64", device: str = "cpu"):
+def ring_latch_in_step(
+    geometry,
+    params,
+    friction_nms,
+    k_end,
+    phi_rad,
+    phidot_rad_s,
+    hinge_mode,
+    base_pos_m,
+    base_vel_m_s,
+    motor_command,
+    dtype: str = "float64",
+    device: str = "cpu",
+):
     """Latch times [s], velocities [rad/s] and groups (N,) of the sections of one ring that latch in
     control step k_end, re-run from the ring state at its start (phi, phidot, hinge_mode, vertical
     0's position and velocity) under the step's motor command with kernels.ring; NaN / -1 where a
@@ -299,8 +404,9 @@ def ring_latch_in_step(geometry, params, friction_nms, k_end, phi_rad, phidot_ra
 
     n = params.sections
     np_dtype = _NP_DTYPES[dtype]
-    model = ring.make_ring_model(geometry, params, 1, np.asarray(friction_nms, dtype=np.float64)[None],
-                                 dtype=_warp_dtype(dtype), device=device)
+    model = ring.make_ring_model(
+        geometry, params, 1, np.asarray(friction_nms, dtype=np.float64)[None], dtype=_warp_dtype(dtype), device=device
+    )
     state = ring.make_ring_state(model)
     row = lambda v, dt=np_dtype: np.asarray(v, dtype=np.float64).reshape(1, -1).astype(dt)  # noqa: E731
     state.phi_rad.assign(row(phi_rad))
@@ -314,9 +420,11 @@ def ring_latch_in_step(geometry, params, friction_nms, k_end, phi_rad, phidot_ra
     control.command.assign(row(motor_command))
     ring.ring_step(model, state, control)
     new = (state.hinge_mode.numpy()[0] == ring.MODE_LATCHED) & (mode[0] != ring.MODE_LATCHED)
-    return (np.where(new, state.t_latch_s.numpy()[0], np.nan),
-            np.where(new, state.phidot_latch_rad_s.numpy()[0], np.nan),
-            np.where(new, state.latch_group.numpy()[0], -1))
+    return (
+        np.where(new, state.t_latch_s.numpy()[0], np.nan),
+        np.where(new, state.phidot_latch_rad_s.numpy()[0], np.nan),
+        np.where(new, state.latch_group.numpy()[0], -1),
+    )
 
 
 # --- command-line helpers -----------------------------------------------------------------
@@ -386,11 +494,21 @@ def _sigint_held():
 class _Logger:
     """The MCAP file, its schemas and channels, metadata, flushing and closing."""
 
-    def __init__(self, path, env_ids, num_envs: int, spacing_m: float, state_type, config: dict,
-                 frictions: dict, metadata: dict | None, flush_interval_s: float, chunk_size: int):
-        from mcap.writer import CompressionType, Writer
+    def __init__(
+        self,
+        path,
+        env_ids,
+        num_envs: int,
+        spacing_m: float,
+        state_type,
+        config: dict,
+        frictions: dict,
+        metadata: dict | None,
+        flush_interval_s: float,
+        chunk_size: int,
+    ):
+        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
         from mcap_protobuf import __version__ as mcap_protobuf_version
-        from mcap.writer import LIBRARY_IDENTIFIER
 
         self.env_ids = [int(i) for i in env_ids]
         if not self.env_ids:
@@ -408,8 +526,11 @@ class _Logger:
         self._file = open(self.path, "wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-            self._writer.start(profile="", library=f"truss-deploy train.mcap_log; {LIBRARY_IDENTIFIER} "
-                                                   f"mcap-protobuf-support/{mcap_protobuf_version}")
+            self._writer.start(
+                profile="",
+                library=f"truss-deploy train.mcap_log; {LIBRARY_IDENTIFIER} "
+                f"mcap-protobuf-support/{mcap_protobuf_version}",
+            )
             meta = {"config": {k: _text(v) for k, v in config.items()}}
             for key, value in (metadata or {}).items():
                 if isinstance(value, dict):
@@ -417,8 +538,11 @@ class _Logger:
                 else:
                     meta["config"][key] = _text(value)
             meta["friction"] = {"units": "N m s", **{f"env{i}": _text(f) for i, f in frictions.items()}}
-            meta["envs"] = {"env_ids": _text(self.env_ids), "frame_ids": _text(self.frame_ids),
-                            "offsets_x_m": _text(self.offsets_m)}
+            meta["envs"] = {
+                "env_ids": _text(self.env_ids),
+                "frame_ids": _text(self.frame_ids),
+                "offsets_x_m": _text(self.offsets_m),
+            }
             meta["versions"] = package_versions()
             for name, data in meta.items():
                 self._writer.add_metadata(name, data)
@@ -440,8 +564,9 @@ class _Logger:
         name = message_class.DESCRIPTOR.full_name
         if name not in self._schemas:
             self._schemas[name] = register_schema(self._writer, message_class)
-        self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="protobuf",
-                                                              schema_id=self._schemas[name])
+        self._channels[topic] = self._writer.register_channel(
+            topic=topic, message_encoding="protobuf", schema_id=self._schemas[name]
+        )
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
         self._writer.add_message(channel_id=self._channels[topic], log_time=t_ns, data=data, publish_time=t_ns)
@@ -455,15 +580,29 @@ class _Logger:
 
         secs, nanos = divmod(_ns(t_s), 1_000_000_000)
         stamp = Timestamp(seconds=secs, nanos=nanos)
-        msg = FrameTransforms(transforms=[
-            FrameTransform(timestamp=stamp, parent_frame_id="world", child_frame_id=frame,
-                           translation=Vector3(x=x, y=0.0, z=0.0), rotation=Quaternion(w=1.0))
-            for frame, x in zip(self.frame_ids, self.offsets_m)])
+        msg = FrameTransforms(
+            transforms=[
+                FrameTransform(
+                    timestamp=stamp,
+                    parent_frame_id="world",
+                    child_frame_id=frame,
+                    translation=Vector3(x=x, y=0.0, z=0.0),
+                    rotation=Quaternion(w=1.0),
+                )
+                for frame, x in zip(self.frame_ids, self.offsets_m)
+            ]
+        )
         self._write("/tf", _ns(t_s), msg.SerializeToString())
 
     def _latch_event(self, t_latch_s, env, section, velocity, group, step) -> None:
-        msg = LatchEvent(t_latch_s=float(t_latch_s), env=env, section=section,
-                         latch_velocity_rad_s=float(velocity), group=int(group), step=int(step))
+        msg = LatchEvent(
+            t_latch_s=float(t_latch_s),
+            env=env,
+            section=section,
+            latch_velocity_rad_s=float(velocity),
+            group=int(group),
+            step=int(step),
+        )
         # an event without a time (the step could not be re-run) goes at the step's end
         t = t_latch_s if math.isfinite(t_latch_s) else step * self._dt
         self._write("/latch", _ns(t), msg.SerializeToString())
@@ -515,9 +654,20 @@ class SectionLogger(_Logger):
     simulation, for re-running the latch step (exact on the same device and dtype).
     """
 
-    def __init__(self, path, geometry, env_ids=(0,), frictions=(0.001,), metadata: dict | None = None, *,
-                 sim_dtype: str = "float64", sim_device: str = "cpu", primitives=PRIMITIVES,
-                 flush_interval_s: float = FLUSH_INTERVAL_S, chunk_size: int = CHUNK_SIZE_BYTES):
+    def __init__(
+        self,
+        path,
+        geometry,
+        env_ids=(0,),
+        frictions=(0.001,),
+        metadata: dict | None = None,
+        *,
+        sim_dtype: str = "float64",
+        sim_device: str = "cpu",
+        primitives=PRIMITIVES,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        chunk_size: int = CHUNK_SIZE_BYTES,
+    ):
         self.geometry = geometry
         self.frictions = np.atleast_1d(np.asarray(frictions, dtype=np.float64))
         _check_dtype(sim_dtype)
@@ -525,11 +675,25 @@ class SectionLogger(_Logger):
         self._dt = geometry.control_dt_s
         self._scene = SceneEncoder(SECTION_ROD_DIAMETERS_M, primitives, entity_id="section")
         ids = [int(i) for i in env_ids]
-        config = {"structure": "section", "geometry": _geometry_json(geometry), "sim_dtype": sim_dtype,
-                  "sim_device": sim_device, "control_dt_s": geometry.control_dt_s}
-        super().__init__(path, ids, self.frictions.shape[0], SECTION_SPACING_M, SectionState, config,
-                         {i: float(self.frictions[i]) for i in ids if 0 <= i < self.frictions.shape[0]},
-                         metadata, flush_interval_s, chunk_size)
+        config = {
+            "structure": "section",
+            "geometry": _geometry_json(geometry),
+            "sim_dtype": sim_dtype,
+            "sim_device": sim_device,
+            "control_dt_s": geometry.control_dt_s,
+        }
+        super().__init__(
+            path,
+            ids,
+            self.frictions.shape[0],
+            SECTION_SPACING_M,
+            SectionState,
+            config,
+            {i: float(self.frictions[i]) for i in ids if 0 <= i < self.frictions.shape[0]},
+            metadata,
+            flush_interval_s,
+            chunk_size,
+        )
         self._sel = np.asarray(self.env_ids)
         self._prev = None  # (k, phi, phidot, latched) of the logged envs at the previous call
 
@@ -553,9 +717,16 @@ class SectionLogger(_Logger):
             newly = done & ~self._prev[3]
             if newly.any():
                 if self._prev[0] == k - 1:
-                    t_l, v_l = section_latch_in_step(self.geometry, self.frictions[sel][newly], k,
-                                                     self._prev[1][newly], self._prev[2][newly], torque[newly],
-                                                     self.sim_dtype, self.sim_device)
+                    t_l, v_l = section_latch_in_step(
+                        self.geometry,
+                        self.frictions[sel][newly],
+                        k,
+                        self._prev[1][newly],
+                        self._prev[2][newly],
+                        torque[newly],
+                        self.sim_dtype,
+                        self.sim_device,
+                    )
                 else:  # a skipped step: no state to re-run from
                     t_l = v_l = np.full(int(newly.sum()), np.nan)
                 events = list(zip(np.flatnonzero(newly), t_l, v_l))
@@ -569,9 +740,17 @@ class SectionLogger(_Logger):
             self._write_transforms(t_s)
             for j, env in enumerate(self.env_ids):
                 self._write(f"/env{env}/scene", t_ns, scenes[j])
-                msg = SectionState(t_s=float(t_s), step=k, env=env, phi_rad=phi[j], phidot_rad_s=phidot[j],
-                                   phi_deg=math.degrees(phi[j]), torque_nm=torque[j], latched=bool(done[j]),
-                                   friction_nms=float(self.frictions[env]))
+                msg = SectionState(
+                    t_s=float(t_s),
+                    step=k,
+                    env=env,
+                    phi_rad=phi[j],
+                    phidot_rad_s=phidot[j],
+                    phi_deg=math.degrees(phi[j]),
+                    torque_nm=torque[j],
+                    latched=bool(done[j]),
+                    friction_nms=float(self.frictions[env]),
+                )
                 if rew is not None:
                     msg.reward = float(rew[j])
                 self._write(f"/env{env}/state", t_ns, msg.SerializeToString())
@@ -589,10 +768,22 @@ class RingLogger(_Logger):
     control step, or `on_step` with the same arrays as numpy.
     """
 
-    def __init__(self, path, geometry, params, env_ids=(0,), frictions=None, metadata: dict | None = None, *,
-                 num_envs: int | None = None, sim_dtype: str = "float64", sim_device: str = "cpu",
-                 primitives=PRIMITIVES, flush_interval_s: float = FLUSH_INTERVAL_S,
-                 chunk_size: int = CHUNK_SIZE_BYTES):
+    def __init__(
+        self,
+        path,
+        geometry,
+        params,
+        env_ids=(0,),
+        frictions=None,
+        metadata: dict | None = None,
+        *,
+        num_envs: int | None = None,
+        sim_dtype: str = "float64",
+        sim_device: str = "cpu",
+        primitives=PRIMITIVES,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        chunk_size: int = CHUNK_SIZE_BYTES,
+    ):
         from kernels import ring
 
         self.geometry, self.params = geometry, params
@@ -609,25 +800,64 @@ class RingLogger(_Logger):
         self._scene = SceneEncoder(np.tile(RING_ROD_DIAMETERS_M, n), primitives, entity_id="ring")
         radius = geometry.horizontal_half_m / math.sin(math.pi / n)
         ids = [int(i) for i in env_ids]
-        config = {"structure": "ring", "geometry": _geometry_json(geometry),
-                  "ring": json.dumps(dataclasses.asdict(params)), "sim_dtype": sim_dtype,
-                  "sim_device": sim_device, "control_dt_s": geometry.control_dt_s, "sections": n}
-        super().__init__(path, ids, rings, 2.0 * radius + 1.0, RingState, config,
-                         {i: self.frictions[i].tolist() for i in ids if 0 <= i < rings},
-                         metadata, flush_interval_s, chunk_size)
+        config = {
+            "structure": "ring",
+            "geometry": _geometry_json(geometry),
+            "ring": json.dumps(dataclasses.asdict(params)),
+            "sim_dtype": sim_dtype,
+            "sim_device": sim_device,
+            "control_dt_s": geometry.control_dt_s,
+            "sections": n,
+        }
+        super().__init__(
+            path,
+            ids,
+            rings,
+            2.0 * radius + 1.0,
+            RingState,
+            config,
+            {i: self.frictions[i].tolist() for i in ids if 0 <= i < rings},
+            metadata,
+            flush_interval_s,
+            chunk_size,
+        )
         self._sel = np.asarray(self.env_ids)
         self._prev_mode = None
 
     def on_state(self, k, state, control, reward=None) -> None:
         """Log a kernels.ring RingState after control step k (its RingControl: the step's command)."""
-        self.on_step(k, k * self._dt, state.phi_rad.numpy(), state.phidot_rad_s.numpy(),
-                     state.hinge_mode.numpy(), state.tension_n.numpy(),
-                     control.command.numpy() if k > 0 else np.zeros(control.command.shape),
-                     state.base_pos_m.numpy(), state.base_vel_m_s.numpy(), state.t_latch_s.numpy(),
-                     state.phidot_latch_rad_s.numpy(), state.latch_group.numpy(), reward=reward)
+        self.on_step(
+            k,
+            k * self._dt,
+            state.phi_rad.numpy(),
+            state.phidot_rad_s.numpy(),
+            state.hinge_mode.numpy(),
+            state.tension_n.numpy(),
+            control.command.numpy() if k > 0 else np.zeros(control.command.shape),
+            state.base_pos_m.numpy(),
+            state.base_vel_m_s.numpy(),
+            state.t_latch_s.numpy(),
+            state.phidot_latch_rad_s.numpy(),
+            state.latch_group.numpy(),
+            reward=reward,
+        )
 
-    def on_step(self, k, t_s, phi_rad, phidot_rad_s, hinge_mode, tension_n, motor_command, base_pos_m,
-                base_vel_m_s, t_latch_s, phidot_latch_rad_s, latch_group, reward=None) -> None:
+    def on_step(
+        self,
+        k,
+        t_s,
+        phi_rad,
+        phidot_rad_s,
+        hinge_mode,
+        tension_n,
+        motor_command,
+        base_pos_m,
+        base_vel_m_s,
+        t_latch_s,
+        phidot_latch_rad_s,
+        latch_group,
+        reward=None,
+    ) -> None:
         """Log control step k ending at t_s; arrays over all rings: (R, N) per section, (R, motors)
         command (of the step just done), (R, 2) vertical 0; the latch record as the RingState keeps it."""
         from kernels import ring
@@ -657,13 +887,22 @@ class RingLogger(_Logger):
             self._write_transforms(t_s)
             for j, env in enumerate(self.env_ids):
                 self._write(f"/env{env}/scene", t_ns, scenes[j])
-                msg = RingState(t_s=float(t_s), step=int(k), env=env, phi_rad=phi[j].tolist(),
-                                phidot_rad_s=phidot[j].tolist(), phi_deg=np.degrees(phi[j]).tolist(),
-                                tension_n=tension[j].tolist(), hinge_mode=mode[j].tolist(),
-                                latched=latched[j].tolist(), sections_latched=int(latched[j].sum()),
-                                motor_command=command[j].tolist(),
-                                motor_tension_n=(np.clip(command[j], 0, 1) * t_max).tolist(),
-                                base_pos_m=pos[j].tolist(), base_vel_m_s=vel[j].tolist())
+                msg = RingState(
+                    t_s=float(t_s),
+                    step=int(k),
+                    env=env,
+                    phi_rad=phi[j].tolist(),
+                    phidot_rad_s=phidot[j].tolist(),
+                    phi_deg=np.degrees(phi[j]).tolist(),
+                    tension_n=tension[j].tolist(),
+                    hinge_mode=mode[j].tolist(),
+                    latched=latched[j].tolist(),
+                    sections_latched=int(latched[j].sum()),
+                    motor_command=command[j].tolist(),
+                    motor_tension_n=(np.clip(command[j], 0, 1) * t_max).tolist(),
+                    base_pos_m=pos[j].tolist(),
+                    base_vel_m_s=vel[j].tolist(),
+                )
                 if rew is not None:
                     msg.reward = float(rew[j])
                 self._write(f"/env{env}/state", t_ns, msg.SerializeToString())

@@ -80,8 +80,10 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
     if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
         count, last = _readable_prefix(path)
         until = f" up to t = {last:.3f} s" if last is not None else ""
-        raise UsageError(f"{path}: truncated MCAP file (no footer: the writer never finished, e.g. it was "
-                         f"killed); {count} complete message(s){until} are readable")
+        raise UsageError(
+            f"{path}: truncated MCAP file (no footer: the writer never finished, e.g. it was "
+            f"killed); {count} complete message(s){until} are readable"
+        )
     try:
         with path.open("rb") as f:
             reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
@@ -90,8 +92,10 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             if summary is not None and summary.statistics is not None:
                 st = summary.statistics
                 schemas = {i: s.name for i, s in summary.schemas.items()}
-                channels = [(c.topic, schemas.get(c.schema_id, ""), st.channel_message_counts.get(c.id, 0))
-                            for c in sorted(summary.channels.values(), key=lambda c: c.id)]
+                channels = [
+                    (c.topic, schemas.get(c.schema_id, ""), st.channel_message_counts.get(c.id, 0))
+                    for c in sorted(summary.channels.values(), key=lambda c: c.id)
+                ]
                 start, end, chunks = st.message_start_time, st.message_end_time, st.chunk_count
             else:  # no summary section: count in one pass
                 counts, names, start, end = {}, {}, None, None
@@ -113,8 +117,9 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
     except (McapError, ValueError, EOFError, OSError) as err:
         raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {_short(err)})") from None
     except Exception as err:  # noqa: BLE001  (a damaged chunk fails in zstd or protobuf, past mcap's checks)
-        raise UsageError(f"{path}: damaged MCAP file, a chunk or message does not decode "
-                         f"({type(err).__name__}: {_short(err)})") from None
+        raise UsageError(
+            f"{path}: damaged MCAP file, a chunk or message does not decode ({type(err).__name__}: {_short(err)})"
+        ) from None
     return log
 
 
@@ -141,16 +146,25 @@ def recompute_latches(log: LogContents) -> list[dict]:
         from train.mcap_log import section_latch_in_step
 
         for env, states in sorted(log.states.items()):
-            row = {"env": env, "section": 0, "latched": False, "t_latch_s": math.nan,
-                   "latch_velocity_rad_s": math.nan, "group": 0, "step": -1,
-                   "last_t_s": states[-1].t_s, "last_phi_rad": states[-1].phi_rad}
+            row = {
+                "env": env,
+                "section": 0,
+                "latched": False,
+                "t_latch_s": math.nan,
+                "latch_velocity_rad_s": math.nan,
+                "group": 0,
+                "step": -1,
+                "last_t_s": states[-1].t_s,
+                "last_phi_rad": states[-1].phi_rad,
+            }
             first = next((j for j, s in enumerate(states) if s.latched), None)
             if first is not None:
                 row["latched"], row["step"] = True, states[first].step
                 if first > 0 and states[first - 1].step == states[first].step - 1:
                     prev, cur = states[first - 1], states[first]
-                    t, v = section_latch_in_step(geometry, cur.friction_nms, cur.step, prev.phi_rad,
-                                                 prev.phidot_rad_s, cur.torque_nm, dtype)
+                    t, v = section_latch_in_step(
+                        geometry, cur.friction_nms, cur.step, prev.phi_rad, prev.phidot_rad_s, cur.torque_nm, dtype
+                    )
                     row["t_latch_s"], row["latch_velocity_rad_s"] = float(t[0]), float(v[0])
             out.append(row)
         return out
@@ -164,36 +178,66 @@ def recompute_latches(log: LogContents) -> list[dict]:
     frictions = log.metadata.get("friction", {})
     for env, states in sorted(log.states.items()):
         n = params.sections
-        rows = [{"env": env, "section": s, "latched": False, "t_latch_s": math.nan,
-                 "latch_velocity_rad_s": math.nan, "group": -1, "step": -1, "last_t_s": states[-1].t_s,
-                 "last_phi_rad": states[-1].phi_rad[s]} for s in range(n)]
+        rows = [
+            {
+                "env": env,
+                "section": s,
+                "latched": False,
+                "t_latch_s": math.nan,
+                "latch_velocity_rad_s": math.nan,
+                "group": -1,
+                "step": -1,
+                "last_t_s": states[-1].t_s,
+                "last_phi_rad": states[-1].phi_rad[s],
+            }
+            for s in range(n)
+        ]
         friction = json.loads(frictions.get(f"env{env}", "null"))
         for prev, cur in zip(states[:-1], states[1:]):
             new = [s for s in range(n) if cur.hinge_mode[s] == MODE_LATCHED and prev.hinge_mode[s] != MODE_LATCHED]
             if not new:
                 continue
             if cur.step == prev.step + 1 and friction is not None:
-                t, v, g = ring_latch_in_step(geometry, params, friction, cur.step, prev.phi_rad, prev.phidot_rad_s,
-                                             prev.hinge_mode, prev.base_pos_m, prev.base_vel_m_s,
-                                             cur.motor_command, dtype)
+                t, v, g = ring_latch_in_step(
+                    geometry,
+                    params,
+                    friction,
+                    cur.step,
+                    prev.phi_rad,
+                    prev.phidot_rad_s,
+                    prev.hinge_mode,
+                    prev.base_pos_m,
+                    prev.base_vel_m_s,
+                    cur.motor_command,
+                    dtype,
+                )
             else:
                 t = v = [math.nan] * n
                 g = [-1] * n
             for s in new:
-                rows[s].update(latched=True, t_latch_s=float(t[s]), latch_velocity_rad_s=float(v[s]),
-                               group=int(g[s]), step=int(cur.step))
+                rows[s].update(
+                    latched=True,
+                    t_latch_s=float(t[s]),
+                    latch_velocity_rad_s=float(v[s]),
+                    group=int(g[s]),
+                    step=int(cur.step),
+                )
         out.extend(rows)
     return out
 
 
 def format_summary(log: LogContents, latches: list[dict]) -> str:
-    lines = [f"{log.path}: {log.message_count} messages on {len(log.channels)} channels, {log.chunks} chunks, "
-             f"duration {(log.end_ns - log.start_ns) / 1e9:.3f} s (t = {log.start_ns / 1e9:.3f} to "
-             f"{log.end_ns / 1e9:.3f} s)"]
+    lines = [
+        f"{log.path}: {log.message_count} messages on {len(log.channels)} channels, {log.chunks} chunks, "
+        f"duration {(log.end_ns - log.start_ns) / 1e9:.3f} s (t = {log.start_ns / 1e9:.3f} to "
+        f"{log.end_ns / 1e9:.3f} s)"
+    ]
     c = log.config
-    lines.append(f"structure {c.get('structure', '?')}, sim {c.get('sim_dtype', '?')} on {c.get('sim_device', '?')}"
-                 + (f", command {c['command']}" if "command" in c else "")
-                 + f"; metadata: {', '.join(log.metadata)}")
+    lines.append(
+        f"structure {c.get('structure', '?')}, sim {c.get('sim_dtype', '?')} on {c.get('sim_device', '?')}"
+        + (f", command {c['command']}" if "command" in c else "")
+        + f"; metadata: {', '.join(log.metadata)}"
+    )
     width = max([len(t) for t, _, _ in log.channels] + [7])
     swidth = max([len(s) for _, s, _ in log.channels] + [6])
     lines.append(f"  {'channel':<{width}}  {'schema':<{swidth}}  {'messages':>8}")
@@ -208,14 +252,17 @@ def format_summary(log: LogContents, latches: list[dict]) -> str:
             lines.append(f"  {who}: latched in step {r['step']} (the step's start state is not in the log)")
         else:
             group = f", group {r['group']}" if ring else ""
-            lines.append(f"  {who}: latch time {r['t_latch_s']:.6f} s, latch velocity "
-                         f"{r['latch_velocity_rad_s']:.6f} rad/s (step {r['step']}{group})")
+            lines.append(
+                f"  {who}: latch time {r['t_latch_s']:.6f} s, latch velocity "
+                f"{r['latch_velocity_rad_s']:.6f} rad/s (step {r['step']}{group})"
+            )
     return "\n".join(lines)
 
 
 def _parse(argv):
-    p = argparse.ArgumentParser(prog="truss-mcap", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="truss-mcap", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("summary", help="channels, message counts, duration, latch per env / section")
     s.add_argument("file", help="an MCAP file written by truss-rollout / truss-eval --mcap")
@@ -230,8 +277,9 @@ def _body(argv):
     except UsageError:
         raise
     except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
-        raise UsageError(f"{log.path}: the logged state cannot be re-run "
-                         f"({type(err).__name__}: {_short(err)})") from None
+        raise UsageError(
+            f"{log.path}: the logged state cannot be re-run ({type(err).__name__}: {_short(err)})"
+        ) from None
     print(text)
 
 

@@ -30,14 +30,25 @@ TARGET_TIME_TOL_S, TARGET_VELOCITY_RAD_S = 0.3, 0.05
 def add_arguments(parser) -> None:
     """The flags of the evaluation over draws, as one argparse group of truss-eval."""
     g = parser.add_argument_group("mismatch evaluation (train/robustness.py)")
-    g.add_argument("--mismatch", default=None, metavar="AXIS",
-                   help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, or 'axes' (each, then all)")
+    g.add_argument(
+        "--mismatch",
+        default=None,
+        metavar="AXIS",
+        help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, or 'axes' (each, then all)",
+    )
     g.add_argument("--draws", type=int, default=1000, help="random draws per axis (default 1000)")
     # --seed (the draws' seed) is truss-eval's own, shared with the ring ensemble
-    g.add_argument("--baseline", default=None, metavar="NAME",
-                   help="a classical baseline instead of --policy: open-loop, tracking-true, tracking-nominal")
-    g.add_argument("--open-loop-csv", default=None, help="open-loop: the t_s,torque_nm schedule "
-                   "(default assets/baselines/open_loop_nominal.csv)")
+    g.add_argument(
+        "--baseline",
+        default=None,
+        metavar="NAME",
+        help="a classical baseline instead of --policy: open-loop, tracking-true, tracking-nominal",
+    )
+    g.add_argument(
+        "--open-loop-csv",
+        default=None,
+        help="open-loop: the t_s,torque_nm schedule (default assets/baselines/open_loop_nominal.csv)",
+    )
 
 
 def wanted(args) -> bool:
@@ -60,9 +71,16 @@ def summarize(result, deploy_time_s: float) -> dict:
     ok = result.success(deploy_time_s=deploy_time_s)
     target = result.success(TARGET_TIME_TOL_S, TARGET_VELOCITY_RAD_S, deploy_time_s)
     lat = result.latched
-    out = {"draws": int(n), "success_rate": float(ok.mean()), "target_rate": float(target.mean()),
-           "unlatched": int((~lat).sum()), "worst_t_latch_s": None, "worst_latch_velocity_rad_s": None,
-           "t_latch_range_s": None, "latch_velocity_range_rad_s": None}
+    out = {
+        "draws": int(n),
+        "success_rate": float(ok.mean()),
+        "target_rate": float(target.mean()),
+        "unlatched": int((~lat).sum()),
+        "worst_t_latch_s": None,
+        "worst_latch_velocity_rad_s": None,
+        "t_latch_range_s": None,
+        "latch_velocity_range_rad_s": None,
+    }
     if lat.any():
         t, v = result.t_latch_s[lat], result.latch_velocity_rad_s[lat]
         out["worst_t_latch_s"] = float(t[np.argmax(np.abs(t - deploy_time_s))])
@@ -70,15 +88,23 @@ def summarize(result, deploy_time_s: float) -> dict:
         out["t_latch_range_s"] = [float(t.min()), float(t.max())]
         out["latch_velocity_range_rad_s"] = [float(v.min()), float(v.max())]
     # the worst draw: unlatched first (stopped farthest short), else by the criterion's score
-    score = np.where(lat, np.maximum(np.abs(np.nan_to_num(result.t_latch_s) - deploy_time_s) / 0.5,
-                                     np.nan_to_num(result.latch_velocity_rad_s) / 0.1),
-                     10.0 + (np.pi - result.phi_end_rad))
+    score = np.where(
+        lat,
+        np.maximum(
+            np.abs(np.nan_to_num(result.t_latch_s) - deploy_time_s) / 0.5,
+            np.nan_to_num(result.latch_velocity_rad_s) / 0.1,
+        ),
+        10.0 + (np.pi - result.phi_end_rad),
+    )
     w = int(np.argmax(score))
-    out["worst_draw"] = {"index": w, "latched": bool(lat[w]),
-                         "t_latch_s": None if not lat[w] else float(result.t_latch_s[w]),
-                         "latch_velocity_rad_s": None if not lat[w] else float(result.latch_velocity_rad_s[w]),
-                         "phi_end_deg": float(np.degrees(result.phi_end_rad[w])),
-                         **{k: np.asarray(v)[w].tolist() for k, v in result.parameters.items()}}
+    out["worst_draw"] = {
+        "index": w,
+        "latched": bool(lat[w]),
+        "t_latch_s": None if not lat[w] else float(result.t_latch_s[w]),
+        "latch_velocity_rad_s": None if not lat[w] else float(result.latch_velocity_rad_s[w]),
+        "phi_end_deg": float(np.degrees(result.phi_end_rad[w])),
+        **{k: np.asarray(v)[w].tolist() for k, v in result.parameters.items()},
+    }
     return out
 
 
@@ -97,15 +123,18 @@ def run_axes(make_controller, case, axes, draws: int, seed: int, geometry, devic
     return out
 
 
-HEADER = (f"{'axis':<15} {'success':>8} {'target':>7} {'unlatched':>9} {'worst t_latch s':>15} "
-          f"{'worst v_latch rad/s':>19}")
+HEADER = (
+    f"{'axis':<15} {'success':>8} {'target':>7} {'unlatched':>9} {'worst t_latch s':>15} {'worst v_latch rad/s':>19}"
+)
 
 
 def format_row(name: str, s: dict) -> str:
     t = "-" if s["worst_t_latch_s"] is None else f"{s['worst_t_latch_s']:.3f}"
     v = "-" if s["worst_latch_velocity_rad_s"] is None else f"{s['worst_latch_velocity_rad_s']:.4f}"
-    return (f"{name:<15} {100 * s['success_rate']:>7.1f}% {100 * s['target_rate']:>6.1f}% {s['unlatched']:>9d} "
-            f"{t:>15} {v:>19}")
+    return (
+        f"{name:<15} {100 * s['success_rate']:>7.1f}% {100 * s['target_rate']:>6.1f}% {s['unlatched']:>9d} "
+        f"{t:>15} {v:>19}"
+    )
 
 
 def machine() -> str:
@@ -164,6 +193,16 @@ def main_robustness(args) -> None:
     results = run_axes(factory, case, axes, args.draws, args.seed, g, device=args.device)
     if args.json:
         with atomic_write(args.json) as f:
-            json.dump({"controller": label, "draws": args.draws, "seed": args.seed, "machine": machine(),
-                       "date": date, "axes": results}, f, indent=1)
+            json.dump(
+                {
+                    "controller": label,
+                    "draws": args.draws,
+                    "seed": args.seed,
+                    "machine": machine(),
+                    "date": date,
+                    "axes": results,
+                },
+                f,
+                indent=1,
+            )
         print(f"json: {args.json}")

@@ -19,15 +19,24 @@ from pathlib import Path
 import numpy as np
 
 from kernels.configfile import ConfigError
-from train.cli import (UsageError, atomic_write, check_device, check_distinct, check_writable, parse_float,
-                       read_csv_rows, run_main)
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_device,
+    check_distinct,
+    check_writable,
+    parse_float,
+    read_csv_rows,
+    run_main,
+)
 
 MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)
 MAX_SECTIONS = 256  # each ring size compiles its own kernel
 
 
-def read_schedule(path: str | Path, columns: tuple[str, str],
-                  max_value: tuple[float, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def read_schedule(
+    path: str | Path, columns: tuple[str, str], max_value: tuple[float, str] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value.
 
     max_value: (the largest value allowed, why) where the model stops holding above it."""
@@ -55,8 +64,9 @@ def read_schedule(path: str | Path, columns: tuple[str, str],
         if v < 0.0:
             raise ConfigError(f"{path}: line {line}: {columns[1]} must be >= 0 (a cable can only pull), got {v!r}")
         if max_value is not None and v > max_value[0]:
-            raise ConfigError(f"{path}: line {line}: {columns[1]} must be <= {max_value[0]:g} ({max_value[1]}), "
-                              f"got {v!r}")
+            raise ConfigError(
+                f"{path}: line {line}: {columns[1]} must be <= {max_value[0]:g} ({max_value[1]}), got {v!r}"
+            )
         if times and t <= times[-1]:
             raise ConfigError(f"{path}: line {line}: {columns[0]} must increase, got {t!r} after {times[-1]!r}")
         times.append(t)
@@ -64,8 +74,9 @@ def read_schedule(path: str | Path, columns: tuple[str, str],
     if times[0] != 0.0:
         raise ConfigError(f"{path}: the first row must be at {columns[0]} = 0, got {times[0]!r}")
     if times[-1] > MAX_ROLLOUT_S:
-        raise ConfigError(f"{path}: the last row ends the rollout and must be at {columns[0]} <= "
-                          f"{MAX_ROLLOUT_S:g}, got {times[-1]!r}")
+        raise ConfigError(
+            f"{path}: the last row ends the rollout and must be at {columns[0]} <= {MAX_ROLLOUT_S:g}, got {times[-1]!r}"
+        )
     return np.asarray(times), np.asarray(values)
 
 
@@ -76,8 +87,15 @@ def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) 
     return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]
 
 
-def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | None = None,
-                    device: str = "cpu", dtype=None, geometry=None, on_step=None) -> dict:
+def rollout_section(
+    torque_nm_per_step,
+    friction_nms: float,
+    phi0_rad: float | None = None,
+    device: str = "cpu",
+    dtype=None,
+    geometry=None,
+    on_step=None,
+) -> dict:
     """Run one section open loop; one torque per control step [N m].
 
     `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
@@ -99,8 +117,10 @@ def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | N
         raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
     limit = section.max_torque_nm(geometry)
     if np.any(torque > limit):
-        raise ValueError(f"torque_nm must be <= {limit:g} N m ({section.MAX_TORQUE_U_MAX:g} u_max, where the "
-                         f"integrator is accurate), got {torque[torque > limit][0]!r}")
+        raise ValueError(
+            f"torque_nm must be <= {limit:g} N m ({section.MAX_TORQUE_U_MAX:g} u_max, where the "
+            f"integrator is accurate), got {torque[torque > limit][0]!r}"
+        )
     model = section.make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
     state = section.make_state(model, phi0_rad)
     control = section.make_control(model)
@@ -117,12 +137,20 @@ def rollout_section(torque_nm_per_step, friction_nms: float, phi0_rad: float | N
         phidot[k + 1] = state.phidot_rad_s.numpy()[0]
         latched[k + 1] = bool(state.latched.numpy()[0])
         if on_step:
-            on_step(k + 1, (k + 1) * dt, phi[k + 1:k + 2], phidot[k + 1:k + 2], torque[k:k + 1],
-                    latched[k + 1:k + 2])
+            on_step(
+                k + 1,
+                (k + 1) * dt,
+                phi[k + 1 : k + 2],
+                phidot[k + 1 : k + 2],
+                torque[k : k + 1],
+                latched[k + 1 : k + 2],
+            )
     done = bool(state.latched.numpy()[0])
     return {
         "t_s": np.arange(n + 1) * geometry.control_dt_s,
-        "phi_rad": phi, "phidot_rad_s": phidot, "latched": latched,
+        "phi_rad": phi,
+        "phidot_rad_s": phidot,
+        "latched": latched,
         "t_latch_s": float(state.t_latch_s.numpy()[0]) if done else None,
         "phidot_latch_rad_s": float(state.phidot_latch_rad_s.numpy()[0]) if done else None,
     }
@@ -134,18 +162,19 @@ def write_csv(path: Path, columns: dict) -> None:
     with atomic_write(path) as f:
         f.write(",".join(names) + "\n")
         for row in zip(*data):
-            f.write(",".join(f"{int(v)}" if isinstance(v, (bool, np.bool_)) else f"{float(v):.9g}"
-                             for v in row) + "\n")
+            f.write(",".join(f"{int(v)}" if isinstance(v, (bool, np.bool_)) else f"{float(v):.9g}" for v in row) + "\n")
 
 
 def _parse(argv):
-    p = argparse.ArgumentParser(prog="truss-rollout", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="truss-rollout", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--structure", choices=("section", "ring"), default="section")
     p.add_argument("--torque-csv", help="section: t_s,torque_nm table (torque at each V hinge)")
     p.add_argument("--tension-csv", help="ring: t_s,tension_n table (motor tension)")
-    p.add_argument("--friction-nms", default=None,
-                   help="viscous friction at each V hinge [N m s] (section default 0.001)")
+    p.add_argument(
+        "--friction-nms", default=None, help="viscous friction at each V hinge [N m s] (section default 0.001)"
+    )
     p.add_argument("--phi0-deg", default=None, help="initial fold angle [deg], in (0, 180)")
     p.add_argument("--sections", default=None, help="ring: number of sections (>= 3)")
     p.add_argument("--out", required=True, help="output CSV")
@@ -215,23 +244,41 @@ def _body(argv):
     geometry = load_section()
     friction = 0.001 if args.friction_nms is None else args.friction_nms
     section.check_friction(friction, geometry, "--friction-nms")
-    times, torque = read_schedule(args.torque_csv, ("t_s", "torque_nm"),
-                                  (section.max_torque_nm(geometry),
-                                   f"{section.MAX_TORQUE_U_MAX:g} u_max, where the integrator is accurate"))
+    times, torque = read_schedule(
+        args.torque_csv,
+        ("t_s", "torque_nm"),
+        (section.max_torque_nm(geometry), f"{section.MAX_TORQUE_U_MAX:g} u_max, where the integrator is accurate"),
+    )
     per_step = sample_per_step(times, torque, geometry.control_dt_s)
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from train.mcap_log import SectionLogger
 
-        logger = SectionLogger(args.mcap, geometry, mcap_envs, [friction],
-                               {"command": "truss-rollout", "torque_csv": str(args.torque_csv),
-                                "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
-                               sim_dtype="float64", sim_device=args.device)
+        logger = SectionLogger(
+            args.mcap,
+            geometry,
+            mcap_envs,
+            [friction],
+            {
+                "command": "truss-rollout",
+                "torque_csv": str(args.torque_csv),
+                "phi0_rad": geometry.phi0_rad if phi0 is None else phi0,
+                "seed": "none (open loop)",
+            },
+            sim_dtype="float64",
+            sim_device=args.device,
+        )
     with removed_on_error(args.mcap):
         try:
-            result = rollout_section(per_step, friction, phi0, device=args.device, geometry=geometry,
-                                     on_step=logger.on_step if logger else None)
+            result = rollout_section(
+                per_step,
+                friction,
+                phi0,
+                device=args.device,
+                geometry=geometry,
+                on_step=logger.on_step if logger else None,
+            )
         finally:
             if logger:
                 logger.close()
@@ -239,8 +286,10 @@ def _body(argv):
     if result["t_latch_s"] is None:
         print(f"not latched by t = {result['t_s'][-1]:.2f} s (phi = {result['phi_rad'][-1]:.6f} rad); wrote {out}")
     else:
-        print(f"latch time {result['t_latch_s']:.4f} s, latch velocity "
-              f"{result['phidot_latch_rad_s']:.5f} rad/s; wrote {out}")
+        print(
+            f"latch time {result['t_latch_s']:.4f} s, latch velocity "
+            f"{result['phidot_latch_rad_s']:.5f} rad/s; wrote {out}"
+        )
 
 
 def main(argv=None) -> int:

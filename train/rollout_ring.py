@@ -23,15 +23,15 @@ from train.cli import UsageError, atomic_write
 
 def ring_csv_columns(num_sections: int) -> list[str]:
     n = range(num_sections)
-    return (["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n]
-            + [f"tension_{k}_n" for k in n])
+    return ["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n] + [f"tension_{k}_n" for k in n]
 
 
 def write_ring_rollout_csv(path, result: dict) -> None:
     """Write ring_rollout's result: t_s, phi_<k>_rad, phidot_<k>_rad_s, tension_<k>_n."""
     phi = np.asarray(result["phi_rad"])
-    table = np.column_stack([np.asarray(result["t_s"]), phi, np.asarray(result["phidot_rad_s"]),
-                             np.asarray(result["tension_n"])])
+    table = np.column_stack(
+        [np.asarray(result["t_s"]), phi, np.asarray(result["phidot_rad_s"]), np.asarray(result["tension_n"])]
+    )
     with atomic_write(Path(path)) as f:
         f.write(",".join(ring_csv_columns(phi.shape[1])) + "\n")
         for row in table:
@@ -56,8 +56,9 @@ def main_ring(args, out: Path) -> None:
     # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
     # the section's bound (0.0056) keeps the ring inside its stable range too
     section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
-    times, tension = read_schedule(args.tension_csv, ("t_s", "tension_n"),
-                                   (params.tension_max_n, "tension_max_n in assets/ring.toml"))
+    times, tension = read_schedule(
+        args.tension_csv, ("t_s", "tension_n"), (params.tension_max_n, "tension_max_n in assets/ring.toml")
+    )
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
@@ -69,24 +70,47 @@ def main_ring(args, out: Path) -> None:
         tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
         if phi0 is not None:
             check_phi0(params, geometry, phi0)
-        logger = RingLogger(args.mcap, geometry, params, mcap_envs, [friction],
-                            {"command": "truss-rollout --structure ring", "tension_csv": str(args.tension_csv),
-                             "phi0_rad": geometry.phi0_rad if phi0 is None else phi0, "seed": "none (open loop)"},
-                            num_envs=1, sim_dtype="float64", sim_device=args.device)
+        logger = RingLogger(
+            args.mcap,
+            geometry,
+            params,
+            mcap_envs,
+            [friction],
+            {
+                "command": "truss-rollout --structure ring",
+                "tension_csv": str(args.tension_csv),
+                "phi0_rad": geometry.phi0_rad if phi0 is None else phi0,
+                "seed": "none (open loop)",
+            },
+            num_envs=1,
+            sim_dtype="float64",
+            sim_device=args.device,
+        )
     with removed_on_error(args.mcap):
         try:
-            result = ring_rollout(geometry, params, times, tension, friction_nms=args.friction_nms,
-                                  phi0_rad=phi0, device=args.device, on_state=logger.on_state if logger else None)
+            result = ring_rollout(
+                geometry,
+                params,
+                times,
+                tension,
+                friction_nms=args.friction_nms,
+                phi0_rad=phi0,
+                device=args.device,
+                on_state=logger.on_state if logger else None,
+            )
         finally:
             if logger:
                 logger.close()
     write_ring_rollout_csv(out, result)
     latched = np.isfinite(result["t_latch_s"])
     if latched.all():
-        print(f"all {params.sections} sections latched, the last at t = {np.max(result['t_latch_s']):.4f} s "
-              f"(fastest latch {np.max(np.abs(result['phidot_latch_rad_s'])):.4f} rad/s); wrote {out}")
+        print(
+            f"all {params.sections} sections latched, the last at t = {np.max(result['t_latch_s']):.4f} s "
+            f"(fastest latch {np.max(np.abs(result['phidot_latch_rad_s'])):.4f} rad/s); wrote {out}"
+        )
     else:
-        print(f"{int(latched.sum())} of {params.sections} sections latched by t = {result['t_s'][-1]:.2f} s; "
-              f"wrote {out}")
+        print(
+            f"{int(latched.sum())} of {params.sections} sections latched by t = {result['t_s'][-1]:.2f} s; wrote {out}"
+        )
     if args.mcap:
         print(f"mcap: {args.mcap}")

@@ -58,8 +58,10 @@ class TrussRunner(OnPolicyRunner):
         if self.stop_signal is not None:  # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signum
-        print(f"\n{signal.Signals(signum).name}: stopping at the next safe point (after the current iteration)",
-              flush=True)
+        print(
+            f"\n{signal.Signals(signum).name}: stopping at the next safe point (after the current iteration)",
+            flush=True,
+        )
 
     @contextlib.contextmanager
     def deferred_signals(self):
@@ -94,8 +96,11 @@ class TrussRunner(OnPolicyRunner):
             self.gpu_world_size, self.is_distributed = world, True
             self.gpu_local_rank = int(os.getenv("LOCAL_RANK", "0"))
             self.gpu_global_rank = int(os.getenv("RANK", "0"))
-            self.cfg["multi_gpu"] = {"global_rank": self.gpu_global_rank, "local_rank": self.gpu_local_rank,
-                                     "world_size": world}
+            self.cfg["multi_gpu"] = {
+                "global_rank": self.gpu_global_rank,
+                "local_rank": self.gpu_local_rank,
+                "world_size": world,
+            }
             if not torch.distributed.is_initialized():
                 torch.distributed.init_process_group(backend="gloo", rank=self.gpu_global_rank, world_size=world)
             return
@@ -145,9 +150,17 @@ class TrussRunner(OnPolicyRunner):
             learn_time = time.time() - start
             self.current_learning_iteration = it + 1  # a checkpoint saved now resumes at it + 1
             with contextlib.redirect_stdout(io.StringIO()):  # our progress line replaces its block
-                self.logger.log(it=it, start_it=start_it, total_it=total_it, collect_time=collect_time,
-                                learn_time=learn_time, loss_dict=loss_dict, learning_rate=self.alg.learning_rate,
-                                action_std=self.alg.get_policy().output_std, rnd_weight=None)
+                self.logger.log(
+                    it=it,
+                    start_it=start_it,
+                    total_it=total_it,
+                    collect_time=collect_time,
+                    learn_time=learn_time,
+                    loss_dict=loss_dict,
+                    learning_rate=self.alg.learning_rate,
+                    action_std=self.alg.get_policy().output_std,
+                    rnd_weight=None,
+                )
             stop = self.hooks.after_iteration(it, total_it, collect_time + learn_time, episode_logs)
             if self.stop_signal is not None:
                 self.hooks.checkpoint()  # the last finished iteration

@@ -138,18 +138,33 @@ def ring_figures(t_latch_s, v_latch_rad_s, scores, tension_n, motor_work_j) -> d
     """The ring's figures from one ring's per-section arrays (NaN where unlatched)."""
     lat = np.isfinite(t_latch_s)
     col = lambda a: [None if not math.isfinite(float(x)) else float(x) for x in a]  # noqa: E731
-    out = {"sections_latched": int(lat.sum()), "sections": int(lat.size), "latched": bool(lat.all()),
-           "success": bool(np.all(scores <= 1.0)), "score": float(scores.max()),
-           "objective": float(ring_objective(scores)),
-           "first_latch_s": None, "last_latch_s": None, "latch_time_spread_s": None,
-           "worst_latch_velocity_rad_s": None, "worst_section": None,
-           "max_latch_time_error_s": None,
-           "peak_tension_n": float(np.max(tension_n)), "motor_energy_j": float(motor_work_j),
-           "t_latch_s": col(t_latch_s), "latch_velocity_rad_s": col(v_latch_rad_s)}
+    out = {
+        "sections_latched": int(lat.sum()),
+        "sections": int(lat.size),
+        "latched": bool(lat.all()),
+        "success": bool(np.all(scores <= 1.0)),
+        "score": float(scores.max()),
+        "objective": float(ring_objective(scores)),
+        "first_latch_s": None,
+        "last_latch_s": None,
+        "latch_time_spread_s": None,
+        "worst_latch_velocity_rad_s": None,
+        "worst_section": None,
+        "max_latch_time_error_s": None,
+        "peak_tension_n": float(np.max(tension_n)),
+        "motor_energy_j": float(motor_work_j),
+        "t_latch_s": col(t_latch_s),
+        "latch_velocity_rad_s": col(v_latch_rad_s),
+    }
     if lat.any():
         t, v = t_latch_s[lat], np.abs(v_latch_rad_s[lat])
-        out.update(first_latch_s=float(t.min()), last_latch_s=float(t.max()), latch_time_spread_s=float(np.ptp(t)),
-                   worst_latch_velocity_rad_s=float(v.max()), worst_section=int(np.flatnonzero(lat)[np.argmax(v)]))
+        out.update(
+            first_latch_s=float(t.min()),
+            last_latch_s=float(t.max()),
+            latch_time_spread_s=float(np.ptp(t)),
+            worst_latch_velocity_rad_s=float(v.max()),
+            worst_section=int(np.flatnonzero(lat)[np.argmax(v)]),
+        )
     return out
 
 
@@ -167,8 +182,16 @@ class Rings:
         return self.friction_nms.shape[0]
 
 
-def ring_draws(nominal_nms: float, rings: int, spread: float, scatter: float, mu_nominal: float,
-               mu_spread: float, sections: int, rng: np.random.Generator) -> Rings:
+def ring_draws(
+    nominal_nms: float,
+    rings: int,
+    spread: float,
+    scatter: float,
+    mu_nominal: float,
+    mu_spread: float,
+    sections: int,
+    rng: np.random.Generator,
+) -> Rings:
     """Ring 0 the nominal, the others drawn: friction per ring uniform within +-spread of the
     nominal times a factor per hinge within +-scatter; mu_p per ring within +-mu_spread."""
     friction = np.full((rings, sections, 3), float(nominal_nms))
@@ -194,12 +217,14 @@ class RingBatch:
         self.members, self.ensemble = members, rings.count
         r = members * self.ensemble
         mu = {} if rings.capstan_mu is None else {"capstan_mu": np.tile(rings.capstan_mu, members)}
-        self.model = ring.make_ring_model(geometry, params, r, np.tile(rings.friction_nms, (members, 1, 1)),
-                                          dtype=dtype, device=device, **mu)
+        self.model = ring.make_ring_model(
+            geometry, params, r, np.tile(rings.friction_nms, (members, 1, 1)), dtype=dtype, device=device, **mu
+        )
         self.state = ring.make_ring_state(self.model)
         self.mask = wp.ones(r, dtype=wp.int32, device=device)
-        self.phi0 = wp.array(np.full((r, 1), geometry.phi0_rad, dtype=wp.dtype_to_numpy(dtype)), dtype=dtype,
-                             device=device)
+        self.phi0 = wp.array(
+            np.full((r, 1), geometry.phi0_rad, dtype=wp.dtype_to_numpy(dtype)), dtype=dtype, device=device
+        )
         self.np_dtype = wp.dtype_to_numpy(dtype)
         self.table = wp.zeros((space.steps, r, params.num_motors), dtype=dtype, device=device)
         # one control per step: a view of the command table, filled once per generation
@@ -219,16 +244,24 @@ class RingBatch:
         wp.synchronize_device(self.model.device)
         s = self.state
         latched = s.hinge_mode.numpy() == ring.MODE_LATCHED
-        return {"latched": latched,
-                "t_latch_s": np.where(latched, s.t_latch_s.numpy(), np.nan).astype(np.float64),
-                "v_latch_rad_s": np.where(latched, s.phidot_latch_rad_s.numpy(), np.nan).astype(np.float64),
-                "phi_end_rad": s.phi_rad.numpy().astype(np.float64),
-                "motor_work_j": s.motor_work_j.numpy().astype(np.float64),
-                "peak_tension_n": per_ring.max(axis=(1, 2)) * self.params.tension_max_n}
+        return {
+            "latched": latched,
+            "t_latch_s": np.where(latched, s.t_latch_s.numpy(), np.nan).astype(np.float64),
+            "v_latch_rad_s": np.where(latched, s.phidot_latch_rad_s.numpy(), np.nan).astype(np.float64),
+            "phi_end_rad": s.phi_rad.numpy().astype(np.float64),
+            "motor_work_j": s.motor_work_j.numpy().astype(np.float64),
+            "peak_tension_n": per_ring.max(axis=(1, 2)) * self.params.tension_max_n,
+        }
 
     def scores(self, out: dict, deadline_s: float) -> np.ndarray:
-        return section_scores(out["latched"], out["t_latch_s"], out["v_latch_rad_s"], out["phi_end_rad"],
-                              self.geometry.phi_latch_rad, deadline_s)
+        return section_scores(
+            out["latched"],
+            out["t_latch_s"],
+            out["v_latch_rad_s"],
+            out["phi_end_rad"],
+            self.geometry.phi_latch_rad,
+            deadline_s,
+        )
 
     def objective(self, x, deadline_s: float, reduce: str):
         """(members,) objectives, and the run's per-ring arrays and section scores."""
@@ -274,14 +307,28 @@ class SearchResult:
     history: list = field(default_factory=list)  # [generation, best so far, generation's best, median, sigma]
 
 
-def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device: str,
-               warm_start=None, log=functools.partial(print, flush=True)) -> SearchResult:
+def run_search(
+    geometry,
+    params,
+    rings: Rings,
+    s: SearchSettings,
+    dtype,
+    device: str,
+    warm_start=None,
+    log=functools.partial(print, flush=True),
+) -> SearchResult:
     """CMA-ES over the knot values; returns the best profile seen. KeyboardInterrupt is caught:
     the result is then the best so far, with stop = "interrupted"."""
     import cma
 
-    space = ProfileSpace(s.knots, params.num_motors, s.shared or params.num_motors == 1, s.episode_s,
-                         geometry.control_dt_s, params.tension_max_n)
+    space = ProfileSpace(
+        s.knots,
+        params.num_motors,
+        s.shared or params.num_motors == 1,
+        s.episode_s,
+        geometry.control_dt_s,
+        params.tension_max_n,
+    )
     batch = RingBatch(geometry, params, space, rings, s.popsize, dtype, device)
     t0 = time.perf_counter()
     # first guess: the best constant tension of popsize levels (a warm start replaces the last)
@@ -291,19 +338,44 @@ def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device:
         guesses[-1] = np.clip(warm_start, 0.0, 1.0)
     f0, _, _ = batch.objective(guesses, s.deadline_s, s.reduce)
     i0 = int(np.argmin(f0))
-    res = SearchResult(s.deadline_s, s.episode_s, space, s.popsize, guesses[i0].copy(), float(f0[i0]),
-                       guesses[i0].copy(), float(f0[i0]), evaluations=s.popsize,
-                       ring_episodes=s.popsize * batch.ensemble)
-    es = cma.CMAEvolutionStrategy(guesses[i0], s.sigma0, {
-        "popsize": s.popsize, "bounds": [0.0, 1.0], "seed": s.seed + 1, "verbose": -9,
-        "maxiter": s.generations, "tolfun": 0.0, "tolfunhist": 0.0, "tolflatfitness": 10 ** 9,
-        "tolx": 1e-12})
+    res = SearchResult(
+        s.deadline_s,
+        s.episode_s,
+        space,
+        s.popsize,
+        guesses[i0].copy(),
+        float(f0[i0]),
+        guesses[i0].copy(),
+        float(f0[i0]),
+        evaluations=s.popsize,
+        ring_episodes=s.popsize * batch.ensemble,
+    )
+    es = cma.CMAEvolutionStrategy(
+        guesses[i0],
+        s.sigma0,
+        {
+            "popsize": s.popsize,
+            "bounds": [0.0, 1.0],
+            "seed": s.seed + 1,
+            "verbose": -9,
+            "maxiter": s.generations,
+            "tolfun": 0.0,
+            "tolfunhist": 0.0,
+            "tolflatfitness": 10**9,
+            "tolx": 1e-12,
+        },
+    )
     t_gen = time.perf_counter()
-    res.initial_guess = ("the warm start" if warm_start is not None and i0 == s.popsize - 1
-                         else f"constant {guesses[i0][0] * params.tension_max_n:.4g} N")
-    log(f"t_d {s.deadline_s:g} s, episode {s.episode_s:g} s: first guess ({res.initial_guess}) "
+    res.initial_guess = (
+        "the warm start"
+        if warm_start is not None and i0 == s.popsize - 1
+        else f"constant {guesses[i0][0] * params.tension_max_n:.4g} N"
+    )
+    log(
+        f"t_d {s.deadline_s:g} s, episode {s.episode_s:g} s: first guess ({res.initial_guess}) "
         f"objective {res.initial_objective:.4g}; CMA-ES over {space.dim} knot values, {s.popsize} profiles x "
-        f"{batch.ensemble} rings per generation")
+        f"{batch.ensemble} rings per generation"
+    )
     try:
         while res.generations < s.generations:
             xs = np.asarray(es.ask())
@@ -315,18 +387,19 @@ def run_search(geometry, params, rings: Rings, s: SearchSettings, dtype, device:
             j = int(np.argmin(f))
             if f[j] < res.best_objective:
                 res.best_objective, res.best_x = float(f[j]), xs[j].copy()
-            res.history.append([res.generations, res.best_objective, float(f[j]), float(np.median(f)),
-                                float(es.sigma)])
+            res.history.append([res.generations, res.best_objective, float(f[j]), float(np.median(f)), float(es.sigma)])
             if s.print_every and (res.generations % s.print_every == 0 or res.generations == s.generations):
                 rings = slice(j * batch.ensemble, (j + 1) * batch.ensemble)
                 lat, t = out["latched"][rings], out["t_latch_s"][rings]
                 v = np.nanmax(np.abs(out["v_latch_rad_s"][rings])) if lat.any() else math.nan
-                span = (f"{np.nanmin(t):.2f}-{np.nanmax(t):.2f} s" if lat.any() else "-")
+                span = f"{np.nanmin(t):.2f}-{np.nanmax(t):.2f} s" if lat.any() else "-"
                 el = time.perf_counter() - t_gen
-                log(f"gen {res.generations:>5}/{s.generations}  best {res.best_objective:10.4g}  "
+                log(
+                    f"gen {res.generations:>5}/{s.generations}  best {res.best_objective:10.4g}  "
                     f"this gen {f[j]:10.4g}  (its {batch.ensemble} rings: {int(lat.sum())}/{lat.size} sections "
                     f"latched, {span}, worst v {v:.3g} rad/s, "
-                    f"score {float(sc[rings].max()):.3g})  sigma {es.sigma:.3g}  {el / res.generations:.3g} s/gen")
+                    f"score {float(sc[rings].max()):.3g})  sigma {es.sigma:.3g}  {el / res.generations:.3g} s/gen"
+                )
             stop = es.stop()
             if stop and res.generations < s.generations:
                 res.stop = "cma: " + ", ".join(f"{k}" for k in stop)
@@ -347,10 +420,18 @@ def replay_nominal(geometry, params, res: SearchResult, friction_nms: float, dev
 
     times, tension = csv_rows(res)
     out = ring_rollout(geometry, params, times, tension, friction_nms=friction_nms, device=device)
-    sc = section_scores(np.isfinite(out["t_latch_s"]), out["t_latch_s"], out["phidot_latch_rad_s"],
-                        out["phi_rad"][-1], geometry.phi_latch_rad, res.deadline_s)
-    return {"figures": ring_figures(out["t_latch_s"], out["phidot_latch_rad_s"], sc, tension, out["motor_work_j"]),
-            "rollout": out}
+    sc = section_scores(
+        np.isfinite(out["t_latch_s"]),
+        out["t_latch_s"],
+        out["phidot_latch_rad_s"],
+        out["phi_rad"][-1],
+        geometry.phi_latch_rad,
+        res.deadline_s,
+    )
+    return {
+        "figures": ring_figures(out["t_latch_s"], out["phidot_latch_rad_s"], sc, tension, out["motor_work_j"]),
+        "rollout": out,
+    }
 
 
 def batch_figures(geometry, params, res: SearchResult, rings: Rings, dtype, device: str) -> list[dict]:
@@ -359,42 +440,57 @@ def batch_figures(geometry, params, res: SearchResult, rings: Rings, dtype, devi
     out = batch.run(res.best_x[None])
     sc = batch.scores(out, res.deadline_s)
     tension = res.space.tension_n(res.best_x)
-    return [ring_figures(out["t_latch_s"][i], out["v_latch_rad_s"][i], sc[i], tension, out["motor_work_j"][i])
-            for i in range(batch.ensemble)]
+    return [
+        ring_figures(out["t_latch_s"][i], out["v_latch_rad_s"][i], sc[i], tension, out["motor_work_j"][i])
+        for i in range(batch.ensemble)
+    ]
 
 
 def ensemble_summary(rings: list[dict], drawn: Rings) -> dict:
     """Aggregates over rings, and per section the latest/earliest latch and fastest latch."""
     t = np.array([[np.nan if x is None else x for x in r["t_latch_s"]] for r in rings])
     v = np.array([[np.nan if x is None else x for x in r["latch_velocity_rad_s"]] for r in rings])
-    val = lambda key, fn: (None if all(r[key] is None for r in rings)  # noqa: E731
-                           else float(fn([r[key] for r in rings if r[key] is not None])))
-    col = lambda a: [None if not math.isfinite(float(x)) else float(x) for x in a]  # noqa: E731
+
+    def val(key, fn):
+        known = [r[key] for r in rings if r[key] is not None]
+        return float(fn(known)) if known else None
+
+    def col(a):
+        return [float(x) if math.isfinite(float(x)) else None for x in a]
+
     with warnings.catch_warnings():  # a section that latched in no ring: all-NaN column, None
         warnings.simplefilter("ignore", RuntimeWarning)
-        per_section = {"earliest_latch_s": col(np.nanmin(t, axis=0)), "latest_latch_s": col(np.nanmax(t, axis=0)),
-                       "fastest_latch_rad_s": col(np.nanmax(np.abs(v), axis=0)),
-                       "rings_latched": [int(x) for x in np.isfinite(t).sum(axis=0)]}
-    return {"rings": len(rings), "rings_succeeding": int(sum(r["success"] for r in rings)),
-            "success_share": float(np.mean([r["success"] for r in rings])),
-            "rings_all_latched": int(sum(r["latched"] for r in rings)),
-            "worst_latch_velocity_rad_s": val("worst_latch_velocity_rad_s", max),
-            "median_worst_latch_velocity_rad_s": val("worst_latch_velocity_rad_s", np.median),
-            "first_latch_s": val("first_latch_s", min), "last_latch_s": val("last_latch_s", max),
-            "max_latch_time_spread_s": val("latch_time_spread_s", max),
-            "worst_score": float(max(r["score"] for r in rings)),
-            "mean_motor_energy_j": float(np.mean([r["motor_energy_j"] for r in rings])),
-            "peak_tension_n": float(max(r["peak_tension_n"] for r in rings)),
-            "friction_nms_mean_per_ring": [float(x) for x in drawn.friction_nms.mean(axis=(1, 2))],
-            "capstan_mu_per_ring": None if drawn.capstan_mu is None else [float(x) for x in drawn.capstan_mu],
-            "per_section": per_section, "per_ring": rings}
+        per_section = {
+            "earliest_latch_s": col(np.nanmin(t, axis=0)),
+            "latest_latch_s": col(np.nanmax(t, axis=0)),
+            "fastest_latch_rad_s": col(np.nanmax(np.abs(v), axis=0)),
+            "rings_latched": [int(x) for x in np.isfinite(t).sum(axis=0)],
+        }
+    return {
+        "rings": len(rings),
+        "rings_succeeding": int(sum(r["success"] for r in rings)),
+        "success_share": float(np.mean([r["success"] for r in rings])),
+        "rings_all_latched": int(sum(r["latched"] for r in rings)),
+        "worst_latch_velocity_rad_s": val("worst_latch_velocity_rad_s", max),
+        "median_worst_latch_velocity_rad_s": val("worst_latch_velocity_rad_s", np.median),
+        "first_latch_s": val("first_latch_s", min),
+        "last_latch_s": val("last_latch_s", max),
+        "max_latch_time_spread_s": val("latch_time_spread_s", max),
+        "worst_score": float(max(r["score"] for r in rings)),
+        "mean_motor_energy_j": float(np.mean([r["motor_energy_j"] for r in rings])),
+        "peak_tension_n": float(max(r["peak_tension_n"] for r in rings)),
+        "friction_nms_mean_per_ring": [float(x) for x in drawn.friction_nms.mean(axis=(1, 2))],
+        "capstan_mu_per_ring": None if drawn.capstan_mu is None else [float(x) for x in drawn.capstan_mu],
+        "per_section": per_section,
+        "per_ring": rings,
+    }
 
 
 def csv_rows(res: SearchResult) -> tuple[np.ndarray, np.ndarray]:
     """(times (steps + 1,), tension (steps + 1, profiles)): every step's tension from its start;
     the last row, at the episode's end, ends the schedule (repeats the last step's value)."""
     space = res.space
-    tension = space.tension_n(res.best_x)[:, :space.profiles]
+    tension = space.tension_n(res.best_x)[:, : space.profiles]
     times = np.append(space.step_starts_s(), space.steps * space.control_dt_s)
     tension = np.vstack([tension, tension[-1:]])
     return times, (tension[:, 0] if space.profiles == 1 else tension)
@@ -422,9 +518,19 @@ def plot_search(res: SearchResult, nominal: dict, friction_nms: float, out_dir: 
 
     r = nominal["rollout"]
     steps = r["t_s"].size - 1
-    d = RingDeployment(friction_nms, r["t_latch_s"], np.abs(r["phidot_latch_rad_s"]), r["latch_group"], 0.0, r["t_s"],
-                       r["phi_rad"], r["phidot_rad_s"], res.space.command(res.best_x[None])[0][:steps],
-                       r["tension_n"][:steps], nominal["figures"]["success"])
+    d = RingDeployment(
+        friction_nms,
+        r["t_latch_s"],
+        np.abs(r["phidot_latch_rad_s"]),
+        r["latch_group"],
+        0.0,
+        r["t_s"],
+        r["phi_rad"],
+        r["phidot_rad_s"],
+        res.space.command(res.best_x[None])[0][:steps],
+        r["tension_n"][:steps],
+        nominal["figures"]["success"],
+    )
     written = plot_ring({"best open-loop profile": [d]}, out_dir, res.deadline_s)
 
     fig, (ax_m, ax_s) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
@@ -433,8 +539,9 @@ def plot_search(res: SearchResult, nominal: dict, friction_nms: float, out_dir: 
     for m in range(tension.shape[1]):
         ax_m.step(times[:-1], tension[:, m], where="post", lw=1.0, label=f"motor {m}")
     for j, (tk, xk) in enumerate(zip(res.space.knot_times_s, res.best_x.reshape(res.space.profiles, -1).T)):
-        ax_m.plot([tk] * xk.size, np.clip(xk, 0, 1) * res.space.tension_max_n, "k.", ms=4,
-                  label="knots" if j == 0 else None)
+        ax_m.plot(
+            [tk] * xk.size, np.clip(xk, 0, 1) * res.space.tension_max_n, "k.", ms=4, label="knots" if j == 0 else None
+        )
     ax_m.set_ylabel("motor tension [N]")
     ax_m.legend(fontsize=7)
     n = r["tension_n"].shape[1]
@@ -493,8 +600,9 @@ def bisect_deadline(attempt, lo: float, hi: float, tol_s: float):
 
 # --- the command -----------------------------------------------------------------------------
 def _parse(argv):
-    p = argparse.ArgumentParser(prog="truss-search", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="truss-search", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--csv", required=True, help="best profile, t_s,tension_n (truss-rollout --tension-csv)")
     p.add_argument("--json", required=True, help="summary JSON")
     p.add_argument("--plots", default=None, help="directory for the figures (PNG)")
@@ -511,8 +619,9 @@ def _parse(argv):
     p.add_argument("--ensemble", type=int, default=4, help="rings per profile: the nominal and E - 1 draws")
     p.add_argument("--friction-spread", type=float, default=0.05, help="per-ring friction draw: +-this share")
     p.add_argument("--hinge-scatter", type=float, default=0.0, help="per-hinge friction factor: +-this share")
-    p.add_argument("--mu-spread", type=float, default=0.0,
-                   help="per-ring real cable mu_p: +-this share of the ring file's")
+    p.add_argument(
+        "--mu-spread", type=float, default=0.0, help="per-ring real cable mu_p: +-this share of the ring file's"
+    )
     p.add_argument("--reduce", choices=("worst", "mean"), default="worst", help="over a profile's ensemble")
     p.add_argument("--eval-rings", type=int, default=0, help="also evaluate the best profile on R fresh random rings")
     p.add_argument("--shortest-deadline", default=None, metavar="LO,HI", help="bisect t_d in [LO, HI]")
@@ -543,23 +652,38 @@ def _check(args, geometry, params) -> None:
     for name in ("friction_spread", "hinge_scatter", "mu_spread"):
         v = getattr(args, name)
         need(fin(v) and 0 <= v < 1, f"--{name.replace('_', '-')} must lie in [0, 1), got {v!r}")
-    need(args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
-         f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
-    need(fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
-         f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}")
+    need(
+        args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
+        f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}",
+    )
+    need(
+        fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
+        f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}",
+    )
     for td in args.deadlines:
         need(fin(td) and td > TIME_TOL_S, f"t_d must be > {TIME_TOL_S:g} s, got {td!r}")
         ep = td + TAIL_S if args.episode_s is None else args.episode_s
-        need(fin(ep) and td + TIME_TOL_S <= ep <= MAX_ROLLOUT_S,
-             f"--episode-s must lie in [t_d + {TIME_TOL_S:g}, {MAX_ROLLOUT_S:g}] s, got {ep!r} (t_d {td:g} s)")
+        need(
+            fin(ep) and td + TIME_TOL_S <= ep <= MAX_ROLLOUT_S,
+            f"--episode-s must lie in [t_d + {TIME_TOL_S:g}, {MAX_ROLLOUT_S:g}] s, got {ep!r} (t_d {td:g} s)",
+        )
         need(ep >= 2 * geometry.control_dt_s, f"--episode-s must hold two control steps, got {ep!r}")
 
 
 def _settings(args, deadline_s: float, dim: int) -> SearchSettings:
     popsize = args.popsize or 4 + int(3 * math.log(dim))
-    return SearchSettings(deadline_s, deadline_s + TAIL_S if args.episode_s is None else args.episode_s, args.knots,
-                          args.profiles == "shared", args.generations, popsize, args.sigma0, args.reduce, args.seed,
-                          args.print_every)
+    return SearchSettings(
+        deadline_s,
+        deadline_s + TAIL_S if args.episode_s is None else args.episode_s,
+        args.knots,
+        args.profiles == "shared",
+        args.generations,
+        popsize,
+        args.sigma0,
+        args.reduce,
+        args.seed,
+        args.print_every,
+    )
 
 
 def _body(argv):
@@ -604,74 +728,116 @@ def _body(argv):
     dtype = wp.float32 if args.dtype == "float32" else wp.float64
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms
     rng = np.random.default_rng(args.seed)
-    draws = ring_draws(friction, args.ensemble, args.friction_spread, args.hinge_scatter, params.capstan_mu,
-                       args.mu_spread, params.sections, rng)
+    draws = ring_draws(
+        friction,
+        args.ensemble,
+        args.friction_spread,
+        args.hinge_scatter,
+        params.capstan_mu,
+        args.mu_spread,
+        params.sections,
+        rng,
+    )
     eval_draws = None
     if args.eval_rings:  # fresh rings, the nominal friction spread and scattered as in the search
-        fresh = ring_draws(friction, args.eval_rings + 1, args.friction_spread, args.hinge_scatter,
-                           params.capstan_mu, args.mu_spread, params.sections,
-                           np.random.default_rng(args.seed + 10 ** 6))
+        fresh = ring_draws(
+            friction,
+            args.eval_rings + 1,
+            args.friction_spread,
+            args.hinge_scatter,
+            params.capstan_mu,
+            args.mu_spread,
+            params.sections,
+            np.random.default_rng(args.seed + 10**6),
+        )
         eval_draws = Rings(fresh.friction_nms[1:], None if fresh.capstan_mu is None else fresh.capstan_mu[1:])
     profiles = 1 if args.profiles == "shared" else params.num_motors
     dim = profiles * args.knots
     start = time.perf_counter()
-    doc = {"command": "truss-search", "sections": params.sections, "ring_file": str(args.ring_file or RING_FILE),
-           "design": {k: (float(v) if isinstance(v, float) else v) for k, v in dataclasses.asdict(params).items()},
-           "num_motors": params.num_motors, "friction_nms": friction, "dtype": args.dtype, "device": args.device,
-           "settings": {k: v for k, v in vars(args).items() if k not in ("csv", "json", "plots")},
-           "objective": {"section_score": "latched: max(|t_latch - t_d| / 0.5 s, v_latch / 0.1 rad/s); "
-                                          f"unlatched: {UNLATCHED_SCORE:g} + {UNLATCHED_SLOPE:g} (phi_latch - phi_end) "
-                                          "[rad]; success: every section <= 1",
-                         "ring_objective": f"max section score + {MEAN_WEIGHT:g} mean section score",
-                         "ensemble": args.reduce},
-           "ensemble_friction_nms_mean_per_ring": [float(x) for x in draws.friction_nms.mean(axis=(1, 2))]}
+    doc = {
+        "command": "truss-search",
+        "sections": params.sections,
+        "ring_file": str(args.ring_file or RING_FILE),
+        "design": {k: (float(v) if isinstance(v, float) else v) for k, v in dataclasses.asdict(params).items()},
+        "num_motors": params.num_motors,
+        "friction_nms": friction,
+        "dtype": args.dtype,
+        "device": args.device,
+        "settings": {k: v for k, v in vars(args).items() if k not in ("csv", "json", "plots")},
+        "objective": {
+            "section_score": "latched: max(|t_latch - t_d| / 0.5 s, v_latch / 0.1 rad/s); "
+            f"unlatched: {UNLATCHED_SCORE:g} + {UNLATCHED_SLOPE:g} (phi_latch - phi_end) "
+            "[rad]; success: every section <= 1",
+            "ring_objective": f"max section score + {MEAN_WEIGHT:g} mean section score",
+            "ensemble": args.reduce,
+        },
+        "ensemble_friction_nms_mean_per_ring": [float(x) for x in draws.friction_nms.mean(axis=(1, 2))],
+    }
 
     def finish(res: SearchResult, extra: dict) -> None:
         """Verify the best profile and write CSV, JSON, plots (all built before anything is written)."""
         nominal = replay_nominal(geometry, params, res, friction, args.device)
         ens = ensemble_summary(batch_figures(geometry, params, res, draws, dtype, args.device), draws)
         success = bool(nominal["figures"]["success"] and ens["rings_succeeding"] == ens["rings"])
-        replay = (f"truss-rollout --structure ring --sections {params.sections} --friction-nms {friction:.10g} "
-                  f"--tension-csv {csv_path} --out ROLLOUT.csv")
+        replay = (
+            f"truss-rollout --structure ring --sections {params.sections} --friction-nms {friction:.10g} "
+            f"--tension-csv {csv_path} --out ROLLOUT.csv"
+        )
         if res.space.profiles > 1:
             replay = "none: several profiles, and truss-rollout reads one tension column"
         elif dataclasses.replace(load_ring(), sections=params.sections) != params:
             replay = f"none: truss-rollout simulates {RING_FILE}, not this design ({doc['ring_file']})"
-        summary = {**doc, **extra, "deadline_s": res.deadline_s, "episode_s": res.episode_s,
-                   "knots": res.space.knots, "profiles": res.space.profiles,
-                   "knot_times_s": res.space.knot_times_s.tolist(),
-                   "best_knots_n": (np.clip(res.best_x, 0, 1) * params.tension_max_n).reshape(
-                       res.space.profiles, -1).tolist(),
-                   "success": success, "best_objective": res.best_objective,
-                   "initial_objective": res.initial_objective,
-                   "initial_guess": res.initial_guess,
-                   "generations": res.generations, "evaluations": res.evaluations,
-                   "ring_episodes": res.ring_episodes, "popsize": res.popsize, "ensemble": draws.count,
-                   "stop": res.stop, "search_wall_s": res.wall_s,
-                   "s_per_generation": res.generations_s / max(res.generations, 1),
-                   "nominal_float64": nominal["figures"],
-                   "nominal_search_precision": ens["per_ring"][0],
-                   "ensemble": ens, "replay": replay,
-                   "history": res.history}
+        summary = {
+            **doc,
+            **extra,
+            "deadline_s": res.deadline_s,
+            "episode_s": res.episode_s,
+            "knots": res.space.knots,
+            "profiles": res.space.profiles,
+            "knot_times_s": res.space.knot_times_s.tolist(),
+            "best_knots_n": (np.clip(res.best_x, 0, 1) * params.tension_max_n).reshape(res.space.profiles, -1).tolist(),
+            "success": success,
+            "best_objective": res.best_objective,
+            "initial_objective": res.initial_objective,
+            "initial_guess": res.initial_guess,
+            "generations": res.generations,
+            "evaluations": res.evaluations,
+            "ring_episodes": res.ring_episodes,
+            "popsize": res.popsize,
+            "ensemble_rings": draws.count,
+            "stop": res.stop,
+            "search_wall_s": res.wall_s,
+            "s_per_generation": res.generations_s / max(res.generations, 1),
+            "nominal_float64": nominal["figures"],
+            "nominal_search_precision": ens["per_ring"][0],
+            "ensemble": ens,
+            "replay": replay,
+            "history": res.history,
+        }
         if eval_draws is not None:
             summary["eval_rings"] = ensemble_summary(
-                batch_figures(geometry, params, res, eval_draws, dtype, args.device), eval_draws)
+                batch_figures(geometry, params, res, eval_draws, dtype, args.device), eval_draws
+            )
         summary["wall_s"] = time.perf_counter() - start
         write_profile_csv(csv_path, res)
         with atomic_write(json_path) as f:
             json.dump(summary, f, indent=1, default=float)
         n = nominal["figures"]
-        print(f"best profile (t_d {res.deadline_s:g} s), nominal friction, float64: {n['sections_latched']}/"
-              f"{n['sections']} latched, {_fmt(n['first_latch_s'])}-{_fmt(n['last_latch_s'])} s, worst v "
-              f"{_fmt(n['worst_latch_velocity_rad_s'], '.4f')} rad/s, score {n['score']:.4g}; ensemble "
-              f"{ens['rings_succeeding']}/{ens['rings']} rings succeed, worst v "
-              f"{_fmt(ens['worst_latch_velocity_rad_s'], '.4f')} rad/s, last latch {_fmt(ens['last_latch_s'])} s")
+        print(
+            f"best profile (t_d {res.deadline_s:g} s), nominal friction, float64: {n['sections_latched']}/"
+            f"{n['sections']} latched, {_fmt(n['first_latch_s'])}-{_fmt(n['last_latch_s'])} s, worst v "
+            f"{_fmt(n['worst_latch_velocity_rad_s'], '.4f')} rad/s, score {n['score']:.4g}; ensemble "
+            f"{ens['rings_succeeding']}/{ens['rings']} rings succeed, worst v "
+            f"{_fmt(ens['worst_latch_velocity_rad_s'], '.4f')} rad/s, last latch {_fmt(ens['last_latch_s'])} s"
+        )
         if eval_draws is not None:
             e = summary["eval_rings"]
-            print(f"{e['rings']} fresh rings: {e['rings_succeeding']} succeed, worst v "
-                  f"{_fmt(e['worst_latch_velocity_rad_s'], '.4f')} rad/s "
-                  f"(median {_fmt(e['median_worst_latch_velocity_rad_s'], '.4f')}), "
-                  f"last latch {_fmt(e['last_latch_s'])} s")
+            print(
+                f"{e['rings']} fresh rings: {e['rings_succeeding']} succeed, worst v "
+                f"{_fmt(e['worst_latch_velocity_rad_s'], '.4f')} rad/s "
+                f"(median {_fmt(e['median_worst_latch_velocity_rad_s'], '.4f')}), "
+                f"last latch {_fmt(e['last_latch_s'])} s"
+            )
         print(f"wrote {csv_path}, {json_path}; replay: {replay}")
         if args.plots:
             written = plot_search(res, nominal, friction, Path(args.plots))
@@ -693,13 +859,23 @@ def _body(argv):
         nominal = replay_nominal(geometry, params, r, friction, args.device)["figures"]
         ens = ensemble_summary(batch_figures(geometry, params, r, draws, dtype, args.device), draws)
         ok = bool(nominal["success"] and ens["rings_succeeding"] == ens["rings"])
-        tried.append({"deadline_s": td, "success": ok, "best_objective": r.best_objective,
-                      "generations": r.generations, "nominal_score": nominal["score"],
-                      "nominal_last_latch_s": nominal["last_latch_s"],
-                      "nominal_worst_latch_velocity_rad_s": nominal["worst_latch_velocity_rad_s"],
-                      "ensemble_worst_score": ens["worst_score"], "search_wall_s": r.wall_s})
-        print(f"t_d {td:g} s: {'met' if ok else 'not met'} (nominal score {nominal['score']:.4g}, ensemble worst "
-              f"{ens['worst_score']:.4g})")
+        tried.append(
+            {
+                "deadline_s": td,
+                "success": ok,
+                "best_objective": r.best_objective,
+                "generations": r.generations,
+                "nominal_score": nominal["score"],
+                "nominal_last_latch_s": nominal["last_latch_s"],
+                "nominal_worst_latch_velocity_rad_s": nominal["worst_latch_velocity_rad_s"],
+                "ensemble_worst_score": ens["worst_score"],
+                "search_wall_s": r.wall_s,
+            }
+        )
+        print(
+            f"t_d {td:g} s: {'met' if ok else 'not met'} (nominal score {nominal['score']:.4g}, ensemble worst "
+            f"{ens['worst_score']:.4g})"
+        )
         results[td] = r
         return r, ok
 
@@ -708,8 +884,15 @@ def _body(argv):
     chosen = results.get(best_ok) or results.get(args.deadlines[1]) or r
     if interrupted:
         chosen.stop = "interrupted"
-    return finish(chosen, {"mode": "shortest-deadline", "shortest_deadline_s": best_ok,
-                           "deadline_range_s": args.deadlines, "deadlines_tried": tried})
+    return finish(
+        chosen,
+        {
+            "mode": "shortest-deadline",
+            "shortest_deadline_s": best_ok,
+            "deadline_range_s": args.deadlines,
+            "deadlines_tried": tried,
+        },
+    )
 
 
 def _fmt(v, spec=".2f"):

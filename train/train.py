@@ -43,38 +43,68 @@ T_START = time.time()
 
 # --- settings --------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="truss-train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="truss-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--case", type=int, help="training case of Table 4 (1-9; 4 and 5 train as case 3)")
     p.add_argument("--case-file", default=None, help="a case TOML of one's own (in the format of assets/cases)")
     p.add_argument("--paper-form", action="store_true", help="train the case exactly as printed (no variant)")
     p.add_argument("--num-envs", type=int, help="parallel environments; under torchrun, per process (per GPU)")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--iterations", type=int, default=600, help="PPO iterations (default 600)")
-    p.add_argument("--steps-per-env", type=int, default=None, help="rollout length per iteration (default: assets/train.toml)")
+    p.add_argument(
+        "--steps-per-env", type=int, default=None, help="rollout length per iteration (default: assets/train.toml)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="run directory (default runs/caseN-<time>)")
-    p.add_argument("--friction-curriculum", default=None, metavar="LOW,HIGH[,ITERS]",
-                   help="draw per-env friction [N m s] from a range widening to [LOW, HIGH] over ITERS iterations")
+    p.add_argument(
+        "--friction-curriculum",
+        default=None,
+        metavar="LOW,HIGH[,ITERS]",
+        help="draw per-env friction [N m s] from a range widening to [LOW, HIGH] over ITERS iterations",
+    )
     p.add_argument("--friction-nms", type=float, default=None, help="train at this friction instead of the case's")
     p.add_argument("--control-weight", type=float, default=None, help="set the control weights R1 = R2 (cost 2, 3)")
     p.add_argument("--init-from", default=None, help="start from this checkpoint's actor and critic (fine-tuning)")
-    p.add_argument("--until-success", action="store_true", help="stop at the first policy that meets the success criterion")
-    p.add_argument("--time-limit-s", type=float, default=None,
-                   help="stop after the iteration that passes this wall-clock time from the start, then export as usual")
-    p.add_argument("--checkpoint-interval", type=int, default=None,
-                   help="iterations between checkpoint_latest.pt writes (default: assets/train.toml runner.save_interval)")
-    p.add_argument("--resume", default=None, metavar="RUNDIR",
-                   help="continue an interrupted run from its checkpoint (takes --iterations and --quiet only)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a setting of assets/train.toml (TOML value), e.g. --set ppo.entropy_coef=0")
+    p.add_argument(
+        "--until-success", action="store_true", help="stop at the first policy that meets the success criterion"
+    )
+    p.add_argument(
+        "--time-limit-s",
+        type=float,
+        default=None,
+        help="stop after the iteration that passes this wall-clock time from the start, then export as usual",
+    )
+    p.add_argument(
+        "--checkpoint-interval",
+        type=int,
+        default=None,
+        help="iterations between checkpoint_latest.pt writes (default: assets/train.toml runner.save_interval)",
+    )
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUNDIR",
+        help="continue an interrupted run from its checkpoint (takes --iterations and --quiet only)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting of assets/train.toml (TOML value), e.g. --set ppo.entropy_coef=0",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     p.add_argument("--structure", default="section", help="section (default) or ring: the full ring (train.train_ring)")
     p.add_argument("--sections", type=int, default=None, help="ring: number of sections (default: assets/ring.toml)")
     p.add_argument("--motor-layout", default=None, help="ring: one or two motors (default: assets/ring.toml)")
-    p.add_argument("--ring-control", default=None, metavar="FILE",
-                   help="ring: train a whole-ring controller from scratch for the design and rings of FILE "
-                        "(assets/ring-control/*.toml)")
+    p.add_argument(
+        "--ring-control",
+        default=None,
+        metavar="FILE",
+        help="ring: train a whole-ring controller from scratch for the design and rings of FILE "
+        "(assets/ring-control/*.toml)",
+    )
     return p
 
 
@@ -94,8 +124,9 @@ def validate_args(args, sections: int = 1):
     from envs.cases import CASE_NUMBERS, load_case, load_case_file, load_train_settings
 
     if args.case is not None and args.case_file is not None:
-        raise UsageError(f"give --case or --case-file, not both (got --case {args.case} and "
-                         f"--case-file {args.case_file})")
+        raise UsageError(
+            f"give --case or --case-file, not both (got --case {args.case} and --case-file {args.case_file})"
+        )
     if args.case_file is not None:
         case = load_case_file(args.case_file, paper_form=args.paper_form)  # any bad key or value fails here
         args.case = case.number
@@ -144,17 +175,22 @@ def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
     if args.friction_curriculum is not None:
         values = parse_float_list(args.friction_curriculum, "--friction-curriculum")
         if len(values) not in (2, 3) or not 0 <= values[0] <= values[1] <= limit:
-            raise UsageError(f"--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH <= "
-                             f"{limit:.4g} N m s, got {args.friction_curriculum!r}")
+            raise UsageError(
+                f"--friction-curriculum must be LOW,HIGH[,ITERS] with 0 <= LOW <= HIGH <= "
+                f"{limit:.4g} N m s, got {args.friction_curriculum!r}"
+            )
         if len(values) == 3 and not (1 <= values[2] <= ITERATIONS_MAX and values[2] == int(values[2])):
-            raise UsageError(f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], "
-                             f"got {values[2]!r}")
+            raise UsageError(
+                f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], got {values[2]!r}"
+            )
     check_device(args.device)
     steps = args.steps_per_env or settings["runner"]["num_steps_per_env"]
     batches = settings["ppo"]["num_mini_batches"]
     if batches > args.num_envs * steps:
-        raise UsageError(f"ppo.num_mini_batches = {batches} is more than the {args.num_envs * steps} samples of "
-                         f"an iteration (--num-envs {args.num_envs} x {steps} steps per env)")
+        raise UsageError(
+            f"ppo.num_mini_batches = {batches} is more than the {args.num_envs * steps} samples of "
+            f"an iteration (--num-envs {args.num_envs} x {steps} steps per env)"
+        )
     check_memory(args.num_envs, steps, sections, args.device, int(os.environ.get("WORLD_SIZE", "1")))
 
 
@@ -182,8 +218,10 @@ def check_memory(num_envs: int, steps: int, sections: int, device: str, processe
     free = available_memory_bytes(device)
     if free is not None and need > MEMORY_SHARE * free:
         what = f"{num_envs} rings of {sections} sections" if sections > 1 else f"{num_envs} envs"
-        raise UsageError(f"--num-envs {num_envs}: {what} with {steps} steps per iteration need about "
-                         f"{need / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}")
+        raise UsageError(
+            f"--num-envs {num_envs}: {what} with {steps} steps per iteration need about "
+            f"{need / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}"
+        )
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -206,16 +244,23 @@ def parse_overrides(items: list[str]) -> dict:
 
 def rsl_rl_config(case, settings: dict, steps_per_env: int | None) -> dict:
     runner, ppo = settings["runner"], settings["ppo"]
-    actor = {"class_name": "envs.actor:PaperActor", "activation": runner["activation"], **{
-        k: v for k, v in case.actor.items() if v is not None}}
+    actor = {
+        "class_name": "envs.actor:PaperActor",
+        "activation": runner["activation"],
+        **{k: v for k, v in case.actor.items() if v is not None},
+    }
     return {
         "num_steps_per_env": steps_per_env or runner["num_steps_per_env"],
         "save_interval": 10**9,  # checkpoints are written by the hooks
         "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
         "algorithm": {"class_name": "PPO", **ppo},
         "actor": actor,
-        "critic": {"class_name": "MLPModel", "hidden_dims": runner["critic_hidden_dims"],
-                   "activation": runner["activation"], "obs_normalization": True},
+        "critic": {
+            "class_name": "MLPModel",
+            "hidden_dims": runner["critic_hidden_dims"],
+            "activation": runner["activation"],
+            "obs_normalization": True,
+        },
         "logger": "tensorboard",
     }
 
@@ -255,9 +300,14 @@ class TrainingHooks:
             if score < t.best["score"]:
                 t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
                 t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos())
-            mark = {"iteration": it + 1, "wall_clock_s": time.time() - T_START, "train_time_s": t.run_time,
-                    "env_steps": t.env_steps, "episodes": t.env_steps / t.env.max_episode_length,
-                    "deployments": evaluated["deployments"]}
+            mark = {
+                "iteration": it + 1,
+                "wall_clock_s": time.time() - T_START,
+                "train_time_s": t.run_time,
+                "env_steps": t.env_steps,
+                "episodes": t.env_steps / t.env.max_episode_length,
+                "deployments": evaluated["deployments"],
+            }
             if evaluated["deadline_met"] and t.first_deadline is None:
                 t.first_deadline = mark
             if evaluated["success"] and t.first_success is None:
@@ -340,8 +390,9 @@ class RunDir:
             except OSError:
                 holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
                 os.close(fd)
-                raise UsageError(f"{flag} {path}: the run directory is in use by another truss-train "
-                                 f"(process {holder})") from None
+                raise UsageError(
+                    f"{flag} {path}: the run directory is in use by another truss-train (process {holder})"
+                ) from None
             try:  # the holder before us may have removed the file: lock the one at the path
                 same = os.fstat(fd).st_ino == os.stat(lock).st_ino
             except FileNotFoundError:
@@ -404,8 +455,9 @@ class RunDir:
 
 
 class Trainer:
-    def __init__(self, args, run_settings: dict | None = None, rundir: RunDir | None = None,
-                 checkpoint: dict | None = None):
+    def __init__(
+        self, args, run_settings: dict | None = None, rundir: RunDir | None = None, checkpoint: dict | None = None
+    ):
         """A new run (run_settings None: args checked by validate_args), or a resumed one
         (run_settings: the run's run.json, checkpoint: its checkpoint_latest.pt, loaded)."""
         import torch
@@ -425,8 +477,11 @@ class Trainer:
         if run_settings is not None:
             self.case, self.settings = run_settings["_case"], run_settings["_settings"]
         else:
-            self.case = (load_case_file(args.case_file, paper_form=args.paper_form) if getattr(args, "case_file", None)
-                         else load_case(args.case, paper_form=args.paper_form))
+            self.case = (
+                load_case_file(args.case_file, paper_form=args.paper_form)
+                if getattr(args, "case_file", None)
+                else load_case(args.case, paper_form=args.paper_form)
+            )
             self.settings = load_train_settings(overrides=parse_overrides(args.set))
             # the run record keeps absolute paths: --resume works from any directory
             for flag in ("case_file", "init_from", "ring_control"):
@@ -441,8 +496,11 @@ class Trainer:
             v = parse_float_list(args.friction_curriculum, "--friction-curriculum")
             c = self.settings["curriculum"]
             self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
-        self.eval_frictions = ([self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]),
-                                self.curriculum[1]] if self.curriculum else [self.train_friction])
+        self.eval_frictions = (
+            [self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]), self.curriculum[1]]
+            if self.curriculum
+            else [self.train_friction]
+        )
         self.run_dir = None  # the claim on the directory (rank 0 only)
         if self.is_main:
             self.run_dir = rundir or RunDir.claim(args.out, self.default_rundir(), fresh=run_settings is None)
@@ -463,8 +521,13 @@ class Trainer:
         self.cfg = self.make_rsl_rl_config()
         from train.runner import TrussRunner
 
-        self.runner = TrussRunner(self.env, copy.deepcopy(self.cfg), log_dir=str(self.rundir) if self.is_main else None,
-                                  device=args.device, hooks=TrainingHooks(self))
+        self.runner = TrussRunner(
+            self.env,
+            copy.deepcopy(self.cfg),
+            log_dir=str(self.rundir) if self.is_main else None,
+            device=args.device,
+            hooks=TrainingHooks(self),
+        )
         self.env_steps = 0
         self.run_time = 0.0
         self.best = {"score": math.inf, "iteration": None, "deployments": None}
@@ -490,10 +553,15 @@ class Trainer:
     def make_env(self):
         from envs.section_env import SectionDeployEnv
 
-        return SectionDeployEnv(self.case, self.args.num_envs, device=self.args.device,
-                                seed=self.args.seed + self.rank, friction_nms=self.train_friction, desync=True,
-                                critic_friction=self.curriculum is not None
-                                and self.settings["curriculum"]["critic_friction"])
+        return SectionDeployEnv(
+            self.case,
+            self.args.num_envs,
+            device=self.args.device,
+            seed=self.args.seed + self.rank,
+            friction_nms=self.train_friction,
+            desync=True,
+            critic_friction=self.curriculum is not None and self.settings["curriculum"]["critic_friction"],
+        )
 
     def make_rsl_rl_config(self) -> dict:
         return rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
@@ -505,12 +573,19 @@ class Trainer:
             self.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
             self.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
         except (RuntimeError, KeyError, TypeError, AttributeError) as err:
-            raise UsageError(f"--init-from: {path} does not fit this case's actor and critic "
-                             f"({first_line(err)})") from None
+            raise UsageError(
+                f"--init-from: {path} does not fit this case's actor and critic ({first_line(err)})"
+            ) from None
 
     def run_record(self) -> dict:
-        return {"args": vars(self.args), "case": self.case.raw, "variant_note": self.case.variant_note,
-                "paper_form": self.case.paper_form, "settings": self.settings, "rsl_rl": self.cfg}
+        return {
+            "args": vars(self.args),
+            "case": self.case.raw,
+            "variant_note": self.case.variant_note,
+            "paper_form": self.case.paper_form,
+            "settings": self.settings,
+            "rsl_rl": self.cfg,
+        }
 
     # evaluation ------------------------------------------------------------------------------
     def policy_fn(self):
@@ -523,12 +598,17 @@ class Trainer:
     def evaluate_current(self, frictions=None) -> dict:
         from envs.evaluate import deployment_score, evaluate
 
-        deployments = evaluate(self.policy_fn(), self.case, frictions or self.eval_frictions, device="cpu",
-                               geometry=self.env.geometry)
+        deployments = evaluate(
+            self.policy_fn(), self.case, frictions or self.eval_frictions, device="cpu", geometry=self.env.geometry
+        )
         scores = [deployment_score(d, self.case.cost, self.env.geometry.deploy_time_s) for d in deployments]
         deadline = all(d.latched and abs(d.t_latch_s - self.env.geometry.deploy_time_s) <= 0.5 for d in deployments)
-        return {"score": max(scores), "success": all(d.success for d in deployments), "deadline_met": deadline,
-                "deployments": [d.summary() for d in deployments]}
+        return {
+            "score": max(scores),
+            "success": all(d.success for d in deployments),
+            "deadline_met": deadline,
+            "deployments": [d.summary() for d in deployments],
+        }
 
     def agree_on_stop(self, stop: bool) -> bool:
         """Rank 0's decision, on every rank (they must leave the loop together)."""
@@ -544,12 +624,18 @@ class Trainer:
     def infos(self) -> dict:
         import torch
 
-        return {"env_state": self.env.state_dict(), "torch_rng": torch.get_rng_state(),
-                "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                "env_steps": self.env_steps, "run_time": self.run_time, "best": self.best,
-                "first_success": self.first_success, "first_deadline": self.first_deadline,
-                "initial_evaluation": self.initial_evaluation,
-                "logger_sums": (self.runner.logger.cur_reward_sum.clone(), self.runner.logger.cur_episode_length.clone())}
+        return {
+            "env_state": self.env.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "env_steps": self.env_steps,
+            "run_time": self.run_time,
+            "best": self.best,
+            "first_success": self.first_success,
+            "first_deadline": self.first_deadline,
+            "initial_evaluation": self.initial_evaluation,
+            "logger_sums": (self.runner.logger.cur_reward_sum.clone(), self.runner.logger.cur_episode_length.clone()),
+        }
 
     def save_latest(self) -> None:
         self.runner.save(str(self.rundir / "checkpoint_latest.pt"), infos=self.infos())
@@ -577,13 +663,23 @@ class Trainer:
         history = self.rundir / "history.csv"  # rows after the checkpoint (a kill -9) are redone
         if history.is_file():
             lines = history.read_text().splitlines(keepends=True)
-            keep = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0].isdigit()
-                                 and int(ln.split(",")[0]) <= loaded["iter"]]
+            keep = [lines[0]] + [
+                ln for ln in lines[1:] if ln.split(",")[0].isdigit() and int(ln.split(",")[0]) <= loaded["iter"]
+            ]
             with atomic_write(history) as f:
                 f.write("".join(keep))
 
-    HISTORY_COLUMNS = ("iteration", "episodes", "env_steps", "train_time_s", "mean_return", "eval_score",
-                       "eval_t_latch_s", "eval_latch_velocity_rad_s", "eval_success")
+    HISTORY_COLUMNS = (
+        "iteration",
+        "episodes",
+        "env_steps",
+        "train_time_s",
+        "mean_return",
+        "eval_score",
+        "eval_t_latch_s",
+        "eval_latch_velocity_rad_s",
+        "eval_success",
+    )
 
     def append_history(self, it, episode_logs, evaluated) -> None:
         """One row per iteration in RUNDIR/history.csv (reward against episode, for plots)."""
@@ -593,11 +689,17 @@ class Trainer:
         rew = self.runner.logger.rewbuffer
         d = evaluated["deployments"] if evaluated else []
         worst = max(d, key=lambda x: abs(x["t_latch_s"] - 10.0) if x["latched"] else 1e9) if d else None
-        row = [it + 1, self.env_steps / self.env.max_episode_length, self.env_steps, self.run_time,
-               statistics.mean(rew) / self.case.reward["scale"] if rew else math.nan,
-               evaluated["score"] if evaluated else math.nan,
-               worst["t_latch_s"] if worst else math.nan, worst["latch_velocity_rad_s"] if worst else math.nan,
-               int(evaluated["success"]) if evaluated else ""]
+        row = [
+            it + 1,
+            self.env_steps / self.env.max_episode_length,
+            self.env_steps,
+            self.run_time,
+            statistics.mean(rew) / self.case.reward["scale"] if rew else math.nan,
+            evaluated["score"] if evaluated else math.nan,
+            worst["t_latch_s"] if worst else math.nan,
+            worst["latch_velocity_rad_s"] if worst else math.nan,
+            int(evaluated["success"]) if evaluated else "",
+        ]
         new = not path.exists()
         with path.open("a") as f:
             if new:
@@ -612,8 +714,11 @@ class Trainer:
         left = (time.time() - self.resume_time) / max(done, 1) * (total_it - it - 1)
         rate = self.env_steps / max(self.run_time, 1e-9)
         rew = self.runner.logger.rewbuffer
-        parts = [f"it {it + 1}/{total_it}", f"{rate:.3g} steps/s",
-                 f"return {statistics.mean(rew) / self.case.reward['scale']:.1f}" if rew else "return -"]
+        parts = [
+            f"it {it + 1}/{total_it}",
+            f"{rate:.3g} steps/s",
+            f"return {statistics.mean(rew) / self.case.reward['scale']:.1f}" if rew else "return -",
+        ]
         latch = [e["/deploy/latch_time_s"] for e in episode_logs if "/deploy/latch_time_s" in e]
         if latch:
             succ = statistics.mean(e["/deploy/success"] for e in episode_logs)
@@ -655,10 +760,12 @@ class Trainer:
         self.start_iteration = self.runner.current_learning_iteration
         self.resume_time = time.time()
         remaining = iterations_total - self.start_iteration
-        print(f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
-              f"{f' per process x {self.world}' if self.world > 1 else ''} on "
-              f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
-              flush=True)
+        print(
+            f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
+            f"{f' per process x {self.world}' if self.world > 1 else ''} on "
+            f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
+            flush=True,
+        )
         if remaining > 0:
             self.runner.learn(remaining)
         return self.finish()
@@ -666,27 +773,51 @@ class Trainer:
     def interrupted_message(self, stop) -> str:
         """The one line for a run stopped by a signal: what is kept and how to go on."""
         if self.run_dir is not None and not self.run_dir.has_checkpoint():
-            return (f"error: interrupted by {stop} during {stop.phase}, before the first checkpoint; "
-                    f"removed the run directory {self.rundir} (nothing to resume)")
-        return (f"error: interrupted by {stop} during {stop.phase} after iteration "
-                f"{self.runner.current_learning_iteration}; checkpoint {self.rundir / 'checkpoint_latest.pt'}; "
-                f"continue with truss-train --resume {self.rundir}")
+            return (
+                f"error: interrupted by {stop} during {stop.phase}, before the first checkpoint; "
+                f"removed the run directory {self.rundir} (nothing to resume)"
+            )
+        return (
+            f"error: interrupted by {stop} during {stop.phase} after iteration "
+            f"{self.runner.current_learning_iteration}; checkpoint {self.rundir / 'checkpoint_latest.pt'}; "
+            f"continue with truss-train --resume {self.rundir}"
+        )
 
     def summary_record(self) -> dict:
-        return {"case": self.case.number, "paper_form": self.case.paper_form, "num_envs": self.env.num_envs,
-                "device": self.args.device, "seed": self.args.seed, "iterations": self.runner.current_learning_iteration,
-                "env_steps": self.env_steps, "train_time_s": self.run_time, "wall_clock_s": time.time() - T_START,
-                "best": self.best, "first_success": self.first_success, "first_deadline": self.first_deadline,
-                "initial_evaluation": self.initial_evaluation,
-                "variant_note": self.case.variant_note, "train_friction_nms": self.train_friction}
+        return {
+            "case": self.case.number,
+            "paper_form": self.case.paper_form,
+            "num_envs": self.env.num_envs,
+            "device": self.args.device,
+            "seed": self.args.seed,
+            "iterations": self.runner.current_learning_iteration,
+            "env_steps": self.env_steps,
+            "train_time_s": self.run_time,
+            "wall_clock_s": time.time() - T_START,
+            "best": self.best,
+            "first_success": self.first_success,
+            "first_deadline": self.first_deadline,
+            "initial_evaluation": self.initial_evaluation,
+            "variant_note": self.case.variant_note,
+            "train_friction_nms": self.train_friction,
+        }
 
     def export(self, out_dir: Path) -> Path:
         """TorchScript, ONNX and policy.json of the current actor."""
         from train.export import export_policy
 
-        return export_policy(self.runner, out_dir, self.case, self.env.geometry,
-                             extra={"best_iteration": self.best["iteration"], "best_score": self.best["score"],
-                                    "train_friction_nms": self.train_friction, "curriculum": self.curriculum})
+        return export_policy(
+            self.runner,
+            out_dir,
+            self.case,
+            self.env.geometry,
+            extra={
+                "best_iteration": self.best["iteration"],
+                "best_score": self.best["score"],
+                "train_friction_nms": self.train_friction,
+                "curriculum": self.curriculum,
+            },
+        )
 
     def finish(self) -> dict:
         if self.world == 1:
@@ -746,16 +877,20 @@ class Trainer:
         if fd:
             print(f"deadline first met at iteration {fd['iteration']} ({fd['episodes']:.0f} episodes)")
         if fs:
-            print(f"first success at iteration {fs['iteration']} ({fs['episodes']:.0f} episodes, "
-                  f"{fs['wall_clock_s']:.1f} s wall-clock)")
+            print(
+                f"first success at iteration {fs['iteration']} ({fs['episodes']:.0f} episodes, "
+                f"{fs['wall_clock_s']:.1f} s wall-clock)"
+            )
         else:
             print("the success criterion was not met")
         if "test" in s:
             print(f"best policy (iteration {s['best']['iteration']}), exported to {self.rundir / 'exported'}:")
             print(f"{'friction N m s':>15} {'latch s':>8} {'v rad/s':>8} {'ok':>3}")
             for d in s["test"]["deployments"]:
-                print(f"{d['friction_nms']:>15.5f} {d['t_latch_s']:>8.3f} {d['latch_velocity_rad_s']:>8.4f} "
-                      f"{'yes' if d['success'] else 'no':>3}")
+                print(
+                    f"{d['friction_nms']:>15.5f} {d['t_latch_s']:>8.3f} {d['latch_velocity_rad_s']:>8.4f} "
+                    f"{'yes' if d['success'] else 'no':>3}"
+                )
 
 
 def first_line(err: BaseException, limit: int = 100) -> str:
@@ -780,18 +915,22 @@ def load_checkpoint(path, flag: str) -> dict:
         if zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as z:
                 if any(n.endswith("constants.pkl") or "/code/" in n for n in z.namelist()):
-                    raise UsageError(f"{flag}: {path} is a TorchScript export (exported/policy.pt); expected "
-                                     f"{expected}")
+                    raise UsageError(
+                        f"{flag}: {path} is a TorchScript export (exported/policy.pt); expected {expected}"
+                    )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             saved = torch.load(path, weights_only=False, map_location="cpu")
     except UsageError:
         raise
     except Exception as err:  # noqa: BLE001  (any unreadable file is bad input)
-        raise UsageError(f"{flag}: {path} cannot be read as a checkpoint (damaged, truncated or another kind of "
-                         f"file: {type(err).__name__}); expected {expected}") from None
-    if not isinstance(saved, dict) or not all(isinstance(saved.get(k), dict)
-                                              for k in ("actor_state_dict", "critic_state_dict")):
+        raise UsageError(
+            f"{flag}: {path} cannot be read as a checkpoint (damaged, truncated or another kind of "
+            f"file: {type(err).__name__}); expected {expected}"
+        ) from None
+    if not isinstance(saved, dict) or not all(
+        isinstance(saved.get(k), dict) for k in ("actor_state_dict", "critic_state_dict")
+    ):
         raise UsageError(f"{flag}: {path} holds no actor_state_dict and critic_state_dict; expected {expected}")
     for part in ("actor_state_dict", "critic_state_dict"):
         for key, value in saved[part].items():
@@ -808,14 +947,15 @@ def check_init_from(path, actor_time: bool, structure: str = "ring") -> dict:
     saved = load_checkpoint(path, "--init-from")
     actor = saved["actor_state_dict"]
     if structure == "section" and "context.weight" in actor:
-        raise UsageError(f"--init-from: {path} is a ring run's checkpoint; section training takes a section "
-                         f"run's (RUNDIR/model_best.pt)")
+        raise UsageError(
+            f"--init-from: {path} is a ring run's checkpoint; section training takes a section "
+            f"run's (RUNDIR/model_best.pt)"
+        )
     w = actor.get("mlp.shared.0.weight")
     want = 2 + int(actor_time)
     if not hasattr(w, "shape") or len(w.shape) != 2 or w.shape[1] != want:
         got = w.shape[1] if hasattr(w, "shape") and len(w.shape) == 2 else None
-        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got "
-                         f"{got}: {path}")
+        raise UsageError(f"--init-from: expected the paper's actor with {want} inputs (the case's), got {got}: {path}")
     return saved
 
 
@@ -884,8 +1024,10 @@ def resume(trainer_class, args, given=frozenset(("resume",))) -> dict:
     extra = sorted(set(given) - set(RESUME_FLAGS))
     if extra:
         flags = ", ".join("--" + f.replace("_", "-") for f in extra)
-        raise UsageError(f"--resume continues a run with the settings of its run.json and takes only --iterations "
-                         f"and --quiet; got {flags}")
+        raise UsageError(
+            f"--resume continues a run with the settings of its run.json and takes only --iterations "
+            f"and --quiet; got {flags}"
+        )
     rundir = Path(args.resume)
     record = read_run_record(rundir)
     run_dir = None
@@ -908,8 +1050,12 @@ def resumed_run(args, given, rundir: Path, record: dict):
     resumed.resume, resumed.out = None, str(rundir)
     where = rundir / "run.json"
     source = resumed.case_file or (str(case_path(resumed.case)) if resumed.case in range(1, 10) else str(where))
-    record["_case"] = case_from_table(record["case"], f"{where} [case]", bool(record["paper_form"]),
-                                      record["variant_note"] if isinstance(record["variant_note"], str) else None)
+    record["_case"] = case_from_table(
+        record["case"],
+        f"{where} [case]",
+        bool(record["paper_form"]),
+        record["variant_note"] if isinstance(record["variant_note"], str) else None,
+    )
     record["_case"].source = source
     record["_settings"] = check_train_settings(record["settings"], f"{where} [settings]")
     ring = record.get("ring")
@@ -922,12 +1068,16 @@ def resumed_run(args, given, rundir: Path, record: dict):
     checkpoint = load_checkpoint(ckpt_path, "--resume")
     done = checkpoint.get("iter")
     if isinstance(done, bool) or not isinstance(done, int) or done < 0 or not isinstance(checkpoint.get("infos"), dict):
-        raise UsageError(f"--resume: {ckpt_path} has no iteration count and run state; expected a "
-                         f"checkpoint_latest.pt of truss-train")
+        raise UsageError(
+            f"--resume: {ckpt_path} has no iteration count and run state; expected a "
+            f"checkpoint_latest.pt of truss-train"
+        )
     if "iterations" in given:
         if args.iterations < done:
-            raise UsageError(f"--iterations {args.iterations}: the run has done {done} iterations already "
-                             f"(give a larger total to extend it)")
+            raise UsageError(
+                f"--iterations {args.iterations}: the run has done {done} iterations already "
+                f"(give a larger total to extend it)"
+            )
         resumed.iterations = args.iterations
     if "quiet" in given:
         resumed.quiet = True

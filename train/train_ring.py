@@ -83,17 +83,28 @@ class RingTrainer(Trainer):
     def make_env(self):
         from envs.ring_env import RingDeployEnv
 
-        return RingDeployEnv(self.case, self.args.num_envs, device=self.args.device, seed=self.args.seed + self.rank,
-                             geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
-                             desync=True)
+        return RingDeployEnv(
+            self.case,
+            self.args.num_envs,
+            device=self.args.device,
+            seed=self.args.seed + self.rank,
+            geometry=self.geometry,
+            params=self.params,
+            friction_nms=self.train_friction,
+            desync=True,
+        )
 
     def make_rsl_rl_config(self) -> dict:
         from envs.ring_env import ring_actor_kwargs
 
         cfg = rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
         ring_kw = ring_actor_kwargs(self.geometry, self.params)
-        cfg["actor"] = {**cfg["actor"], "class_name": "envs.ring_env:RingSectionActor", **ring_kw,
-                        "actor_time": self.env.actor_time}
+        cfg["actor"] = {
+            **cfg["actor"],
+            "class_name": "envs.ring_env:RingSectionActor",
+            **ring_kw,
+            "actor_time": self.env.actor_time,
+        }
         cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
         return cfg
 
@@ -106,8 +117,9 @@ class RingTrainer(Trainer):
         try:
             self.init_kind = load_section_checkpoint(self.runner.alg.actor, self.runner.alg.critic, loaded)
         except (RuntimeError, KeyError, TypeError, AttributeError) as err:
-            raise UsageError(f"--init-from: {path} does not fit this ring's actor and critic "
-                             f"({first_line(err)})") from None
+            raise UsageError(
+                f"--init-from: {path} does not fit this ring's actor and critic ({first_line(err)})"
+            ) from None
 
     def run_record(self) -> dict:
         return {**super().run_record(), "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
@@ -123,18 +135,29 @@ class RingTrainer(Trainer):
     def evaluate_current(self, frictions=None) -> dict:
         from train.evaluate_ring import evaluate_ring, ring_score
 
-        deployments = evaluate_ring(self.policy_fn(), self.case, frictions or self.eval_frictions, self.geometry,
-                                    self.params, device="cpu")
+        deployments = evaluate_ring(
+            self.policy_fn(), self.case, frictions or self.eval_frictions, self.geometry, self.params, device="cpu"
+        )
         t_d = self.geometry.deploy_time_s
         scores = [ring_score(d, self.case.cost, t_d) for d in deployments]
         deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
-        return {"score": max(scores), "success": all(d.success for d in deployments), "deadline_met": deadline,
-                "deployments": [d.figures() for d in deployments]}
+        return {
+            "score": max(scores),
+            "success": all(d.success for d in deployments),
+            "deadline_met": deadline,
+            "deployments": [d.figures() for d in deployments],
+        }
 
     # the end ---------------------------------------------------------------------------------
     def summary_record(self) -> dict:
-        return {"structure": "ring", "sections": self.params.sections, "motor_layout": self.params.motor_layout,
-                **super().summary_record(), "init_from": self.args.init_from, "init_kind": self.init_kind}
+        return {
+            "structure": "ring",
+            "sections": self.params.sections,
+            "motor_layout": self.params.motor_layout,
+            **super().summary_record(),
+            "init_from": self.args.init_from,
+            "init_kind": self.init_kind,
+        }
 
     def export(self, out_dir: Path) -> Path:
         """A torch.export program, ONNX, TorchScript and policy.json of the current actor (input:
@@ -146,18 +169,31 @@ class RingTrainer(Trainer):
         inputs = [name for k in range(n) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         inputs += ["t_s"] if self.env.actor_time else []
         description = {
-            "structure": "ring", "sections": n, "motor_layout": self.params.motor_layout,
-            "support": self.params.support, "inputs": inputs, "input_shape": [None, len(inputs)],
-            "output": "a per motor", "output_shape": [None, self.params.num_motors],
+            "structure": "ring",
+            "sections": n,
+            "motor_layout": self.params.motor_layout,
+            "support": self.params.support,
+            "inputs": inputs,
+            "input_shape": [None, len(inputs)],
+            "output": "a per motor",
+            "output_shape": [None, self.params.num_motors],
             "tension": "T_n = tension_max_n * clip(a, 0, 1) at each motor",
-            "tension_max_n": self.params.tension_max_n, "u_max_nm": g.u_max_nm,
+            "tension_max_n": self.params.tension_max_n,
+            "u_max_nm": g.u_max_nm,
             "observed_section": "each motor's slowest free section (envs.ring_env.ring_features)",
-            "control_period_s": g.control_dt_s, "deploy_time_s": g.deploy_time_s,
-            "phi0_deg": round(math.degrees(g.phi0_rad), 9), "case": self.case.number,
-            "paper_form": self.case.paper_form, "cost": self.case.cost, "best_iteration": self.best["iteration"],
-            "best_score": self.best["score"], "train_friction_nms": self.train_friction,
-            "init_from": self.args.init_from, "curriculum": self.curriculum,
-            "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"}}
+            "control_period_s": g.control_dt_s,
+            "deploy_time_s": g.deploy_time_s,
+            "phi0_deg": round(math.degrees(g.phi0_rad), 9),
+            "case": self.case.number,
+            "paper_form": self.case.paper_form,
+            "cost": self.case.cost,
+            "best_iteration": self.best["iteration"],
+            "best_score": self.best["score"],
+            "train_friction_nms": self.train_friction,
+            "init_from": self.args.init_from,
+            "curriculum": self.curriculum,
+            "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"},
+        }
         (out_dir / "policy.json").write_text(json.dumps(description, indent=1, default=float) + "\n")
         return out_dir
 
@@ -170,8 +206,10 @@ def check_ring_control_init(path, sections: int) -> None:
     w = actor.get("mlp.0.weight")
     got = w.shape[1] if hasattr(w, "shape") and len(w.shape) == 2 else None
     if got != 2 * sections + 1:
-        raise UsageError(f"--init-from: expected a ring-control run's checkpoint (an MLP on {2 * sections + 1} "
-                         f"inputs: every section's phi, phidot and t), got {got} inputs: {path}")
+        raise UsageError(
+            f"--init-from: expected a ring-control run's checkpoint (an MLP on {2 * sections + 1} "
+            f"inputs: every section's phi, phidot and t), got {got} inputs: {path}"
+        )
 
 
 class RingControlTrainer(RingTrainer):
@@ -186,8 +224,9 @@ class RingControlTrainer(RingTrainer):
         self.control = load_ring_control(args.ring_control)
         super().__init__(args, run_settings, **kwargs)
         c = self.control
-        self.ensemble = ensemble_rings(c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params,
-                                       c.eval_seed)
+        self.ensemble = ensemble_rings(
+            c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params, c.eval_seed
+        )
         self.eval_frictions = self.ensemble.friction_nms
 
     def make_params(self, args):
@@ -199,31 +238,50 @@ class RingControlTrainer(RingTrainer):
             params = dataclasses.replace(ring_params(args), **design)
         except ConfigError as err:
             raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
-        section.check_friction(self.control.randomization.highest_friction_nms, self.geometry,
-                               f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
-                               substeps=params.substeps)
+        section.check_friction(
+            self.control.randomization.highest_friction_nms,
+            self.geometry,
+            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
+            substeps=params.substeps,
+        )
         return params
 
     def default_rundir(self) -> Path:
-        return Path(f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(self.args.ring_control).stem}-"
-                    f"{datetime.datetime.now():%Y%m%d-%H%M%S}")
+        return Path(
+            f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(self.args.ring_control).stem}-"
+            f"{datetime.datetime.now():%Y%m%d-%H%M%S}"
+        )
 
     def make_env(self):
         from envs.ring_env import RingDeployEnv
 
         c = self.control
         self.case.reward.update(c.case_reward)
-        return RingDeployEnv(self.case, self.args.num_envs, device=self.args.device, seed=self.args.seed + self.rank,
-                             geometry=self.geometry, params=self.params, friction_nms=self.train_friction,
-                             desync=True, randomization=c.randomization, ring_reward=c.reward,
-                             nominal_tension_n=c.nominal_tension_n, unlatched_velocity_rad_s=c.unlatched_velocity_rad_s)
+        return RingDeployEnv(
+            self.case,
+            self.args.num_envs,
+            device=self.args.device,
+            seed=self.args.seed + self.rank,
+            geometry=self.geometry,
+            params=self.params,
+            friction_nms=self.train_friction,
+            desync=True,
+            randomization=c.randomization,
+            ring_reward=c.reward,
+            nominal_tension_n=c.nominal_tension_n,
+            unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
+        )
 
     def make_rsl_rl_config(self) -> dict:
         c = self.control
         cfg = rsl_rl_config(self.case, self.settings, self.args.steps_per_env)
         cfg["algorithm"].update(c.ppo)
-        mlp = {"class_name": "MLPModel", "hidden_dims": c.hidden_dims, "activation": c.activation,
-               "obs_normalization": True}
+        mlp = {
+            "class_name": "MLPModel",
+            "hidden_dims": c.hidden_dims,
+            "activation": c.activation,
+            "obs_normalization": True,
+        }
         cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
         cfg["critic"] = dict(mlp)
         return cfg
@@ -251,10 +309,17 @@ class RingControlTrainer(RingTrainer):
     def evaluate_current(self, frictions=None) -> dict:
         from train.evaluate_ring import ensemble_figures, evaluate_ring
 
-        deployments = evaluate_ring(self.policy_fn(), self.case, self.eval_frictions, self.geometry, self.params,
-                                    device="cpu", hinge_friction_nms=self.ensemble.hinge_friction_nms,
-                                    nominal_tension_n=self.control.nominal_tension_n,
-                                    capstan_mu=self.ensemble.capstan_mu)
+        deployments = evaluate_ring(
+            self.policy_fn(),
+            self.case,
+            self.eval_frictions,
+            self.geometry,
+            self.params,
+            device="cpu",
+            hinge_friction_nms=self.ensemble.hinge_friction_nms,
+            nominal_tension_n=self.control.nominal_tension_n,
+            capstan_mu=self.ensemble.capstan_mu,
+        )
         t_d = self.geometry.deploy_time_s
         ens = ensemble_figures(deployments, self.case.cost, t_d)
         per_friction = []
@@ -262,19 +327,29 @@ class RingControlTrainer(RingTrainer):
             group = [d for d in deployments if d.friction_nms == c]
             per_friction.append({"friction_nms": c, **ensemble_figures(group, self.case.cost, t_d)})
         deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
-        return {"score": ens["score"], "success": ens["success_share"] >= 0.95, "deadline_met": deadline,
-                "ensemble": ens, "per_friction": per_friction,
-                "deployments": [d.figures() for d in deployments[:: self.control.eval_rings_per_friction]]}
+        return {
+            "score": ens["score"],
+            "success": ens["success_share"] >= 0.95,
+            "deadline_met": deadline,
+            "ensemble": ens,
+            "per_friction": per_friction,
+            "deployments": [d.figures() for d in deployments[:: self.control.eval_rings_per_friction]],
+        }
 
     def export(self, out_dir: Path) -> Path:
         """rsl-rl's TorchScript and ONNX exports of the MLP, and policy.json."""
         out_dir = super().export(out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
-        meta.update(controller="mlp", nominal_tension_n=self.control.nominal_tension_n,
-                    tension="see output", ring_params=dataclasses.asdict(self.params),
-                    output="a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)",
-                    observed_section="the whole ring", ring_control=str(Path(self.args.ring_control).resolve()),
-                    motors=self.params.num_motors)
+        meta.update(
+            controller="mlp",
+            nominal_tension_n=self.control.nominal_tension_n,
+            tension="see output",
+            ring_params=dataclasses.asdict(self.params),
+            output="a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)",
+            observed_section="the whole ring",
+            ring_control=str(Path(self.args.ring_control).resolve()),
+            motors=self.params.num_motors,
+        )
         (out_dir / "policy.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
         return out_dir
 
