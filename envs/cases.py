@@ -84,7 +84,7 @@ TRAIN_SCHEMA = {
         "schedule": Field(str, choices=("adaptive", "fixed")),
         "desired_kl": Field(float, low=0.0, high=1.0, low_open=True),
         "num_learning_epochs": Field(int, low=1, high=1000),
-        "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.train)
+        "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.run_config)
         "clip_param": Field(float, low=0.0, high=10.0, low_open=True),
         "gamma": Field(float, low=0.0, high=1.0),
         "lam": Field(float, low=0.0, high=1.0),

@@ -1,7 +1,9 @@
-"""Deterministic evaluation of a policy on the section: one env per friction, one full episode.
+"""Deterministic evaluation of a controller on the section or the ring: one env per friction, one
+full episode, and the one record and score of a deployment.
 
-`policy` maps the actor observation [n, obs_dim] to the normalized command a [n, 1] (a trained
-actor's mean, a TorchScript file, or any controller); u = u_max clip(a, 0, 1).
+A controller maps (observation, t_s) -- the env's TensorDict and the time since the deployment
+started, per env -- to the env's action [envs, actions]: a section's normalized command a
+(u = u_max clip(a, 0, 1)), a ring's motor commands. The same loop (run_episodes) evaluates both.
 """
 
 from __future__ import annotations
@@ -13,66 +15,135 @@ import numpy as np
 import torch
 
 from envs.cases import Case
-from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, SectionDeployEnv
-from kernels.section import psi_rad
+from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, deployment_score
+from envs.section_env import SectionDeployEnv
 
 
 @dataclass
 class Deployment:
-    """One evaluated episode at one friction."""
+    """One evaluated episode at one friction: a section (N = 1) or a ring of N sections.
+    Per-section arrays (N,) are NaN where the section did not latch."""
 
     friction_nms: float
-    latched: bool
-    t_latch_s: float  # nan if it never latched
-    latch_velocity_rad_s: float  # nan if it never latched
-    peak_torque_nm: float
-    control_energy_j: float  # work of the three hinge torques, sum u (2 dphi + dpsi)
-    episode_return: float  # unscaled reward sum
-    success: bool
-    t_s: np.ndarray
-    phi_rad: np.ndarray
+    t_latch_s: np.ndarray
+    latch_velocity_rad_s: np.ndarray
+    latch_group: np.ndarray
+    episode_return: float  # unscaled reward sum (a ring's: the per-section mean)
+    t_s: np.ndarray  # (steps + 1,)
+    phi_rad: np.ndarray  # (steps + 1, N)
     phidot_rad_s: np.ndarray
-    torque_nm: np.ndarray  # applied in the step that ends at t_s[k + 1]
-    reward: np.ndarray
+    command: np.ndarray  # (steps, M) over the step ending at t_s[k + 1]: the hinge torque [N m], or motor commands
+    tension_n: np.ndarray  # (steps, N) arriving at each section's top pulley; (steps, 0) for the section
+    reward: np.ndarray  # (steps,) unscaled
+    actuator_work_j: float  # the section's three hinge torques, sum u (2 dphi + dpsi); the ring's motors
+    success: bool = False
+
+    @property
+    def latched(self) -> np.ndarray:
+        return np.isfinite(self.t_latch_s)
+
+    def figures(self) -> dict:
+        """Deployment time (the last latch), spreads and the worst section (the fastest latch)."""
+        lat = self.latched
+        out = {
+            "friction_nms": self.friction_nms,
+            "sections": int(lat.size),
+            "sections_latched": int(lat.sum()),
+            "latched": bool(lat.all()),
+            "t_latch_s": math.nan,
+            "first_latch_s": math.nan,
+            "latch_time_spread_s": math.nan,
+            "latch_velocity_rad_s": math.nan,
+            "worst_section": None,
+            "mean_latch_velocity_rad_s": math.nan,
+            "latch_velocity_spread_rad_s": math.nan,
+            "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
+            "motor_work_j": self.actuator_work_j,
+            "episode_return": self.episode_return,
+            "success": self.success,
+        }
+        if lat.any():
+            t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
+            worst = int(np.flatnonzero(lat)[np.argmax(v)])
+            out.update(
+                t_latch_s=float(t.max()),
+                first_latch_s=float(t.min()),
+                latch_time_spread_s=float(np.ptp(t)),
+                latch_velocity_rad_s=float(v.max()),
+                worst_section=worst,
+                mean_latch_velocity_rad_s=float(v.mean()),
+                latch_velocity_spread_rad_s=float(np.ptp(v)),
+            )
+        return out
 
     def summary(self) -> dict:
+        """figures() and the per-section record (None where a section did not latch)."""
+        col = lambda a: [None if not math.isfinite(x) else float(x) for x in a]  # noqa: E731
         return {
-            k: getattr(self, k)
-            for k in (
-                "friction_nms",
-                "latched",
-                "t_latch_s",
-                "latch_velocity_rad_s",
-                "peak_torque_nm",
-                "control_energy_j",
-                "episode_return",
-                "success",
-            )
+            **self.figures(),
+            "per_section": {
+                "t_latch_s": col(self.t_latch_s),
+                "latch_velocity_rad_s": col(self.latch_velocity_rad_s),
+                "latch_group": [int(g) for g in self.latch_group],
+                "final_phi_rad": [float(x) for x in self.phi_rad[-1]],
+            },
         }
 
 
-def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
-    """<= 1 exactly when the success criterion holds; lower is better (used to keep the best policy).
-
-    Cost 3: the larger of |t_latch - t_d| / 0.5 s and v_latch / 0.1 rad/s. Costs 1 and 2 (no
-    velocity limit): |t_latch - t_d| / 0.5 s while that misses the deadline; once it is met, the
-    gentler latch is the better one: v_latch / (v_latch + 1 rad/s), below 1. An env that never
-    latches scores 10 plus how far it stopped short of straight.
-    """
-    if not d.latched:
-        return 10.0 + float(math.pi - d.phi_rad[-1])
-    timing = abs(d.t_latch_s - deploy_time_s) / SUCCESS_TIME_TOL_S
-    if cost == 3:
-        return max(timing, d.latch_velocity_rad_s / SUCCESS_VELOCITY_RAD_S)
-    return timing if timing > 1.0 else d.latch_velocity_rad_s / (d.latch_velocity_rad_s + 1.0)
-
-
 @torch.no_grad()
+def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float, on_step=None) -> list[Deployment]:
+    """One deterministic episode of every env of `env` (a SectionDeployEnv or RingDeployEnv made
+    with auto_reset=False), env i labelled frictions_nms[i]. `on_step(k, env, reward)` is called at
+    t = 0 (reward None) and after every control step (reward: unscaled, over the envs), as it runs."""
+    r, steps = env.num_envs, env.max_episode_length
+    phi0, phidot0 = env.section_state()
+    n = phi0.shape[1]
+    phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
+    command, tension, reward = None, None, np.empty((steps, r))
+    phi[0], phidot[0] = phi0, phidot0
+    obs = env.get_observations()
+    if on_step:
+        on_step(0, env, None)
+    for k in range(steps):
+        action = controller(obs, env.t_s)
+        obs, rew, _, _ = env.step(action.reshape(r, env.num_actions))
+        reward[k] = rew.cpu().numpy() / env.reward_scale
+        applied, arriving = env.applied()
+        if command is None:
+            command = np.empty((steps, r, applied.shape[1]))
+            tension = np.empty((steps, r, arriving.shape[1]))
+        command[k], tension[k] = applied, arriving
+        phi[k + 1], phidot[k + 1] = env.section_state()
+        if on_step:
+            on_step(k + 1, env, reward[k])
+    _, t_latch, v_latch, group = env.latch_record()
+    work = env.actuator_work_j(phi, command)
+    t = np.arange(steps + 1) * env.dt
+    out = []
+    for i, c in enumerate(frictions_nms):
+        d = Deployment(
+            float(c),
+            t_latch[i],
+            v_latch[i],
+            group[i].copy(),
+            float(reward[:, i].sum()),
+            t,
+            phi[:, i].copy(),
+            phidot[:, i].copy(),
+            command[:, i].copy(),
+            tension[:, i].copy(),
+            reward[:, i].copy(),
+            float(work[i]),
+        )
+        d.success = deployment_score(d, cost, deploy_time_s) <= 1.0
+        out.append(d)
+    return out
+
+
 def evaluate(
-    policy, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
+    controller, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
 ) -> list[Deployment]:
-    """One deterministic episode per friction. `on_step(k, t_s, phi, phidot, torque_nm, reward,
-    latched)` (arrays over the envs) is called at t = 0 and after every control step, as it runs."""
+    """One deterministic section episode per friction (run_episodes)."""
     frictions = [float(c) for c in frictions_nms]
     env = SectionDeployEnv(
         case,
@@ -83,54 +154,7 @@ def evaluate(
         phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
         auto_reset=False,
     )
-    g = env.geometry
-    steps = env.max_episode_length
-    n = len(frictions)
-    phi = np.empty((steps + 1, n))
-    phidot = np.empty((steps + 1, n))
-    torque = np.empty((steps, n))
-    reward = np.empty((steps, n))
-    obs = env.get_observations()
-    phi[0], phidot[0] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
-    t_latch = np.full(n, math.nan)
-    v_latch = np.full(n, math.nan)
-    if on_step:
-        on_step(0, 0.0, phi[0], phidot[0], np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
-    for k in range(steps):
-        action = policy(obs["policy"])
-        obs, r, done, _ = env.step(action.reshape(n, 1))
-        torque[k] = env.torque.cpu().numpy()
-        reward[k] = r.cpu().numpy() / env.reward_scale
-        phi[k + 1], phidot[k + 1] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
-        latched_now = env.latched_i32.cpu().numpy() != 0
-        newly = latched_now & np.isnan(t_latch)
-        t_latch[newly] = env.t_latch.cpu().numpy()[newly]
-        v_latch[newly] = env.v_latch.cpu().numpy()[newly]
-        if on_step:
-            on_step(k + 1, (k + 1) * env.dt, phi[k + 1], phidot[k + 1], torque[k], reward[k], latched_now)
-    t = np.arange(steps + 1) * env.dt
-    out = []
-    for i, c in enumerate(frictions):
-        psi = psi_rad(g, phi[:, i])
-        energy = float(np.sum(torque[:, i] * (2 * np.diff(phi[:, i]) + np.diff(psi))))
-        d = Deployment(
-            c,
-            not math.isnan(t_latch[i]),
-            float(t_latch[i]),
-            float(v_latch[i]),
-            float(torque[:, i].max()),
-            energy,
-            float(reward[:, i].sum()),
-            False,
-            t,
-            phi[:, i].copy(),
-            phidot[:, i].copy(),
-            torque[:, i].copy(),
-            reward[:, i].copy(),
-        )
-        d.success = deployment_score(d, case.cost, g.deploy_time_s) <= 1.0
-        out.append(d)
-    return out
+    return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
 
 # --- evaluation over random draws of the model-to-real mismatches ---------------------------------

@@ -3,7 +3,7 @@
 The file names the actuation design the controller is trained for, the rings it must deploy
 (drawn per ring: `RingRandomization`), the reward on the ring's figures (`RingReward`), the
 policy network and the evaluation ensemble on which the best policy is chosen. The env is
-`envs.ring_env.RingDeployEnv` with these options; the trainer is train.train_ring's.
+`envs.ring_env.RingDeployEnv` with these options; the training hooks are train.structures.ring.RingControlTraining.
 
 The policy (`policy` table) is a plain rsl-rl MLP on the whole ring's observation (every
 section's [phi_k, phidot_k] and t, normalized by rsl-rl's empirical normalization) with one

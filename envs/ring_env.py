@@ -63,7 +63,8 @@ from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.ring_control import RingRandomization, RingReward, design_capstan_mu
-from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, warp_device
+from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
+from envs.section_env import warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
 from kernels.geometry import SectionGeometry, load_section
@@ -320,6 +321,26 @@ class RingDeployEnv(DeploymentEpisodes):
                     a.copy_(v)
             else:
                 getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
+
+    # --- what an evaluation reads (envs.evaluate.run_episodes): arrays (rings, sections) -------
+    def section_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.phi.cpu().numpy(), self.phidot.cpu().numpy()
+
+    def applied(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the last step applied: the motor commands (rings, motors) and the cable tension
+        arriving at each section's top pulley (rings, sections)."""
+        return self.command.cpu().numpy(), self.tension.cpu().numpy()
+
+    def latch_record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(latched, t_latch_s, latch_velocity_rad_s, latch_group), each (rings, sections), NaN where unlatched."""
+        latched = self.hinge_mode.cpu().numpy() == ring.MODE_LATCHED
+        t = np.where(latched, self.t_latch.cpu().numpy(), np.nan).astype(np.float64)
+        v = np.where(latched, self.v_latch.cpu().numpy(), np.nan).astype(np.float64)
+        return latched, t, v, self.latch_group.cpu().numpy()
+
+    def actuator_work_j(self, phi_rad: np.ndarray, command: np.ndarray) -> np.ndarray:
+        """Per ring, the motors' work over the episode (the kernel accumulates it)."""
+        return self.accumulators[0].cpu().numpy().astype(np.float64)
 
     # --- the VecEnv interface -------------------------------------------------------------------
     @property

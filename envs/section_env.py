@@ -31,13 +31,9 @@ import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.mismatch import Draws, Mismatch
+from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
-
-# Success, for the cost-3 cases: latch within t_d +- 0.5 s at no more than 0.1 rad/s.
-SUCCESS_TIME_TOL_S = 0.5
-SUCCESS_VELOCITY_RAD_S = 0.1
-
 
 # friction [N m s] x this in the critic's observation (the critic normalizes its inputs anyway)
 CRITIC_FRICTION_SCALE = 1000.0
@@ -280,6 +276,32 @@ class SectionDeployEnv(DeploymentEpisodes):
         command = u_n * (self.geometry.u_max_nm * self.draws.torque_scale)
         self.torque.copy_(torch.where(self.draws.delayed, self.command_prev, command))
         self.command_prev.copy_(command)
+
+    # --- what an evaluation reads (envs.evaluate.run_episodes): arrays (envs, sections = 1) ------
+    def section_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """phi and phidot per env, as (envs, 1)."""
+        return self.phi.cpu().numpy().reshape(-1, 1), self.phidot.cpu().numpy().reshape(-1, 1)
+
+    def applied(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the last step applied: the hinge torque [N m] (envs, 1), and no cable tension (envs, 0)."""
+        return self.torque.cpu().numpy().reshape(-1, 1), np.empty((self.num_envs, 0))
+
+    def latch_record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(latched, t_latch_s, latch_velocity_rad_s, latch_group), each (envs, 1), NaN where unlatched."""
+        latched = (self.latched_i32.cpu().numpy() != 0).reshape(-1, 1)
+        t = np.where(latched, self.t_latch.cpu().numpy().reshape(-1, 1), np.nan).astype(np.float64)
+        v = np.where(latched, self.v_latch.cpu().numpy().reshape(-1, 1), np.nan).astype(np.float64)
+        return latched, t, v, np.zeros(latched.shape, dtype=np.int32)
+
+    def actuator_work_j(self, phi_rad: np.ndarray, command: np.ndarray) -> np.ndarray:
+        """Per env, the work of the three hinge torques over an episode, sum u (2 dphi + dpsi)
+        (docs/model.md), from its phi (steps + 1, envs, 1) and torque (steps, envs, 1)."""
+        out = np.empty(phi_rad.shape[1])
+        for i in range(out.size):
+            phi = phi_rad[:, i, 0]
+            psi = section.psi_rad(self.geometry, phi)
+            out[i] = float(np.sum(command[:, i, 0] * (2 * np.diff(phi) + np.diff(psi))))
+        return out
 
     def episode_statistics(self, done: torch.Tensor) -> dict:
         """Latch time, latch velocity and success over the envs that finish now."""

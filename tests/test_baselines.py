@@ -17,7 +17,7 @@ from envs.evaluate import evaluate_draws
 from kernels.geometry import load_section
 from train import baselines as B
 from train import evaluate as truss_eval
-from train.rollout import rollout_section
+from train.structures.section import rollout_section
 
 G = load_section()
 CASE = load_case(3)

@@ -21,6 +21,9 @@ from train import evaluate as truss_eval
 from train import mcap_tool
 from train import rollout as truss_rollout
 from train import train as truss_train
+from train.structures import ring as ring_mod
+from train.structures import section as section_mod
+from train.trainer import Trainer
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -104,7 +107,7 @@ def test_train_flags_are_validated_before_any_work(tmp_path_factory, monkeypatch
     started = []
     # a valid combination would train: stop right where the work would begin
     monkeypatch.setattr(
-        truss_train.Trainer,
+        Trainer,
         "__init__",
         lambda self, *a, **k: started.append(1) or (_ for _ in ()).throw(KeyboardInterrupt()),
     )
@@ -218,12 +221,10 @@ def test_bench_flags_are_validated(monkeypatch, pairs):
     from train import bench
 
     ran = []
-    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: ran.append(1) or (1.0, 0))
-    monkeypatch.setattr(bench, "bench_torch_section", lambda *a, **k: (1.0, 0))
+    monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: ran.append(1) or (1.0, 0))
+    monkeypatch.setattr(section_mod, "bench_torch_section", lambda *a, **k: (1.0, 0))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: ran.append(1) or 1.0)
-    import train.bench_ring
-
-    monkeypatch.setattr(train.bench_ring, "bench_ring", lambda *a, **k: ran.append(1) or 1.0)
+    monkeypatch.setattr(ring_mod, "bench_ring", lambda *a, **k: ran.append(1) or 1.0)
     code, _, err = run_cli(bench.main, [x for p in pairs for x in p])
     assert_clean_refusal(code, err)
 
@@ -324,15 +325,13 @@ def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, s
 
     seen = []
     monkeypatch.setattr(
-        bench, "bench_warp_section", lambda n, d, steps, repeats, g: seen.append((n, steps, repeats)) or (1.0, 0)
+        section_mod,
+        "bench_warp_section",
+        lambda n, d, steps, repeats, g: seen.append((n, steps, repeats)) or (1.0, 0),
     )
-    monkeypatch.setattr(bench, "bench_torch_section", lambda *a, **k: (1.0, 0))
+    monkeypatch.setattr(section_mod, "bench_torch_section", lambda *a, **k: (1.0, 0))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: 1.0)
-    import train.bench_ring
-
-    monkeypatch.setattr(
-        train.bench_ring, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats)) or 1.0
-    )
+    monkeypatch.setattr(ring_mod, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats)) or 1.0)
     code, out, err = run_cli(bench.main, ["--structure", structure, *[x for p in pairs for x in p]])
     assert_clean_refusal(code, err)
     given_ = dict(pairs)  # argparse keeps a repeated flag's last value, as dict() does

@@ -20,7 +20,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from train import train as truss_train
-from train.train import RunDir, UsageError
+from train.cli import UsageError
+from train.rundir import RunDir
+from train.trainer import Trainer
 
 FEW = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "1"]
@@ -310,7 +312,7 @@ def test_concurrent_claims_never_share_a_directory(tmp_path_factory, n, with_out
 def test_a_signal_anywhere_leaves_nothing_or_a_resumable_run(tmp_path_factory, where, sig):
     name, nth = where
     out = tmp_path_factory.mktemp("signal") / "run"
-    original = getattr(truss_train.Trainer, name)
+    original = getattr(Trainer, name)
     calls = []
 
     def wrapped(self, *a, **k):
@@ -320,7 +322,7 @@ def test_a_signal_anywhere_leaves_nothing_or_a_resumable_run(tmp_path_factory, w
         return original(self, *a, **k)
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(truss_train.Trainer, name, wrapped)
+    mp.setattr(Trainer, name, wrapped)
     try:
         code, _, err = run_cli(TINY + ["--iterations", "2", "--out", str(out), "--quiet"])
     finally:

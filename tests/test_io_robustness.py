@@ -32,6 +32,8 @@ from kernels.geometry import load_section
 from train import bench, mcap_tool, rollout
 from train import evaluate as truss_eval
 from train.cli import atomic_write
+from train.schedule import read_schedule
+from train.structures import section as section_mod
 
 REPO = Path(__file__).resolve().parent.parent
 G = load_section()
@@ -79,7 +81,7 @@ def exported(tmp_path_factory):
     from envs.cases import load_case, load_train_settings
     from envs.section_env import SectionDeployEnv
     from train.export import export_policy
-    from train.train import rsl_rl_config
+    from train.run_config import rsl_rl_config
 
     torch.manual_seed(0)
     case = load_case(3)
@@ -264,7 +266,7 @@ ROLLOUT_OUTPUTS = {
 def test_rollout_output_paths_are_checked_before_work(tmp_path, torque_csv, monkeypatch, case):
     argv, flag, message = ROLLOUT_OUTPUTS[case]
     argv = [a.replace("{in}", str(torque_csv)).replace("{d}", str(tmp_path)) for a in argv]
-    monkeypatch.setattr(rollout, "rollout_section", lambda *a, **k: pytest.fail("simulated despite bad output"))
+    monkeypatch.setattr(section_mod, "rollout_section", lambda *a, **k: pytest.fail("simulated despite bad output"))
     code, _, err = run(rollout.main, ["--torque-csv", str(torque_csv), *argv])
     assert_one_line_error(code, err, flag, message)
     assert files_in(tmp_path) == ["in.csv"] and torque_csv.read_text() == TORQUE_CSV
@@ -314,7 +316,7 @@ def test_eval_output_paths_are_checked_before_work(tmp_path, exported, case, str
 
 
 def test_bench_json_is_checked_before_timing(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite a bad --json"))
+    monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite a bad --json"))
     for path, message in (("/proc/b.json", "cannot write in /proc"), (str(tmp_path), "is a directory")):
         code, _, err = run(bench.main, ["--json", path])
         assert_one_line_error(code, err, "--json", message)
@@ -444,7 +446,7 @@ def test_friction_outside_the_model_is_refused_everywhere(tmp_path, torque_csv, 
     ],
 )
 def test_bench_numbers_are_refused_not_rounded(monkeypatch, argv, message):
-    monkeypatch.setattr(bench, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite bad input"))
+    monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite bad input"))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite bad input"))
     code, _, err = run(bench.main, argv)
     assert_one_line_error(code, err, message)
@@ -452,7 +454,7 @@ def test_bench_numbers_are_refused_not_rounded(monkeypatch, argv, message):
 
 def test_bench_runs_the_steps_it_is_given(monkeypatch):
     seen = []
-    monkeypatch.setattr(bench, "bench_warp_section", lambda n, d, steps, *a: seen.append(steps) or (1.0, 0))
+    monkeypatch.setattr(section_mod, "bench_warp_section", lambda n, d, steps, *a: seen.append(steps) or (1.0, 0))
     code, out, err = run(bench.main, ["--steps", "3", "--sizes", "8", "--no-torch"])
     assert code == 0 and seen == [3] and "3 steps" in out, err
 
@@ -566,7 +568,7 @@ def test_csv_with_a_byte_order_mark_reads_as_without(tmp_path):
         plain, bom = tmp_path / "plain.csv", tmp_path / "bom.csv"
         plain.write_text(text)
         bom.write_bytes(b"\xef\xbb\xbf" + text.encode())
-        for a, b in zip(rollout.read_schedule(plain, columns), rollout.read_schedule(bom, columns)):
+        for a, b in zip(read_schedule(plain, columns), read_schedule(bom, columns)):
             np.testing.assert_array_equal(a, b)
     bom = tmp_path / "torque_bom.csv"
     bom.write_bytes(b"\xef\xbb\xbf" + TORQUE_CSV.encode())

@@ -27,14 +27,17 @@ from kernels.section import ROD_NAMES, rod_endpoints
 from train import evaluate as truss_eval
 from train import mcap_tool, rollout
 from train.mcap_log import SECTION_SPACING_M, RingLogger, SectionLogger
+from train.policy_io import file_sha256
+from train.structures import section as section_mod
+from train.structures.section import eval_logger_callback
 
 REPO = Path(__file__).resolve().parent.parent
 FRICTIONS = [0.0005, 0.001, 0.0015]
 COMMAND = 0.12  # a constant policy: latches at 7.3 s and 12.2 s at the two lower frictions, not at the third
 
 
-def constant_policy(obs):
-    return torch.full((obs.shape[0], 1), COMMAND)
+def constant_policy(obs, t_s):
+    return torch.full((obs["policy"].shape[0], 1), COMMAND)
 
 
 def read_messages(path):
@@ -86,7 +89,7 @@ def section_log(tmp_path_factory, geometry):
     torque = np.full(geometry.episode_steps, 0.0005)
     logger = SectionLogger(path, geometry, [0], [0.001], {"command": "test"})
     try:
-        result = rollout.rollout_section(torque, 0.001, geometry=geometry, on_step=logger.on_step)
+        result = section_mod.rollout_section(torque, 0.001, geometry=geometry, on_step=logger.on_step)
     finally:
         logger.close()
     return path, result, torque
@@ -98,7 +101,7 @@ def eval_log(tmp_path_factory, geometry):
     path = tmp_path_factory.mktemp("mcap") / "eval.mcap"
     logger = SectionLogger(path, geometry, [0, 2], FRICTIONS, {"command": "test"}, sim_dtype="float32")
     try:
-        deployments = evaluate(constant_policy, load_case(3), FRICTIONS, on_step=logger.on_eval_step)
+        deployments = evaluate(constant_policy, load_case(3), FRICTIONS, on_step=eval_logger_callback(logger))
     finally:
         logger.close()
     return path, deployments
@@ -159,21 +162,21 @@ def test_evaluation_log_recomputes_the_evaluators_latches(eval_log):
     for env in (0, 2):
         d = deployments[env]
         states = [m for _, m in msgs[f"/env{env}/state"]]
-        np.testing.assert_array_equal([s.phi_rad for s in states], d.phi_rad)
+        np.testing.assert_array_equal([s.phi_rad for s in states], d.phi_rad[:, 0])
         np.testing.assert_array_equal([s.reward for s in states[1:]], d.reward)
-        np.testing.assert_array_equal([s.torque_nm for s in states[1:]], d.torque_nm)
+        np.testing.assert_array_equal([s.torque_nm for s in states[1:]], d.command[:, 0])
         assert {s.friction_nms for s in states} == {FRICTIONS[env]}
     rows = {r["env"]: r for r in mcap_tool.recompute_latches(mcap_tool.read_log(path))}
-    assert deployments[0].latched and not deployments[2].latched
+    assert deployments[0].latched[0] and not deployments[2].latched[0]
     # the float32 state is stored exactly: re-running the latch step gives the evaluator's own figures
-    assert rows[0]["t_latch_s"] == deployments[0].t_latch_s
-    assert rows[0]["latch_velocity_rad_s"] == deployments[0].latch_velocity_rad_s
+    assert rows[0]["t_latch_s"] == deployments[0].t_latch_s[0]
+    assert rows[0]["latch_velocity_rad_s"] == deployments[0].latch_velocity_rad_s[0]
     assert not rows[2]["latched"]
     ((_, event),) = msgs["/latch"]
     assert (event.env, event.t_latch_s, event.latch_velocity_rad_s) == (
         0,
-        deployments[0].t_latch_s,
-        deployments[0].latch_velocity_rad_s,
+        deployments[0].t_latch_s[0],
+        deployments[0].latch_velocity_rad_s[0],
     )
     offsets = [t.translation.x for t in msgs["/tf"][0][1].transforms]
     assert offsets == [0.0, SECTION_SPACING_M], "logged envs stand side by side"
@@ -190,15 +193,15 @@ def test_metadata_records(eval_log):
 
 def test_logging_does_not_change_the_simulation(section_log, eval_log, geometry):
     _, logged, torque = section_log
-    plain = rollout.rollout_section(torque, 0.001, geometry=geometry)
+    plain = section_mod.rollout_section(torque, 0.001, geometry=geometry)
     for key in ("phi_rad", "phidot_rad_s", "latched"):
         np.testing.assert_array_equal(plain[key], logged[key])
     assert (plain["t_latch_s"], plain["phidot_latch_rad_s"]) == (logged["t_latch_s"], logged["phidot_latch_rad_s"])
     _, logged_eval = eval_log
     for a, b in zip(evaluate(constant_policy, load_case(3), FRICTIONS), logged_eval):
         np.testing.assert_array_equal(a.phi_rad, b.phi_rad)
-        np.testing.assert_array_equal(a.torque_nm, b.torque_nm)
-        assert a.summary() == pytest.approx(b.summary(), nan_ok=True)
+        np.testing.assert_array_equal(a.command, b.command)
+        assert section_mod.record(a) == pytest.approx(section_mod.record(b), nan_ok=True)
 
 
 # --- the commands --------------------------------------------------------------------------
@@ -242,7 +245,7 @@ def test_truss_eval_streams_the_chosen_envs(tmp_path, capsys):
         assert rows[env]["t_latch_s"] == reported[env]["t_latch_s"]
         assert rows[env]["latch_velocity_rad_s"] == reported[env]["latch_velocity_rad_s"]
     meta = read_metadata(out)
-    assert meta["policy"]["sha256"] == truss_eval.file_sha256(policy)
+    assert meta["policy"]["sha256"] == file_sha256(policy)
     assert meta["config"]["command"] == "truss-eval" and meta["config"]["seed"] == "0"
     assert json.loads(meta["case"]["case"])["number"] == 3
 
@@ -274,7 +277,7 @@ def test_bad_mcap_input_fails_before_simulating(tmp_path, capsys, monkeypatch, c
     extra = [a.replace("{tmp}", str(tmp_path)) for a in extra]
     if "--mcap" not in extra:
         extra += ["--mcap", str(tmp_path / "out.mcap")]
-    monkeypatch.setattr(rollout, "rollout_section", lambda *a, **k: pytest.fail("simulated despite bad input"))
+    monkeypatch.setattr(section_mod, "rollout_section", lambda *a, **k: pytest.fail("simulated despite bad input"))
     inp = tmp_path / "in.csv"
     inp.write_text("t_s,torque_nm\n0,0.001\n1,0\n")
     assert rollout.main(["--torque-csv", str(inp), "--out", str(tmp_path / "out.csv"), *extra]) == 2
@@ -402,8 +405,8 @@ def test_summary_prints_channels_duration_and_latches(section_log, eval_log, cap
     path, deployments = eval_log
     assert mcap_tool.main(["summary", str(path)]) == 0
     out = capsys.readouterr().out
-    assert f"env 0: latch time {deployments[0].t_latch_s:.6f} s" in out
-    assert f"env 2: not latched by t = 15.000 s (phi = {deployments[2].phi_rad[-1]:.6f} rad)" in out
+    assert f"env 0: latch time {deployments[0].t_latch_s[0]:.6f} s" in out
+    assert f"env 2: not latched by t = 15.000 s (phi = {deployments[2].phi_rad[-1, 0]:.6f} rad)" in out
 
 
 def test_summary_refuses_bad_files_in_one_line(tmp_path, section_log, capsys):

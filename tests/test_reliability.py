@@ -11,6 +11,8 @@ import pytest
 import torch
 
 from train import train as truss_train
+from train.structures.section import SECTION
+from train.trainer import Trainer
 
 BASE = ["--case", "3", "--num-envs", "64", "--steps-per-env", "8", "--seed", "5", "--checkpoint-interval", "2"]
 
@@ -119,7 +121,7 @@ def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path)
 
 def test_a_nan_stops_the_run_naming_env_step_and_value(tmp_path, capsys):
     args = truss_train.build_parser().parse_args(BASE + ["--iterations", "3", "--out", str(tmp_path / "r"), "--quiet"])
-    trainer = truss_train.Trainer(args)
+    trainer = Trainer(SECTION, args)
     trainer.env.friction[5] = float("nan")  # a corrupt per-env parameter turns env 5's state into NaN
     with pytest.raises(ValueError, match=r"non-finite .* in env 5 at iteration 0, step 0"):
         trainer.run(3)

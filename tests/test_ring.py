@@ -457,7 +457,7 @@ def test_ring_file_errors_name_the_key(tmp_path):
 
 def test_rollout_csv_command(tmp_path):
     from train import rollout as rollout_cli
-    from train.rollout_ring import ring_csv_columns
+    from train.structures.ring import ring_csv_columns
 
     schedule = tmp_path / "in.csv"
     schedule.write_text("t_s,tension_n\n0,1.0\n0.5,0.4\n1.0,0.4\n")
@@ -484,7 +484,7 @@ def test_rollout_csv_command(tmp_path):
 
 
 def test_bench_ring_reports_a_rate():
-    from train.bench_ring import bench_ring
+    from train.structures.ring import bench_ring
 
     rate = bench_ring(4, 6, "cpu", steps=2, dtype=wp.float64, repeats=1)
     assert rate > 0.0

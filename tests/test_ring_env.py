@@ -32,7 +32,8 @@ from kernels.geometry import load_section
 from train import evaluate as truss_eval
 from train import rollout
 from train import train as truss_train
-from train.evaluate_ring import evaluate_ring, section_controller
+from train.policy_io import load_policy
+from train.structures.ring_eval import evaluate_ring, section_controller
 
 N = 6
 GEOMETRY = load_section()
@@ -252,7 +253,7 @@ def test_section_policy_on_the_ring_reports_every_section(ring_eval, capsys):
 def test_section_policy_sees_the_slowest_section_and_commands_its_torque(section_run):
     """The command is T / T_max with T = u / (r_p f_j), u the exported policy's torque at the
     slowest free section j."""
-    policy, meta = truss_eval.load_policy(section_run / "exported" / "policy.pt")
+    policy, meta = load_policy(section_run / "exported" / "policy.pt")
     control = section_controller(policy, meta, GEOMETRY, PARAMS)
     phi = torch.tensor([[1.0, 0.7, math.pi, 2.0, 0.9, 1.2]])
     phidot = torch.tensor([[0.1, 0.3, 0.0, 0.2, 0.4, 0.1]])
@@ -320,7 +321,7 @@ def test_ring_actor_from_a_section_checkpoint_commands_what_the_section_policy_d
     commands to the bit, so the same deployment."""
     _, summary = ring_run
     assert summary["init_kind"] == "section"
-    policy, meta = truss_eval.load_policy(section_run / "exported" / "policy.pt")
+    policy, meta = load_policy(section_run / "exported" / "policy.pt")
     env = RingDeployEnv(CASE, 4, params=PARAMS)
     kw = ring_actor_kwargs(GEOMETRY, PARAMS)
     obs = env.get_observations()

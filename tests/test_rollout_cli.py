@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from train import rollout
+from train.schedule import read_schedule, sample_per_step
+from train.structures.section import rollout_section
 
 
 def write(tmp_path, text, name="in.csv"):
@@ -25,15 +27,13 @@ def test_rollout_writes_one_row_per_control_step(tmp_path, capsys):
     first = int(np.argmax(data["latched"] > 0))
     assert data["latched"][-1] == 1 and np.all(data["phi_rad"][first:] == pytest.approx(math.pi))
     printed = capsys.readouterr().out
-    result = rollout.rollout_section(
-        rollout.sample_per_step(*rollout.read_schedule(inp, ("t_s", "torque_nm")), 0.05), 0.001
-    )
+    result = rollout_section(sample_per_step(*read_schedule(inp, ("t_s", "torque_nm")), 0.05), 0.001)
     assert f"latch time {result['t_latch_s']:.4f} s" in printed
     assert (first - 1) * 0.05 < result["t_latch_s"] <= first * 0.05
 
 
 def test_schedule_is_held_from_each_row_to_the_next():
-    per_step = rollout.sample_per_step(np.array([0.0, 0.1, 0.22]), np.array([1.0, 2.0, 3.0]), 0.05)
+    per_step = sample_per_step(np.array([0.0, 0.1, 0.22]), np.array([1.0, 2.0, 3.0]), 0.05)
     # steps start at 0, 0.05, 0.10, 0.15; the last one ends at 0.20, the last grid time before 0.22
     np.testing.assert_array_equal(per_step, [1.0, 1.0, 2.0, 2.0])
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from train import rollout, search_ring
+from train.schedule import read_schedule
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--sections", "6", "--knots", "6", "--popsize", "6", "--ensemble", "2", "--print-every", "1"]
@@ -73,7 +74,7 @@ def test_best_profile_replays_through_truss_rollout_to_the_summary_latch(searche
     from kernels.geometry import load_section
     from kernels.ring import load_ring, ring_rollout
 
-    times, tension = rollout.read_schedule(csv, ("t_s", "tension_n"))
+    times, tension = read_schedule(csv, ("t_s", "tension_n"))
     out = ring_rollout(load_section(), dataclasses.replace(load_ring(), sections=6), times, tension, friction_nms=0.001)
     np.testing.assert_allclose(out["t_latch_s"], nominal["t_latch_s"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["phidot_latch_rad_s"], nominal["latch_velocity_rad_s"], rtol=0, atol=1e-9)

@@ -12,6 +12,9 @@ from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file
 from kernels.configfile import ASSETS_DIR
 from train import evaluate as truss_eval
 from train import train as truss_train
+from train.policy_io import load_policy
+from train.structures.section import SECTION
+from train.trainer import Trainer
 
 ROBUST = ASSETS_DIR / "curriculum" / "case3-robust.toml"
 
@@ -50,11 +53,11 @@ def test_best_policy_is_kept_by_deterministic_evaluation(short_run):
     assert summary["best"]["iteration"] == int(h["iteration"][best_row])
     assert summary["best"]["score"] == pytest.approx(h["eval_score"][best_row], rel=1e-5)
     # the exported policy, run by truss-eval, deploys exactly as the evaluation that chose it
-    policy, _ = truss_eval.load_policy(out / "exported" / "policy.pt")
+    policy, _ = load_policy(out / "exported" / "policy.pt")
     from envs.evaluate import evaluate
 
-    d = evaluate(lambda obs: policy(obs), load_case(3), [0.001])[0]
-    assert d.t_latch_s == pytest.approx(summary["best"]["deployments"][0]["t_latch_s"], abs=1e-5)
+    d = evaluate(lambda obs, t_s: policy(obs["policy"]), load_case(3), [0.001])[0]
+    assert d.t_latch_s[0] == pytest.approx(summary["best"]["deployments"][0]["t_latch_s"], abs=1e-5)
 
 
 def test_exported_torchscript_and_onnx_match_the_runner_policy(short_run):
@@ -138,7 +141,8 @@ def test_truss_eval_feeds_time_to_a_policy_whose_case_file_added_it(tmp_path):
 def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form):
     case = load_case(number, paper_form=paper_form)
     assert case.number == number and case.paper_form == (paper_form or case.variant_note is None)
-    trainer = truss_train.Trainer(
+    trainer = Trainer(
+        SECTION,
         truss_train.build_parser().parse_args(
             [
                 "--case",
@@ -154,7 +158,7 @@ def test_every_case_loads_and_trains_one_iteration(tmp_path, number, paper_form)
                 "--quiet",
             ]
             + (["--paper-form"] if paper_form else [])
-        )
+        ),
     )
     trainer.runner.learn(1)
     assert trainer.runner.current_learning_iteration == 1

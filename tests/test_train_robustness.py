@@ -15,8 +15,10 @@ import pytest
 import torch
 
 from envs.cases import friction_limit_nms, load_case
+from train import memory
 from train import train as truss_train
-from train.train import RunDir
+from train.rundir import RunDir
+from train.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "3"]
@@ -223,7 +225,7 @@ def test_cuda_without_a_gpu_is_refused_in_one_line(tmp_path, capsys):
 
 
 def test_rings_that_cannot_fit_in_memory_are_refused_before_allocating(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(truss_train, "available_memory_bytes", lambda device: 2 * 10**9)
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device: 2 * 10**9)
     argv = [
         "--structure",
         "ring",
@@ -245,16 +247,14 @@ def test_rings_that_cannot_fit_in_memory_are_refused_before_allocating(tmp_path,
 
 def test_the_memory_estimate_scales_with_envs_steps_and_sections(monkeypatch):
     seen = {}
-    monkeypatch.setattr(truss_train, "available_memory_bytes", lambda device: seen.setdefault("free", 10**12))
-    truss_train.check_memory(1000, 24, 1, "cpu")
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda device: seen.setdefault("free", 10**12))
+    memory.check_memory(1000, 24, 1, "cpu")
     with pytest.raises(truss_train.UsageError, match="need about"):
-        truss_train.check_memory(10**8, 24, 24, "cpu")
+        memory.check_memory(10**8, 24, 24, "cpu")
     # a 24-section ring at 24 steps: measured 38 kB (docs/training-memory.md); the estimate is above
-    per_ring = truss_train.BYTES_PER_ENV + 24 * (
-        truss_train.BYTES_PER_ENV_STEP + 24 * truss_train.BYTES_PER_SECTION_STEP
-    )
+    per_ring = memory.BYTES_PER_ENV + 24 * (memory.BYTES_PER_ENV_STEP + 24 * memory.BYTES_PER_SECTION_STEP)
     assert 38e3 < per_ring < 80e3
-    per_env = truss_train.BYTES_PER_ENV + 24 * (truss_train.BYTES_PER_ENV_STEP + truss_train.BYTES_PER_SECTION_STEP)
+    per_env = memory.BYTES_PER_ENV + 24 * (memory.BYTES_PER_ENV_STEP + memory.BYTES_PER_SECTION_STEP)
     assert 10.9e3 < per_env < 25e3  # measured 10.9 kB per section env at 24 steps
 
 
@@ -279,7 +279,7 @@ def test_a_start_that_fails_removes_its_directory_and_the_same_out_works_again(t
         raise ValueError("evaluation failed")
 
     with monkeypatch.context() as m:
-        m.setattr(truss_train.Trainer, "evaluate_current", broken)
+        m.setattr(Trainer, "evaluate_current", broken)
         assert truss_train.main(TINY + ["--iterations", "1", "--out", str(out), "--quiet"]) == 2
     assert "evaluation failed" in one_error_line(capsys)
     assert not (tmp_path / "runs").exists(), "the directory and the parent made for it are gone"
@@ -289,7 +289,7 @@ def test_a_start_that_fails_removes_its_directory_and_the_same_out_works_again(t
 def test_a_failure_before_the_first_checkpoint_empties_a_directory_the_user_made(tmp_path, capsys, monkeypatch):
     out = tmp_path / "mine"
     out.mkdir()
-    monkeypatch.setattr(truss_train.Trainer, "make_env", lambda self: (_ for _ in ()).throw(ValueError("no env")))
+    monkeypatch.setattr(Trainer, "make_env", lambda self: (_ for _ in ()).throw(ValueError("no env")))
     assert truss_train.main(TINY + ["--iterations", "1", "--out", str(out)]) == 2
     assert "no env" in one_error_line(capsys)
     assert out.is_dir() and list(out.iterdir()) == []
@@ -297,13 +297,13 @@ def test_a_failure_before_the_first_checkpoint_empties_a_directory_the_user_made
 
 def send_during(monkeypatch, name, sig):
     """Let Trainer.<name> deliver `sig` to this process when it starts (as a user's Ctrl-C would)."""
-    original = getattr(truss_train.Trainer, name)
+    original = getattr(Trainer, name)
 
     def wrapped(self, *a, **k):
         os.kill(os.getpid(), sig)
         return original(self, *a, **k)
 
-    monkeypatch.setattr(truss_train.Trainer, name, wrapped)
+    monkeypatch.setattr(Trainer, name, wrapped)
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
@@ -570,9 +570,9 @@ def test_a_cpu_run_prints_no_library_noise(tmp_path):
 )
 def test_save_interval_of_train_toml_sets_the_checkpoint_interval(tmp_path, monkeypatch, extra, saved_at):
     saved = []
-    original = truss_train.Trainer.save_latest
+    original = Trainer.save_latest
     monkeypatch.setattr(
-        truss_train.Trainer,
+        Trainer,
         "save_latest",
         lambda self: saved.append(self.runner.current_learning_iteration) or original(self),
     )

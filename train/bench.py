@@ -13,137 +13,20 @@ and would inflate the figure. The table is printed last.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
+import io
 import json
-import math
+import os
 import platform
-import statistics
 import time
 
-import numpy as np
-
 from train.cli import UsageError, atomic_write, check_device, check_writable, parse_int_list, run_main
+from train.run_config import rsl_rl_config
+from train.structures import get_structure
+from train.structures.section import sync
 
 MAX_ENVS = 1 << 26  # 67M envs: 2 GB of state, the most one GPU is asked to hold here
-DEFAULT_SIZES = {"cuda": [4096, 65536, 1 << 20, 1 << 24], "cpu": [4096, 65536, 1 << 20]}
-
-
-def torch_section_step(phi, phidot, latched, torque, friction, g, substeps):
-    """The section's equations in eager torch (the baseline): RK4 substeps, latch at phi_d."""
-    import torch
-
-    a, h = g.horizontal_half_m, g.height_m
-    k_diag = g.diagonal_half_m**2 - h**2 / 4 - a**2
-    mh, md, mv = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
-
-    def accel(x, v):
-        s, c = torch.sin(0.5 * x), torch.cos(0.5 * x)
-        w, w1, w2 = 2 * a * s, a * c, -0.5 * a * s
-        g2 = k_diag + a * a * c * c
-        d = torch.sqrt(w * w + h * h)
-        m = (
-            (2 * mh / 3) * (0.5 * a * a + 1.5 * w1 * w1)
-            + mv * w1 * w1
-            + (md / 3) * (2 * w1 * w1 + w * w * w1 * w1 / (8 * g2))
-        )
-        q1 = (2 * w * w1**3 + 2 * w * w * w1 * w2) / g2 + w**3 * w1**3 / (2 * g2 * g2)
-        dm = 2 * mh * w1 * w2 + 2 * mv * w1 * w2 + (md / 3) * (4 * w1 * w2 + q1 / 8)
-        dpsi = w * w1 / (d * torch.sqrt(g2))
-        q = torque * (2 + dpsi) - friction * (2 + dpsi * dpsi) * v
-        return (q - 0.5 * dm * v * v) / m
-
-    dt = g.control_dt_s / substeps
-    free = latched == 0
-    for _ in range(substeps):
-        k1v = accel(phi, phidot)
-        k2x = phidot + 0.5 * dt * k1v
-        k2v = accel(phi + 0.5 * dt * phidot, k2x)
-        k3x = phidot + 0.5 * dt * k2v
-        k3v = accel(phi + 0.5 * dt * k2x, k3x)
-        k4x = phidot + dt * k3v
-        k4v = accel(phi + dt * k3x, k4x)
-        phi_n = phi + dt / 6 * (phidot + 2 * k2x + 2 * k3x + k4x)
-        phidot_n = phidot + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        hit = free & (phi_n >= g.phi_latch_rad)
-        phi = torch.where(free, torch.where(hit, torch.full_like(phi, g.phi_latch_rad), phi_n), phi)
-        phidot = torch.where(free & ~hit, phidot_n, torch.where(hit, torch.zeros_like(phidot), phidot))
-        latched = torch.where(hit, torch.ones_like(latched), latched)
-        free = free & ~hit
-    return phi, phidot, latched
-
-
-def _sync(device):
-    import torch
-    import warp as wp
-
-    wp.synchronize_device(device)
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def bench_warp_section(n, device, steps, repeats, geometry):
-    import warp as wp
-
-    from kernels import section
-
-    rng = np.random.default_rng(0)
-    model = section.make_model(geometry, n, rng.uniform(0.0005, 0.0015, n), device=device)
-    control = section.make_control(model)
-    control.torque_nm.fill_(0.05 * geometry.u_max_nm)
-    state = section.make_state(model)
-    phi0 = wp.clone(state.phi_rad)
-
-    def fresh():
-        wp.copy(state.phi_rad, phi0)
-        for arr in (state.phidot_rad_s, state.latched, state.step_count):
-            arr.zero_()
-
-    def run_steps():
-        for _ in range(steps):
-            section.step(model, state, control)
-
-    graph = None
-    run_steps()  # compile and load
-    if device.startswith("cuda"):
-        with wp.ScopedCapture(device=device) as capture:
-            run_steps()
-        graph = capture.graph
-    times = []
-    for _ in range(repeats + 1):
-        fresh()
-        _sync(device)
-        t0 = time.perf_counter()
-        if graph is not None:
-            wp.capture_launch(graph)
-        else:
-            run_steps()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    latched = int(state.latched.numpy().sum())
-    return n * steps / statistics.median(times[1:]), latched
-
-
-def bench_torch_section(n, device, steps, repeats, geometry):
-    import torch
-
-    gen = torch.Generator().manual_seed(0)
-    friction = (torch.rand(n, generator=gen, dtype=torch.float32) * 0.001 + 0.0005).to(device)
-    torque = torch.full((n,), 0.05 * geometry.u_max_nm, device=device)
-    times, latched = [], None
-    with torch.no_grad():
-        for _ in range(repeats + 1):
-            phi = torch.full((n,), geometry.phi0_rad, device=device)
-            phidot = torch.zeros(n, device=device)
-            latched = torch.zeros(n, dtype=torch.int32, device=device)
-            _sync(device)
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                phi, phidot, latched = torch_section_step(
-                    phi, phidot, latched, torque, friction, geometry, geometry.substeps
-                )
-            _sync(device)
-            times.append(time.perf_counter() - t0)
-    return n * steps / statistics.median(times[1:]), int(latched.sum())
 
 
 class ZeroCostEnv:
@@ -179,22 +62,18 @@ def bench_training(n, device, iterations, env_kind="section"):
 
     from envs.cases import load_case, load_train_settings
     from envs.section_env import SectionDeployEnv
-    from train.train import rsl_rl_config
 
     torch.manual_seed(0)
     case = load_case(3)
     env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section" else ZeroCostEnv(n, device)
     cfg = rsl_rl_config(case, load_train_settings(), None)
-    import contextlib
-    import io
-
     with contextlib.redirect_stdout(io.StringIO()):
         runner = OnPolicyRunner(env, cfg, log_dir=None, device=device)
         runner.learn(2)  # warm-up: compile, allocate
-        _sync(device)
+        sync(device)
         t0 = time.perf_counter()
         runner.learn(iterations)
-        _sync(device)
+        sync(device)
     return n * cfg["num_steps_per_env"] * iterations / (time.perf_counter() - t0)
 
 
@@ -203,7 +82,7 @@ def _device_name(device):
         import torch
 
         return torch.cuda.get_device_name(torch.device(device))
-    return f"{platform.processor() or platform.machine()} CPU ({__import__('os').cpu_count()} cores)"
+    return f"{platform.processor() or platform.machine()} CPU ({os.cpu_count()} cores)"
 
 
 MAX_STEPS = 100_000  # control steps per timing: 1.4 hours of deployment, far past any episode
@@ -258,9 +137,6 @@ def _body(argv):
         )
     if args.json:
         check_writable(args.json, "--json")
-    from kernels.geometry import load_section
-
-    geometry = load_section()
     rows = []
     header = (
         f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, "
@@ -281,35 +157,10 @@ def _body(argv):
                 f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "
                 f"{r['fraction']:>9.2f}"
             )
-    elif args.structure == "ring":
-        from train.bench_ring import bench_ring
-
-        for n in sizes or [4096, 65536]:
-            rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
-            rows.append({"rings": n, "sections": args.sections, "section_steps_per_s": rate})
-            print(f"  {n} rings done", flush=True)
-        print(header)
-        print(f"{'rings':>10} {'sections':>9} {'section-steps/s':>16}")
-        for r in rows:
-            print(f"{r['rings']:>10} {r['sections']:>9} {r['section_steps_per_s']:>16.3e}")
     else:
-        for n in sizes or DEFAULT_SIZES[kind]:
-            warp_rate, warp_latched = bench_warp_section(n, device, steps, args.repeats, geometry)
-            row = {"envs": n, "warp_env_steps_per_s": warp_rate, "latched": warp_latched}
-            if not args.no_torch:
-                torch_rate, _ = bench_torch_section(n, device, steps, args.repeats, geometry)
-                row["torch_env_steps_per_s"] = torch_rate
-                row["ratio"] = warp_rate / torch_rate
-            rows.append(row)
-            print(f"  {n} envs done", flush=True)
+        rows, lines = get_structure(args.structure).bench(args, sizes, device, steps)
         print(header)
-        print(f"{'envs':>10} {'warp env-steps/s':>17} {'torch env-steps/s':>18} {'ratio':>7} {'latched':>8}")
-        for r in rows:
-            t = r.get("torch_env_steps_per_s", math.nan)
-            print(
-                f"{r['envs']:>10} {r['warp_env_steps_per_s']:>17.3e} {t:>18.3e} "
-                f"{r.get('ratio', math.nan):>7.1f} {r['latched']:>8}"
-            )
+        print("\n".join(lines))
     if args.json:
         with atomic_write(args.json) as f:
             json.dump({"header": header, "rows": rows}, f, indent=1)

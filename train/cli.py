@@ -288,3 +288,18 @@ def atomic_write(path: str | Path, mode: str = "w"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def removed_on_error(path):
+    """A log that the command fails to finish (bad input found late) is removed; one cut short by
+    Ctrl-C stays (it holds the run up to the interruption)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise
+    except BaseException:
+        if path:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        raise

@@ -15,153 +15,19 @@ against training episodes.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
-import json
-import sys
 from pathlib import Path
 
-from kernels.configfile import ConfigError
 from train import robustness
 from train.cli import (
     UsageError,
-    atomic_write,
     check_device,
     check_distinct,
     check_output_dir,
     check_writable,
     parse_float_list,
-    read_json,
     run_main,
 )
-
-# what a section policy may observe, in order (policy.json's "inputs")
-SECTION_INPUTS = (["phi_rad", "phidot_rad_s"], ["phi_rad", "phidot_rad_s", "t_s"])
-# policy files truss-eval reads: a torch.export program, or TorchScript while torch still loads it
-PROGRAM_SUFFIX = ".pt2"
-
-
-def check_section_inputs(meta: dict, flag: str) -> None:
-    if meta.get("inputs") not in SECTION_INPUTS:
-        raise UsageError(
-            f"{flag}: policy.json inputs must be {SECTION_INPUTS[0]} or {SECTION_INPUTS[1]} for a "
-            f"section policy, got {meta.get('inputs')!r}"
-        )
-
-
-def read_policy_json(policy_path: str | Path, flag: str = "--policy") -> tuple[Path, dict]:
-    """(path, contents) of the policy.json beside a policy file; UsageError naming the file."""
-    meta_path = Path(policy_path).with_name("policy.json")
-    if not meta_path.is_file():
-        raise UsageError(f"{flag}: no policy.json beside {policy_path} (it lists the policy's inputs)")
-    meta = read_json(meta_path, "policy.json")
-    if not isinstance(meta, dict):
-        raise UsageError(
-            f"{meta_path}: policy.json must be a JSON object (inputs, case, ...), got a {type(meta).__name__}"
-        )
-    inputs = meta.get("inputs")
-    if not (isinstance(inputs, list) and inputs and all(isinstance(v, str) for v in inputs)):
-        raise UsageError(f"{meta_path}: policy.json inputs must be a list of input names, got {inputs!r}")
-    case = meta.get("case", 3)
-    from envs.cases import CASE_NUMBERS
-
-    if isinstance(case, bool) or case not in CASE_NUMBERS:
-        raise UsageError(
-            f"{meta_path}: policy.json case must be one of {', '.join(map(str, CASE_NUMBERS))}, got {case!r}"
-        )
-    if not isinstance(meta.get("paper_form", False), bool):
-        raise UsageError(f"{meta_path}: policy.json paper_form must be true or false, got {meta['paper_form']!r}")
-    if not isinstance(meta.get("case_file"), (str, type(None))):
-        raise UsageError(f"{meta_path}: policy.json case_file must be a path or null, got {meta['case_file']!r}")
-    return meta_path, meta
-
-
-def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
-    """The policy module in `path`: a torch.export program (.pt2) or TorchScript (any other name),
-    loaded without torch's deprecation warnings; UsageError naming the file if it is neither."""
-    import torch
-
-    from train.export import quiet_torch
-
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{flag} file not found: {path}")
-    if path.suffix == PROGRAM_SUFFIX:
-        try:
-            with quiet_torch():
-                module = torch.export.load(str(path)).module()
-        except Exception as err:  # noqa: BLE001  (a damaged file fails anywhere in the unpickler)
-            raise UsageError(f"{flag}: not a torch.export program: {path} ({_first_line(err)})") from None
-        # a program records the devices it was traced on (CPU): off the CPU it runs there, its inputs
-        # and outputs moved (a policy of a few hundred weights: the copies cost nothing)
-        return module if device == "cpu" else _OnCpu(module)
-    try:
-        with quiet_torch():
-            module = torch.jit.load(str(path), map_location=device)
-    except Exception as err:  # noqa: BLE001
-        raise UsageError(
-            f"{flag}: not a TorchScript file: {path} ({_first_line(err)}; an exported policy is "
-            f"RUNDIR/exported/policy.pt2 or policy.pt)"
-        ) from None
-    module.eval()
-    return module
-
-
-class _OnCpu:
-    """Calls a CPU module with inputs from any device; the output goes back to the input's device."""
-
-    def __init__(self, module):
-        self.module = module
-
-    def __call__(self, x):
-        return self.module(x.cpu()).to(x.device)
-
-    def parameters(self):
-        return self.module.parameters()
-
-    def buffers(self):
-        return self.module.buffers()
-
-
-def _first_line(err: BaseException) -> str:
-    """The exception's first sentence, short: enough to tell truncated from foreign."""
-    text = str(err).strip().splitlines()
-    if not text:
-        return type(err).__name__
-    first = text[0].split(". ")[0].rstrip(".")
-    return f"{type(err).__name__}: {first[:120]}"
-
-
-def probe_policy(module, num_inputs: int, num_outputs: int, path, flag: str = "--policy") -> None:
-    """Run the module on a batch of two zero observations of policy.json's width: a module that
-    takes other inputs or gives other outputs is refused now, naming the file, not mid-evaluation."""
-    import torch
-
-    x = torch.zeros(2, num_inputs)
-    device = next((b.device for b in list(module.parameters()) + list(module.buffers())), torch.device("cpu"))
-    try:
-        with torch.no_grad():
-            y = module(x.to(device))
-    except Exception as err:  # noqa: BLE001
-        raise UsageError(
-            f"{flag}: {path} does not take the {num_inputs} inputs policy.json lists ({_first_line(err)})"
-        ) from None
-    if not isinstance(y, torch.Tensor) or tuple(y.shape) != (2, num_outputs):
-        shape = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
-        raise UsageError(f"{flag}: {path} gives output {shape} for 2 observations, expected (2, {num_outputs})")
-
-
-def load_policy(path: str | Path, device: str = "cpu"):
-    """A policy module (torch.export .pt2 or TorchScript) and its policy.json (same folder)."""
-    path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"--policy file not found: {path}")
-    _, meta = read_policy_json(path)
-    return load_module(path, device), meta
-
-
-def file_sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+from train.structures import get_structure
 
 
 def _parse(argv):
@@ -249,118 +115,7 @@ def _body(argv):
             "--mcap-envs",
             what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
         )
-    if args.structure == "ring":
-        from train.evaluate_ring import main_ring
-
-        if not 1 <= args.rings_per_friction <= 4096:
-            raise UsageError(f"--rings-per-friction must lie in [1, 4096], got {args.rings_per_friction}")
-        scale = parse_float_list(args.capstan_mu_scale, "--capstan-mu-scale")
-        if len(scale) != 2:
-            raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
-        args.capstan_mu_scale = scale
-        if not 0 <= args.seed < 2**63:
-            raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
-        return main_ring(args, frictions, mcap_envs)
-    from kernels import section
-    from kernels.geometry import load_section
-
-    section.check_friction(frictions, load_section(), "--friction-nms")
-    policy, meta = load_policy(args.policy, args.device)
-    from envs.cases import load_case, load_case_file
-    from envs.evaluate import evaluate
-
-    check_section_inputs(meta, str(Path(args.policy).with_name("policy.json")))
-    probe_policy(policy, len(meta["inputs"]), 1, args.policy)
-    paper_form = bool(meta.get("paper_form", False))
-    case_file = meta.get("case_file")
-    if case_file and Path(case_file).is_file():
-        case = load_case_file(case_file, paper_form=paper_form)
-    else:
-        if case_file:
-            print(
-                f"note: the policy's case file {case_file} is not here; episode returns use case "
-                f"{meta.get('case', 3)}'s reward",
-                file=sys.stderr,
-            )
-        case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
-    # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
-    # may have added time to a case that does not)
-    case = dataclasses.replace(case, observation={**case.observation, "actor_time": "t_s" in meta["inputs"]})
-    logger = None
-    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-        from envs.section_env import warp_device
-        from train.mcap_log import SectionLogger
-
-        logger = SectionLogger(
-            args.mcap,
-            load_section(),
-            mcap_envs,
-            frictions,
-            {
-                "command": "truss-eval",
-                "case_number": case.number,
-                "paper_form": case.paper_form,
-                "seed": 0,
-                "case": {k: v for k, v in case.raw.items()},
-                "policy": {
-                    "path": str(args.policy),
-                    "sha256": file_sha256(args.policy),
-                    "policy.json": json.dumps(meta),
-                },
-            },
-            sim_dtype="float32",
-            sim_device=warp_device(args.device),
-        )
-    from train.rollout import removed_on_error
-
-    with removed_on_error(args.mcap):
-        try:
-            deployments = evaluate(
-                lambda obs: policy(obs),
-                case,
-                frictions,
-                device=args.device,
-                on_step=logger.on_eval_step if logger else None,
-            )
-        finally:
-            if logger:
-                logger.close()
-    print(f"policy {args.policy} (case {case.number}{', paper form' if case.paper_form else ''})")
-    print(
-        f"{'friction N m s':>15} {'latch s':>8} {'v_latch rad/s':>14} {'peak torque N m':>16} "
-        f"{'energy J':>10} {'success':>8}"
-    )
-    for d in deployments:
-        print(
-            f"{d.friction_nms:>15.5f} {d.t_latch_s:>8.3f} {d.latch_velocity_rad_s:>14.4f} "
-            f"{d.peak_torque_nm:>16.3e} {d.control_energy_j:>10.3e} {'yes' if d.success else 'no':>8}"
-        )
-    if args.json:
-        with atomic_write(args.json) as f:
-            json.dump(
-                {
-                    "policy": str(args.policy),
-                    "policy_sha256": file_sha256(args.policy),
-                    "case": case.number,
-                    "deployments": [d.summary() for d in deployments],
-                },
-                f,
-                indent=1,
-                default=float,
-            )
-    if args.plots:
-        from train.plots import plot_section_deployments, plot_training_history
-
-        written = plot_section_deployments(deployments, Path(args.plots), case)
-        history = Path(args.policy).resolve().parent.parent / "history.csv"
-        if history.is_file():
-            try:
-                written.append(plot_training_history(history, Path(args.plots)))
-            except ConfigError as err:  # the evaluation stands; the run's log is what is damaged
-                print(f"note: no reward plot: {err}", file=sys.stderr)
-        print("plots: " + ", ".join(str(p) for p in written))
-    if args.mcap:
-        print(f"mcap: {args.mcap}")
+    get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
 
 
 def main(argv=None) -> int:

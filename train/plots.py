@@ -15,15 +15,16 @@ from train.cli import read_csv_rows  # noqa: E402
 
 
 def plot_section_deployments(deployments, out_dir: Path, case) -> list[Path]:
+    """deployments: envs.evaluate.Deployment of the section (one section each, command the torque)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, (ax_phi, ax_v, ax_u) = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
     for d in deployments:
         label = f"c = {d.friction_nms:g} N m s" + (
-            f", latch {d.t_latch_s:.2f} s @ {d.latch_velocity_rad_s:.3f} rad/s" if d.latched else ", no latch"
+            f", latch {d.t_latch_s[0]:.2f} s @ {d.latch_velocity_rad_s[0]:.3f} rad/s" if d.latched[0] else ", no latch"
         )
-        ax_phi.plot(d.t_s, np.degrees(d.phi_rad), label=label)
-        ax_v.plot(d.t_s, d.phidot_rad_s)
-        ax_u.step(d.t_s[:-1], d.torque_nm * 1e3, where="post")
+        ax_phi.plot(d.t_s, np.degrees(d.phi_rad[:, 0]), label=label)
+        ax_v.plot(d.t_s, d.phidot_rad_s[:, 0])
+        ax_u.step(d.t_s[:-1], d.command[:, 0] * 1e3, where="post")
     ax_phi.axvline(10.0, color="k", lw=0.8, ls="--")
     ax_phi.set_ylabel("phi [deg]")
     ax_phi.legend(fontsize=8)

@@ -180,7 +180,7 @@ def main_robustness(args) -> None:
         factory = lambda: make_controller(args.baseline, g, args.open_loop_csv)  # noqa: E731
         label = f"baseline {args.baseline}"
     else:
-        from train.evaluate import check_section_inputs, load_policy
+        from train.policy_io import check_section_inputs, load_policy
 
         module, meta = load_policy(args.policy, args.device)
         check_section_inputs(meta, "--policy")

@@ -55,13 +55,13 @@ from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write, check_writable, run_main
+from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
+from envs.score import UNLATCHED_SCORE, latched_scores
+from train.cli import UsageError, atomic_write, check_writable, parse_float_list, run_main
+from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS
 
-UNLATCHED_SCORE = 1000.0  # above any latched section's (40 rad/s whips score 400)
 UNLATCHED_SLOPE = 100.0  # per rad short of straight: a gradient toward latching
 MEAN_WEIGHT = 0.1
-TIME_TOL_S = 0.5  # the paper's success criterion
-VELOCITY_OK_RAD_S = 0.1
 TAIL_S = 5.0  # default episode: t_d + 5 s
 INITIAL_LEVELS = (0.005, 0.5)  # constant-tension candidates for the first guess, times T_max
 MAX_KNOTS = 512
@@ -121,10 +121,12 @@ def _interp_weights(space: ProfileSpace) -> np.ndarray:
 
 # --- scores ----------------------------------------------------------------------------------
 def section_scores(latched, t_latch_s, v_latch_rad_s, phi_end_rad, phi_latch_rad, deadline_s):
-    """Per-section score (..., N): <= 1 exactly when the section meets the criterion."""
+    """Per-section score (..., N): <= 1 exactly when the section meets the criterion. Latched:
+    envs.score.latched_scores (cost 3); not latched: UNLATCHED_SCORE plus UNLATCHED_SLOPE per rad
+    short of phi_latch, per section (a gradient toward latching for the search)."""
     t = np.where(latched, t_latch_s, deadline_s)
     v = np.where(latched, np.abs(v_latch_rad_s), 0.0)
-    ok = np.maximum(np.abs(t - deadline_s) / TIME_TOL_S, v / VELOCITY_OK_RAD_S)
+    ok = latched_scores(t, v, 3, deadline_s)
     short = np.maximum(phi_latch_rad - phi_end_rad, 0.0)
     return np.where(latched, ok, UNLATCHED_SCORE + UNLATCHED_SLOPE * short)
 
@@ -514,11 +516,12 @@ def plot_search(res: SearchResult, nominal: dict, friction_nms: float, out_dir: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from train.evaluate_ring import RingDeployment, plot_ring
+    from envs.evaluate import Deployment  # deferred with matplotlib: the search itself runs without torch
+    from train.structures.ring_eval import plot_ring
 
     r = nominal["rollout"]
     steps = r["t_s"].size - 1
-    d = RingDeployment(
+    d = Deployment(
         friction_nms,
         r["t_latch_s"],
         np.abs(r["phidot_latch_rad_s"]),
@@ -529,6 +532,8 @@ def plot_search(res: SearchResult, nominal: dict, friction_nms: float, out_dir: 
         r["phidot_rad_s"],
         res.space.command(res.best_x[None])[0][:steps],
         r["tension_n"][:steps],
+        np.zeros(steps),
+        math.nan,
         nominal["figures"]["success"],
     )
     written = plot_ring({"best open-loop profile": [d]}, out_dir, res.deadline_s)
@@ -634,8 +639,6 @@ def _parse(argv):
 
 
 def _check(args, geometry, params) -> None:
-    from train.rollout import MAX_ROLLOUT_S, MAX_SECTIONS
-
     def need(ok, msg):
         if not ok:
             raise UsageError(msg)
@@ -707,8 +710,6 @@ def _body(argv):
             raise UsageError(f"--sections must be >= 3, got {args.sections}")
         params = dataclasses.replace(params, sections=args.sections)
     if args.shortest_deadline is not None:
-        from train.cli import parse_float_list
-
         lohi = parse_float_list(args.shortest_deadline, "--shortest-deadline")
         if len(lohi) != 2 or not lohi[0] < lohi[1]:
             raise UsageError(f"--shortest-deadline must be LO,HI with LO < HI, got {args.shortest_deadline!r}")

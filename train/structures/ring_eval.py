@@ -45,15 +45,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write
+from envs.score import deployment_score
+from kernels.configfile import ConfigError
+from train.cli import UsageError, atomic_write, removed_on_error
+from train.policy_io import check_section_inputs, file_sha256, load_module, probe_policy, read_policy_json
+from train.schedule import MAX_SECTIONS
+
+# The envs, torch and the kernels are imported where used (train/structures/base.py says why).
 
 
-# --- controllers: (RingDeployEnv observation, t_s) -> motor commands (R, M) ------------------
 def section_controller(module, meta: dict, geometry, params):
     """A section-trained policy driving the ring as the module docstring describes."""
     import torch
@@ -83,96 +87,6 @@ def ring_controller(module):
     return lambda obs, t_s: module(obs["policy"])
 
 
-# --- one evaluated episode per friction ----------------------------------------------------------
-@dataclass
-class RingDeployment:
-    """One evaluated ring at one friction; per-section arrays (N,), NaN where unlatched."""
-
-    friction_nms: float
-    t_latch_s: np.ndarray
-    latch_velocity_rad_s: np.ndarray
-    latch_group: np.ndarray
-    episode_return: float  # unscaled reward sum (the env's per-section mean)
-    t_s: np.ndarray  # (steps + 1,)
-    phi_rad: np.ndarray  # (steps + 1, N)
-    phidot_rad_s: np.ndarray
-    command: np.ndarray  # (steps, motors), applied over the step ending at t_s[k + 1]
-    tension_n: np.ndarray  # (steps, N), arriving at each section's top pulley
-    success: bool = False
-    motor_work_j: float = math.nan  # the motors' work over the episode
-
-    @property
-    def latched(self) -> np.ndarray:
-        return np.isfinite(self.t_latch_s)
-
-    def figures(self) -> dict:
-        """The ring's figures: deployment time (last latch), spreads and the worst section."""
-        lat = self.latched
-        out = {
-            "friction_nms": self.friction_nms,
-            "sections": int(lat.size),
-            "sections_latched": int(lat.sum()),
-            "latched": bool(lat.all()),
-            "t_latch_s": math.nan,
-            "first_latch_s": math.nan,
-            "latch_time_spread_s": math.nan,
-            "latch_velocity_rad_s": math.nan,
-            "worst_section": None,
-            "mean_latch_velocity_rad_s": math.nan,
-            "latch_velocity_spread_rad_s": math.nan,
-            "peak_tension_n": float(self.tension_n.max()) if self.tension_n.size else 0.0,
-            "motor_work_j": self.motor_work_j,
-            "episode_return": self.episode_return,
-            "success": self.success,
-        }
-        if lat.any():
-            t, v = self.t_latch_s[lat], self.latch_velocity_rad_s[lat]
-            worst = int(np.flatnonzero(lat)[np.argmax(v)])
-            out.update(
-                t_latch_s=float(t.max()),
-                first_latch_s=float(t.min()),
-                latch_time_spread_s=float(np.ptp(t)),
-                latch_velocity_rad_s=float(v.max()),
-                worst_section=worst,
-                mean_latch_velocity_rad_s=float(v.mean()),
-                latch_velocity_spread_rad_s=float(np.ptp(v)),
-            )
-        return out
-
-    def summary(self) -> dict:
-        """figures() and the per-section record (None where a section did not latch)."""
-        col = lambda a: [None if not math.isfinite(x) else float(x) for x in a]  # noqa: E731
-        return {
-            **self.figures(),
-            "per_section": {
-                "t_latch_s": col(self.t_latch_s),
-                "latch_velocity_rad_s": col(self.latch_velocity_rad_s),
-                "latch_group": [int(g) for g in self.latch_group],
-                "final_phi_rad": [float(x) for x in self.phi_rad[-1]],
-            },
-        }
-
-
-UNLATCHED_SCORE = 1000.0
-
-
-def ring_score(d: RingDeployment, cost: int, deploy_time_s: float) -> float:
-    """Lower is better, <= 1 exactly when every section meets the success criterion (used to keep
-    the best ring policy). With every section latched: the worst section's
-    envs.evaluate.deployment_score (cost 3: max(|t - t_d| / 0.5 s, v / 0.1 rad/s)). Otherwise
-    1000 plus how far the unlatched sections stopped short of straight in total [rad]: a ring
-    that does not deploy is worse than any that does (its latch velocities reach ~40 rad/s, 400)."""
-    from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
-
-    if not d.latched.all():
-        return UNLATCHED_SCORE + float(np.sum(math.pi - d.phi_rad[-1][~d.latched]))
-    timing = np.abs(d.t_latch_s - deploy_time_s) / SUCCESS_TIME_TOL_S
-    v = d.latch_velocity_rad_s
-    if cost == 3:
-        return float(np.max(np.maximum(timing, v / SUCCESS_VELOCITY_RAD_S)))
-    return float(np.max(np.where(timing > 1.0, timing, v / (v + 1.0))))
-
-
 def evaluate_ring(
     controller,
     case,
@@ -181,21 +95,19 @@ def evaluate_ring(
     params=None,
     device: str = "cpu",
     phi0_rad=None,
-    on_state=None,
+    on_step=None,
     hinge_friction_nms=None,
     nominal_tension_n=None,
     capstan_mu=None,
-) -> list[RingDeployment]:
-    """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
-    reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
-    hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
-    labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom exp(a) (a
-    whole-ring controller, envs.ring_control), not the command T / T_max; capstan_mu: each
-    ring's real mu_p (R,) (default the ring file's)."""
-    import torch
-
+) -> list:
+    """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
+    run_episodes, whose on_step it passes on). hinge_friction_nms (R, N, 3), if given, is each
+    ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
+    controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
+    envs.ring_control), not the command T / T_max; capstan_mu: each ring's real mu_p (R,)
+    (default the ring file's)."""
+    from envs.evaluate import run_episodes
     from envs.ring_env import RingDeployEnv
-    from kernels import ring
 
     frictions = [float(c) for c in frictions_nms]
     env = RingDeployEnv(
@@ -210,56 +122,15 @@ def evaluate_ring(
         nominal_tension_n=nominal_tension_n,
         capstan_mu=capstan_mu,
     )
-    g, r, n, steps = env.geometry, env.num_envs, env.num_sections, env.max_episode_length
-    phi, phidot = np.empty((steps + 1, r, n)), np.empty((steps + 1, r, n))
-    command, tension = np.empty((steps, r, env.num_actions)), np.empty((steps, r, n))
-    reward = np.empty((steps, r))
-    phi[0], phidot[0] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
-    obs = env.get_observations()
-    if on_state:
-        on_state(0, env, None)
-    with torch.no_grad():
-        for k in range(steps):
-            action = controller(obs, env.t_s)
-            obs, rew, _, _ = env.step(action.reshape(r, env.num_actions))
-            reward[k] = rew.cpu().numpy() / env.reward_scale
-            command[k] = env.command.cpu().numpy()
-            tension[k] = env.tension.cpu().numpy()
-            phi[k + 1], phidot[k + 1] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
-            if on_state:
-                on_state(k + 1, env, reward[k])
-    latched = env.hinge_mode.cpu().numpy() == ring.MODE_LATCHED
-    t_latch = np.where(latched, env.t_latch.cpu().numpy(), np.nan).astype(np.float64)
-    v_latch = np.where(latched, env.v_latch.cpu().numpy(), np.nan).astype(np.float64)
-    group = env.latch_group.cpu().numpy()
-    work = env.accumulators[0].cpu().numpy().astype(np.float64)
-    t = np.arange(steps + 1) * env.dt
-    out = []
-    for i, c in enumerate(frictions):
-        d = RingDeployment(
-            c,
-            t_latch[i],
-            v_latch[i],
-            group[i].copy(),
-            float(reward[:, i].sum()),
-            t,
-            phi[:, i].copy(),
-            phidot[:, i].copy(),
-            command[:, i].copy(),
-            tension[:, i].copy(),
-            motor_work_j=float(work[i]),
-        )
-        d.success = ring_score(d, case.cost, g.deploy_time_s) <= 1.0
-        out.append(d)
-    return out
+    return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
 
-def ensemble_figures(deployments: list[RingDeployment], cost: int, deploy_time_s: float) -> dict:
+def ensemble_figures(deployments: list, cost: int, deploy_time_s: float) -> dict:
     """Over an ensemble of rings: the share in which every section meets the criterion, the worst
     latch velocity, the last latch, the largest spread, the peak tension and the mean motor
-    energy, and the score that chooses the best policy (the mean ring_score: lower is better)."""
+    energy, and the score that chooses the best policy (the mean envs.score.deployment_score: lower is better)."""
     figs = [d.figures() for d in deployments]
-    scores = [ring_score(d, cost, deploy_time_s) for d in deployments]
+    scores = [deployment_score(d, cost, deploy_time_s) for d in deployments]
 
     def over_rings(key, reduce):
         values = [f[key] for f in figs if math.isfinite(f[key])]
@@ -284,7 +155,6 @@ def evaluation_ensemble(args, frictions, params):
     """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
     RingEnsemble (None where they ask for one plain ring per friction)."""
     from envs.ring_control import RingRandomization, ensemble_rings
-    from kernels.configfile import ConfigError
 
     k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
     if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
@@ -310,7 +180,7 @@ def evaluation_ensemble(args, frictions, params):
     return ensemble_rings(randomization, frictions, k, params, args.seed)
 
 
-def ensemble_table(label: str, deployments: list[RingDeployment], cost: int, deploy_time_s: float) -> dict:
+def ensemble_table(label: str, deployments: list, cost: int, deploy_time_s: float) -> dict:
     """Print and return the ensemble's figures per friction and over all its rings."""
     rows = {
         f"{c:g}": ensemble_figures([d for d in deployments if d.friction_nms == c], cost, deploy_time_s)
@@ -331,9 +201,8 @@ def ensemble_table(label: str, deployments: list[RingDeployment], cost: int, dep
     return rows
 
 
-# --- plots -----------------------------------------------------------------------------------
 def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
-    """results: {label: [RingDeployment per friction]} -> phi_k(t) of every section, and the
+    """results: {label: [envs.evaluate.Deployment per friction]} -> phi_k(t) of every section, and the
     per-section latch times and velocities."""
     import matplotlib
 
@@ -395,10 +264,8 @@ def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
     return [phi_path, latch_path]
 
 
-# --- the command -------------------------------------------------------------------------------
 def _ring_params(sections):
     from kernels.ring import load_ring
-    from train.rollout import MAX_SECTIONS
 
     if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
         raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {sections!r}")
@@ -408,9 +275,7 @@ def _ring_params(sections):
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
-    from kernels.configfile import ConfigError
     from kernels.ring import motors_of_layout
-    from train.evaluate import check_section_inputs, load_module, probe_policy, read_policy_json
 
     if not Path(path).is_file():
         raise UsageError(f"{flag} file not found: {path}")
@@ -486,7 +351,6 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from envs.cases import load_case
     from kernels import section
     from kernels.geometry import load_section
-    from train.evaluate import file_sha256
 
     base = _ring_params(args.sections)
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
@@ -546,11 +410,9 @@ def main_ring(args, frictions, mcap_envs) -> None:
             sim_dtype="float32",
             sim_device=warp_device(args.device),
         )
-    from train.rollout import removed_on_error
-
     with removed_on_error(args.mcap):
         try:
-            on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
+            on_step = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
             results = {
                 "policy": evaluate_ring(
                     controller(module, meta, kind, params),
@@ -559,7 +421,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
                     geometry,
                     params,
                     args.device,
-                    on_state=on_state,
+                    on_step=on_step,
                     **kw(meta),
                 )
             }

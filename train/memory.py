@@ -1,0 +1,49 @@
+"""truss-train's memory check: refuse, before allocating, a run whose envs and rollout cannot fit."""
+
+from __future__ import annotations
+
+from train.cli import UsageError
+
+MEMORY_SHARE = 0.9  # of the memory available now that the envs and a rollout may take
+
+
+# Bytes per env, estimated from the peak RSS of short CPU runs (docs/training-memory.md): a fixed
+# part (state arrays, torch views, the env's buffers) and, per rollout step, the PPO storage and
+# update, which grows with the ring's sections (a section env counts as one).
+BYTES_PER_ENV = 4096
+
+
+BYTES_PER_ENV_STEP = 300
+
+
+BYTES_PER_SECTION_STEP = 70
+
+
+def available_memory_bytes(device: str) -> int | None:
+    """Free memory on the device the envs live on: the GPU's, or MemAvailable of /proc/meminfo."""
+    if device.startswith("cuda"):
+        import torch  # deferred: only a CUDA run asks, and the CPU check runs without torch
+
+        return int(torch.cuda.mem_get_info(torch.device(device))[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None  # not Linux: no check
+
+
+def check_memory(num_envs: int, steps: int, sections: int, device: str, processes: int = 1) -> None:
+    """Refuse, before allocating, a run whose envs and rollout cannot fit in memory."""
+    need = num_envs * (BYTES_PER_ENV + steps * (BYTES_PER_ENV_STEP + BYTES_PER_SECTION_STEP * sections))
+    if device == "cpu":
+        need *= processes  # torchrun's CPU processes share the machine's memory
+    free = available_memory_bytes(device)
+    if free is not None and need > MEMORY_SHARE * free:
+        what = f"{num_envs} rings of {sections} sections" if sections > 1 else f"{num_envs} envs"
+        raise UsageError(
+            f"--num-envs {num_envs}: {what} with {steps} steps per iteration need about "
+            f"{need / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}"
+        )

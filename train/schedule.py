@@ -1,0 +1,79 @@
+"""Time tables of the open-loop commands (truss-rollout's --torque-csv and --tension-csv) and the
+rollout CSV writer."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from kernels.configfile import ConfigError
+from train.cli import UsageError, atomic_write, parse_float, read_csv_rows
+
+MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)
+
+
+MAX_SECTIONS = 256  # each ring size compiles its own kernel
+
+
+def read_schedule(
+    path: str | Path, columns: tuple[str, str], max_value: tuple[float, str] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read a two-column CSV (time, value >= 0); raise ConfigError naming the bad row or value.
+
+    max_value: (the largest value allowed, why) where the model stops holding above it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"input CSV not found: {path}")
+    rows = [r for r in read_csv_rows(path) if any(cell.strip() for cell in r)]
+    if not rows:
+        raise ConfigError(f"{path}: empty CSV (expected the header {','.join(columns)})")
+    header = [c.strip() for c in rows[0]]
+    if header != list(columns):
+        raise ConfigError(f"{path}: header must be {','.join(columns)}, got {','.join(header)!r}")
+    if len(rows) < 2:
+        raise ConfigError(f"{path}: no data rows after the header")
+    times, values = [], []
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != 2:
+            raise ConfigError(f"{path}: line {line}: expected 2 values, got {len(row)}: {','.join(row)!r}")
+        try:
+            t, v = parse_float(row[0], "t"), parse_float(row[1], "v")
+        except UsageError:
+            raise ConfigError(f"{path}: line {line}: not a number in {','.join(row)!r}") from None
+        if not math.isfinite(t) or not math.isfinite(v):
+            raise ConfigError(f"{path}: line {line}: values must be finite, got {','.join(row)!r}")
+        if v < 0.0:
+            raise ConfigError(f"{path}: line {line}: {columns[1]} must be >= 0 (a cable can only pull), got {v!r}")
+        if max_value is not None and v > max_value[0]:
+            raise ConfigError(
+                f"{path}: line {line}: {columns[1]} must be <= {max_value[0]:g} ({max_value[1]}), got {v!r}"
+            )
+        if times and t <= times[-1]:
+            raise ConfigError(f"{path}: line {line}: {columns[0]} must increase, got {t!r} after {times[-1]!r}")
+        times.append(t)
+        values.append(v)
+    if times[0] != 0.0:
+        raise ConfigError(f"{path}: the first row must be at {columns[0]} = 0, got {times[0]!r}")
+    if times[-1] > MAX_ROLLOUT_S:
+        raise ConfigError(
+            f"{path}: the last row ends the rollout and must be at {columns[0]} <= {MAX_ROLLOUT_S:g}, got {times[-1]!r}"
+        )
+    return np.asarray(times), np.asarray(values)
+
+
+def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) -> np.ndarray:
+    """The value in force at the start of every control step from t = 0 to the last time."""
+    n_steps = int(math.floor(times[-1] / control_dt_s + 1e-9))
+    starts = np.arange(n_steps) * control_dt_s
+    return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]
+
+
+def write_csv(path: Path, columns: dict) -> None:
+    names = list(columns)
+    data = [np.asarray(columns[k]) for k in names]
+    with atomic_write(path) as f:
+        f.write(",".join(names) + "\n")
+        for row in zip(*data):
+            f.write(",".join(f"{int(v)}" if isinstance(v, (bool, np.bool_)) else f"{float(v):.9g}" for v in row) + "\n")

@@ -1,0 +1,97 @@
+"""What a structure gives the commands, and the training hooks' one contract.
+
+Modules of this package import the envs, torch and the kernels where they are used: the
+registry loads with every command, whose --help and flag checks answer without them, and
+truss-rollout runs without torch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from envs.score import deployment_score
+
+
+class Structure:
+    """One structure (the section, the ring): what truss-train, truss-eval, truss-rollout and
+    truss-bench need of it. `args` are the command's parsed arguments."""
+
+    name = ""
+
+    def check_training_args(self, args) -> None:
+        """truss-train: every flag of a new run checked before any work (UsageError, one line)."""
+        raise NotImplementedError
+
+    def training(self, args, run_settings: dict | None) -> Training:
+        """truss-train: the training hooks of a new run or a resumed one (run_settings: its run.json)."""
+        raise NotImplementedError
+
+    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
+        """truss-eval: load the exported policy, evaluate it deterministically, report."""
+        raise NotImplementedError
+
+    def rollout_command(self, args, out: Path) -> None:
+        """truss-rollout: an open-loop deployment from the CSV table, written to `out`."""
+        raise NotImplementedError
+
+    def bench(self, args, sizes: list[int] | None, device: str, steps: int) -> tuple[list[dict], list[str]]:
+        """truss-bench: the timed rows and the table's lines (header row first)."""
+        raise NotImplementedError
+
+
+class Training:
+    """The hooks through which train.trainer.Trainer (`t`) trains one structure: one contract
+    for every structure. The controller policy_fn gives maps (obs, t_s) to the env's action,
+    as envs.evaluate.run_episodes calls it; evaluate returns envs.evaluate.Deployment records."""
+
+    def default_rundir(self, t) -> Path:
+        raise NotImplementedError
+
+    def make_env(self, t):
+        raise NotImplementedError
+
+    def rsl_rl_config(self, t) -> dict:
+        raise NotImplementedError
+
+    def load_initial_weights(self, t, path) -> None:
+        raise NotImplementedError
+
+    def policy_fn(self, t):
+        raise NotImplementedError
+
+    def evaluate(self, t, controller, frictions) -> list:
+        raise NotImplementedError
+
+    def export(self, t, out_dir: Path) -> Path:
+        raise NotImplementedError
+
+    def eval_frictions(self, t, default: list[float]) -> list[float]:
+        """The frictions of the evaluation after each iteration (default: the trainer's)."""
+        return default
+
+    def run_record(self, t, base: dict) -> dict:
+        """run.json: the trainer's record and what the structure adds."""
+        return base
+
+    def summary_record(self, t, base: dict) -> dict:
+        """summary.json: the trainer's summary and what the structure adds."""
+        return base
+
+    def record(self, d) -> dict:
+        """One deployment as summary.json and the checkpoints keep it."""
+        return d.figures()
+
+    def judge(self, t, deployments: list) -> dict:
+        """The evaluation's verdict: the worst deployment's score (lower is better), success at
+        every friction, the deadline met (every section within t_d +- 0.5 s) at every friction."""
+        t_d = t.env.geometry.deploy_time_s
+        scores = [deployment_score(d, t.case.cost, t_d) for d in deployments]
+        deadline = all(bool(d.latched.all()) and float(np.abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
+        return {
+            "score": max(scores),
+            "success": all(d.success for d in deployments),
+            "deadline_met": deadline,
+            "deployments": [self.record(d) for d in deployments],
+        }

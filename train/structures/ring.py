@@ -1,0 +1,543 @@
+"""The ring (kernels/ring.py: N sections driven by cable motors) as a structure of the commands.
+
+- truss-train --structure ring: PPO on the full ring, normally fine-tuning a section policy.
+  Every other flag is truss-train's. The env is envs.ring_env.RingDeployEnv (the case's cost per
+  section, averaged over the sections); the actor is envs.ring_env.RingSectionActor, the
+  section's two-head network applied to each motor's slowest free section, and the critic
+  RingCritic, the section's critic on that section, both with zero-initialized inputs for the
+  rest of the ring. --init-from takes a section run's checkpoint (loaded into the section
+  networks: before the first update the actor commands exactly what truss-eval --structure ring
+  makes of that section policy) or a ring run's. The deterministic evaluation after each
+  iteration (best-policy selection) runs one ring per evaluation friction and scores the worst
+  section (envs.evaluate.deployment_score). RUNDIR holds what a section run's does;
+  exported/policy.json says "structure": "ring" and lists the sections and the motor layout, and
+  its policy takes the ring observation (truss-eval --structure ring --policy
+  RUNDIR/exported/policy.pt). With --ring-control FILE: a whole-ring controller trained from
+  scratch for one actuation design (RingControlTraining).
+- truss-eval --structure ring: train/structures/ring_eval.py.
+- truss-rollout --structure ring: an open-loop deployment of the full ring from a tension table.
+  IN.csv has the columns t_s,tension_n: the motor tension [N] (both motors alike with the
+  two-motor layout), held from each row's time to the next; the first row is at t = 0 and the
+  last row's time ends the rollout. OUT.csv has t_s, then phi_<k>_rad, phidot_<k>_rad_s and
+  tension_<k>_n for every section k (the cable tension arriving at the section), one row per
+  control step (0.05 s). The ring's other parameters come from assets/ring.toml. --mcap streams
+  the rollout (ring 0) to an MCAP file as it runs (train.mcap_log.RingLogger: the kernels.ring
+  state after every control step, rods, latch events); the CSV is the same with or without it.
+- truss-bench --structure ring: section-steps per second of the batched ring kernel. One timing
+  runs `steps` control steps of `num_rings` rings from a fresh state (one CUDA graph of them on
+  cuda, after a warm-up that compiles, loads and captures), synchronized before the clock is
+  read; the median of `repeats` timings is reported as num_rings * sections * steps / s. The
+  rings start at phi0 with random per-hinge friction and a light, ring-dependent command (no
+  hinge latches inside the window: a latched hinge skips work and would inflate the figure).
+
+The envs, torch and the kernels are imported where used (train/structures/base.py says why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kernels.configfile import ConfigError
+from train.checkpoints import check_init_from, first_line, load_checkpoint
+from train.cli import UsageError, atomic_write, parse_float_list, removed_on_error
+from train.run_config import rsl_rl_config, validate_args
+from train.schedule import MAX_SECTIONS, read_schedule
+from train.structures import ring_eval
+from train.structures.base import Structure, Training
+
+
+def ring_params(args):
+    """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
+    from kernels.ring import MOTOR_LAYOUTS, load_ring
+
+    params = load_ring()
+    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
+        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+    if args.motor_layout is not None and args.motor_layout not in MOTOR_LAYOUTS:
+        raise UsageError(f"--motor-layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {args.motor_layout!r}")
+    changes = {k: v for k, v in (("sections", args.sections), ("motor_layout", args.motor_layout)) if v is not None}
+    try:
+        return dataclasses.replace(params, **changes)
+    except ConfigError as err:  # RingParams' own checks (e.g. two motors need an even ring)
+        raise UsageError(f"--sections/--motor-layout: {err}") from None
+
+
+def check_ring_control_init(path, sections: int) -> None:
+    """--init-from with --ring-control: a ring-control run's checkpoint for a ring of this size."""
+    actor = load_checkpoint(path, "--init-from")["actor_state_dict"]
+    w = actor.get("mlp.0.weight")
+    got = w.shape[1] if hasattr(w, "shape") and len(w.shape) == 2 else None
+    if got != 2 * sections + 1:
+        raise UsageError(
+            f"--init-from: expected a ring-control run's checkpoint (an MLP on {2 * sections + 1} "
+            f"inputs: every section's phi, phidot and t), got {got} inputs: {path}"
+        )
+
+
+# --- truss-train ----------------------------------------------------------------------------
+class RingTraining(Training):
+    """RingDeployEnv with the ring actor-critic; evaluation, export and summary of the ring."""
+
+    def __init__(self, args, run_settings: dict | None = None):
+        from kernels.geometry import load_section
+
+        self.geometry = load_section()
+        self.params = self.make_params(args)
+        self.init_kind = run_settings.get("init_kind") if run_settings else None
+
+    def make_params(self, args):
+        return ring_params(args)
+
+    def default_rundir(self, t) -> Path:
+        return Path(f"runs/ring{self.params.sections}-case{t.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+    def make_env(self, t):
+        from envs.ring_env import RingDeployEnv
+
+        return RingDeployEnv(
+            t.case,
+            t.args.num_envs,
+            device=t.args.device,
+            seed=t.args.seed + t.rank,
+            geometry=self.geometry,
+            params=self.params,
+            friction_nms=t.train_friction,
+            desync=True,
+        )
+
+    def rsl_rl_config(self, t) -> dict:
+        from envs.ring_env import ring_actor_kwargs
+
+        cfg = rsl_rl_config(t.case, t.settings, t.args.steps_per_env)
+        ring_kw = ring_actor_kwargs(self.geometry, self.params)
+        cfg["actor"] = {
+            **cfg["actor"],
+            "class_name": "envs.ring_env:RingSectionActor",
+            **ring_kw,
+            "actor_time": t.env.actor_time,
+        }
+        cfg["critic"] = {**cfg["critic"], "class_name": "envs.ring_env:RingCritic", **ring_kw}
+        return cfg
+
+    def load_initial_weights(self, t, path) -> None:
+        """A section checkpoint (or a ring one) into the ring actor-critic."""
+        from envs.ring_env import load_section_checkpoint
+
+        loaded = check_init_from(path, bool(t.case.observation.get("actor_time")), "ring")
+        try:
+            self.init_kind = load_section_checkpoint(t.runner.alg.actor, t.runner.alg.critic, loaded)
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(
+                f"--init-from: {path} does not fit this ring's actor and critic ({first_line(err)})"
+            ) from None
+
+    def run_record(self, t, base: dict) -> dict:
+        return {**base, "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
+
+    def policy_fn(self, t):
+        """The deterministic ring command (the exports' output) of a CPU copy of the actor."""
+        from envs.ring_env import RingPolicyExport
+
+        policy = RingPolicyExport(t.runner.alg.get_policy()).cpu().eval()
+        return lambda obs, t_s: policy(obs["policy"].cpu())
+
+    def evaluate(self, t, controller, frictions) -> list:
+        return ring_eval.evaluate_ring(controller, t.case, frictions, self.geometry, self.params, device="cpu")
+
+    def summary_record(self, t, base: dict) -> dict:
+        return {
+            "structure": "ring",
+            "sections": self.params.sections,
+            "motor_layout": self.params.motor_layout,
+            **base,
+            "init_from": t.args.init_from,
+            "init_kind": self.init_kind,
+        }
+
+    def export(self, t, out_dir: Path) -> Path:
+        """A torch.export program, ONNX, TorchScript and policy.json of the current actor (input:
+        the ring observation)."""
+        from train.export import export_runner, ring_example_inputs
+
+        n, g = self.params.sections, self.geometry
+        export_runner(t.runner, out_dir, ring_example_inputs(n, t.env.actor_time))
+        inputs = [name for k in range(n) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+        inputs += ["t_s"] if t.env.actor_time else []
+        description = {
+            "structure": "ring",
+            "sections": n,
+            "motor_layout": self.params.motor_layout,
+            "support": self.params.support,
+            "inputs": inputs,
+            "input_shape": [None, len(inputs)],
+            "output": "a per motor",
+            "output_shape": [None, self.params.num_motors],
+            "tension": "T_n = tension_max_n * clip(a, 0, 1) at each motor",
+            "tension_max_n": self.params.tension_max_n,
+            "u_max_nm": g.u_max_nm,
+            "observed_section": "each motor's slowest free section (envs.ring_env.ring_features)",
+            "control_period_s": g.control_dt_s,
+            "deploy_time_s": g.deploy_time_s,
+            "phi0_deg": round(math.degrees(g.phi0_rad), 9),
+            "case": t.case.number,
+            "paper_form": t.case.paper_form,
+            "cost": t.case.cost,
+            "best_iteration": t.best["iteration"],
+            "best_score": t.best["score"],
+            "train_friction_nms": t.train_friction,
+            "init_from": t.args.init_from,
+            "curriculum": t.curriculum,
+            "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"},
+        }
+        (out_dir / "policy.json").write_text(json.dumps(description, indent=1, default=float) + "\n")
+        return out_dir
+
+
+class RingControlTraining(RingTraining):
+    """A whole-ring controller trained from scratch for one actuation design (--ring-control FILE,
+    envs.ring_control): the env draws its rings per reset and adds the ring's figures to the
+    reward; the actor and critic are rsl-rl MLPs on the whole ring; the best policy is the one
+    with the lowest mean deployment_score over a fixed ensemble of randomized rings."""
+
+    def __init__(self, args, run_settings: dict | None = None):
+        from envs.ring_control import ensemble_rings, load_ring_control
+
+        self.control = load_ring_control(args.ring_control)
+        super().__init__(args, run_settings)
+        c = self.control
+        self.ensemble = ensemble_rings(
+            c.randomization, c.eval_friction_nms, c.eval_rings_per_friction, self.params, c.eval_seed
+        )
+
+    def make_params(self, args):
+        """The design of the ring-control file over assets/ring.toml (--sections still wins)."""
+        from kernels import section
+
+        design = {**self.control.design, **({"sections": args.sections} if args.sections is not None else {})}
+        try:
+            params = dataclasses.replace(ring_params(args), **design)
+        except ConfigError as err:
+            raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
+        section.check_friction(
+            self.control.randomization.highest_friction_nms,
+            self.geometry,
+            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
+            substeps=params.substeps,
+        )
+        return params
+
+    def eval_frictions(self, t, default: list[float]) -> list[float]:
+        return self.ensemble.friction_nms
+
+    def default_rundir(self, t) -> Path:
+        return Path(
+            f"runs/ring{self.params.sections}-m{self.params.num_motors}-{Path(t.args.ring_control).stem}-"
+            f"{datetime.datetime.now():%Y%m%d-%H%M%S}"
+        )
+
+    def make_env(self, t):
+        from envs.ring_env import RingDeployEnv
+
+        c = self.control
+        t.case.reward.update(c.case_reward)
+        return RingDeployEnv(
+            t.case,
+            t.args.num_envs,
+            device=t.args.device,
+            seed=t.args.seed + t.rank,
+            geometry=self.geometry,
+            params=self.params,
+            friction_nms=t.train_friction,
+            desync=True,
+            randomization=c.randomization,
+            ring_reward=c.reward,
+            nominal_tension_n=c.nominal_tension_n,
+            unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
+        )
+
+    def rsl_rl_config(self, t) -> dict:
+        c = self.control
+        cfg = rsl_rl_config(t.case, t.settings, t.args.steps_per_env)
+        cfg["algorithm"].update(c.ppo)
+        mlp = {
+            "class_name": "MLPModel",
+            "hidden_dims": c.hidden_dims,
+            "activation": c.activation,
+            "obs_normalization": True,
+        }
+        cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
+        cfg["critic"] = dict(mlp)
+        return cfg
+
+    def load_initial_weights(self, t, path) -> None:
+        """A ring-control run's checkpoint of the same design (check_ring_control_init)."""
+        check_ring_control_init(path, self.params.sections)
+        loaded = load_checkpoint(path, "--init-from")
+        try:
+            t.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+            t.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(f"--init-from: {path} does not fit this design's controller ({first_line(err)})") from None
+        self.init_kind = "ring-control"
+
+    def run_record(self, t, base: dict) -> dict:
+        return {**super().run_record(t, base), "ring_control": self.control.raw}
+
+    def policy_fn(self, t):
+        policy = t.runner.alg.get_policy().as_jit().cpu().eval()  # the exported module, a copy
+        return lambda obs, t_s: policy(obs["policy"].cpu())
+
+    def evaluate(self, t, controller, frictions) -> list:
+        return ring_eval.evaluate_ring(
+            controller,
+            t.case,
+            t.eval_frictions,
+            self.geometry,
+            self.params,
+            device="cpu",
+            hinge_friction_nms=self.ensemble.hinge_friction_nms,
+            nominal_tension_n=self.control.nominal_tension_n,
+            capstan_mu=self.ensemble.capstan_mu,
+        )
+
+    def judge(self, t, deployments: list) -> dict:
+        """The mean score over the ensemble; success: 95 % of its rings succeed."""
+        t_d = self.geometry.deploy_time_s
+        ens = ring_eval.ensemble_figures(deployments, t.case.cost, t_d)
+        per_friction = []
+        for c in sorted(set(t.eval_frictions)):
+            group = [d for d in deployments if d.friction_nms == c]
+            per_friction.append({"friction_nms": c, **ring_eval.ensemble_figures(group, t.case.cost, t_d)})
+        deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
+        return {
+            "score": ens["score"],
+            "success": ens["success_share"] >= 0.95,
+            "deadline_met": deadline,
+            "ensemble": ens,
+            "per_friction": per_friction,
+            "deployments": [d.figures() for d in deployments[:: self.control.eval_rings_per_friction]],
+        }
+
+    def export(self, t, out_dir: Path) -> Path:
+        """rsl-rl's TorchScript and ONNX exports of the MLP, and policy.json."""
+        out_dir = super().export(t, out_dir)
+        meta = json.loads((out_dir / "policy.json").read_text())
+        meta.update(
+            controller="mlp",
+            nominal_tension_n=self.control.nominal_tension_n,
+            tension="see output",
+            ring_params=dataclasses.asdict(self.params),
+            output="a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)",
+            observed_section="the whole ring",
+            ring_control=str(Path(t.args.ring_control).resolve()),
+            motors=self.params.num_motors,
+        )
+        (out_dir / "policy.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
+        return out_dir
+
+
+# --- truss-rollout --------------------------------------------------------------------------
+def ring_csv_columns(num_sections: int) -> list[str]:
+    n = range(num_sections)
+    return ["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n] + [f"tension_{k}_n" for k in n]
+
+
+def write_ring_rollout_csv(path, result: dict) -> None:
+    """Write ring_rollout's result: t_s, phi_<k>_rad, phidot_<k>_rad_s, tension_<k>_n."""
+    phi = np.asarray(result["phi_rad"])
+    table = np.column_stack(
+        [np.asarray(result["t_s"]), phi, np.asarray(result["phidot_rad_s"]), np.asarray(result["tension_n"])]
+    )
+    with atomic_write(Path(path)) as f:
+        f.write(",".join(ring_csv_columns(phi.shape[1])) + "\n")
+        for row in table:
+            f.write(",".join(f"{v:.9g}" for v in row) + "\n")
+
+
+# --- truss-bench ----------------------------------------------------------------------------
+def bench_ring(
+    num_rings: int,
+    sections: int,
+    device: str = "cpu",
+    steps: int = 10,
+    dtype=None,
+    repeats: int = 5,
+    substeps: int | None = None,
+) -> float:
+    """Section-steps per second of `num_rings` rings of `sections` (the module docstring); dtype
+    a Warp float type (default wp.float32)."""
+    import warp as wp
+
+    from kernels import ring
+    from kernels.geometry import load_section
+
+    dtype = dtype or wp.float32
+    geometry = load_section()
+    params = dataclasses.replace(ring.load_ring(), sections=sections)
+    if substeps is not None:
+        params = dataclasses.replace(params, substeps=substeps)
+    rng = np.random.default_rng(0)
+    friction = rng.uniform(0.0005, 0.0015, (num_rings, sections, 3))
+    model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
+    state = ring.make_ring_state(model)
+    control = ring.make_ring_control(model)
+    command = rng.uniform(0.02, 0.08, (num_rings, params.num_motors))
+    control.command.assign(command.astype(wp.dtype_to_numpy(dtype)))
+    mask = wp.ones(num_rings, dtype=wp.int32, device=device)
+    phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
+
+    def run_steps():
+        for _ in range(steps):
+            ring.ring_step(model, state, control)
+
+    run_steps()  # compile and load
+    graph = None
+    if wp.get_device(device).is_cuda:
+        with wp.ScopedCapture(device=device) as capture:
+            run_steps()
+        graph = capture.graph
+    times = []
+    for _ in range(repeats + 1):
+        ring.ring_reset(model, state, mask, phi0)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            run_steps()
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return num_rings * sections * steps / statistics.median(times[1:])
+
+
+# --- the structure --------------------------------------------------------------------------
+class RingStructure(Structure):
+    name = "ring"
+
+    def check_training_args(self, args) -> None:
+        if args.ring_control is not None:
+            from envs.ring_control import load_ring_control
+
+            load_ring_control(args.ring_control)  # every key, before any work
+            sections = ring_params(args).sections
+            validate_args(args, sections)
+            if args.init_from is not None:
+                check_ring_control_init(args.init_from, sections)
+            return
+        params = ring_params(args)
+        case, _ = validate_args(args, params.sections)  # memory: rings of this many sections
+        if args.init_from is not None:
+            check_init_from(args.init_from, bool(case.observation.get("actor_time")), "ring")
+
+    def training(self, args, run_settings: dict | None) -> Training:
+        if getattr(args, "ring_control", None):
+            return RingControlTraining(args, run_settings)
+        return RingTraining(args, run_settings)
+
+    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
+        if not 1 <= args.rings_per_friction <= 4096:
+            raise UsageError(f"--rings-per-friction must lie in [1, 4096], got {args.rings_per_friction}")
+        scale = parse_float_list(args.capstan_mu_scale, "--capstan-mu-scale")
+        if len(scale) != 2:
+            raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
+        args.capstan_mu_scale = scale
+        if not 0 <= args.seed < 2**63:
+            raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
+        ring_eval.main_ring(args, frictions, mcap_envs)
+
+    def rollout_command(self, args, out: Path) -> None:
+        from kernels import section
+        from kernels.geometry import load_section
+        from kernels.ring import load_ring, ring_rollout
+
+        if not args.tension_csv:
+            raise UsageError("--tension-csv is required for --structure ring")
+        geometry = load_section()
+        params = load_ring()
+        if args.sections is not None:
+            params = dataclasses.replace(params, sections=args.sections)
+        friction = params.friction_nms if args.friction_nms is None else args.friction_nms
+        # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
+        # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
+        # the section's bound (0.0056) keeps the ring inside its stable range too
+        section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
+        times, tension = read_schedule(
+            args.tension_csv, ("t_s", "tension_n"), (params.tension_max_n, "tension_max_n in assets/ring.toml")
+        )
+        phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+        logger = None
+        if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+            from kernels.ring import check_phi0, tension_per_step
+            from train.mcap_log import RingLogger, parse_env_ids
+
+            mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
+            # what ring_rollout would refuse is refused before the file exists: no partial log
+            tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
+            if phi0 is not None:
+                check_phi0(params, geometry, phi0)
+            logger = RingLogger(
+                args.mcap,
+                geometry,
+                params,
+                mcap_envs,
+                [friction],
+                {
+                    "command": "truss-rollout --structure ring",
+                    "tension_csv": str(args.tension_csv),
+                    "phi0_rad": geometry.phi0_rad if phi0 is None else phi0,
+                    "seed": "none (open loop)",
+                },
+                num_envs=1,
+                sim_dtype="float64",
+                sim_device=args.device,
+            )
+        with removed_on_error(args.mcap):
+            try:
+                result = ring_rollout(
+                    geometry,
+                    params,
+                    times,
+                    tension,
+                    friction_nms=args.friction_nms,
+                    phi0_rad=phi0,
+                    device=args.device,
+                    on_state=logger.on_state if logger else None,
+                )
+            finally:
+                if logger:
+                    logger.close()
+        write_ring_rollout_csv(out, result)
+        latched = np.isfinite(result["t_latch_s"])
+        if latched.all():
+            print(
+                f"all {params.sections} sections latched, the last at t = {np.max(result['t_latch_s']):.4f} s "
+                f"(fastest latch {np.max(np.abs(result['phidot_latch_rad_s'])):.4f} rad/s); wrote {out}"
+            )
+        else:
+            print(
+                f"{int(latched.sum())} of {params.sections} sections latched by t = {result['t_s'][-1]:.2f} s; "
+                f"wrote {out}"
+            )
+        if args.mcap:
+            print(f"mcap: {args.mcap}")
+
+    def bench(self, args, sizes, device: str, steps: int) -> tuple[list[dict], list[str]]:
+        rows = []
+        for n in sizes or [4096, 65536]:
+            rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
+            rows.append({"rings": n, "sections": args.sections, "section_steps_per_s": rate})
+            print(f"  {n} rings done", flush=True)
+        lines = [f"{'rings':>10} {'sections':>9} {'section-steps/s':>16}"]
+        lines += [f"{r['rings']:>10} {r['sections']:>9} {r['section_steps_per_s']:>16.3e}" for r in rows]
+        return rows, lines
+
+
+RING = RingStructure()

@@ -1,0 +1,517 @@
+"""The section (one Warp section per env, kernels/section.py) as a structure of the commands.
+
+- truss-train: envs.section_env.SectionDeployEnv and the paper's actor-critic (envs.actor); the
+  deterministic evaluation after each iteration runs one env per evaluation friction.
+- truss-eval: an exported section policy at each friction (latch time, latch velocity, peak
+  torque, control energy); --plots, --json, --mcap.
+- truss-rollout: one section open loop from a t_s,torque_nm table (float64).
+- truss-bench: env-steps/s of the Warp kernel beside the same equations in eager torch.
+
+The envs, torch and the kernels are imported where used (train/structures/base.py says why).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kernels.configfile import ConfigError
+from train.checkpoints import check_init_from, first_line
+from train.cli import UsageError, atomic_write, removed_on_error
+from train.policy_io import check_section_inputs, file_sha256, load_policy, probe_policy
+from train.run_config import rsl_rl_config, validate_args
+from train.schedule import read_schedule, sample_per_step, write_csv
+from train.structures.base import Structure, Training
+
+DEFAULT_BENCH_SIZES = {"cuda": [4096, 65536, 1 << 20, 1 << 24], "cpu": [4096, 65536, 1 << 20]}
+
+
+def controller(module):
+    """A section policy module (observation -> a) as a controller (obs, t_s) -> a."""
+    return lambda obs, t_s: module(obs["policy"])
+
+
+def record(d) -> dict:
+    """One section deployment (envs.evaluate.Deployment, one section) as truss-eval's JSON and
+    summary.json keep it."""
+    return {
+        "friction_nms": d.friction_nms,
+        "latched": bool(d.latched.all()),
+        "t_latch_s": float(d.t_latch_s[0]),
+        "latch_velocity_rad_s": float(d.latch_velocity_rad_s[0]),
+        "peak_torque_nm": float(d.command.max()),
+        "control_energy_j": d.actuator_work_j,
+        "episode_return": d.episode_return,
+        "success": d.success,
+    }
+
+
+def eval_logger_callback(logger):
+    """run_episodes' on_step(k, env, reward) as train.mcap_log.SectionLogger.on_eval_step takes it."""
+
+    def on_step(k, env, reward):
+        phi, phidot = (a[:, 0].astype(np.float64) for a in env.section_state())
+        n = phi.shape[0]
+        torque = env.applied()[0][:, 0].astype(np.float64) if k else np.zeros(n)
+        latched = env.latch_record()[0][:, 0]
+        logger.on_eval_step(k, k * env.dt, phi, phidot, torque, np.zeros(n) if reward is None else reward, latched)
+
+    return on_step
+
+
+# --- truss-train ----------------------------------------------------------------------------
+class SectionTraining(Training):
+    """PPO on the section env with the paper's actor-critic."""
+
+    def default_rundir(self, t) -> Path:
+        return Path(f"runs/case{t.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+    def make_env(self, t):
+        from envs.section_env import SectionDeployEnv
+
+        return SectionDeployEnv(
+            t.case,
+            t.args.num_envs,
+            device=t.args.device,
+            seed=t.args.seed + t.rank,
+            friction_nms=t.train_friction,
+            desync=True,
+            critic_friction=t.curriculum is not None and t.settings["curriculum"]["critic_friction"],
+        )
+
+    def rsl_rl_config(self, t) -> dict:
+        return rsl_rl_config(t.case, t.settings, t.args.steps_per_env)
+
+    def load_initial_weights(self, t, path) -> None:
+        loaded = check_init_from(path, bool(t.case.observation.get("actor_time")), "section")
+        try:
+            t.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
+            t.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
+        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+            raise UsageError(
+                f"--init-from: {path} does not fit this case's actor and critic ({first_line(err)})"
+            ) from None
+
+    def policy_fn(self, t):
+        policy = t.runner.alg.get_policy()
+        mlp, normalizer = copy.deepcopy(policy.mlp).cpu().eval(), copy.deepcopy(policy.obs_normalizer).cpu().eval()
+        return lambda obs, t_s: policy.distribution.deterministic_output(mlp(normalizer(obs["policy"])))
+
+    def evaluate(self, t, controller, frictions) -> list:
+        from envs.evaluate import evaluate
+
+        return evaluate(controller, t.case, frictions, device="cpu", geometry=t.env.geometry)
+
+    def record(self, d) -> dict:
+        return record(d)
+
+    def export(self, t, out_dir: Path) -> Path:
+        from train.export import export_policy
+
+        return export_policy(
+            t.runner,
+            out_dir,
+            t.case,
+            t.env.geometry,
+            extra={
+                "best_iteration": t.best["iteration"],
+                "best_score": t.best["score"],
+                "train_friction_nms": t.train_friction,
+                "curriculum": t.curriculum,
+            },
+        )
+
+
+# --- truss-rollout --------------------------------------------------------------------------
+def rollout_section(
+    torque_nm_per_step,
+    friction_nms: float,
+    phi0_rad: float | None = None,
+    device: str = "cpu",
+    dtype=None,
+    geometry=None,
+    on_step=None,
+) -> dict:
+    """Run one section open loop; one torque per control step [N m].
+
+    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
+    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
+    a logger that writes as it is called keeps everything up to an interruption.
+
+    Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
+    (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
+    """
+    import warp as wp
+
+    from kernels import section
+    from kernels.geometry import load_section
+
+    geometry = geometry or load_section()
+    torque = np.asarray(torque_nm_per_step, dtype=np.float64)
+    if torque.ndim != 1 or np.any(~np.isfinite(torque)) or np.any(torque < 0):
+        bad = torque[~np.isfinite(torque) | (torque < 0)]
+        raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
+    limit = section.max_torque_nm(geometry)
+    if np.any(torque > limit):
+        raise ValueError(
+            f"torque_nm must be <= {limit:g} N m ({section.MAX_TORQUE_U_MAX:g} u_max, where the "
+            f"integrator is accurate), got {torque[torque > limit][0]!r}"
+        )
+    model = section.make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
+    state = section.make_state(model, phi0_rad)
+    control = section.make_control(model)
+    n = torque.shape[0]
+    phi, phidot, latched = np.empty(n + 1), np.empty(n + 1), np.zeros(n + 1, dtype=bool)
+    phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
+    dt = geometry.control_dt_s
+    if on_step:
+        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
+    for k in range(n):
+        control.torque_nm.fill_(float(torque[k]))
+        section.step(model, state, control)
+        phi[k + 1] = state.phi_rad.numpy()[0]
+        phidot[k + 1] = state.phidot_rad_s.numpy()[0]
+        latched[k + 1] = bool(state.latched.numpy()[0])
+        if on_step:
+            on_step(
+                k + 1,
+                (k + 1) * dt,
+                phi[k + 1 : k + 2],
+                phidot[k + 1 : k + 2],
+                torque[k : k + 1],
+                latched[k + 1 : k + 2],
+            )
+    done = bool(state.latched.numpy()[0])
+    return {
+        "t_s": np.arange(n + 1) * geometry.control_dt_s,
+        "phi_rad": phi,
+        "phidot_rad_s": phidot,
+        "latched": latched,
+        "t_latch_s": float(state.t_latch_s.numpy()[0]) if done else None,
+        "phidot_latch_rad_s": float(state.phidot_latch_rad_s.numpy()[0]) if done else None,
+    }
+
+
+# --- truss-bench ----------------------------------------------------------------------------
+def torch_section_step(phi, phidot, latched, torque, friction, g, substeps):
+    """The section's equations in eager torch (the baseline): RK4 substeps, latch at phi_d."""
+    import torch
+
+    a, h = g.horizontal_half_m, g.height_m
+    k_diag = g.diagonal_half_m**2 - h**2 / 4 - a**2
+    mh, md, mv = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
+
+    def accel(x, v):
+        s, c = torch.sin(0.5 * x), torch.cos(0.5 * x)
+        w, w1, w2 = 2 * a * s, a * c, -0.5 * a * s
+        g2 = k_diag + a * a * c * c
+        d = torch.sqrt(w * w + h * h)
+        m = (
+            (2 * mh / 3) * (0.5 * a * a + 1.5 * w1 * w1)
+            + mv * w1 * w1
+            + (md / 3) * (2 * w1 * w1 + w * w * w1 * w1 / (8 * g2))
+        )
+        q1 = (2 * w * w1**3 + 2 * w * w * w1 * w2) / g2 + w**3 * w1**3 / (2 * g2 * g2)
+        dm = 2 * mh * w1 * w2 + 2 * mv * w1 * w2 + (md / 3) * (4 * w1 * w2 + q1 / 8)
+        dpsi = w * w1 / (d * torch.sqrt(g2))
+        q = torque * (2 + dpsi) - friction * (2 + dpsi * dpsi) * v
+        return (q - 0.5 * dm * v * v) / m
+
+    dt = g.control_dt_s / substeps
+    free = latched == 0
+    for _ in range(substeps):
+        k1v = accel(phi, phidot)
+        k2x = phidot + 0.5 * dt * k1v
+        k2v = accel(phi + 0.5 * dt * phidot, k2x)
+        k3x = phidot + 0.5 * dt * k2v
+        k3v = accel(phi + 0.5 * dt * k2x, k3x)
+        k4x = phidot + dt * k3v
+        k4v = accel(phi + dt * k3x, k4x)
+        phi_n = phi + dt / 6 * (phidot + 2 * k2x + 2 * k3x + k4x)
+        phidot_n = phidot + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        hit = free & (phi_n >= g.phi_latch_rad)
+        phi = torch.where(free, torch.where(hit, torch.full_like(phi, g.phi_latch_rad), phi_n), phi)
+        phidot = torch.where(free & ~hit, phidot_n, torch.where(hit, torch.zeros_like(phidot), phidot))
+        latched = torch.where(hit, torch.ones_like(latched), latched)
+        free = free & ~hit
+    return phi, phidot, latched
+
+
+def sync(device):
+    import torch
+    import warp as wp
+
+    wp.synchronize_device(device)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench_warp_section(n, device, steps, repeats, geometry):
+    import warp as wp
+
+    from kernels import section
+
+    rng = np.random.default_rng(0)
+    model = section.make_model(geometry, n, rng.uniform(0.0005, 0.0015, n), device=device)
+    control = section.make_control(model)
+    control.torque_nm.fill_(0.05 * geometry.u_max_nm)
+    state = section.make_state(model)
+    phi0 = wp.clone(state.phi_rad)
+
+    def fresh():
+        wp.copy(state.phi_rad, phi0)
+        for arr in (state.phidot_rad_s, state.latched, state.step_count):
+            arr.zero_()
+
+    def run_steps():
+        for _ in range(steps):
+            section.step(model, state, control)
+
+    graph = None
+    run_steps()  # compile and load
+    if device.startswith("cuda"):
+        with wp.ScopedCapture(device=device) as capture:
+            run_steps()
+        graph = capture.graph
+    times = []
+    for _ in range(repeats + 1):
+        fresh()
+        sync(device)
+        t0 = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            run_steps()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    latched = int(state.latched.numpy().sum())
+    return n * steps / statistics.median(times[1:]), latched
+
+
+def bench_torch_section(n, device, steps, repeats, geometry):
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    friction = (torch.rand(n, generator=gen, dtype=torch.float32) * 0.001 + 0.0005).to(device)
+    torque = torch.full((n,), 0.05 * geometry.u_max_nm, device=device)
+    times, latched = [], None
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            phi = torch.full((n,), geometry.phi0_rad, device=device)
+            phidot = torch.zeros(n, device=device)
+            latched = torch.zeros(n, dtype=torch.int32, device=device)
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                phi, phidot, latched = torch_section_step(
+                    phi, phidot, latched, torque, friction, geometry, geometry.substeps
+                )
+            sync(device)
+            times.append(time.perf_counter() - t0)
+    return n * steps / statistics.median(times[1:]), int(latched.sum())
+
+
+# --- the structure --------------------------------------------------------------------------
+class SectionStructure(Structure):
+    name = "section"
+
+    def check_training_args(self, args) -> None:
+        for flag in ("sections", "motor_layout"):
+            if getattr(args, flag, None) is not None:
+                raise UsageError(f"--{flag.replace('_', '-')} applies to --structure ring only")
+        case, _ = validate_args(args)
+        if args.init_from is not None:
+            check_init_from(args.init_from, bool(case.observation.get("actor_time")), "section")
+
+    def training(self, args, run_settings: dict | None) -> Training:
+        return SectionTraining()
+
+    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
+        from envs.cases import load_case, load_case_file
+        from envs.evaluate import evaluate
+        from kernels import section
+        from kernels.geometry import load_section
+
+        section.check_friction(frictions, load_section(), "--friction-nms")
+        policy, meta = load_policy(args.policy, args.device)
+        check_section_inputs(meta, str(Path(args.policy).with_name("policy.json")))
+        probe_policy(policy, len(meta["inputs"]), 1, args.policy)
+        paper_form = bool(meta.get("paper_form", False))
+        case_file = meta.get("case_file")
+        if case_file and Path(case_file).is_file():
+            case = load_case_file(case_file, paper_form=paper_form)
+        else:
+            if case_file:
+                print(
+                    f"note: the policy's case file {case_file} is not here; episode returns use case "
+                    f"{meta.get('case', 3)}'s reward",
+                    file=sys.stderr,
+                )
+            case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
+        # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
+        # may have added time to a case that does not)
+        case = dataclasses.replace(case, observation={**case.observation, "actor_time": "t_s" in meta["inputs"]})
+        logger = None
+        if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+            from envs.section_env import warp_device
+            from train.mcap_log import SectionLogger
+
+            logger = SectionLogger(
+                args.mcap,
+                load_section(),
+                mcap_envs,
+                frictions,
+                {
+                    "command": "truss-eval",
+                    "case_number": case.number,
+                    "paper_form": case.paper_form,
+                    "seed": 0,
+                    "case": {k: v for k, v in case.raw.items()},
+                    "policy": {
+                        "path": str(args.policy),
+                        "sha256": file_sha256(args.policy),
+                        "policy.json": json.dumps(meta),
+                    },
+                },
+                sim_dtype="float32",
+                sim_device=warp_device(args.device),
+            )
+        with removed_on_error(args.mcap):
+            try:
+                deployments = evaluate(
+                    controller(policy),
+                    case,
+                    frictions,
+                    device=args.device,
+                    on_step=eval_logger_callback(logger) if logger else None,
+                )
+            finally:
+                if logger:
+                    logger.close()
+        print(f"policy {args.policy} (case {case.number}{', paper form' if case.paper_form else ''})")
+        print(
+            f"{'friction N m s':>15} {'latch s':>8} {'v_latch rad/s':>14} {'peak torque N m':>16} "
+            f"{'energy J':>10} {'success':>8}"
+        )
+        for r in map(record, deployments):
+            print(
+                f"{r['friction_nms']:>15.5f} {r['t_latch_s']:>8.3f} {r['latch_velocity_rad_s']:>14.4f} "
+                f"{r['peak_torque_nm']:>16.3e} {r['control_energy_j']:>10.3e} {'yes' if r['success'] else 'no':>8}"
+            )
+        if args.json:
+            with atomic_write(args.json) as f:
+                json.dump(
+                    {
+                        "policy": str(args.policy),
+                        "policy_sha256": file_sha256(args.policy),
+                        "case": case.number,
+                        "deployments": [record(d) for d in deployments],
+                    },
+                    f,
+                    indent=1,
+                    default=float,
+                )
+        if args.plots:
+            from train.plots import plot_section_deployments, plot_training_history
+
+            written = plot_section_deployments(deployments, Path(args.plots), case)
+            history = Path(args.policy).resolve().parent.parent / "history.csv"
+            if history.is_file():
+                try:
+                    written.append(plot_training_history(history, Path(args.plots)))
+                except ConfigError as err:  # the evaluation stands; the run's log is what is damaged
+                    print(f"note: no reward plot: {err}", file=sys.stderr)
+            print("plots: " + ", ".join(str(p) for p in written))
+        if args.mcap:
+            print(f"mcap: {args.mcap}")
+
+    def rollout_command(self, args, out: Path) -> None:
+        from kernels import section
+        from kernels.geometry import load_section
+
+        if not args.torque_csv:
+            raise UsageError("--torque-csv is required for --structure section")
+        geometry = load_section()
+        friction = 0.001 if args.friction_nms is None else args.friction_nms
+        section.check_friction(friction, geometry, "--friction-nms")
+        times, torque = read_schedule(
+            args.torque_csv,
+            ("t_s", "torque_nm"),
+            (section.max_torque_nm(geometry), f"{section.MAX_TORQUE_U_MAX:g} u_max, where the integrator is accurate"),
+        )
+        per_step = sample_per_step(times, torque, geometry.control_dt_s)
+        phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+        logger = None
+        if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
+            from train.mcap_log import SectionLogger
+
+            logger = SectionLogger(
+                args.mcap,
+                geometry,
+                [0],
+                [friction],
+                {
+                    "command": "truss-rollout",
+                    "torque_csv": str(args.torque_csv),
+                    "phi0_rad": geometry.phi0_rad if phi0 is None else phi0,
+                    "seed": "none (open loop)",
+                },
+                sim_dtype="float64",
+                sim_device=args.device,
+            )
+        with removed_on_error(args.mcap):
+            try:
+                result = rollout_section(
+                    per_step,
+                    friction,
+                    phi0,
+                    device=args.device,
+                    geometry=geometry,
+                    on_step=logger.on_step if logger else None,
+                )
+            finally:
+                if logger:
+                    logger.close()
+        write_csv(out, {k: result[k] for k in ("t_s", "phi_rad", "phidot_rad_s", "latched")})
+        if result["t_latch_s"] is None:
+            print(f"not latched by t = {result['t_s'][-1]:.2f} s (phi = {result['phi_rad'][-1]:.6f} rad); wrote {out}")
+        else:
+            print(
+                f"latch time {result['t_latch_s']:.4f} s, latch velocity "
+                f"{result['phidot_latch_rad_s']:.5f} rad/s; wrote {out}"
+            )
+
+    def bench(self, args, sizes, device: str, steps: int) -> tuple[list[dict], list[str]]:
+        from kernels.geometry import load_section
+
+        geometry = load_section()
+        rows = []
+        for n in sizes or DEFAULT_BENCH_SIZES["cuda" if device.startswith("cuda") else "cpu"]:
+            warp_rate, warp_latched = bench_warp_section(n, device, steps, args.repeats, geometry)
+            row = {"envs": n, "warp_env_steps_per_s": warp_rate, "latched": warp_latched}
+            if not args.no_torch:
+                torch_rate, _ = bench_torch_section(n, device, steps, args.repeats, geometry)
+                row["torch_env_steps_per_s"] = torch_rate
+                row["ratio"] = warp_rate / torch_rate
+            rows.append(row)
+            print(f"  {n} envs done", flush=True)
+        lines = [f"{'envs':>10} {'warp env-steps/s':>17} {'torch env-steps/s':>18} {'ratio':>7} {'latched':>8}"]
+        for r in rows:
+            t = r.get("torch_env_steps_per_s", math.nan)
+            lines.append(
+                f"{r['envs']:>10} {r['warp_env_steps_per_s']:>17.3e} {t:>18.3e} "
+                f"{r.get('ratio', math.nan):>7.1f} {r['latched']:>8}"
+            )
+        return rows, lines
+
+
+SECTION = SectionStructure()

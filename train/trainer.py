@@ -1,0 +1,473 @@
+"""The training loop of truss-train: one Trainer for every structure (what differs between the
+section and the ring comes from the structure's training hooks, train/structures/), and the
+per-iteration work (curriculum, deterministic evaluation and best policy, checkpoints, progress)."""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import json
+import math
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import kernels  # noqa: F401  (Warp's log level)
+from envs.cases import load_case, load_case_file, load_train_settings
+from train.checkpoints import first_line
+from train.cli import UsageError, atomic_write, init_warp, parse_float_list
+from train.export import quiet_torch
+from train.run_config import parse_overrides
+from train.rundir import RunDir
+from train.runner import Interrupted, TrussRunner
+
+T_START = time.time()
+
+
+class TrainingHooks:
+    """Curriculum, deterministic evaluation and best policy, checkpoints and progress."""
+
+    def __init__(self, trainer):
+        self.t = trainer
+
+    def before_iteration(self, it: int) -> None:
+        t = self.t
+        if t.world > 1 and it == t.start_iteration:  # after rank 0's parameters were broadcast
+            print(f"rank {t.rank}/{t.world}: parameters {t.runner.parameter_digest()} at the start", flush=True)
+        if t.curriculum is not None:
+            low, high, iters = t.curriculum
+            w = min(1.0, (it + 1) / iters)
+            center = min(max(t.train_friction, low), high)
+            t.env.set_friction_range(center - w * (center - low), center + w * (high - center))
+
+    def checkpoint(self) -> None:
+        if self.t.is_main:
+            self.t.save_latest()
+
+    def after_iteration(self, it: int, total_it: int, iteration_time: float, episode_logs: list) -> bool:
+        t = self.t
+        t.env_steps += t.cfg["num_steps_per_env"] * t.env.num_envs * t.world
+        t.run_time += iteration_time
+        if not t.is_main:  # only rank 0 evaluates, writes and prints; it decides when to stop
+            return t.agree_on_stop(False)
+        stop = False
+        evaluated = None
+        if (it + 1) % t.settings["runner"]["eval_interval"] == 0 or it + 1 == total_it:
+            evaluated = t.evaluate_current()
+            score = evaluated["score"]
+            if score < t.best["score"]:
+                t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
+                t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos())
+            mark = {
+                "iteration": it + 1,
+                "wall_clock_s": time.time() - T_START,
+                "train_time_s": t.run_time,
+                "env_steps": t.env_steps,
+                "episodes": t.env_steps / t.env.max_episode_length,
+                "deployments": evaluated["deployments"],
+            }
+            if evaluated["deadline_met"] and t.first_deadline is None:
+                t.first_deadline = mark
+            if evaluated["success"] and t.first_success is None:
+                t.first_success = mark
+                stop = t.args.until_success
+        limit = getattr(t.args, "time_limit_s", None)  # absent in run.json of older runs
+        if limit is not None and time.time() - T_START > limit:
+            stop = True
+        t.append_history(it, episode_logs, evaluated)
+        if (it + 1) % t.checkpoint_interval == 0 or it + 1 == total_it or stop:
+            t.save_latest()
+        if not t.args.quiet:
+            print(t.progress_line(it, total_it, episode_logs, evaluated), flush=True)
+        return t.agree_on_stop(stop)
+
+
+class Trainer:
+    """PPO on one structure's env: the run directory, the per-iteration evaluation and best
+    policy, checkpoints and resume, the export and summary at the end."""
+
+    def __init__(
+        self,
+        structure,
+        args,
+        run_settings: dict | None = None,
+        rundir: RunDir | None = None,
+        checkpoint: dict | None = None,
+    ):
+        """A new run (run_settings None: args checked by the structure's check_training_args), or
+        a resumed one (run_settings: the run's run.json, checkpoint: its checkpoint_latest.pt)."""
+        self.args = args
+        self.structure = structure
+        self.spec = structure.training(args, run_settings)  # the structure's training hooks
+        # under torchrun: one process per GPU (or per CPU process over gloo), each with its own
+        # envs and seed; rank 0 alone evaluates, logs and saves
+        self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+        self.is_main = self.rank == 0
+        if self.world > 1 and args.device.startswith("cuda"):
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.set_num_threads(1) if args.device == "cpu" else None  # tiny networks: threads only cost
+        torch.manual_seed(args.seed + self.rank)
+        if run_settings is not None:
+            self.case, self.settings = run_settings["_case"], run_settings["_settings"]
+        else:
+            self.case = (
+                load_case_file(args.case_file, paper_form=args.paper_form)
+                if getattr(args, "case_file", None)
+                else load_case(args.case, paper_form=args.paper_form)
+            )
+            self.settings = load_train_settings(overrides=parse_overrides(args.set))
+            # the run record keeps absolute paths: --resume works from any directory
+            for flag in ("case_file", "init_from", "ring_control"):
+                if getattr(args, flag, None):
+                    setattr(args, flag, str(Path(getattr(args, flag)).resolve()))
+        if args.control_weight is not None:
+            self.case.reward["r1"] = self.case.reward["r2"] = args.control_weight
+        self.checkpoint_interval = args.checkpoint_interval or self.settings["runner"]["save_interval"]
+        self.train_friction = self.case.friction_nms if args.friction_nms is None else args.friction_nms
+        self.curriculum = None
+        if args.friction_curriculum is not None:
+            v = parse_float_list(args.friction_curriculum, "--friction-curriculum")
+            c = self.settings["curriculum"]
+            self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
+        self.eval_frictions = (
+            [self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]), self.curriculum[1]]
+            if self.curriculum
+            else [self.train_friction]
+        )
+        self.eval_frictions = self.spec.eval_frictions(self, self.eval_frictions)
+        self.run_dir = None  # the claim on the directory (rank 0 only)
+        if self.is_main:
+            self.run_dir = rundir or RunDir.claim(args.out, self.default_rundir(), fresh=run_settings is None)
+            self.rundir = self.run_dir.path
+        else:
+            self.rundir = Path(args.out) if args.out else self.default_rundir()
+        try:
+            self._build(args, run_settings, checkpoint)
+        except BaseException:
+            if self.run_dir is not None:  # a start that fails leaves no directory behind
+                self.run_dir.abandon()
+                self.run_dir.release()
+            raise
+
+    def _build(self, args, run_settings, checkpoint) -> None:
+        init_warp()  # without Warp's CUDA-driver line on a CPU machine
+        self.env = self.make_env()
+        self.cfg = self.make_rsl_rl_config()
+        self.runner = TrussRunner(
+            self.env,
+            copy.deepcopy(self.cfg),
+            log_dir=str(self.rundir) if self.is_main else None,
+            device=args.device,
+            hooks=TrainingHooks(self),
+        )
+        self.env_steps = 0
+        self.run_time = 0.0
+        self.best = {"score": math.inf, "iteration": None, "deployments": None}
+        self.first_success = None  # the first evaluation that met the success criterion
+        self.first_deadline = None  # the first that latched within t_d +- 0.5 s at every friction
+        self.initial_evaluation = None
+        if checkpoint is not None:
+            self.restore(checkpoint)  # the checkpoint has every weight: --init-from is not read again
+        elif args.init_from:
+            self.load_initial_weights(args.init_from)
+        if not self.is_main:
+            return
+        record = {k: v for k, v in (run_settings or self.run_record()).items() if not k.startswith("_")}
+        if run_settings is not None:
+            record["args"] = {**record["args"], "iterations": args.iterations}  # a resume may extend the run
+        with atomic_write(self.rundir / "run.json") as f:
+            json.dump(record, f, indent=1, default=str)
+
+    # what the structure (section, ring) defines: its training hooks, one contract for both ------
+    def default_rundir(self) -> Path:
+        return self.spec.default_rundir(self)
+
+    def make_env(self):
+        return self.spec.make_env(self)
+
+    def make_rsl_rl_config(self) -> dict:
+        return self.spec.rsl_rl_config(self)
+
+    def load_initial_weights(self, path) -> None:
+        """--init-from: the actor and critic (with their normalizers), not the optimizer."""
+        self.spec.load_initial_weights(self, path)
+
+    def run_record(self) -> dict:
+        base = {
+            "args": vars(self.args),
+            "case": self.case.raw,
+            "variant_note": self.case.variant_note,
+            "paper_form": self.case.paper_form,
+            "settings": self.settings,
+            "rsl_rl": self.cfg,
+        }
+        return self.spec.run_record(self, base)
+
+    # evaluation ------------------------------------------------------------------------------
+    def policy_fn(self):
+        """The deterministic policy (the exports' output) as a CPU copy, a controller
+        (obs, t_s) -> action: the evaluation is a few envs stepped 300 times, where a GPU would
+        only add launch latency."""
+        return self.spec.policy_fn(self)
+
+    def evaluate_current(self, frictions=None) -> dict:
+        """The deterministic evaluation: {"score", "success", "deadline_met", "deployments"} (and
+        what the structure adds), the lowest score the best policy."""
+        deployments = self.spec.evaluate(self, self.policy_fn(), frictions or self.eval_frictions)
+        return self.spec.judge(self, deployments)
+
+    def agree_on_stop(self, stop: bool) -> bool:
+        """Rank 0's decision, on every rank (they must leave the loop together)."""
+        if self.world == 1:
+            return stop
+        flag = torch.tensor([1 if stop else 0])
+        torch.distributed.broadcast(flag, src=0)
+        return bool(flag.item())
+
+    # state -----------------------------------------------------------------------------------
+    def infos(self) -> dict:
+        return {
+            "env_state": self.env.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "env_steps": self.env_steps,
+            "run_time": self.run_time,
+            "best": self.best,
+            "first_success": self.first_success,
+            "first_deadline": self.first_deadline,
+            "initial_evaluation": self.initial_evaluation,
+            "logger_sums": (self.runner.logger.cur_reward_sum.clone(), self.runner.logger.cur_episode_length.clone()),
+        }
+
+    def save_latest(self) -> None:
+        self.runner.save(str(self.rundir / "checkpoint_latest.pt"), infos=self.infos())
+
+    def restore(self, loaded: dict) -> None:
+        """The whole run's state from a checkpoint (checked by load_checkpoint)."""
+        where = self.rundir / "checkpoint_latest.pt"
+        try:
+            self.runner.alg.load(loaded, None, strict=True)
+            info = loaded["infos"]
+            self.env.load_state_dict(info["env_state"])
+            torch.set_rng_state(info["torch_rng"])
+            if info["cuda_rng"] is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(info["cuda_rng"])
+            self.env_steps, self.run_time = info["env_steps"], info["run_time"]
+            self.best, self.first_success = info["best"], info["first_success"]
+            self.first_deadline, self.initial_evaluation = info["first_deadline"], info["initial_evaluation"]
+            self.runner.logger.cur_reward_sum.copy_(info["logger_sums"][0])
+            self.runner.logger.cur_episode_length.copy_(info["logger_sums"][1])
+        except (RuntimeError, KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
+            raise UsageError(f"--resume: {where} does not fit the run of its run.json ({first_line(err)})") from None
+        self.runner.current_learning_iteration = loaded["iter"]
+        history = self.rundir / "history.csv"  # rows after the checkpoint (a kill -9) are redone
+        if history.is_file():
+            lines = history.read_text().splitlines(keepends=True)
+            keep = [lines[0]] + [
+                ln for ln in lines[1:] if ln.split(",")[0].isdigit() and int(ln.split(",")[0]) <= loaded["iter"]
+            ]
+            with atomic_write(history) as f:
+                f.write("".join(keep))
+
+    HISTORY_COLUMNS = (
+        "iteration",
+        "episodes",
+        "env_steps",
+        "train_time_s",
+        "mean_return",
+        "eval_score",
+        "eval_t_latch_s",
+        "eval_latch_velocity_rad_s",
+        "eval_success",
+    )
+
+    def append_history(self, it, episode_logs, evaluated) -> None:
+        """One row per iteration in RUNDIR/history.csv (reward against episode, for plots)."""
+        path = self.rundir / "history.csv"
+        rew = self.runner.logger.rewbuffer
+        d = evaluated["deployments"] if evaluated else []
+        worst = max(d, key=lambda x: abs(x["t_latch_s"] - 10.0) if x["latched"] else 1e9) if d else None
+        row = [
+            it + 1,
+            self.env_steps / self.env.max_episode_length,
+            self.env_steps,
+            self.run_time,
+            statistics.mean(rew) / self.case.reward["scale"] if rew else math.nan,
+            evaluated["score"] if evaluated else math.nan,
+            worst["t_latch_s"] if worst else math.nan,
+            worst["latch_velocity_rad_s"] if worst else math.nan,
+            int(evaluated["success"]) if evaluated else "",
+        ]
+        new = not path.exists()
+        with path.open("a") as f:
+            if new:
+                f.write(",".join(self.HISTORY_COLUMNS) + "\n")
+            f.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
+
+    # progress --------------------------------------------------------------------------------
+    def progress_line(self, it, total_it, episode_logs, evaluated) -> str:
+        done = it + 1 - self.start_iteration
+        left = (time.time() - self.resume_time) / max(done, 1) * (total_it - it - 1)
+        rate = self.env_steps / max(self.run_time, 1e-9)
+        rew = self.runner.logger.rewbuffer
+        parts = [
+            f"it {it + 1}/{total_it}",
+            f"{rate:.3g} steps/s",
+            f"return {statistics.mean(rew) / self.case.reward['scale']:.1f}" if rew else "return -",
+        ]
+        latch = [e["/deploy/latch_time_s"] for e in episode_logs if "/deploy/latch_time_s" in e]
+        if latch:
+            succ = statistics.mean(e["/deploy/success"] for e in episode_logs)
+            parts.append(f"train latch {statistics.mean(latch):.2f} s ({100 * succ:.0f}% ok)")
+        if evaluated:
+            d = evaluated["deployments"]
+            tl = "/".join("-" if not x["latched"] else f"{x['t_latch_s']:.2f}" for x in d)
+            vl = "/".join("-" if not x["latched"] else f"{x['latch_velocity_rad_s']:.3f}" for x in d)
+            parts.append(f"eval {tl} s @ {vl} rad/s score {evaluated['score']:.2f}")
+        parts.append(f"best {self.best['score']:.2f}@{self.best['iteration']}")
+        parts.append(f"left {datetime.timedelta(seconds=int(left))}")
+        if self.curriculum:
+            parts.append(f"friction [{self.env.friction_range_nms[0]:.5f}, {self.env.friction_range_nms[1]:.5f}]")
+        return " | ".join(parts)
+
+    # the run ---------------------------------------------------------------------------------
+    def run(self, iterations_total: int) -> dict:
+        """Train to iterations_total and export. A SIGINT or SIGTERM, from the first evaluation
+        to the export, stops at the next safe point (train.runner.Interrupted); a failure before
+        the first checkpoint removes the run directory; the lock is given back at the end."""
+        try:
+            with self.runner.deferred_signals():
+                return self._run(iterations_total)
+        except BaseException:
+            if self.run_dir is not None:
+                self.run_dir.abandon()
+            raise
+        finally:
+            if self.run_dir is not None:
+                self.run_dir.release()
+
+    def _run(self, iterations_total: int) -> dict:
+        if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
+            self.initial_evaluation = self.evaluate_current()
+        if self.runner.stop_signal is not None:
+            raise Interrupted(self.runner.stop_signal, "the first evaluation")
+        self.start_iteration = self.runner.current_learning_iteration
+        self.resume_time = time.time()
+        remaining = iterations_total - self.start_iteration
+        print(
+            f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
+            f"{f' per process x {self.world}' if self.world > 1 else ''} on "
+            f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
+            flush=True,
+        )
+        if remaining > 0:
+            self.runner.learn(remaining)
+        return self.finish()
+
+    def interrupted_message(self, stop) -> str:
+        """The one line for a run stopped by a signal: what is kept and how to go on."""
+        if self.run_dir is not None and not self.run_dir.has_checkpoint():
+            return (
+                f"error: interrupted by {stop} during {stop.phase}, before the first checkpoint; "
+                f"removed the run directory {self.rundir} (nothing to resume)"
+            )
+        return (
+            f"error: interrupted by {stop} during {stop.phase} after iteration "
+            f"{self.runner.current_learning_iteration}; checkpoint {self.rundir / 'checkpoint_latest.pt'}; "
+            f"continue with truss-train --resume {self.rundir}"
+        )
+
+    def summary_record(self) -> dict:
+        base = {
+            "case": self.case.number,
+            "paper_form": self.case.paper_form,
+            "num_envs": self.env.num_envs,
+            "device": self.args.device,
+            "seed": self.args.seed,
+            "iterations": self.runner.current_learning_iteration,
+            "env_steps": self.env_steps,
+            "train_time_s": self.run_time,
+            "wall_clock_s": time.time() - T_START,
+            "best": self.best,
+            "first_success": self.first_success,
+            "first_deadline": self.first_deadline,
+            "initial_evaluation": self.initial_evaluation,
+            "variant_note": self.case.variant_note,
+            "train_friction_nms": self.train_friction,
+        }
+        return self.spec.summary_record(self, base)
+
+    def export(self, out_dir: Path) -> Path:
+        """The exports of the current actor (torch.export, ONNX, TorchScript) and policy.json."""
+        return self.spec.export(self, out_dir)
+
+    def finish(self) -> dict:
+        if self.world == 1:
+            return self.finish_main()
+        print(f"rank {self.rank}/{self.world}: parameters {self.runner.parameter_digest()} at the end", flush=True)
+        summary = self.finish_main() if self.is_main else {}
+        # the other ranks wait for rank 0's export and leave the process group together: a rank
+        # that exits with the group alive aborts (gloo), and torchrun then stops rank 0 mid-export
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+        return summary
+
+    def finish_main(self) -> dict:
+        """Rank 0's end of a run: the best policy tested, exported, summarized."""
+        best_path = self.rundir / "model_best.pt"
+        summary = self.summary_record()
+        if best_path.is_file():
+            best = torch.load(best_path, weights_only=False, map_location=self.args.device)
+            self.runner.alg.actor.load_state_dict(best["actor_state_dict"])
+            tests = sorted(set(self.case.test_friction_nms) | set(self.eval_frictions))
+            summary["test"] = self.evaluate_current(tests)
+            self.export_atomically(self.rundir / "exported")
+        with atomic_write(self.rundir / "summary.json") as f:
+            json.dump(summary, f, indent=1, default=float)
+        self.print_summary(summary)
+        return summary
+
+    def export_atomically(self, out_dir: Path) -> None:
+        """Export into a fresh directory beside out_dir and put it in place whole: a crash or a
+        signal during the export never leaves a part of one (--resume exports again)."""
+        tmp = Path(tempfile.mkdtemp(prefix=".exported-", dir=self.rundir))
+        try:
+            with quiet_torch():  # the exporters' log lines and warnings are not the user's business
+                self.export(tmp)
+            if self.runner.stop_signal is not None:
+                raise Interrupted(self.runner.stop_signal, "the export")
+            os.chmod(tmp, 0o755)
+            if out_dir.exists():
+                old = Path(tempfile.mkdtemp(prefix=".exported-old-", dir=self.rundir))
+                os.replace(out_dir, old / "exported")
+                os.replace(tmp, out_dir)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, out_dir)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def print_summary(self, s: dict) -> None:
+        fd, fs = s["first_deadline"], s["first_success"]
+        if fd:
+            print(f"deadline first met at iteration {fd['iteration']} ({fd['episodes']:.0f} episodes)")
+        if fs:
+            print(
+                f"first success at iteration {fs['iteration']} ({fs['episodes']:.0f} episodes, "
+                f"{fs['wall_clock_s']:.1f} s wall-clock)"
+            )
+        else:
+            print("the success criterion was not met")
+        if "test" in s:
+            print(f"best policy (iteration {s['best']['iteration']}), exported to {self.rundir / 'exported'}:")
+            print(f"{'friction N m s':>15} {'latch s':>8} {'v rad/s':>8} {'ok':>3}")
+            for d in s["test"]["deployments"]:
+                print(
+                    f"{d['friction_nms']:>15.5f} {d['t_latch_s']:>8.3f} {d['latch_velocity_rad_s']:>8.4f} "
+                    f"{'yes' if d['success'] else 'no':>3}"
+                )
