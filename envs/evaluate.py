@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from envs.cases import Case
+from envs.frames import StepFrame
 from envs.section_env import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S, SectionDeployEnv
 from kernels.section import psi_rad
 
@@ -71,8 +72,8 @@ def deployment_score(d: Deployment, cost: int, deploy_time_s: float) -> float:
 def evaluate(
     policy, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
 ) -> list[Deployment]:
-    """One deterministic episode per friction. `on_step(k, t_s, phi, phidot, torque_nm, reward,
-    latched)` (arrays over the envs) is called at t = 0 and after every control step, as it runs."""
+    """One deterministic episode per friction. `on_step(frame)` (an envs.frames.StepFrame, arrays
+    over the envs) is called at t = 0 and after every control step, as it runs."""
     frictions = [float(c) for c in frictions_nms]
     env = SectionDeployEnv(
         case,
@@ -95,7 +96,9 @@ def evaluate(
     t_latch = np.full(n, math.nan)
     v_latch = np.full(n, math.nan)
     if on_step:
-        on_step(0, 0.0, phi[0], phidot[0], np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
+        on_step(
+            StepFrame(0, 0.0, phi[0], phidot[0], np.zeros(n, dtype=bool), reward=np.zeros(n), torque_nm=np.zeros(n))
+        )
     for k in range(steps):
         action = policy(obs["policy"])
         obs, r, done, _ = env.step(action.reshape(n, 1))
@@ -107,7 +110,17 @@ def evaluate(
         t_latch[newly] = env.t_latch.cpu().numpy()[newly]
         v_latch[newly] = env.v_latch.cpu().numpy()[newly]
         if on_step:
-            on_step(k + 1, (k + 1) * env.dt, phi[k + 1], phidot[k + 1], torque[k], reward[k], latched_now)
+            on_step(
+                StepFrame(
+                    k + 1,
+                    (k + 1) * env.dt,
+                    phi[k + 1],
+                    phidot[k + 1],
+                    latched_now,
+                    reward=reward[k],
+                    torque_nm=torque[k],
+                )
+            )
     t = np.arange(steps + 1) * env.dt
     out = []
     for i, c in enumerate(frictions):

@@ -1676,3 +1676,6 @@ def ring_rollout(
         "friction_loss_j": float(state.friction_loss_j.numpy()[0]),
         "impact_loss_j": float(state.impact_loss_j.numpy()[0]),
     }
+
+
+friction_array = _friction_array

@@ -1,4 +1,4 @@
-"""MCAP logs (train.mcap_log, truss-mcap): what is logged, that it reads back, and what it costs the run.
+"""MCAP logs (train.mcap, truss-mcap): what is logged, that it reads back, and what it costs the run.
 
 A log is read back here with mcap's own reader and every message is decoded with the schema stored
 in the file (mcap-protobuf-support's decoder), not with the writer's classes.
@@ -22,11 +22,12 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from envs.cases import load_case
 from envs.evaluate import evaluate
+from envs.frames import ring_frame
 from kernels.geometry import load_section
 from kernels.section import ROD_NAMES, rod_endpoints
 from train import evaluate as truss_eval
 from train import mcap_tool, rollout
-from train.mcap_log import SECTION_SPACING_M, RingLogger, SectionLogger
+from train.mcap.logger import SECTION_SPACING_M, RingLogger, SectionLogger
 
 REPO = Path(__file__).resolve().parent.parent
 FRICTIONS = [0.0005, 0.001, 0.0015]
@@ -98,7 +99,7 @@ def eval_log(tmp_path_factory, geometry):
     path = tmp_path_factory.mktemp("mcap") / "eval.mcap"
     logger = SectionLogger(path, geometry, [0, 2], FRICTIONS, {"command": "test"}, sim_dtype="float32")
     try:
-        deployments = evaluate(constant_policy, load_case(3), FRICTIONS, on_step=logger.on_eval_step)
+        deployments = evaluate(constant_policy, load_case(3), FRICTIONS, on_step=logger.on_step)
     finally:
         logger.close()
     return path, deployments
@@ -445,11 +446,11 @@ def ring_log(tmp_path_factory, geometry):
     logger = RingLogger(path, geometry, params, [0, 1], frictions, {"command": "test"})
     states = []
     try:
-        logger.on_state(0, state, control)
+        logger.on_step(ring_frame(0, 0.0, state, control))
         states.append((state.phi_rad.numpy().copy(), state.base_pos_m.numpy().copy()))
         for k in range(1, 81):
             ring.ring_step(model, state, control)
-            logger.on_state(k, state, control)
+            logger.on_step(ring_frame(k, k * geometry.control_dt_s, state, control))
             states.append((state.phi_rad.numpy().copy(), state.base_pos_m.numpy().copy()))
     finally:
         logger.close()

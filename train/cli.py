@@ -83,6 +83,29 @@ def parse_int_list(text: str, name: str, low: int | None = None, high: int | Non
     return values
 
 
+def parse_env_ids(text: str, num_envs: int, name: str = "--mcap-envs", what: str | None = None) -> list[int]:
+    """Comma-separated env indices, each in [0, num_envs), no repeats; UsageError naming the bad one.
+
+    what: how the error describes the envs there are (default: "N env(s), indices 0..N-1")."""
+    what = what or f"{num_envs} env(s), indices 0..{num_envs - 1}"
+    ids = []
+    for item in (v.strip() for v in str(text).split(",")):
+        if not item:
+            continue
+        try:
+            i = int(item)
+        except ValueError:
+            raise UsageError(f"{name} must be comma-separated integers, got {item!r}") from None
+        if not 0 <= i < num_envs:
+            raise UsageError(f"{name} index {i} out of range: {what}")
+        if i in ids:
+            raise UsageError(f"{name} lists env {i} twice")
+        ids.append(i)
+    if not ids:
+        raise UsageError(f"{name} is empty")
+    return ids
+
+
 # --- devices ---------------------------------------------------------------------------------
 _DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
 

@@ -30,6 +30,7 @@ from train.cli import (
     check_distinct,
     check_output_dir,
     check_writable,
+    parse_env_ids,
     parse_float_list,
     read_json,
     run_main,
@@ -241,8 +242,6 @@ def _body(argv):
     check_outputs(args)
     mcap_envs = [0]
     if args.mcap:
-        from train.mcap_log import parse_env_ids
-
         mcap_envs = parse_env_ids(
             args.mcap_envs,
             len(frictions),
@@ -289,7 +288,7 @@ def _body(argv):
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
-        from train.mcap_log import SectionLogger
+        from train.mcap.logger import SectionLogger
 
         logger = SectionLogger(
             args.mcap,
@@ -320,7 +319,7 @@ def _body(argv):
                 case,
                 frictions,
                 device=args.device,
-                on_step=logger.on_eval_step if logger else None,
+                on_step=logger.on_step if logger else None,
             )
         finally:
             if logger:

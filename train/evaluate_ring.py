@@ -8,7 +8,7 @@ friction alike at every hinge). Per friction: every section's latch time and vel
 spread (max - min over the latched sections), the worst section (the fastest latch) and the
 ring's deployment time (the last latch). --plots writes phi_k(t) of every section and the
 per-section latch times and velocities (PNG); --mcap streams the evaluated rings of --policy
-(kernels.ring state after every control step, train.mcap_log.RingLogger); --ring-policy
+(kernels.ring state after every control step, train.mcap.logger.RingLogger); --ring-policy
 evaluates a second policy, normally the ring-trained one, beside the first and prints the
 change of the worst latch velocity and of the latch-time spread.
 
@@ -181,19 +181,21 @@ def evaluate_ring(
     params=None,
     device: str = "cpu",
     phi0_rad=None,
-    on_state=None,
+    on_step=None,
     hinge_friction_nms=None,
     nominal_tension_n=None,
     capstan_mu=None,
 ) -> list[RingDeployment]:
-    """One deterministic episode per friction, one ring each (all in one batch). `on_state(k, env,
-    reward)` is called at t = 0 and after every control step (reward: unscaled, None at t = 0).
+    """One deterministic episode per friction, one ring each (all in one batch). `on_step(frame)`
+    (an envs.frames.StepFrame of the rings' kernels.ring state) is called at t = 0 and after every
+    control step (reward: unscaled, None at t = 0).
     hinge_friction_nms (R, N, 3), if given, is each ring's hinge friction (frictions_nms then only
     labels the rings); nominal_tension_n: the controller's action a is a tension T = T_nom exp(a) (a
     whole-ring controller, envs.ring_control), not the command T / T_max; capstan_mu: each
     ring's real mu_p (R,) (default the ring file's)."""
     import torch
 
+    from envs.frames import ring_frame
     from envs.ring_env import RingDeployEnv
     from kernels import ring
 
@@ -216,8 +218,8 @@ def evaluate_ring(
     reward = np.empty((steps, r))
     phi[0], phidot[0] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
     obs = env.get_observations()
-    if on_state:
-        on_state(0, env, None)
+    if on_step:
+        on_step(ring_frame(0, 0.0, env.state, env.control))
     with torch.no_grad():
         for k in range(steps):
             action = controller(obs, env.t_s)
@@ -226,8 +228,8 @@ def evaluate_ring(
             command[k] = env.command.cpu().numpy()
             tension[k] = env.tension.cpu().numpy()
             phi[k + 1], phidot[k + 1] = env.phi.cpu().numpy(), env.phidot.cpu().numpy()
-            if on_state:
-                on_state(k + 1, env, reward[k])
+            if on_step:
+                on_step(ring_frame(k + 1, (k + 1) * env.dt, env.state, env.control, reward[k]))
     latched = env.hinge_mode.cpu().numpy() == ring.MODE_LATCHED
     t_latch = np.where(latched, env.t_latch.cpu().numpy(), np.nan).astype(np.float64)
     v_latch = np.where(latched, env.v_latch.cpu().numpy(), np.nan).astype(np.float64)
@@ -522,7 +524,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
-        from train.mcap_log import RingLogger
+        from train.mcap.logger import RingLogger
 
         logger = RingLogger(
             args.mcap,
@@ -550,7 +552,6 @@ def main_ring(args, frictions, mcap_envs) -> None:
 
     with removed_on_error(args.mcap):
         try:
-            on_state = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
             results = {
                 "policy": evaluate_ring(
                     controller(module, meta, kind, params),
@@ -559,7 +560,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
                     geometry,
                     params,
                     args.device,
-                    on_state=on_state,
+                    on_step=logger.on_step if logger else None,
                     **kw(meta),
                 )
             }

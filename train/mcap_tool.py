@@ -1,4 +1,4 @@
-"""truss-mcap: look into a deployment log written by train.mcap_log.
+"""truss-mcap: look into a deployment log written by train.mcap (train/mcap/logger.py).
 
     truss-mcap summary FILE.mcap
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from train.cli import UsageError, run_main
-from train.mcap_log import MCAP_MAGIC
+from train.mcap.wire import MCAP_MAGIC
 
 
 @dataclass
@@ -143,7 +143,7 @@ def recompute_latches(log: LogContents) -> list[dict]:
     dtype = config.get("sim_dtype", "float64")
     out = []
     if structure == "section":
-        from train.mcap_log import section_latch_in_step
+        from train.mcap.replay import section_latch_in_step
 
         for env, states in sorted(log.states.items()):
             row = {
@@ -169,7 +169,7 @@ def recompute_latches(log: LogContents) -> list[dict]:
             out.append(row)
         return out
     from kernels.ring import MODE_LATCHED, RingParams
-    from train.mcap_log import ring_latch_in_step
+    from train.mcap.replay import ring_latch_in_step
 
     try:
         params = RingParams(**json.loads(config["ring"]))

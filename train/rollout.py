@@ -25,6 +25,7 @@ from train.cli import (
     check_device,
     check_distinct,
     check_writable,
+    parse_env_ids,
     parse_float,
     read_csv_rows,
     run_main,
@@ -98,15 +99,16 @@ def rollout_section(
 ) -> dict:
     """Run one section open loop; one torque per control step [N m].
 
-    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
-    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
-    a logger that writes as it is called keeps everything up to an interruption.
+    `on_step(frame)` (an envs.frames.StepFrame, arrays over the one env, no reward) is called at
+    t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes: a logger that
+    writes as it is called keeps everything up to an interruption.
 
     Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
     (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
     """
     import warp as wp
 
+    from envs.frames import StepFrame
     from kernels import section
     from kernels.geometry import load_section
 
@@ -129,7 +131,7 @@ def rollout_section(
     phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
     dt = geometry.control_dt_s
     if on_step:
-        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
+        on_step(StepFrame(0, 0.0, phi[:1], phidot[:1], latched[:1], torque_nm=np.zeros(1)))
     for k in range(n):
         control.torque_nm.fill_(float(torque[k]))
         section.step(model, state, control)
@@ -138,12 +140,14 @@ def rollout_section(
         latched[k + 1] = bool(state.latched.numpy()[0])
         if on_step:
             on_step(
-                k + 1,
-                (k + 1) * dt,
-                phi[k + 1 : k + 2],
-                phidot[k + 1 : k + 2],
-                torque[k : k + 1],
-                latched[k + 1 : k + 2],
+                StepFrame(
+                    k + 1,
+                    (k + 1) * dt,
+                    phi[k + 1 : k + 2],
+                    phidot[k + 1 : k + 2],
+                    latched[k + 1 : k + 2],
+                    torque_nm=torque[k : k + 1],
+                )
             )
     done = bool(state.latched.numpy()[0])
     return {
@@ -189,8 +193,6 @@ def check_args(args) -> None:
     check_device(args.device, need_torch=False)
     check_writable(args.out, "--out")
     if args.mcap:
-        from train.mcap_log import parse_env_ids
-
         check_writable(args.mcap, "--mcap")
         parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
     table = ("--tension-csv", args.tension_csv) if args.structure == "ring" else ("--torque-csv", args.torque_csv)
@@ -253,7 +255,7 @@ def _body(argv):
     phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-        from train.mcap_log import SectionLogger
+        from train.mcap.logger import SectionLogger
 
         logger = SectionLogger(
             args.mcap,

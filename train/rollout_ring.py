@@ -8,7 +8,7 @@ layout), held from each row's time to the next; the first row is at t = 0 and th
 time ends the rollout. OUT.csv has t_s, then phi_<k>_rad, phidot_<k>_rad_s and tension_<k>_n for
 every section k (the cable tension arriving at the section), one row per control step (0.05 s).
 The ring's other parameters come from assets/ring.toml. --mcap streams the rollout (ring 0) to
-an MCAP file as it runs (train.mcap_log.RingLogger: the kernels.ring state after every control
+an MCAP file as it runs (train.mcap.logger.RingLogger: the kernels.ring state after every control
 step, rods, latch events); the CSV is the same with or without it.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write
+from train.cli import UsageError, atomic_write, parse_env_ids
 
 
 def ring_csv_columns(num_sections: int) -> list[str]:
@@ -38,11 +38,23 @@ def write_ring_rollout_csv(path, result: dict) -> None:
             f.write(",".join(f"{v:.9g}" for v in row) + "\n")
 
 
+def rollout_ring(geometry, params, times_s, tension_n, on_step=None, **kwargs) -> dict:
+    """kernels.ring.ring_rollout (kwargs: its friction_nms, phi0_rad, device, dtype), with
+    `on_step(frame)` (an envs.frames.StepFrame of the ring's state) called at t = 0 and after
+    every control step."""
+    from envs.frames import ring_frame
+    from kernels.ring import ring_rollout
+
+    dt = geometry.control_dt_s
+    on_state = None if on_step is None else (lambda k, state, control: on_step(ring_frame(k, k * dt, state, control)))
+    return ring_rollout(geometry, params, times_s, tension_n, on_state=on_state, **kwargs)
+
+
 def main_ring(args, out: Path) -> None:
     """The ring branch of truss-rollout (args as train.rollout parses them)."""
     from kernels import section
     from kernels.geometry import load_section
-    from kernels.ring import load_ring, ring_rollout
+    from kernels.ring import load_ring
     from train.rollout import read_schedule, removed_on_error
 
     if not args.tension_csv:
@@ -63,7 +75,7 @@ def main_ring(args, out: Path) -> None:
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from kernels.ring import check_phi0, tension_per_step
-        from train.mcap_log import RingLogger, parse_env_ids
+        from train.mcap.logger import RingLogger
 
         mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
         # what ring_rollout would refuse is refused before the file exists: no partial log
@@ -88,7 +100,7 @@ def main_ring(args, out: Path) -> None:
         )
     with removed_on_error(args.mcap):
         try:
-            result = ring_rollout(
+            result = rollout_ring(
                 geometry,
                 params,
                 times,
@@ -96,7 +108,7 @@ def main_ring(args, out: Path) -> None:
                 friction_nms=args.friction_nms,
                 phi0_rad=phi0,
                 device=args.device,
-                on_state=logger.on_state if logger else None,
+                on_step=logger.on_step if logger else None,
             )
         finally:
             if logger:
