@@ -3,8 +3,9 @@
 A case file states the case exactly as the paper prints it; its optional [variant] table holds
 the documented changes that make it train. `load_case(n)` applies them, `load_case(n,
 paper_form=True)` does not. An optional [mismatch] table randomizes what differs between the
-model and a real truss (envs/mismatch.py; none by default). Every key is validated
-(kernels.configfile) before any work.
+model and a real truss (envs/mismatch.py; none by default). Optional [ppo] and [runner] tables set
+keys of assets/train.toml's tables for this case (`load_train_settings(case=...)`; --set still
+overrides them). Every key is validated (kernels.configfile) before any work.
 """
 
 from __future__ import annotations
@@ -108,6 +109,15 @@ TRAIN_SCHEMA = {
     },
 }
 
+# A case file's [ppo] and [runner]: any keys of train.toml's tables of those names, none required.
+TRAIN_TABLES_IN_CASE = ("ppo", "runner")
+CASE_SCHEMA.update(
+    {
+        t: {k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA[t].items()}
+        for t in TRAIN_TABLES_IN_CASE
+    }
+)
+
 
 def read_config(path: str | Path) -> dict:
     """read_toml, and a file that is not UTF-8 text (binary, UTF-16) named in one line; a UTF-8
@@ -144,6 +154,7 @@ class Case:
     source: str = ""
     raw: dict = field(default_factory=dict)
     mismatch: Mismatch = field(default_factory=Mismatch)  # the [mismatch] table's draws (none by default)
+    train_settings: dict = field(default_factory=dict)  # its [ppo] / [runner] keys over assets/train.toml's
 
     @property
     def training_case(self) -> int:
@@ -225,6 +236,7 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
         source=source,
         raw=copy.deepcopy(merged),
         mismatch=from_table(merged.get("mismatch"), source),
+        train_settings={t: dict(merged[t]) for t in TRAIN_TABLES_IN_CASE if merged.get(t)},
     )
 
 
@@ -252,8 +264,13 @@ def load_case(number, paper_form: bool = False) -> Case:
     return load_case_file(case_path(number), paper_form)
 
 
-def load_train_settings(path: str | Path = TRAIN_FILE, overrides: dict | None = None) -> dict:
+def load_train_settings(path: str | Path = TRAIN_FILE, overrides: dict | None = None, case: Case | None = None) -> dict:
+    """train.toml's tables, then the case file's [ppo] / [runner] keys over them (if a case is
+    given), then `overrides` (--set) over both; every value checked."""
     data = read_config(path)
+    if case is not None and case.train_settings:
+        data = _merge(data, case.train_settings)
+        check_train_settings(data, case.source)  # what the case file sets is refused naming the case file
     if overrides:
         data = _merge(data, overrides)
     return check_train_settings(data, str(path))

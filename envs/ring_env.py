@@ -507,7 +507,7 @@ class RingSectionActor(PaperActor):
         norm = self.obs_normalizer
         if not self.obs_normalization:
             return ctx
-        mean, std = norm._mean[0, :2].repeat(2), norm._std[0, :2].repeat(2)
+        mean, std = norm.mean[:2].repeat(2), norm.std[:2].repeat(2)
         return (ctx - mean) / (std + norm.eps)
 
     def section_output(self, obs: TensorDict):
@@ -559,7 +559,7 @@ class RingPolicyExport(nn.Module):
         d = 2 + int(actor.actor_time)
         if actor.obs_normalization:
             norm = actor.obs_normalizer
-            mean, std, eps = norm._mean[0].detach().cpu().clone(), norm._std[0].detach().cpu().clone(), norm.eps
+            mean, std, eps = norm.mean.detach().cpu(), norm.std.detach().cpu(), norm.eps  # copies
         else:
             mean, std, eps = torch.zeros(d), torch.ones(d), 0.0
         self.register_buffer("in_mean", mean)
@@ -658,7 +658,7 @@ class RingCritic(MLPModel):
         main, rest = self._features(obs)
         norm = self.obs_normalizer
         if self.obs_normalization:
-            mean, std = norm._mean[0, :2], norm._std[0, :2]
+            mean, std = norm.mean[:2], norm.std[:2]
             k = rest.shape[-1] // 2
             rest = (rest - mean.repeat(k)) / (std.repeat(k) + norm.eps)
         h = self.mlp[0](norm(main)) + self.context(rest)

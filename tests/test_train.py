@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file
+from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file, load_train_settings
 from kernels.configfile import ASSETS_DIR
 from train import evaluate as truss_eval
 from train import train as truss_train
@@ -230,3 +230,48 @@ def test_case_file_with_unknown_key_is_refused(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"case.cost must be one of 1, 2, 3, got 4"):
         load_case_file(typo)
     shutil.rmtree(tmp_path)
+
+
+def case_with(tmp_path, name: str, tables: str):
+    """Case 3's file with `tables` (TOML) appended."""
+    path = tmp_path / name
+    path.write_text(open(load_case(3).source).read() + "\n" + tables)
+    return path
+
+
+def test_case_file_ppo_and_runner_tables_override_train_toml(tmp_path, capsys):
+    path = case_with(tmp_path, "gamma.toml", "[ppo]\ngamma = 0.995\n\n[runner]\nnum_steps_per_env = 12\n")
+    case = load_case_file(path)
+    assert case.train_settings == {"ppo": {"gamma": 0.995}, "runner": {"num_steps_per_env": 12}}
+    out = tmp_path / "run"
+    argv = ["--case-file", str(path), "--num-envs", "8", "--iterations", "1", "--out", str(out), "--quiet"]
+    assert truss_train.main(argv) == 0
+    record = json.loads((out / "run.json").read_text())
+    # the rsl-rl config the trainer built and trained with
+    assert record["rsl_rl"]["algorithm"]["gamma"] == 0.995 and record["rsl_rl"]["num_steps_per_env"] == 12
+    assert record["rsl_rl"]["algorithm"]["lam"] == 0.95, "the keys the case does not set stay train.toml's"
+    # --set overrides the case file's table
+    args = truss_train.build_parser().parse_args(
+        ["--case-file", str(path), "--num-envs", "8", "--set", "ppo.gamma=0.98", "--out", str(tmp_path / "r2")]
+    )
+    case, settings = truss_train.validate_args(args)
+    assert truss_train.rsl_rl_config(case, settings, None)["algorithm"]["gamma"] == 0.98
+    plain = truss_train.rsl_rl_config(load_case(3), load_train_settings(case=load_case(3)), None)
+    assert plain["algorithm"]["gamma"] == 0.99, "a case without the tables trains with train.toml's"
+
+
+@pytest.mark.parametrize(
+    "tables,message",
+    [
+        ("[ppo]\ngama = 0.995\n", "unknown key ppo.gama (known: learning_rate,"),
+        ("[runner]\ncurriculum = 1\n", "unknown key runner.curriculum (known: num_steps_per_env,"),
+        ("[ppo]\ngamma = 2.0\n", "ppo.gamma must be <= 1, got 2.0"),
+        ("[runner]\ncritic_hidden_dims = [0]\n", "runner.critic_hidden_dims must be 1 to 16 integers"),
+    ],
+)
+def test_case_file_train_tables_are_refused_in_one_line(tmp_path, capsys, tables, message):
+    path = case_with(tmp_path, "bad.toml", tables)
+    assert truss_train.main(["--case-file", str(path), "--num-envs", "8", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {path}: ") and message in err[0], err
+    assert not (tmp_path / "run").exists()

@@ -136,7 +136,7 @@ def validate_args(args, sections: int = 1):
         if args.case not in CASE_NUMBERS:
             raise UsageError(f"unknown case {args.case} (known: 1-9)")
         case = load_case(args.case, paper_form=args.paper_form)
-    settings = load_train_settings(overrides=parse_overrides(args.set))  # unknown keys and bad values fail here
+    settings = load_train_settings(overrides=parse_overrides(args.set), case=case)  # unknown keys, bad values fail here
     check_run_values(args, case, settings, sections)
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")
@@ -482,7 +482,7 @@ class Trainer:
                 if getattr(args, "case_file", None)
                 else load_case(args.case, paper_form=args.paper_form)
             )
-            self.settings = load_train_settings(overrides=parse_overrides(args.set))
+            self.settings = load_train_settings(overrides=parse_overrides(args.set), case=self.case)
             # the run record keeps absolute paths: --resume works from any directory
             for flag in ("case_file", "init_from", "ring_control"):
                 if getattr(args, flag, None):
