@@ -93,8 +93,9 @@ class Deployment:
 @torch.no_grad()
 def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float, on_step=None) -> list[Deployment]:
     """One deterministic episode of every env of `env` (a SectionDeployEnv or RingDeployEnv made
-    with auto_reset=False), env i labelled frictions_nms[i]. `on_step(k, env, reward)` is called at
-    t = 0 (reward None) and after every control step (reward: unscaled, over the envs), as it runs."""
+    with auto_reset=False), env i labelled frictions_nms[i]. `on_step(frame)` (an envs.frames.StepFrame
+    of every env, `env.step_frame(k, reward)`) is called at t = 0 and after every control step (reward:
+    unscaled, over the envs), as it runs."""
     r, steps = env.num_envs, env.max_episode_length
     phi0, phidot0 = env.section_state()
     n = phi0.shape[1]
@@ -103,7 +104,7 @@ def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float
     phi[0], phidot[0] = phi0, phidot0
     obs = env.get_observations()
     if on_step:
-        on_step(0, env, None)
+        on_step(env.step_frame(0))
     for k in range(steps):
         action = controller(obs, env.t_s)
         obs, rew, _, _ = env.step(action.reshape(r, env.num_actions))
@@ -115,7 +116,7 @@ def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float
         command[k], tension[k] = applied, arriving
         phi[k + 1], phidot[k + 1] = env.section_state()
         if on_step:
-            on_step(k + 1, env, reward[k])
+            on_step(env.step_frame(k + 1, reward[k]))
     _, t_latch, v_latch, group = env.latch_record()
     work = env.actuator_work_j(phi, command)
     t = np.arange(steps + 1) * env.dt

@@ -62,6 +62,7 @@ import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
+from envs.frames import StepFrame, ring_frame
 from envs.ring_control import RingRandomization, RingReward, design_capstan_mu
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
@@ -342,6 +343,10 @@ class RingDeployEnv(DeploymentEpisodes):
         """Per ring, the motors' work over the episode (the kernel accumulates it)."""
         return self.accumulators[0].cpu().numpy().astype(np.float64)
 
+    def step_frame(self, k: int, reward=None) -> StepFrame:
+        """The envs.frames.StepFrame of every ring after control step k (reward: unscaled, (rings,))."""
+        return ring_frame(k, k * self.dt, self.state, self.control, reward)
+
     # --- the VecEnv interface -------------------------------------------------------------------
     @property
     def t_s(self) -> torch.Tensor:
@@ -528,7 +533,7 @@ class RingSectionActor(PaperActor):
         norm = self.obs_normalizer
         if not self.obs_normalization:
             return ctx
-        mean, std = norm._mean[0, :2].repeat(2), norm._std[0, :2].repeat(2)
+        mean, std = norm.mean[:2].repeat(2), norm.std[:2].repeat(2)
         return (ctx - mean) / (std + norm.eps)
 
     def section_output(self, obs: TensorDict):
@@ -580,7 +585,7 @@ class RingPolicyExport(nn.Module):
         d = 2 + int(actor.actor_time)
         if actor.obs_normalization:
             norm = actor.obs_normalizer
-            mean, std, eps = norm._mean[0].detach().cpu().clone(), norm._std[0].detach().cpu().clone(), norm.eps
+            mean, std, eps = norm.mean.detach().cpu(), norm.std.detach().cpu(), norm.eps  # copies
         else:
             mean, std, eps = torch.zeros(d), torch.ones(d), 0.0
         self.register_buffer("in_mean", mean)
@@ -679,7 +684,7 @@ class RingCritic(MLPModel):
         main, rest = self._features(obs)
         norm = self.obs_normalizer
         if self.obs_normalization:
-            mean, std = norm._mean[0, :2], norm._std[0, :2]
+            mean, std = norm.mean[:2], norm.std[:2]
             k = rest.shape[-1] // 2
             rest = (rest - mean.repeat(k)) / (std.repeat(k) + norm.eps)
         h = self.mlp[0](norm(main)) + self.context(rest)

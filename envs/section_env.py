@@ -30,6 +30,7 @@ from tensordict import TensorDict
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
+from envs.frames import StepFrame
 from envs.mismatch import Draws, Mismatch
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from kernels import section
@@ -292,6 +293,21 @@ class SectionDeployEnv(DeploymentEpisodes):
         t = np.where(latched, self.t_latch.cpu().numpy().reshape(-1, 1), np.nan).astype(np.float64)
         v = np.where(latched, self.v_latch.cpu().numpy().reshape(-1, 1), np.nan).astype(np.float64)
         return latched, t, v, np.zeros(latched.shape, dtype=np.int32)
+
+    def step_frame(self, k: int, reward=None) -> StepFrame:
+        """The envs.frames.StepFrame of every env after control step k, arrays (envs,); the torque
+        applied over the step and the unscaled reward are zero at k = 0."""
+        phi, phidot = self.section_state()
+        n = self.num_envs
+        return StepFrame(
+            k,
+            k * self.dt,
+            phi[:, 0],
+            phidot[:, 0],
+            self.latched_i32.cpu().numpy() != 0,
+            reward=np.zeros(n) if reward is None else np.asarray(reward),
+            torque_nm=self.applied()[0][:, 0] if k else np.zeros(n),
+        )
 
     def actuator_work_j(self, phi_rad: np.ndarray, command: np.ndarray) -> np.ndarray:
         """Per env, the work of the three hinge torques over an episode, sum u (2 dphi + dpsi)

@@ -24,6 +24,7 @@ from train.cli import (
     check_distinct,
     check_output_dir,
     check_writable,
+    parse_env_ids,
     parse_float_list,
     run_main,
 )
@@ -107,8 +108,6 @@ def _body(argv):
     check_outputs(args)
     mcap_envs = [0]
     if args.mcap:
-        from train.mcap_log import parse_env_ids
-
         mcap_envs = parse_env_ids(
             args.mcap_envs,
             len(frictions),

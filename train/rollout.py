@@ -16,7 +16,7 @@ import argparse
 import math
 from pathlib import Path
 
-from train.cli import UsageError, check_device, check_distinct, check_writable, parse_float, run_main
+from train.cli import UsageError, check_device, check_distinct, check_writable, parse_env_ids, parse_float, run_main
 from train.schedule import MAX_SECTIONS
 from train.structures import get_structure
 
@@ -45,8 +45,6 @@ def check_args(args) -> None:
     check_device(args.device, need_torch=False)
     check_writable(args.out, "--out")
     if args.mcap:
-        from train.mcap_log import parse_env_ids
-
         check_writable(args.mcap, "--mcap")
         parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
     table = ("--tension-csv", args.tension_csv) if args.structure == "ring" else ("--torque-csv", args.torque_csv)

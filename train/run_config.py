@@ -128,7 +128,7 @@ def validate_args(args, sections: int = 1):
         if args.case not in CASE_NUMBERS:
             raise UsageError(f"unknown case {args.case} (known: 1-9)")
         case = load_case(args.case, paper_form=args.paper_form)
-    settings = load_train_settings(overrides=parse_overrides(args.set))  # unknown keys and bad values fail here
+    settings = load_train_settings(overrides=parse_overrides(args.set), case=case)  # unknown keys, bad values fail here
     check_run_values(args, case, settings, sections)
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")

@@ -120,7 +120,7 @@ class Trainer:
                 if getattr(args, "case_file", None)
                 else load_case(args.case, paper_form=args.paper_form)
             )
-            self.settings = load_train_settings(overrides=parse_overrides(args.set))
+            self.settings = load_train_settings(overrides=parse_overrides(args.set), case=self.case)
             # the run record keeps absolute paths: --resume works from any directory
             for flag in ("case_file", "init_from", "ring_control"):
                 if getattr(args, flag, None):

@@ -8,7 +8,7 @@ friction alike at every hinge). Per friction: every section's latch time and vel
 spread (max - min over the latched sections), the worst section (the fastest latch) and the
 ring's deployment time (the last latch). --plots writes phi_k(t) of every section and the
 per-section latch times and velocities (PNG); --mcap streams the evaluated rings of --policy
-(kernels.ring state after every control step, train.mcap_log.RingLogger); --ring-policy
+(kernels.ring state after every control step, train.mcap.logger.RingLogger); --ring-policy
 evaluates a second policy, normally the ring-trained one, beside the first and prints the
 change of the worst latch velocity and of the latch-time spread.
 
@@ -101,7 +101,8 @@ def evaluate_ring(
     capstan_mu=None,
 ) -> list:
     """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
-    run_episodes, whose on_step it passes on). hinge_friction_nms (R, N, 3), if given, is each
+    run_episodes: `on_step(frame)`, an envs.frames.StepFrame of the rings' kernels.ring
+    state, at t = 0 and after every control step). hinge_friction_nms (R, N, 3), if given, is each
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
     envs.ring_control), not the command T / T_max; capstan_mu: each ring's real mu_p (R,)
@@ -386,7 +387,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
         from envs.section_env import warp_device
-        from train.mcap_log import RingLogger
+        from train.mcap.logger import RingLogger
 
         logger = RingLogger(
             args.mcap,
@@ -412,7 +413,6 @@ def main_ring(args, frictions, mcap_envs) -> None:
         )
     with removed_on_error(args.mcap):
         try:
-            on_step = (lambda k, env, rew: logger.on_state(k, env.state, env.control, reward=rew)) if logger else None
             results = {
                 "policy": evaluate_ring(
                     controller(module, meta, kind, params),
@@ -421,7 +421,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
                     geometry,
                     params,
                     args.device,
-                    on_step=on_step,
+                    on_step=logger.on_step if logger else None,
                     **kw(meta),
                 )
             }

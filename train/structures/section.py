@@ -55,19 +55,6 @@ def record(d) -> dict:
     }
 
 
-def eval_logger_callback(logger):
-    """run_episodes' on_step(k, env, reward) as train.mcap_log.SectionLogger.on_eval_step takes it."""
-
-    def on_step(k, env, reward):
-        phi, phidot = (a[:, 0].astype(np.float64) for a in env.section_state())
-        n = phi.shape[0]
-        torque = env.applied()[0][:, 0].astype(np.float64) if k else np.zeros(n)
-        latched = env.latch_record()[0][:, 0]
-        logger.on_eval_step(k, k * env.dt, phi, phidot, torque, np.zeros(n) if reward is None else reward, latched)
-
-    return on_step
-
-
 # --- truss-train ----------------------------------------------------------------------------
 class SectionTraining(Training):
     """PPO on the section env with the paper's actor-critic."""
@@ -143,15 +130,16 @@ def rollout_section(
 ) -> dict:
     """Run one section open loop; one torque per control step [N m].
 
-    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
-    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
-    a logger that writes as it is called keeps everything up to an interruption.
+    `on_step(frame)` (an envs.frames.StepFrame, arrays over the one env, no reward) is called at
+    t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes: a logger that
+    writes as it is called keeps everything up to an interruption.
 
     Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
     (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
     """
     import warp as wp
 
+    from envs.frames import StepFrame
     from kernels import section
     from kernels.geometry import load_section
 
@@ -174,7 +162,7 @@ def rollout_section(
     phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
     dt = geometry.control_dt_s
     if on_step:
-        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
+        on_step(StepFrame(0, 0.0, phi[:1], phidot[:1], latched[:1], torque_nm=np.zeros(1)))
     for k in range(n):
         control.torque_nm.fill_(float(torque[k]))
         section.step(model, state, control)
@@ -183,12 +171,14 @@ def rollout_section(
         latched[k + 1] = bool(state.latched.numpy()[0])
         if on_step:
             on_step(
-                k + 1,
-                (k + 1) * dt,
-                phi[k + 1 : k + 2],
-                phidot[k + 1 : k + 2],
-                torque[k : k + 1],
-                latched[k + 1 : k + 2],
+                StepFrame(
+                    k + 1,
+                    (k + 1) * dt,
+                    phi[k + 1 : k + 2],
+                    phidot[k + 1 : k + 2],
+                    latched[k + 1 : k + 2],
+                    torque_nm=torque[k : k + 1],
+                )
             )
     done = bool(state.latched.numpy()[0])
     return {
@@ -363,7 +353,7 @@ class SectionStructure(Structure):
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
             from envs.section_env import warp_device
-            from train.mcap_log import SectionLogger
+            from train.mcap.logger import SectionLogger
 
             logger = SectionLogger(
                 args.mcap,
@@ -392,7 +382,7 @@ class SectionStructure(Structure):
                     case,
                     frictions,
                     device=args.device,
-                    on_step=eval_logger_callback(logger) if logger else None,
+                    on_step=logger.on_step if logger else None,
                 )
             finally:
                 if logger:
@@ -452,7 +442,7 @@ class SectionStructure(Structure):
         phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-            from train.mcap_log import SectionLogger
+            from train.mcap.logger import SectionLogger
 
             logger = SectionLogger(
                 args.mcap,
