@@ -5,7 +5,8 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   [phi_0, phidot_0, phi_1, phidot_1, ..] (2 N values; t_s appended if the case gives the actor
   time); "critic": the same pairs and t / episode_s.
 - action: the motor command a_m in [0, 1] per motor (RingParams.motors of them); the
-  motor tension is T_m = T_max clip(a_m, 0, 1) (kernels.ring). With `nominal_tension_n` (a
+  motor tension is T_m = T_max clip(a_m, 0, 1), which the env writes into the kernel's control
+  (kernels.ring.RingControl, in newtons). With `nominal_tension_n` (a
   whole-ring controller, envs.ring_control) the action is the log of the tension over a nominal
   one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s.
 - rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
@@ -228,7 +229,11 @@ class RingDeployEnv(DeploymentEpisodes):
         self.tension, self.step_count = t(s.tension_n), t(s.step_count)
         self.base_pos, self.base_vel = t(s.base_pos_m), t(s.base_vel_m_s)
         self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
-        self.command, self.friction = t(self.control.command), t(self.model.friction_nms)
+        self.motor_tension, self.friction = t(self.control.tension_n), t(self.model.friction_nms)
+        # the normalized command a of the last step, per motor (evaluation, logs, checkpoints)
+        self.command = torch.zeros_like(self.motor_tension)
+        # T_max in the kernel's scalar type: T = clip(a, 0, 1) T_max rounds as kernels.ring.tension_from_command
+        self._tension_max = torch.tensor(self.params.tension_max_n, dtype=self.command.dtype, device=self.device)
         self.cable_terms = t(self.model.cable_terms)
         self.capstan_mu = torch.as_tensor(self.model.capstan_mu, dtype=torch.float64, device=self.device)
         self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
@@ -339,6 +344,7 @@ class RingDeployEnv(DeploymentEpisodes):
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
+        torch.mul(self.command, self._tension_max, out=self.motor_tension)
         was_latched = self.hinge_mode == ring.MODE_LATCHED
         ring.ring_step(self.model, self.state, self.control)
         self.episode_length_buf += 1

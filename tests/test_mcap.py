@@ -441,7 +441,7 @@ def ring_log(tmp_path_factory, geometry):
     path = tmp_path_factory.mktemp("mcap") / "ring.mcap"
     model = ring.make_ring_model(geometry, params, 2, frictions, dtype=ring.wp.float64)
     state, control = ring.make_ring_state(model), ring.make_ring_control(model)
-    control.command.fill_(0.3)
+    control.tension_n.fill_(float(ring.tension_from_command(0.3, params.tension_max_n)))
     logger = RingLogger(path, geometry, params, [0, 1], frictions, {"command": "test"})
     states = []
     try:

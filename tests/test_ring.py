@@ -147,9 +147,8 @@ def rollout(p, commands, friction=0.001, dtype=wp.float64, phi0=None):
     rec = {k: [getattr(state, k).numpy()[0].copy()] for k in keys}
     for k in ("motor_work_j", "hinge_work_j", "friction_loss_j", "impact_loss_j"):
         rec[k] = [0.0]
-    np_dtype = wp.dtype_to_numpy(dtype)
     for cmd in np.asarray(commands, dtype=np.float64).reshape(len(commands), -1):
-        control.command.assign(cmd.astype(np_dtype).reshape(1, -1))
+        control.tension_n.assign(ring.tension_from_command(cmd, p.tension_max_n, dtype).reshape(1, -1))
         ring.ring_step(model, state, control)
         for k in keys:
             rec[k].append(getattr(state, k).numpy()[0].copy())
@@ -360,7 +359,7 @@ def test_no_multiplier_blow_up_at_full_deployment(dtype):
     p = params(sections=6, capstan_mu=0.0)
     model = ring.make_ring_model(G, p, 1, 0.001, dtype=dtype)
     state, control = ring.make_ring_state(model), ring.make_ring_control(model)
-    control.command.fill_(0.1)
+    control.tension_n.fill_(float(ring.tension_from_command(0.1, p.tension_max_n, dtype)))
     rng = np.random.default_rng(0)
     np_dtype = wp.dtype_to_numpy(dtype)
     for gap in 10.0 ** -np.arange(1, 11):
@@ -391,7 +390,7 @@ def test_batch_and_reset():
     commands = np.array([[0.05], [0.1], [0.0]])
     model = ring.make_ring_model(G, p, 3, friction, dtype=wp.float64)
     state, control = ring.make_ring_state(model, [0.2, 0.3, 0.4]), ring.make_ring_control(model)
-    control.command.assign(commands)
+    control.tension_n.assign(ring.tension_from_command(commands, p.tension_max_n))
     for _ in range(10):
         ring.ring_step(model, state, control)
     for i in range(3):
@@ -499,7 +498,7 @@ def test_cuda_graph_step_matches_cpu():
     for device in ("cpu", "cuda:0"):
         model = ring.make_ring_model(G, p, 64, friction, dtype=wp.float64, device=device)
         state, control = ring.make_ring_state(model), ring.make_ring_control(model)
-        control.command.fill_(0.3)
+        control.tension_n.fill_(float(ring.tension_from_command(0.3, p.tension_max_n)))
         if device == "cpu":
             for _ in range(40):
                 ring.ring_step(model, state, control)
@@ -586,7 +585,7 @@ def test_real_capstan_mu_per_ring():
     def run(mu, rings):
         model = ring.make_ring_model(G, p, rings, 0.001, dtype=wp.float64, capstan_mu=mu)
         state, control = ring.make_ring_state(model), ring.make_ring_control(model)
-        control.command.fill_(0.05)
+        control.tension_n.fill_(float(ring.tension_from_command(0.05, p.tension_max_n)))
         for _ in range(10):
             ring.ring_step(model, state, control)
         return state.phi_rad.numpy()
@@ -672,7 +671,7 @@ def run_until_latched(p, commands, friction, dtype, phi0=None):
     state, control = ring.make_ring_state(model, phi0), ring.make_ring_control(model)
     step_of = np.full(p.sections, -1)
     for s, cmd in enumerate(commands):
-        control.command.assign(np.asarray(cmd, dtype=wp.dtype_to_numpy(dtype)).reshape(1, -1))
+        control.tension_n.assign(ring.tension_from_command(cmd, p.tension_max_n, dtype).reshape(1, -1))
         ring.ring_step(model, state, control)
         mode = state.hinge_mode.numpy()[0]
         step_of[(mode == ring.MODE_LATCHED) & (step_of < 0)] = s

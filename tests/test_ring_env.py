@@ -79,7 +79,7 @@ def test_observations_actions_and_zero_copy_state():
     env.step(torch.tensor([[-0.5], [0.3], [7.0]]))
     np.testing.assert_allclose(env.command[:, 0].numpy(), [0.0, 0.3, 1.0], rtol=1e-6)
     assert env.phi.data_ptr() == wp.to_torch(env.state.phi_rad).data_ptr()
-    assert env.command.data_ptr() == wp.to_torch(env.control.command).data_ptr()
+    assert env.motor_tension.data_ptr() == wp.to_torch(env.control.tension_n).data_ptr()
     np.testing.assert_array_equal(env.phi.numpy(), env.state.phi_rad.numpy())
     obs = env.get_observations()
     np.testing.assert_array_equal(obs["policy"][:, 0::2].numpy(), env.phi.numpy())

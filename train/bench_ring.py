@@ -37,7 +37,7 @@ def bench_ring(
     state = ring.make_ring_state(model)
     control = ring.make_ring_control(model)
     command = rng.uniform(0.02, 0.08, (num_rings, params.num_motors))
-    control.command.assign(command.astype(wp.dtype_to_numpy(dtype)))
+    control.tension_n.assign(ring.tension_from_command(command, params.tension_max_n, dtype))
     mask = wp.ones(num_rings, dtype=wp.int32, device=device)
     phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
 

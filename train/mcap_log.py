@@ -391,14 +391,14 @@ def ring_latch_in_step(
     hinge_mode,
     base_pos_m,
     base_vel_m_s,
-    motor_command,
+    motor_tension_n,
     dtype: str = "float64",
     device: str = "cpu",
 ):
     """Latch times [s], velocities [rad/s] and groups (N,) of the sections of one ring that latch in
     control step k_end, re-run from the ring state at its start (phi, phidot, hinge_mode, vertical
-    0's position and velocity) under the step's motor command with kernels.ring; NaN / -1 where a
-    section does not latch in that step. friction_nms: (N, 3) per hinge."""
+    0's position and velocity) under the step's motor tensions [N] with kernels.ring; NaN / -1 where
+    a section does not latch in that step. friction_nms: (N, 3) per hinge."""
     import kernels  # noqa: F401  (quiet Warp)
     from kernels import ring
 
@@ -417,7 +417,7 @@ def ring_latch_in_step(
     state.base_vel_m_s.assign(row(base_vel_m_s))
     state.step_count.assign(np.array([int(k_end) - 1], dtype=np.int32))
     control = ring.make_ring_control(model)
-    control.command.assign(row(motor_command))
+    control.tension_n.assign(row(motor_tension_n))
     ring.ring_step(model, state, control)
     new = (state.hinge_mode.numpy()[0] == ring.MODE_LATCHED) & (mode[0] != ring.MODE_LATCHED)
     return (
@@ -790,7 +790,7 @@ class RingLogger(_Logger):
         n = params.sections
         f = np.asarray(params.friction_nms if frictions is None else frictions, dtype=np.float64)
         rings = num_envs if num_envs is not None else (f.shape[0] if f.ndim >= 1 else 1)
-        self.frictions = ring._friction_array(f, rings, n)  # (R, N, 3)
+        self.frictions = ring.friction_array(f, rings, n)  # (R, N, 3)
         _check_dtype(sim_dtype)
         self.sim_dtype, self.sim_device = sim_dtype, sim_device
         self._dt = geometry.control_dt_s
@@ -825,7 +825,7 @@ class RingLogger(_Logger):
         self._prev_mode = None
 
     def on_state(self, k, state, control, reward=None) -> None:
-        """Log a kernels.ring RingState after control step k (its RingControl: the step's command)."""
+        """Log a kernels.ring RingState after control step k (its RingControl: the step's motor tensions)."""
         self.on_step(
             k,
             k * self._dt,
@@ -833,7 +833,7 @@ class RingLogger(_Logger):
             state.phidot_rad_s.numpy(),
             state.hinge_mode.numpy(),
             state.tension_n.numpy(),
-            control.command.numpy() if k > 0 else np.zeros(control.command.shape),
+            control.tension_n.numpy() if k > 0 else np.zeros(control.tension_n.shape),
             state.base_pos_m.numpy(),
             state.base_vel_m_s.numpy(),
             state.t_latch_s.numpy(),
@@ -850,7 +850,7 @@ class RingLogger(_Logger):
         phidot_rad_s,
         hinge_mode,
         tension_n,
-        motor_command,
+        motor_tension_n,
         base_pos_m,
         base_vel_m_s,
         t_latch_s,
@@ -859,14 +859,15 @@ class RingLogger(_Logger):
         reward=None,
     ) -> None:
         """Log control step k ending at t_s; arrays over all rings: (R, N) per section, (R, motors)
-        command (of the step just done), (R, 2) vertical 0; the latch record as the RingState keeps it."""
+        motor tensions [N] (of the step just done), (R, 2) vertical 0; the latch record as the
+        RingState keeps it."""
         from kernels import ring
 
         sel = self._sel
         pick = lambda a, dt=np.float64: np.asarray(a, dtype=dt).reshape(-1, *np.shape(a)[1:])[sel]  # noqa: E731
         phi, phidot = pick(phi_rad), pick(phidot_rad_s)
         mode, tension = pick(hinge_mode, np.int32), pick(tension_n)
-        command = pick(motor_command)
+        motor_tension = pick(motor_tension_n)
         pos, vel = pick(base_pos_m).reshape(-1, 2), pick(base_vel_m_s).reshape(-1, 2)
         rew = None if reward is None else np.asarray(reward, dtype=np.float64).reshape(-1)[sel]
         latched = mode == ring.MODE_LATCHED
@@ -898,8 +899,8 @@ class RingLogger(_Logger):
                     hinge_mode=mode[j].tolist(),
                     latched=latched[j].tolist(),
                     sections_latched=int(latched[j].sum()),
-                    motor_command=command[j].tolist(),
-                    motor_tension_n=(np.clip(command[j], 0, 1) * t_max).tolist(),
+                    motor_command=(motor_tension[j] / t_max).tolist(),
+                    motor_tension_n=motor_tension[j].tolist(),
                     base_pos_m=pos[j].tolist(),
                     base_vel_m_s=vel[j].tolist(),
                 )

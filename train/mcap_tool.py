@@ -208,7 +208,7 @@ def recompute_latches(log: LogContents) -> list[dict]:
                     prev.hinge_mode,
                     prev.base_pos_m,
                     prev.base_vel_m_s,
-                    cur.motor_command,
+                    cur.motor_tension_n,
                     dtype,
                 )
             else:

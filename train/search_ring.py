@@ -225,9 +225,8 @@ class RingBatch:
         self.phi0 = wp.array(
             np.full((r, 1), geometry.phi0_rad, dtype=wp.dtype_to_numpy(dtype)), dtype=dtype, device=device
         )
-        self.np_dtype = wp.dtype_to_numpy(dtype)
         self.table = wp.zeros((space.steps, r, params.num_motors), dtype=dtype, device=device)
-        # one control per step: a view of the command table, filled once per generation
+        # one control per step: a view of the motor-tension table, filled once per generation
         self.controls = [ring.RingControl(self.table[s]) for s in range(space.steps)]
 
     def run(self, x) -> dict:
@@ -237,7 +236,8 @@ class RingBatch:
         if a.shape[0] != self.members:
             raise ValueError(f"expected {self.members} profiles, got {a.shape[0]}")
         per_ring = np.repeat(a, self.ensemble, axis=0)  # (R, steps, M)
-        self.table.assign(np.ascontiguousarray(per_ring.transpose(1, 0, 2), dtype=self.np_dtype))
+        tension = ring.tension_from_command(per_ring.transpose(1, 0, 2), self.params.tension_max_n, self.model.dtype)
+        self.table.assign(np.ascontiguousarray(tension))
         ring.ring_reset(self.model, self.state, self.mask, self.phi0)
         for control in self.controls:
             ring.ring_step(self.model, self.state, control)

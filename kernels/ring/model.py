@@ -1,0 +1,315 @@
+"""The ring's data and their launches, in Newton's manner (docs/model.md sections 2.6, 2.7, 2.18, 2.19).
+
+A `RingModel` (constants, per-ring friction and cable terms), a `RingState` (per-ring and
+per-section arrays), a `RingControl` (the motor tensions [N]); `ring_step` advances every ring by
+one control period (no allocation, no host sync: capturable in a CUDA graph), `ring_reset` puts
+masked rings back at rest, `ring_diagnostics` reads energies and forces for checks and plots.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from kernels.geometry import SectionGeometry
+from kernels.ring.funcs import make_funcs
+from kernels.ring.kernels import DIAGNOSTIC_NAMES, make_kernels
+from kernels.ring.layout import cable_layout, cable_terms_of, capstan_mu_array, pulley_radii, section_directions
+from kernels.ring.params import (
+    CLOSURE_CUT,
+    CUDA_BLOCK_DIM,
+    ENERGY_TOL,
+    EVENT_WINDOW,
+    LATCH_ZONE_RAD,
+    PIECE_TURN_RAD,
+    REFINE_STEP_RAD,
+    REFINE_ZONE_RAD,
+    RingParams,
+)
+
+
+@dataclass
+class RingModel:
+    """Constants of the ring and the per-ring, per-hinge data (top, diagonal, bottom): friction
+    [N m s] and cable arms [m] (the cable's real mu_p may differ per ring and from the design)."""
+
+    geometry: SectionGeometry
+    params: RingParams
+    friction_nms: wp.array  # (num_rings, N, 3)
+    dtype: type
+    device: str
+    kernel_params: object
+    cable_terms: wp.array = None  # (num_rings, N, 3), see layout.cable_terms_of
+    capstan_mu: np.ndarray = None  # (num_rings,): each ring's real mu_p
+
+    @property
+    def num_rings(self) -> int:
+        return self.friction_nms.shape[0]
+
+    @property
+    def num_sections(self) -> int:
+        return self.params.sections
+
+
+@dataclass
+class RingState:
+    """Per-ring state; per-section arrays are (num_rings, N).
+
+    hinge_mode: MODE_FREE (0) free, MODE_LATCHED (1) latched, MODE_STOPPED (2) at the fold stop.
+    t_latch_s is -1 until the hinge latches; latch_group is the section whose latch brought this
+    one (itself if alone, -1 if unlatched).
+    tension_n: cable tension arriving at the section (its top pulley) during the last step.
+    base_*: vertical 0's in-plane position and velocity. The work and loss accumulators count
+    from the last reset: motor, hinge torques, viscous friction, plastic impacts.
+    """
+
+    phi_rad: wp.array
+    phidot_rad_s: wp.array
+    hinge_mode: wp.array
+    t_latch_s: wp.array
+    phidot_latch_rad_s: wp.array
+    latch_group: wp.array
+    tension_n: wp.array
+    base_pos_m: wp.array
+    base_vel_m_s: wp.array
+    motor_work_j: wp.array
+    hinge_work_j: wp.array
+    friction_loss_j: wp.array
+    impact_loss_j: wp.array
+    step_count: wp.array
+
+    def arrays(self):
+        return [
+            self.phi_rad,
+            self.phidot_rad_s,
+            self.hinge_mode,
+            self.t_latch_s,
+            self.phidot_latch_rad_s,
+            self.latch_group,
+            self.tension_n,
+            self.base_pos_m,
+            self.base_vel_m_s,
+            self.motor_work_j,
+            self.hinge_work_j,
+            self.friction_loss_j,
+            self.impact_loss_j,
+            self.step_count,
+        ]
+
+
+@dataclass
+class RingControl:
+    """The tension of every motor [N], per ring and motor, shape (num_rings, motors), held over the
+    control step; the kernel takes it within [0, T_max] (a cable can only pull). An env's or a
+    controller's normalized command a becomes T = clip(a, 0, 1) T_max by `tension_from_command`."""
+
+    tension_n: wp.array
+
+
+def tension_from_command(command, tension_max_n: float, dtype=wp.float64) -> np.ndarray:
+    """The motor tensions T = clip(a, 0, 1) T_max [N] of normalized commands a (numpy, any shape),
+    rounded as the ring's control in `dtype` holds them: a in dtype, clipped, times T_max in dtype
+    (an env on torch does the same operations)."""
+    np_dtype = wp.dtype_to_numpy(dtype)
+    a = np.asarray(command, dtype=np.float64).astype(np_dtype)
+    return np.clip(a, np_dtype(0.0), np_dtype(1.0)) * np_dtype(tension_max_n)
+
+
+def friction_array(friction_nms, num_rings: int, n: int) -> np.ndarray:
+    """Per-hinge friction [N m s] (num_rings, N, 3) from a scalar, one value per ring (R,), per
+    section (R, N) or per hinge (R, N, 3) (checked: finite and >= 0)."""
+    f = np.asarray(friction_nms, dtype=np.float64)
+    if f.ndim == 1:  # one value per ring
+        f = f[:, None, None]
+    elif f.ndim == 2:  # one value per section, for all three hinges
+        f = f[:, :, None]
+    try:
+        f = np.broadcast_to(f, (num_rings, n, 3))
+    except ValueError:
+        raise ValueError(
+            f"friction_nms of shape {np.shape(friction_nms)} does not fit "
+            f"(rings, sections, hinges) = ({num_rings}, {n}, 3)"
+        ) from None
+    bad = ~np.isfinite(f) | (f < 0.0)
+    if bad.any():
+        raise ValueError(f"friction_nms must be finite and >= 0, got {f[bad][0]}")
+    return f
+
+
+def make_ring_model(
+    geometry: SectionGeometry,
+    params: RingParams,
+    num_rings: int,
+    friction_nms=None,
+    dtype=wp.float32,
+    device: str = "cpu",
+    capstan_mu=None,
+) -> RingModel:
+    """A model of `num_rings` rings.
+
+    friction_nms [N m s]: a scalar (default: the ring file's), one per ring (R,), one per section
+    (R, N) or one per hinge (R, N, 3) in cable order top, diagonal, bottom (friction_scatter_nms
+    draws it). capstan_mu: the real cable's mu_p, a scalar (default: the ring file's) or one per
+    ring (R,); the pulley radii (params.grading) stay those of the design.
+    """
+    if int(num_rings) < 1:
+        raise ValueError(f"num_rings must be >= 1, got {num_rings}")
+    if dtype not in (wp.float32, wp.float64):
+        raise ValueError(f"dtype must be wp.float32 or wp.float64, got {dtype!r}")
+    n = params.sections
+    friction = friction_array(params.friction_nms if friction_nms is None else friction_nms, num_rings, n)
+    funcs = make_funcs(dtype, n)
+    mu = capstan_mu_array(params.capstan_mu if capstan_mu is None else capstan_mu, int(num_rings))
+    radii = pulley_radii(params)
+    terms = cable_terms_of(radii, cable_layout(params, mu)[1])
+    e = section_directions(n)
+    g = geometry
+    p = funcs.Params()
+    p.a = g.horizontal_half_m
+    p.h = g.height_m
+    p.k_diag = g.diagonal_half_m**2 - g.height_m**2 / 4.0 - g.horizontal_half_m**2
+    p.m_h = g.horizontal_half_mass_kg
+    p.m_d = g.diagonal_half_mass_kg
+    p.m_body = g.vertical_mass_kg + 4.0 * g.horizontal_half_mass_kg + 2.0 * g.diagonal_half_mass_kg
+    p.phi_latch = g.phi_latch_rad
+    p.phi_min = params.phi_min_rad
+    p.dt_sub = g.control_dt_s / params.substeps
+    p.control_dt = g.control_dt_s
+    p.substeps = params.substeps
+    p.clamped = int(params.clamped)
+    p.latch_at = g.phi_latch_rad - LATCH_ZONE_RAD[dtype]
+    cut_w, floor_w, cut_g, floor_g = CLOSURE_CUT[dtype]
+    p.cut_w = cut_w
+    p.floor_w = floor_w * g.horizontal_half_m**2 / p.m_body
+    p.cut_g = cut_g
+    p.floor_g = floor_g * g.horizontal_half_m**2
+    p.event_window = EVENT_WINDOW[dtype] * p.dt_sub
+    p.refine_zone = REFINE_ZONE_RAD
+    p.refine_step = REFINE_STEP_RAD
+    p.piece_turn = PIECE_TURN_RAD
+    p.energy_tol = ENERGY_TOL[dtype]
+    p.tension_max = params.tension_max_n
+    p.per_motor = params.sections_per_motor
+    p.ex = funcs.vec(*e[:, 0])
+    p.ey = funcs.vec(*e[:, 1])
+    p.r_hb = funcs.vec(*(radii[:, 0] + radii[:, 2]))
+    p.r_d = funcs.vec(*radii[:, 1])
+    np_dtype = wp.dtype_to_numpy(dtype)
+    as_array = lambda a: wp.array(np.ascontiguousarray(a, dtype=np_dtype), dtype=dtype, device=device)  # noqa: E731
+    return RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)
+
+
+def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
+    phi0 = np.asarray(phi0_rad, dtype=np.float64)
+    bad = ~np.isfinite(phi0) | (phi0 < params.phi_min_rad) | (phi0 >= geometry.phi_latch_rad)
+    if bad.any():
+        raise ValueError(
+            f"phi0 must lie in [phi_min, phi_latch) = [{math.degrees(params.phi_min_rad):g}, "
+            f"{math.degrees(geometry.phi_latch_rad):g}) deg, got "
+            f"{math.degrees(phi0[bad].flat[0]):g} deg"
+        )
+
+
+def _phi0_array(model: RingModel, phi0_rad) -> wp.array:
+    """phi0 as a (R, 1) or (R, N) device array; the reset closes unequal angles."""
+    r, n = model.num_rings, model.num_sections
+    phi0 = np.asarray(model.geometry.phi0_rad if phi0_rad is None else phi0_rad, dtype=np.float64)
+    check_phi0(model.params, model.geometry, phi0)
+    if phi0.ndim == 0 or phi0.shape == (r,):
+        phi0 = np.broadcast_to(phi0.reshape(-1, 1), (r, 1))
+    elif phi0.shape != (r, n):
+        raise ValueError(f"phi0_rad must be a scalar, ({r},) or ({r}, {n}), got shape {phi0.shape}")
+    return wp.array(
+        np.ascontiguousarray(phi0, dtype=wp.dtype_to_numpy(model.dtype)), dtype=model.dtype, device=model.device
+    )
+
+
+def make_ring_state(model: RingModel, phi0_rad=None) -> RingState:
+    """Rings at rest at phi0 (scalar, per ring (R,), or per section (R, N); default the section
+    file's phi0), closed, vertical 0 where the regular ring centred on the axis has it."""
+    r, n, dtype, device = model.num_rings, model.num_sections, model.dtype, model.device
+    vec2 = make_funcs(dtype, n).vec2
+    z2 = lambda dt: wp.zeros((r, n), dtype=dt, device=device)  # noqa: E731
+    z1 = lambda dt: wp.zeros(r, dtype=dt, device=device)  # noqa: E731
+    state = RingState(
+        z2(dtype),
+        z2(dtype),
+        z2(wp.int32),
+        z2(dtype),
+        z2(dtype),
+        z2(wp.int32),
+        z2(dtype),
+        z1(vec2),
+        z1(vec2),
+        z1(dtype),
+        z1(dtype),
+        z1(dtype),
+        z1(dtype),
+        z1(wp.int32),
+    )
+    mask = wp.ones(r, dtype=wp.int32, device=device)
+    ring_reset(model, state, mask, _phi0_array(model, phi0_rad))
+    return state
+
+
+def make_ring_control(model: RingModel) -> RingControl:
+    """Every motor at zero tension."""
+    return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype, device=model.device))
+
+
+def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
+    """Advance every ring by one control period, in place (no allocation, no host sync)."""
+    kernel = make_kernels(model.dtype, model.num_sections).step
+    wp.launch(
+        kernel,
+        dim=model.num_rings,
+        inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.tension_n, *state.arrays()],
+        device=model.device,
+        block_dim=CUDA_BLOCK_DIM,
+    )
+
+
+def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.array) -> None:
+    """Put the rings where `mask` (int32, (R,)) is nonzero back at rest.
+
+    phi0_rad: device array (R, 1) (one angle per ring) or (R, N) (per section; the reset then
+    moves the angles to the nearest closed ring). Values are clamped into [phi_min, phi_latch].
+    """
+    kernel = make_kernels(model.dtype, model.num_sections).reset
+    if phi0_rad.ndim == 1:
+        phi0_rad = phi0_rad.reshape((phi0_rad.shape[0], 1))
+    wp.launch(
+        kernel, dim=model.num_rings, inputs=[model.kernel_params, mask, phi0_rad, *state.arrays()], device=model.device
+    )
+
+
+def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -> dict:
+    """Per ring, at the current state (numpy, for checks and plots): the DIAGNOSTIC_NAMES
+    scalars (kinetic energy, linear momentum, closure gap, base acceleration, the closure force
+    Lambda, the powers) and phiddot_rad_s2 (R, N)."""
+    kernel = make_kernels(model.dtype, model.num_sections).diagnostics
+    r, n = model.num_rings, model.num_sections
+    acc = wp.zeros((r, n), dtype=model.dtype, device=model.device)
+    out = wp.zeros((r, len(DIAGNOSTIC_NAMES)), dtype=model.dtype, device=model.device)
+    wp.launch(
+        kernel,
+        dim=r,
+        inputs=[
+            model.kernel_params,
+            model.friction_nms,
+            model.cable_terms,
+            control.tension_n,
+            state.phi_rad,
+            state.phidot_rad_s,
+            state.hinge_mode,
+            state.base_vel_m_s,
+            acc,
+            out,
+        ],
+        device=model.device,
+    )
+    vals = out.numpy().astype(np.float64)
+    result = {name: vals[:, j] for j, name in enumerate(DIAGNOSTIC_NAMES)}
+    result["phiddot_rad_s2"] = acc.numpy().astype(np.float64)
+    return result
