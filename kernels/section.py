@@ -21,17 +21,19 @@ In Newton's manner the data are plain: a `SectionModel` (constants, per-env fric
 masses), a `SectionState` (per-env phi, phidot, latch record), a `SectionControl` (per-env torque), and
 `step()` advances a state by one control period with `substeps` RK4 steps (section.toml: 1; a
 fast fold is split further). Every array is a Warp array: `wp.to_torch` views it with no copy.
-Everything runs in float32 or float64.
+Everything runs in float32 or float64; the kernels are built per scalar type (`make_kernels`).
+`section_rollout` runs one section open loop under a torque per control step (truss-rollout).
 """
 
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import warp as wp
 
-from kernels.geometry import SectionGeometry
+from kernels.geometry import SectionGeometry, load_section
 
 # Newton iterations that place the latch inside a substep; each halves the digits' error
 # of the previous (quadratic convergence from a linear-interpolation start).
@@ -54,9 +56,23 @@ MAX_TORQUE_U_MAX = 100.0
 _KERNEL_OPTIONS = {"enable_backward": False, "fast_math": True}
 
 
+# The most RK4 steps one substep is split into (a fast fold near straight).
+MAX_SPLIT = 256
+
+
+class SectionKernels(NamedTuple):
+    """The Warp struct and kernels of the section in one scalar type (see step, reset, inertia_terms
+    for their launches)."""
+
+    Params: type  # the shared constants (SectionModel.params)
+    step: object
+    reset: object
+    inertia: object
+
+
 @functools.cache
-def _build(dtype):
-    """Warp struct, functions and kernels of the section for one scalar type."""
+def make_kernels(dtype) -> SectionKernels:
+    """The Warp struct, functions and kernels of the section for one scalar type (cached)."""
 
     @wp.struct
     class Params:
@@ -135,6 +151,27 @@ def _build(dtype):
         )
 
     @wp.func
+    def split_of(x: dtype, v: dtype, p: Params) -> int:
+        """Into how many RK4 steps the substep from (x, v) is split: none turns the fold by more than
+        max_dphi, or fine_dphi where the substep may reach the latch zone (docs/model.md section 1.7)."""
+        max_dphi = p.max_dphi
+        if x + wp.abs(v) * p.dt_sub >= p.phi_latch - p.latch_zone:
+            max_dphi = p.fine_dphi
+        return wp.clamp(int(wp.ceil(wp.abs(v) * p.dt_sub / max_dphi)), 1, MAX_SPLIT)
+
+    @wp.func
+    def latch_in_step(x: dtype, v: dtype, xn: dtype, u: dtype, c: dtype, h: dtype, p: Params):
+        """The RK4 step of length h from (x, v) crosses phi_d (it ends at xn): the time tau into it
+        at which phi(tau) = phi_d, by Newton on the step length from a linear guess
+        (dphi/dtau = phidot(tau)), and the rate there (docs/model.md section 1.6)."""
+        tau = h * (p.phi_latch - x) / (xn - x)
+        for it in range(LATCH_NEWTON_ITERATIONS):
+            xt, vt = rk4(x, v, u, c, tau, p)
+            tau = wp.clamp(tau - (xt - p.phi_latch) / vt, dtype(0.0), h)
+        xt, vt = rk4(x, v, u, c, tau, p)
+        return tau, vt
+
+    @wp.func
     def env_params(
         p: Params,
         i: int,
@@ -172,6 +209,7 @@ def _build(dtype):
         step_count[i] = k + 1
         if latched[i] != 0:
             return
+        # env i's constants (its rod masses and diagonal hinge), torque and friction
         p = env_params(p_shared, i, m_0, m_1, m_2, dc_diag_nms)
         u = wp.max(torque_nm[i], dtype(0.0))  # a cable can only pull
         c = friction_nms[i]
@@ -182,21 +220,13 @@ def _build(dtype):
             # A fast substep is split so that no RK4 step turns the fold by more than max_dphi; near
             # straight the diagonal V's geometry changes over ~sqrt(k_diag)/a = 0.03 rad, so there
             # the steps are finer still. Slow deployments (the controlled ones) take one step.
-            max_dphi = p.max_dphi
-            if x + wp.abs(v) * p.dt_sub >= p.phi_latch - p.latch_zone:
-                max_dphi = p.fine_dphi
-            n_fine = wp.clamp(int(wp.ceil(wp.abs(v) * p.dt_sub / max_dphi)), 1, 256)
+            n_fine = split_of(x, v, p)
             h = p.dt_sub / dtype(n_fine)
             for j in range(n_fine):
                 xn, vn = rk4(x, v, u, c, h, p)
                 if xn >= p.phi_latch:
-                    # The crossing lies inside this step: Newton on the step length tau,
-                    # phi(tau) - phi_d = 0 with dphi/dtau = phidot(tau), from a linear guess.
-                    tau = h * (p.phi_latch - x) / (xn - x)
-                    for it in range(LATCH_NEWTON_ITERATIONS):
-                        xt, vt = rk4(x, v, u, c, tau, p)
-                        tau = wp.clamp(tau - (xt - p.phi_latch) / vt, dtype(0.0), h)
-                    xt, vt = rk4(x, v, u, c, tau, p)
+                    # the crossing lies inside this step: the latch, perfectly plastic, ends the motion
+                    tau, vt = latch_in_step(x, v, xn, u, c, h, p)
                     latched[i] = 1
                     t_latch_s[i] = t0 + dtype(s) * p.dt_sub + dtype(j) * h + tau
                     phidot_latch_rad_s[i] = vt
@@ -246,7 +276,7 @@ def _build(dtype):
         out[i, 1] = dm
         out[i, 2] = dpsi
 
-    return Params, step_kernel, reset_kernel, inertia_kernel
+    return SectionKernels(Params, step_kernel, reset_kernel, inertia_kernel)
 
 
 @dataclass
@@ -287,8 +317,7 @@ class SectionModel:
     def params(self):
         """The shared constants (the kernels take m_0, m_1, m_2 and dc_diag from `env_arrays`)."""
         g = self.geometry
-        Params = _build(self.dtype)[0]
-        p = Params()
+        p = make_kernels(self.dtype).Params()
         p.a = g.horizontal_half_m
         p.h = g.height_m
         p.k_diag = g.diagonal_half_m**2 - g.height_m**2 / 4.0 - g.horizontal_half_m**2
@@ -506,7 +535,7 @@ def check_phi0(phi0_rad) -> None:
 
 def step(model: SectionModel, state: SectionState, control: SectionControl) -> None:
     """Advance every env by one control period, in place (capturable in a CUDA graph)."""
-    kernel = _build(model.dtype)[1]
+    kernel = make_kernels(model.dtype).step
     wp.launch(
         kernel,
         dim=model.num_envs,
@@ -517,13 +546,13 @@ def step(model: SectionModel, state: SectionState, control: SectionControl) -> N
 
 def reset(model: SectionModel, state: SectionState, mask: wp.array, phi0_rad: wp.array) -> None:
     """Put the envs where `mask` (int32) is nonzero back at rest at `phi0_rad` (per env)."""
-    kernel = _build(model.dtype)[2]
+    kernel = make_kernels(model.dtype).reset
     wp.launch(kernel, dim=model.num_envs, inputs=[mask, phi0_rad, *state.arrays()], device=model.device)
 
 
 def inertia_terms(model: SectionModel, phi_rad, env: int = 0) -> np.ndarray:
     """[M, dM/dphi, dpsi/dphi] of env `env` at each angle of `phi_rad`, shape (n, 3) (for checks and plots)."""
-    kernel = _build(model.dtype)[3]
+    kernel = make_kernels(model.dtype).inertia
     phi = wp.array(
         np.asarray(phi_rad, dtype=wp.dtype_to_numpy(model.dtype)).ravel(), dtype=model.dtype, device=model.device
     )
@@ -532,6 +561,70 @@ def inertia_terms(model: SectionModel, phi_rad, env: int = 0) -> np.ndarray:
         kernel, dim=phi.shape[0], inputs=[model.params(), int(env), *model.env_arrays(), phi, out], device=model.device
     )
     return out.numpy()
+
+
+def section_rollout(
+    torque_nm_per_step,
+    friction_nms: float,
+    phi0_rad: float | None = None,
+    device: str = "cpu",
+    dtype=None,
+    geometry: SectionGeometry | None = None,
+    on_step=None,
+) -> dict:
+    """Run one section open loop; one torque per control step [N m] (`truss-rollout`).
+
+    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
+    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
+    a logger that writes as it is called keeps everything up to an interruption.
+
+    Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
+    (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
+    """
+    geometry = geometry or load_section()
+    torque = np.asarray(torque_nm_per_step, dtype=np.float64)
+    if torque.ndim != 1 or np.any(~np.isfinite(torque)) or np.any(torque < 0):
+        bad = torque[~np.isfinite(torque) | (torque < 0)]
+        raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
+    limit = max_torque_nm(geometry)
+    if np.any(torque > limit):
+        raise ValueError(
+            f"torque_nm must be <= {limit:g} N m ({MAX_TORQUE_U_MAX:g} u_max, where the "
+            f"integrator is accurate), got {torque[torque > limit][0]!r}"
+        )
+    model = make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
+    state = make_state(model, phi0_rad)
+    control = make_control(model)
+    n = torque.shape[0]
+    phi, phidot, latched = np.empty(n + 1), np.empty(n + 1), np.zeros(n + 1, dtype=bool)
+    phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
+    dt = geometry.control_dt_s
+    if on_step:
+        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
+    for k in range(n):
+        control.torque_nm.fill_(float(torque[k]))
+        step(model, state, control)
+        phi[k + 1] = state.phi_rad.numpy()[0]
+        phidot[k + 1] = state.phidot_rad_s.numpy()[0]
+        latched[k + 1] = bool(state.latched.numpy()[0])
+        if on_step:
+            on_step(
+                k + 1,
+                (k + 1) * dt,
+                phi[k + 1 : k + 2],
+                phidot[k + 1 : k + 2],
+                torque[k : k + 1],
+                latched[k + 1 : k + 2],
+            )
+    done = bool(state.latched.numpy()[0])
+    return {
+        "t_s": np.arange(n + 1) * geometry.control_dt_s,
+        "phi_rad": phi,
+        "phidot_rad_s": phidot,
+        "latched": latched,
+        "t_latch_s": float(state.t_latch_s.numpy()[0]) if done else None,
+        "phidot_latch_rad_s": float(state.phidot_latch_rad_s.numpy()[0]) if done else None,
+    }
 
 
 def psi_rad(geometry: SectionGeometry, phi_rad):

@@ -664,6 +664,30 @@ def test_friction_scatter_is_seeded_and_within_its_band():
         ring.friction_scatter_nms(0.001, 6, 1.5)
 
 
+def test_the_control_is_the_motor_tension_held_within_zero_and_t_max():
+    """RingControl holds newtons: a negative tension acts as none, one above T_max as T_max;
+    tension_from_command(a) is clip(a, 0, 1) T_max in the kernel's scalar type."""
+    p = params(sections=6)
+    for dtype in (wp.float32, wp.float64):
+        np_dtype = wp.dtype_to_numpy(dtype)
+        a = np.array([-0.5, 0.0, 0.3, 1.0, 7.0])
+        tension = ring.tension_from_command(a, p.tension_max_n, dtype)
+        assert tension.dtype == np_dtype
+        np.testing.assert_array_equal(tension, np.clip(a.astype(np_dtype), 0, 1) * np_dtype(p.tension_max_n))
+        model = ring.make_ring_model(G, p, 5, 0.001, dtype=dtype)
+        state, control = ring.make_ring_state(model), ring.make_ring_control(model)
+        t_max = p.tension_max_n
+        control.tension_n.assign(np.array([[-1.0], [0.0], [t_max], [3.0 * t_max], [0.4 * t_max]], dtype=np_dtype))
+        for _ in range(5):
+            ring.ring_step(model, state, control)
+        phi, tension_n = state.phi_rad.numpy(), state.tension_n.numpy()
+        np.testing.assert_array_equal(phi[0], phi[1])  # a cable can only pull
+        np.testing.assert_array_equal(tension_n[0], 0.0)
+        np.testing.assert_array_equal(phi[2], phi[3])  # the motor gives at most T_max
+        assert tension_n[3, 0] == np_dtype(t_max)
+        assert phi[1].max() < phi[4].max() < phi[2].max()
+
+
 # --- the latch record in float32 ---------------------------------------------------------------
 def run_until_latched(p, commands, friction, dtype, phi0=None):
     """Step until every hinge latches (or the commands end): (state, step of each latch)."""

@@ -88,6 +88,16 @@ def test_observations_actions_and_zero_copy_state():
     assert env.phi[2].max() > env.phi[1].max() > env.phi[0].max()  # the section at the motor opens
 
 
+def test_the_env_gives_the_kernel_the_motor_tension_rounded_as_the_kernel_did():
+    for dtype in (wp.float32, wp.float64):
+        env = RingDeployEnv(CASE, 3, params=dataclasses.replace(PARAMS, motors=2), dtype=dtype)
+        env.step(torch.tensor([[-0.5, 0.3], [0.1234567, 7.0], [1.0, 0.7]]))
+        expected = ring.tension_from_command(env.command.numpy(), PARAMS.tension_max_n, dtype)
+        assert env.motor_tension.dtype == env.command.dtype
+        np.testing.assert_array_equal(env.motor_tension.numpy(), expected)
+        np.testing.assert_array_equal(env.motor_tension[:, 1].numpy() > 0, True)
+
+
 def test_two_motor_layout_takes_two_commands():
     env = RingDeployEnv(CASE, 2, params=dataclasses.replace(PARAMS, motor_layout="two"))
     assert env.num_actions == 2 and env.get_observations()["policy"].shape == (2, 2 * N)

@@ -87,73 +87,11 @@ def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) 
     return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]
 
 
-def rollout_section(
-    torque_nm_per_step,
-    friction_nms: float,
-    phi0_rad: float | None = None,
-    device: str = "cpu",
-    dtype=None,
-    geometry=None,
-    on_step=None,
-) -> dict:
-    """Run one section open loop; one torque per control step [N m].
+def rollout_section(*args, **kwargs) -> dict:
+    """One section open loop: kernels.section.section_rollout (imported when first run)."""
+    from kernels.section import section_rollout
 
-    `on_step(k, t_s, phi_rad, phidot_rad_s, torque_nm, latched)` (arrays over the one env) is
-    called at t = 0 (k = 0, torque 0) and after every control step k = 1..n, as the run goes:
-    a logger that writes as it is called keeps everything up to an interruption.
-
-    Returns {t_s, phi_rad, phidot_rad_s, latched} with one entry per control step boundary
-    (len = steps + 1, from t = 0), and t_latch_s, phidot_latch_rad_s (None if it never latched).
-    """
-    import warp as wp
-
-    from kernels import section
-    from kernels.geometry import load_section
-
-    geometry = geometry or load_section()
-    torque = np.asarray(torque_nm_per_step, dtype=np.float64)
-    if torque.ndim != 1 or np.any(~np.isfinite(torque)) or np.any(torque < 0):
-        bad = torque[~np.isfinite(torque) | (torque < 0)]
-        raise ValueError(f"torque_nm must be finite and >= 0, got {bad[0] if bad.size else torque!r}")
-    limit = section.max_torque_nm(geometry)
-    if np.any(torque > limit):
-        raise ValueError(
-            f"torque_nm must be <= {limit:g} N m ({section.MAX_TORQUE_U_MAX:g} u_max, where the "
-            f"integrator is accurate), got {torque[torque > limit][0]!r}"
-        )
-    model = section.make_model(geometry, 1, friction_nms, dtype=dtype or wp.float64, device=device)
-    state = section.make_state(model, phi0_rad)
-    control = section.make_control(model)
-    n = torque.shape[0]
-    phi, phidot, latched = np.empty(n + 1), np.empty(n + 1), np.zeros(n + 1, dtype=bool)
-    phi[0], phidot[0] = state.phi_rad.numpy()[0], 0.0
-    dt = geometry.control_dt_s
-    if on_step:
-        on_step(0, 0.0, phi[:1], phidot[:1], np.zeros(1), latched[:1])
-    for k in range(n):
-        control.torque_nm.fill_(float(torque[k]))
-        section.step(model, state, control)
-        phi[k + 1] = state.phi_rad.numpy()[0]
-        phidot[k + 1] = state.phidot_rad_s.numpy()[0]
-        latched[k + 1] = bool(state.latched.numpy()[0])
-        if on_step:
-            on_step(
-                k + 1,
-                (k + 1) * dt,
-                phi[k + 1 : k + 2],
-                phidot[k + 1 : k + 2],
-                torque[k : k + 1],
-                latched[k + 1 : k + 2],
-            )
-    done = bool(state.latched.numpy()[0])
-    return {
-        "t_s": np.arange(n + 1) * geometry.control_dt_s,
-        "phi_rad": phi,
-        "phidot_rad_s": phidot,
-        "latched": latched,
-        "t_latch_s": float(state.t_latch_s.numpy()[0]) if done else None,
-        "phidot_latch_rad_s": float(state.phidot_latch_rad_s.numpy()[0]) if done else None,
-    }
+    return section_rollout(*args, **kwargs)
 
 
 def write_csv(path: Path, columns: dict) -> None:
