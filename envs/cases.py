@@ -11,10 +11,9 @@ overrides them). Every key is validated (kernels.configfile) before any work.
 from __future__ import annotations
 
 import copy
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import tomllib
 
 from envs.actor import OUTPUTS
 from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table

@@ -20,7 +20,7 @@ class StepFrame:
     """The state at the end of control step k (t_s = k dt), and what drove that step.
 
     Shapes: a section run (E,) per env; a ring run (R, N) per ring and section unless noted.
-    What was applied over the step (torque_nm, motor_command) is zero at k = 0.
+    What was applied over the step (torque_nm, motor_tension_n) is zero at k = 0.
     """
 
     k: int
@@ -31,7 +31,7 @@ class StepFrame:
     reward: np.ndarray | None = None  # unscaled, (E,) or (R,); None where there is none (open loop)
     torque_nm: np.ndarray | None = None  # the section: the hinge torque of the step [N m]
     # the ring only (None for a section)
-    motor_command: np.ndarray | None = None  # (R, motors): T / T_max of the step
+    motor_tension_n: np.ndarray | None = None  # (R, motors): each motor's tension over the step [N]
     hinge_mode: np.ndarray | None = None  # int: 0 free, 1 latched, 2 at the fold stop (kernels.ring)
     tension_n: np.ndarray | None = None  # the cable tension arriving at each section [N]
     base_pos_m: np.ndarray | None = None  # (R, 2): vertical 0's position
@@ -48,7 +48,7 @@ class StepFrame:
 
 def ring_frame(k: int, t_s: float, state, control, reward=None) -> StepFrame:
     """The frame of a kernels.ring RingState after control step k (its RingControl: the step's
-    command). Arrays are copies: the frame stays as it is while the simulation goes on."""
+    motor tensions). Arrays are copies: the frame stays as it is while the simulation goes on."""
     from kernels.ring import MODE_LATCHED
 
     mode = state.hinge_mode.numpy().copy()
@@ -59,7 +59,7 @@ def ring_frame(k: int, t_s: float, state, control, reward=None) -> StepFrame:
         phidot_rad_s=state.phidot_rad_s.numpy().copy(),
         latched=mode == MODE_LATCHED,
         reward=None if reward is None else np.asarray(reward),
-        motor_command=control.command.numpy().copy() if k > 0 else np.zeros(control.command.shape),
+        motor_tension_n=control.tension_n.numpy().copy() if k > 0 else np.zeros(control.tension_n.shape),
         hinge_mode=mode,
         tension_n=state.tension_n.numpy().copy(),
         base_pos_m=state.base_pos_m.numpy().copy(),

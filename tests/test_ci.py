@@ -35,3 +35,19 @@ def test_ci_checks_lint_and_format_with_the_pyproject_settings_before_the_tests(
     assert lines.index("ruff check .") < tested and lines.index("ruff format --check .") < tested
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert "line-length = 120" in pyproject and '"I"' in pyproject, "ruff: line length 120, import sorting"
+
+
+def test_the_install_takes_every_package_of_the_project():
+    """A subpackage left out of pyproject.toml's package list imports from a clone but not from an install."""
+    import tomllib
+
+    from setuptools import find_namespace_packages
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    installed = set(find_namespace_packages(str(ROOT), include=include))
+    on_disk = {
+        ".".join(p.parent.relative_to(ROOT).parts)
+        for top in ("kernels", "envs", "train")
+        for p in (ROOT / top).rglob("__init__.py")
+    }
+    assert on_disk <= installed, f"not installed: {sorted(on_disk - installed)}"

@@ -15,7 +15,7 @@ from train.structures.ring_eval import evaluate_ring
 from train.structures.section import rollout_section
 
 GEOMETRY = load_section()
-RING_FIELDS = ("motor_command", "hinge_mode", "tension_n", "base_pos_m", "base_vel_m_s", "t_latch_s")
+RING_FIELDS = ("motor_tension_n", "hinge_mode", "tension_n", "base_pos_m", "base_vel_m_s", "t_latch_s")
 
 
 def recorder():
@@ -37,7 +37,7 @@ def check_series(frames, steps: int, shape: tuple, ring: bool, reward: bool):
             assert np.shape(f.hinge_mode) == shape and np.shape(f.base_pos_m) == (shape[0], 2)
         else:
             assert np.shape(f.torque_nm) == shape and all(getattr(f, name) is None for name in RING_FIELDS)
-    actuation = "motor_command" if ring else "torque_nm"
+    actuation = "motor_tension_n" if ring else "torque_nm"
     assert not np.any(getattr(frames[0], actuation)), "nothing applied before t = 0"
 
 
@@ -77,4 +77,4 @@ def test_ring_rollout_calls_on_step_with_frames():
     result = rollout_ring(GEOMETRY, params, [0.0, 0.25], [0.3, 0.3], on_step=on_step)
     check_series(frames, 5, (1, 6), ring=True, reward=False)
     np.testing.assert_array_equal([f.phi_rad[0] for f in frames], result["phi_rad"])
-    np.testing.assert_array_equal([f.motor_command[0, 0] for f in frames[1:]], np.full(5, 0.3 / params.tension_max_n))
+    np.testing.assert_array_equal([f.motor_tension_n[0, 0] for f in frames[1:]], np.full(5, 0.3))

@@ -10,9 +10,9 @@ output paths (any mix of unwritable, clashing and input paths: refused before wo
 import contextlib
 import io
 import string
+import tomllib
 
 import pytest
-import tomllib
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

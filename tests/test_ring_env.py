@@ -80,13 +80,23 @@ def test_observations_actions_and_zero_copy_state():
     env.step(torch.tensor([[-0.5], [0.3], [7.0]]))
     np.testing.assert_allclose(env.command[:, 0].numpy(), [0.0, 0.3, 1.0], rtol=1e-6)
     assert env.phi.data_ptr() == wp.to_torch(env.state.phi_rad).data_ptr()
-    assert env.command.data_ptr() == wp.to_torch(env.control.command).data_ptr()
+    assert env.motor_tension.data_ptr() == wp.to_torch(env.control.tension_n).data_ptr()
     np.testing.assert_array_equal(env.phi.numpy(), env.state.phi_rad.numpy())
     obs = env.get_observations()
     np.testing.assert_array_equal(obs["policy"][:, 0::2].numpy(), env.phi.numpy())
     assert obs["critic"][0, -1] == pytest.approx(0.05 / 15.0)
     assert (env.phi[0] == env.phi[0, 0]).all(), "no tension: the ring stays regular"
     assert env.phi[2].max() > env.phi[1].max() > env.phi[0].max()  # the section at the motor opens
+
+
+def test_the_env_gives_the_kernel_the_motor_tension_rounded_as_the_kernel_did():
+    for dtype in (wp.float32, wp.float64):
+        env = RingDeployEnv(CASE, 3, params=dataclasses.replace(PARAMS, motors=2), dtype=dtype)
+        env.step(torch.tensor([[-0.5, 0.3], [0.1234567, 7.0], [1.0, 0.7]]))
+        expected = ring.tension_from_command(env.command.numpy(), PARAMS.tension_max_n, dtype)
+        assert env.motor_tension.dtype == env.command.dtype
+        np.testing.assert_array_equal(env.motor_tension.numpy(), expected)
+        np.testing.assert_array_equal(env.motor_tension[:, 1].numpy() > 0, True)
 
 
 def test_two_motor_layout_takes_two_commands():

@@ -7,9 +7,8 @@ import argparse
 import json
 import math
 import os
-from pathlib import Path
-
 import tomllib
+from pathlib import Path
 
 from train.checkpoints import load_checkpoint
 from train.cli import UsageError, check_device, parse_float_list

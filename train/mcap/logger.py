@@ -409,7 +409,7 @@ class RingLogger(LoggerBase):
 
     def on_step(self, frame) -> None:
         """Log a ring frame (envs.frames.StepFrame): arrays over all rings, (R, N) per section, (R, motors)
-        command (of the step just done), (R, 2) vertical 0; the latch record as the RingState keeps it."""
+        motor tensions [N] (of the step just done), (R, 2) vertical 0; the latch record as the RingState keeps it."""
         from kernels import ring
 
         sel = self._sel
@@ -417,7 +417,7 @@ class RingLogger(LoggerBase):
         k, t_s = int(frame.k), frame.t_s
         phi, phidot = pick(frame.phi_rad), pick(frame.phidot_rad_s)
         mode, tension = pick(frame.hinge_mode, np.int32), pick(frame.tension_n)
-        command = pick(frame.motor_command)
+        motor_tension = pick(frame.motor_tension_n)
         pos, vel = pick(frame.base_pos_m).reshape(-1, 2), pick(frame.base_vel_m_s).reshape(-1, 2)
         rew = None if frame.reward is None else np.asarray(frame.reward, dtype=np.float64).reshape(-1)[sel]
         latched = pick(frame.latched, bool)
@@ -450,8 +450,8 @@ class RingLogger(LoggerBase):
                     hinge_mode=mode[j].tolist(),
                     latched=latched[j].tolist(),
                     sections_latched=int(latched[j].sum()),
-                    motor_command=command[j].tolist(),
-                    motor_tension_n=(np.clip(command[j], 0, 1) * t_max).tolist(),
+                    motor_command=(motor_tension[j] / t_max).tolist(),
+                    motor_tension_n=motor_tension[j].tolist(),
                     base_pos_m=pos[j].tolist(),
                     base_vel_m_s=vel[j].tolist(),
                 )

@@ -66,14 +66,14 @@ def ring_latch_in_step(
     hinge_mode,
     base_pos_m,
     base_vel_m_s,
-    motor_command,
+    motor_tension_n,
     dtype: str = "float64",
     device: str = "cpu",
 ):
     """Latch times [s], velocities [rad/s] and groups (N,) of the sections of one ring that latch in
     control step k_end, re-run from the ring state at its start (phi, phidot, hinge_mode, vertical
-    0's position and velocity) under the step's motor command with kernels.ring; NaN / -1 where a
-    section does not latch in that step. friction_nms: (N, 3) per hinge."""
+    0's position and velocity) under the step's motor tensions [N] with kernels.ring; NaN / -1 where
+    a section does not latch in that step. friction_nms: (N, 3) per hinge."""
     import kernels  # noqa: F401  (quiet Warp)
     from kernels import ring
 
@@ -92,7 +92,7 @@ def ring_latch_in_step(
     state.base_vel_m_s.assign(row(base_vel_m_s))
     state.step_count.assign(np.array([int(k_end) - 1], dtype=np.int32))
     control = ring.make_ring_control(model)
-    control.command.assign(row(motor_command))
+    control.tension_n.assign(row(motor_tension_n))
     ring.ring_step(model, state, control)
     new = (state.hinge_mode.numpy()[0] == ring.MODE_LATCHED) & (mode[0] != ring.MODE_LATCHED)
     return (

@@ -1,4 +1,4 @@
-"""The ring (kernels/ring.py: N sections driven by cable motors) as a structure of the commands.
+"""The ring (kernels/ring/: N sections driven by cable motors) as a structure of the commands.
 
 - truss-train --structure ring: PPO on the full ring, normally fine-tuning a section policy.
   Every other flag is truss-train's. The env is envs.ring_env.RingDeployEnv (the case's cost per
@@ -402,7 +402,7 @@ def bench_ring(
     state = ring.make_ring_state(model)
     control = ring.make_ring_control(model)
     command = rng.uniform(0.02, 0.08, (num_rings, params.num_motors))
-    control.command.assign(command.astype(wp.dtype_to_numpy(dtype)))
+    control.tension_n.assign(ring.tension_from_command(command, params.tension_max_n, dtype))
     mask = wp.ones(num_rings, dtype=wp.int32, device=device)
     phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
 
