@@ -5,6 +5,7 @@ up front; a failed or stopped start leaves nothing; --init-from and --resume che
 import dataclasses
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -356,7 +357,7 @@ def init_from_files(finished, d):
     files["ring"] = (d / "ring.pt", "is a ring run's checkpoint")
     (d / "truncated.pt").write_bytes((finished / "model_best.pt").read_bytes()[:2000])
     files["truncated"] = (d / "truncated.pt", "cannot be read as a checkpoint")
-    (d / "random.pt").write_bytes(os.urandom(4096))
+    (d / "random.pt").write_bytes(random.Random(0).randbytes(4096))  # seeded: the same bytes every run
     files["random"] = (d / "random.pt", "cannot be read as a checkpoint")
     (d / "empty.pt").write_bytes(b"")
     files["empty"] = (d / "empty.pt", "is empty")
