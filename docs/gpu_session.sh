@@ -13,7 +13,7 @@ part=${1:-bench}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 
 if [ "$part" = bench ]; then
-  python3 -m pytest -q -p no:cacheprovider tests/test_section_cuda.py 2>&1 | tail -3
+  python3 -m pytest -q -p no:cacheprovider tests/physics/test_section_cuda.py 2>&1 | tail -3
   python3 -m train.bench --device cuda --repeats 7 --json "$OUT/bench_section.json" > "$OUT/bench_section.txt" 2>&1
   python3 -m train.bench --device cuda --structure training --sizes 4096,65536 --iterations 10 \
       --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
@@ -24,7 +24,7 @@ fi
 
 if [ "$part" = train ]; then
   mkdir -p runs
-  python3 -m pytest -q -p no:cacheprovider tests/test_section_cuda.py 2>&1 | tail -3
+  python3 -m pytest -q -p no:cacheprovider tests/physics/test_section_cuda.py 2>&1 | tail -3
   for n in 4096 65536; do
     python3 -m train.train --case 3 --num-envs $n --device cuda --iterations 300 --until-success \
         --quiet --out runs/gpu-case3-$n > "$OUT/case3_until_success_$n.txt" 2>&1

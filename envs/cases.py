@@ -18,6 +18,7 @@ from pathlib import Path
 from envs.actor import OUTPUTS
 from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
+from kernels.section import max_friction_nms
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
@@ -242,7 +243,6 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
 def friction_limit_nms() -> float:
     """The largest hinge friction [N m s] the section integrator holds for (assets/section.toml's substeps)."""
     from kernels.geometry import load_section
-    from kernels.section import max_friction_nms
 
     return float(max_friction_nms(load_section()))
 

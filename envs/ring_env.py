@@ -50,6 +50,7 @@ section policy commands, and fine-tuning may then use the spread.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -581,8 +582,6 @@ class RingPolicyExport(nn.Module):
 
     def __init__(self, actor: RingSectionActor):
         super().__init__()
-        import copy
-
         self.sections, self.actor_time = actor.sections, actor.actor_time
         self.u_max_nm, self.pulley_radius_m = actor.u_max_nm, actor.pulley_radius_m
         self.tension_max_n, self.phi_latch_rad = actor.tension_max_n, actor.phi_latch_rad

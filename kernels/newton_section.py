@@ -21,7 +21,7 @@ section opens: the top V's middle hinge reads phi - phi0.
 The latch is the middle hinges' upper joint limit (phi = phi_d, psi = psi(phi_d)), enforced by
 Steel's unilateral limit rows: the hinge stops dead, as the reduced model's plastic latch.
 Steel integrates in float32 with symplectic Euler, first order: its phi leads the reduced
-model's by about dt/2 * phidot (3e-4 to 9e-4 rad at dt = 5e-4 s on tests/test_section_newton.py's
+model's by about dt/2 * phidot (3e-4 to 9e-4 rad at dt = 5e-4 s on tests/physics/test_section_newton.py's
 schedule), its latch time agrees to about 1 ms and the loops stay closed to 2e-6 m.
 
 `add_section_rods` places the same six V rods between any two vertical bodies, in any frame;

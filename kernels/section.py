@@ -52,7 +52,7 @@ MAX_TORQUE_U_MAX = 100.0
 
 
 # fast_math (CUDA only) turns sin, cos, sqrt and division into the hardware approximations;
-# tests/test_section_cuda.py checks the float32 trajectories against float64 on the CPU.
+# tests/physics/test_section_cuda.py checks the float32 trajectories against float64 on the CPU.
 _KERNEL_OPTIONS = {"enable_backward": False, "fast_math": True}
 
 

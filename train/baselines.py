@@ -23,11 +23,15 @@ before the episode (envs.evaluate.evaluate_draws). Three baselines and the learn
 
 writes the optimized open-loop schedule (`t_s,torque_nm`, the format of `truss-rollout
 --torque-csv`); `truss-eval --baseline open-loop` reads it.
+
+Warp, the kernels and the envs (torch) are imported where used, so that a bad flag is refused
+before they load.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -353,8 +357,6 @@ def _body(argv):
     if args.command == "sweep":
         results = lowest_latch_velocity(g, maxiter=args.maxiter)
         if args.json:
-            import json
-
             with atomic_write(args.json) as f:
                 json.dump([{k: v for k, v in r.items() if k != "torque_nm"} for r in results], f, indent=1)
         return

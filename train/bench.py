@@ -8,6 +8,9 @@ Both implementations integrate the same equations with the same RK4 substeps; ea
 synchronized before the clock is read, and the median of `repeats` is reported. The torque is
 light (5% of u_max) so that no env latches inside the timed window: a latched env does no work
 and would inflate the figure. The table is printed last.
+
+torch, rsl-rl, Warp and the envs are imported where used: the flags are checked, and a bad
+one refused, before they load.
 """
 
 from __future__ import annotations

@@ -1,5 +1,9 @@
 """What every command shares: one-line errors instead of tracebacks, checks of devices, numbers and
-output paths before any work, atomic output files with the user's normal permissions."""
+output paths before any work, atomic output files with the user's normal permissions.
+
+check_device imports Warp and torch only when a device must be probed: every other helper
+here runs without them.
+"""
 
 from __future__ import annotations
 

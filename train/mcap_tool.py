@@ -8,6 +8,9 @@ series alone: the control step in which `latched` turns true is re-run from the 
 its start (kernels.section / kernels.ring, the dtype recorded in the file), which gives the
 simulator's own latch inside the step. The /latch event messages are not used. A run logged on
 CUDA is re-run on the CPU here: its figures agree to float32 rounding, not bit for bit.
+
+The mcap reader and the kernels are imported where used: --help and bad arguments answer
+without them.
 """
 
 from __future__ import annotations

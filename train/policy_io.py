@@ -1,5 +1,8 @@
 """Exported policies: policy.json beside a policy file, the policy module (torch.export .pt2 or
-TorchScript), and the checks that refuse a file that does not fit before any simulation."""
+TorchScript), and the checks that refuse a file that does not fit before any simulation.
+
+torch (train.export) is imported when a policy is loaded, after the flags were checked.
+"""
 
 from __future__ import annotations
 

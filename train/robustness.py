@@ -9,6 +9,8 @@ is N seeded draws, one env each, one episode. Reported per axis: the success rat
 10 +- 0.5 s at no more than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at
 0.05 rad/s, the robust recipe's target), the draws that never latch, the worst latch time (the
 farthest from 10 s) and the worst latch velocity, and what the worst draw drew.
+
+The envs (torch) and the baselines are imported where used, after the flags were checked.
 """
 
 from __future__ import annotations

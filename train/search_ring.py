@@ -39,6 +39,9 @@ Outputs, written when the search ends or on Ctrl-C (the best profile so far):
 --shortest-deadline LO,HI bisects t_d in [LO, HI] to --deadline-tol-s, running the search at
 each t_d (episode t_d + 5 s), for the shortest t_d whose best profile succeeds; the outputs then
 hold the best profile at that t_d (or at HI if none succeeds) and the JSON every t_d tried.
+
+Warp, the kernels and matplotlib are imported where used: the flags are checked, and a bad
+one refused, before they load.
 """
 
 from __future__ import annotations

@@ -34,6 +34,9 @@ every `flush_interval_s` of wall time: a run killed outright leaves a file whose
 linear reader (mcap's NonSeekingReader) still reads, only the summary section is missing. SIGINT
 during a write is held until the write is done, so an interrupted run closes (`close()` in a
 finally) a complete file with everything logged up to the interruption.
+
+The mcap writer and protobuf are imported when a logger opens, the kernels when it opens or
+logs a step: a command that logs nothing never loads them.
 """
 
 from __future__ import annotations

@@ -4,6 +4,8 @@ A state message carries the whole state the simulator steps from, so re-running 
 with the project's kernel (kernels.section, kernels.ring) gives the simulator's own sub-step
 latch time and velocity: exact on the same device and dtype. `truss-mcap summary` does so from
 two consecutive state messages; so do SectionLogger's latch events.
+
+Warp and the kernels are imported when a latch is re-run.
 """
 
 from __future__ import annotations

@@ -4,6 +4,9 @@ step), foxglove message bytes for the scene and the frame transforms, and the fi
 
 The bulk of a scene (one CylinderPrimitive per rod, one Point3 per rod end) is written from
 fixed-layout record templates filled by numpy, with no per-field Python.
+
+protobuf and the foxglove schemas are imported when a message is first built, so that a
+command that logs nothing never loads them.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import importlib
 import struct
 import sys
+from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
@@ -319,8 +323,6 @@ def frame_transforms(t_s: float, frame_ids, offsets_m) -> bytes:
 
 
 def package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {"python": sys.version.split()[0]}
     for name in _VERSIONED:
         try:

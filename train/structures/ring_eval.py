@@ -38,6 +38,9 @@ policy.json, of one of two kinds:
   (0.2 N at the motor, about 0.6 N at the far end of 24 sections), well inside T_max.
   envs.ring_env.RingSectionActor applies the same map, so a ring actor initialized from a
   section checkpoint commands exactly this before fine-tuning.
+
+The envs, torch, the kernels and matplotlib are imported where used (train/structures/base.py
+says why).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from train.cli import UsageError
 from train.structures import STRUCTURES, get_structure
 from train.structures.base import Structure
 
-TRAIN = Path(__file__).resolve().parent.parent / "train"
+TRAIN = Path(__file__).resolve().parents[2] / "train"
 COMMANDS = ("train", "evaluate", "rollout", "bench", "search_ring", "mcap_tool", "baselines")
 
 

@@ -21,7 +21,7 @@ from train import train as truss_train
 from train.rundir import RunDir
 from train.trainer import Trainer
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "3"]
 CASE3 = (ROOT / "assets" / "cases" / "case3.toml").read_text()
 

@@ -24,7 +24,7 @@ from envs.ring_env import RingDeployEnv
 from kernels import ring
 from kernels.configfile import ConfigError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DESIGNS = sorted(RING_CONTROL_DIR.glob("*.toml"))
 
 

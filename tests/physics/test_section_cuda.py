@@ -1,6 +1,6 @@
 """The section kernel on a CUDA device (fast math, float32) against float64 on the CPU.
 
-Skipped where no CUDA device exists (CI); run on a GPU machine with `pytest tests/test_section_cuda.py`.
+Skipped where no CUDA device exists (CI); run on a GPU machine with `pytest tests/physics/test_section_cuda.py`.
 """
 
 import math

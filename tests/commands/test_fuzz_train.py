@@ -26,7 +26,7 @@ from train.trainer import Trainer
 
 FEW = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "1"]
-CASE3 = open(truss_train.Path(__file__).resolve().parent.parent / "assets" / "cases" / "case3.toml").read()
+CASE3 = open(truss_train.Path(__file__).resolve().parents[2] / "assets" / "cases" / "case3.toml").read()
 
 
 def run_cli(argv):

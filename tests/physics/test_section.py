@@ -248,3 +248,39 @@ def test_bad_initial_angle_is_refused(deg):
     model = section.make_model(G, 1, 0.001)
     with pytest.raises(ValueError, match="phi0"):
         section.make_state(model, math.radians(deg))
+
+
+# --- where the integrator's input bounds come from (docs/integrator-bounds.md) -----------------
+def test_the_torque_bound_is_where_rk4_still_matches_solve_ivp():
+    """At MAX_TORQUE_U_MAX u_max from rest (the one RK4 step that is not split) the latch is within
+    2e-5 s and 2e-4 of solve_ivp's; ten times that is milliseconds off (why the bound is there)."""
+    for factor, close in ((section.MAX_TORQUE_U_MAX, True), (10 * section.MAX_TORQUE_U_MAX, False)):
+        torque = np.full(20, factor * G.u_max_nm)
+        _, ref = reference_rollout(torque, 0.001, G.phi0_rad)
+        _, got = kernel_rollout(torque, 0.001, G.phi0_rad, wp.float64)
+        dt, dv = abs(got[0] - ref[0]), abs(got[1] - ref[1]) / ref[1]
+        assert (dt < 2e-5 and dv < 2e-4) == close, (factor, dt, dv)
+    assert section.max_torque_nm(G) == pytest.approx(0.2)
+
+
+def coast_near_straight(friction_nms):
+    """|phidot| over 3 s of a hinge let go at 0.01 rad short of straight, 1 mrad/s, no torque."""
+    model = section.make_model(G, 1, 0.0, dtype=wp.float64)
+    model.friction_nms.fill_(friction_nms)  # past make_model's check, to see what the bound keeps out
+    state, control = section.make_state(model, math.pi - 0.01), section.make_control(model)
+    state.phidot_rad_s.fill_(1e-3)
+    speeds = []
+    for _ in range(60):
+        section.step(model, state, control)
+        speeds.append(abs(state.phidot_rad_s.numpy()[0]))
+    return np.array(speeds)
+
+
+def test_the_friction_bound_is_where_the_hinge_rk4_step_is_stable():
+    limit = section.max_friction_nms(G)
+    assert 0.005 < limit < 0.0062  # RK4's 2.785 on the fastest friction rate (near straight), 90 %
+    assert np.all(np.diff(coast_near_straight(limit)) <= 0), "friction only slows a coasting hinge"
+    assert coast_near_straight(1.3 * limit).max() > 1e-3, "past the bound the step amplifies it"
+    assert section.max_friction_nms(G, substeps=4) == pytest.approx(4 * limit)
+    with pytest.raises(ValueError, match=r"friction_nms must be <= 0.0056"):
+        section.make_model(G, 1, 1e308)

@@ -25,7 +25,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from train import evaluate as truss_eval
 from train import mcap_tool, rollout
 
-NODE_DIR = Path(__file__).resolve().parent / "node"
+NODE_DIR = Path(__file__).resolve().parents[1] / "node"
 SCRIPT = NODE_DIR / "read_mcap.mjs"
 MODULES = NODE_DIR / "node_modules"
 STAMP = MODULES / ".truss-lock-sha256"  # the lockfile the folder was installed from

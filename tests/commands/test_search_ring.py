@@ -19,7 +19,7 @@ import pytest
 from train import rollout, search_ring
 from train.schedule import read_schedule
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SMALL = ["--sections", "6", "--knots", "6", "--popsize", "6", "--ensemble", "2", "--print-every", "1"]
 
 

@@ -31,7 +31,7 @@ from train.mcap.logger import SECTION_SPACING_M, RingLogger, SectionLogger
 from train.policy_io import file_sha256
 from train.structures import section as section_mod
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 FRICTIONS = [0.0005, 0.001, 0.0015]
 COMMAND = 0.12  # a constant policy: latches at 7.3 s and 12.2 s at the two lower frictions, not at the third
 
