@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 
 SECTION_FILE = ASSETS_DIR / "section.toml"
@@ -99,3 +101,11 @@ def load_section(path: str | Path = SECTION_FILE) -> SectionGeometry:
         substeps=m["substeps"],
         u_max_nm=m["u_max_nm"],
     )
+
+
+# a table of (time, value) rows held from each row's time to the next, on the control grid
+def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) -> np.ndarray:
+    """The value in force at the start of every control step from t = 0 to the last time."""
+    n_steps = int(math.floor(times[-1] / control_dt_s + 1e-9))
+    starts = np.arange(n_steps) * control_dt_s
+    return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from kernels.configfile import ConfigError
+from kernels.geometry import sample_per_step  # noqa: F401  (the tables' per-step lookup, used with them)
 from train.cli import UsageError, atomic_write, parse_float, read_csv_rows
 
 MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)
@@ -61,13 +62,6 @@ def read_schedule(
             f"{path}: the last row ends the rollout and must be at {columns[0]} <= {MAX_ROLLOUT_S:g}, got {times[-1]!r}"
         )
     return np.asarray(times), np.asarray(values)
-
-
-def sample_per_step(times: np.ndarray, values: np.ndarray, control_dt_s: float) -> np.ndarray:
-    """The value in force at the start of every control step from t = 0 to the last time."""
-    n_steps = int(math.floor(times[-1] / control_dt_s + 1e-9))
-    starts = np.arange(n_steps) * control_dt_s
-    return values[np.searchsorted(times, starts + 1e-12, side="right") - 1]
 
 
 def write_csv(path: Path, columns: dict) -> None:

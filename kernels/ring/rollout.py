@@ -1,12 +1,10 @@
 """One ring open loop under a motor-tension schedule (docs/model.md section 2.19), as
 `truss-rollout --structure ring` runs it."""
 
-import math
-
 import numpy as np
 import warp as wp
 
-from kernels.geometry import SectionGeometry
+from kernels.geometry import SectionGeometry, sample_per_step
 from kernels.ring.model import make_ring_control, make_ring_model, make_ring_state, ring_step, tension_from_command
 from kernels.ring.params import MODE_LATCHED, RingParams
 
@@ -35,9 +33,7 @@ def tension_per_step(times_s, tension_n, control_dt_s: float, tension_max_n: flo
             f"tension_n must lie in [0, {tension_max_n:g}] N (a cable can only pull, "
             f"up to T_max), got {float(tens[bad][0])!r}"
         )
-    n_steps = int(math.floor(t[-1] / control_dt_s + 1e-9))
-    starts = np.arange(n_steps) * control_dt_s
-    return tens[np.searchsorted(t, starts + 1e-12, side="right") - 1]
+    return sample_per_step(t, tens, control_dt_s)
 
 
 def ring_rollout(
