@@ -1,7 +1,7 @@
 """truss-bench: env-steps/s of the batched section kernel beside plain torch, and of the ring.
 
     truss-bench [--device cuda] [--sizes 4096,65536,1048576,16777216] [--steps 50] [--repeats 5]
-    truss-bench --structure ring [--device cuda] [--sizes 4096,65536] [--sections 24]
+    truss-bench --structure ring [--device cuda] [--sizes 4096,65536] [--sections 24] [--deployment]
 
 Both implementations integrate the same equations with the same RK4 substeps; each timing runs
 `steps` control steps from a fresh state (one CUDA graph of them on cuda, after a warm-up), is
@@ -110,6 +110,11 @@ def _parse(argv):
     p.add_argument("--steps", default=None, help="control steps per timing (default 50 on cuda, 10 on cpu)")
     p.add_argument("--repeats", default="5")
     p.add_argument("--no-torch", action="store_true", help="skip the torch baseline")
+    p.add_argument(
+        "--deployment",
+        action="store_true",
+        help="ring: also time whole deployments (an episode from the fold at 0.3 N per motor, latches included)",
+    )
     p.add_argument("--json", default=None, help="also write the results here")
     return p.parse_args(argv)
 
@@ -138,6 +143,8 @@ def _body(argv):
             f"--sizes {max(sizes)} rings of {args.sections} sections exceed {MAX_ENVS} sections "
             f"(the state one GPU is asked to hold here)"
         )
+    if args.deployment and args.structure != "ring":
+        raise UsageError(f"--deployment times the ring only, not --structure {args.structure}")
     if args.json:
         check_writable(args.json, "--json")
     rows = []

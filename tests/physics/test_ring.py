@@ -489,6 +489,20 @@ def test_bench_ring_reports_a_rate():
     assert rate > 0.0
 
 
+def test_bench_of_whole_deployments_times_rings_that_deploy(capsys):
+    """--deployment times the episode the bench's light window leaves out: every ring latches."""
+    from train import bench
+    from train.structures.ring import bench_ring_deployment
+
+    rate, last_latch_s = bench_ring_deployment(4, 6, "cpu", repeats=1)
+    assert rate > 0.0 and 0.0 < last_latch_s < 15.0
+    argv = ["--structure", "ring", "--sizes", "2", "--sections", "6", "--steps", "2", "--repeats", "1", "--deployment"]
+    assert bench.main(argv) == 0
+    header, row = capsys.readouterr().out.strip().splitlines()[-2:]
+    assert "whole deployment" in header and "last latch s" in header
+    assert len(row.split()) == 5 and 0.0 < float(row.split()[-1]) < 15.0
+
+
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
 def test_cuda_graph_step_matches_cpu():
     p = params(sections=24)

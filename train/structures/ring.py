@@ -29,6 +29,9 @@
   read; the median of `repeats` timings is reported as num_rings * sections * steps / s. The
   rings start at phi0 with random per-hinge friction and a light, ring-dependent command (no
   hinge latches inside the window: a latched hinge skips work and would inflate the figure).
+  With --deployment also whole deployments (bench_ring_deployment): one episode of every ring
+  from the fold at 0.3 N per motor, latches included, where the steps around the last latches
+  cost the most (docs/benchmarks.md); section-steps/s over the episode's steps.
 
 The envs, torch and the kernels are imported where used (train/structures/base.py says why).
 """
@@ -430,6 +433,59 @@ def bench_ring(
     return num_rings * sections * steps / statistics.median(times[1:])
 
 
+def bench_ring_deployment(
+    num_rings: int, sections: int, device: str = "cpu", dtype=None, repeats: int = 3, tension_n: float = 0.3
+) -> tuple[float, float]:
+    """Section-steps per second over whole deployments: one episode (geometry.episode_steps control
+    steps) of `num_rings` rings of `sections` from the fold, friction as bench_ring's, every motor
+    at tension_n [N]; median of `repeats` (one CUDA graph of the episode on cuda). Also the
+    median over rings of the last latch [s] (NaN where a ring has not deployed)."""
+    import warp as wp
+
+    from kernels import ring
+    from kernels.geometry import load_section
+
+    dtype = dtype or wp.float32
+    geometry = load_section()
+    params = dataclasses.replace(ring.load_ring(), sections=sections)
+    friction = np.random.default_rng(0).uniform(0.0005, 0.0015, (num_rings, sections, 3))
+    model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
+    state = ring.make_ring_state(model)
+    control = ring.make_ring_control(model)
+    control.tension_n.fill_(tension_n)
+    mask = wp.ones(num_rings, dtype=wp.int32, device=device)
+    phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
+    steps = geometry.episode_steps
+
+    def episode():
+        for _ in range(steps):
+            ring.ring_step(model, state, control)
+
+    ring.ring_reset(model, state, mask, phi0)
+    graph = None
+    if wp.get_device(device).is_cuda:
+        with wp.ScopedCapture(device=device) as capture:
+            episode()
+        graph = capture.graph
+    else:
+        for _ in range(2):  # compile and load
+            ring.ring_step(model, state, control)
+    times = []
+    for _ in range(repeats):
+        ring.ring_reset(model, state, mask, phi0)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            episode()
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    latched = state.hinge_mode.numpy() == ring.MODE_LATCHED
+    last = np.where(latched.all(axis=1), state.t_latch_s.numpy().max(axis=1), np.nan)
+    return num_rings * sections * steps / statistics.median(times), float(np.median(last))
+
+
 # --- the structure --------------------------------------------------------------------------
 class RingStructure(Structure):
     name = "ring"
@@ -543,12 +599,22 @@ class RingStructure(Structure):
 
     def bench(self, args, sizes, device: str, steps: int) -> tuple[list[dict], list[str]]:
         rows = []
+        deployment = getattr(args, "deployment", False)
         for n in sizes or [4096, 65536]:
             rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
-            rows.append({"rings": n, "sections": args.sections, "section_steps_per_s": rate})
+            row = {"rings": n, "sections": args.sections, "section_steps_per_s": rate}
+            if deployment:
+                whole, last = bench_ring_deployment(n, args.sections, device, repeats=args.repeats)
+                row |= {"deployment_section_steps_per_s": whole, "deployment_last_latch_s": last}
+            rows.append(row)
             print(f"  {n} rings done", flush=True)
-        lines = [f"{'rings':>10} {'sections':>9} {'section-steps/s':>16}"]
-        lines += [f"{r['rings']:>10} {r['sections']:>9} {r['section_steps_per_s']:>16.3e}" for r in rows]
+        head = f"{'rings':>10} {'sections':>9} {'section-steps/s':>16}"
+        lines = [head + (f" {'whole deployment':>17} {'last latch s':>13}" if deployment else "")]
+        for r in rows:
+            line = f"{r['rings']:>10} {r['sections']:>9} {r['section_steps_per_s']:>16.3e}"
+            if deployment:
+                line += f" {r['deployment_section_steps_per_s']:>17.3e} {r['deployment_last_latch_s']:>13.2f}"
+            lines.append(line)
         return rows, lines
 
 
