@@ -8,6 +8,7 @@ started, per env -- to the env's action [envs, actions]: a section's normalized 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -144,8 +145,13 @@ def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float
 def evaluate(
     controller, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
 ) -> list[Deployment]:
-    """One deterministic section episode per friction (run_episodes)."""
+    """One deterministic section episode per friction (run_episodes), on the case's structure: its
+    [mismatch] table applies (drawn from the env's fixed seed, noise included), except a friction
+    range: each env runs at the friction it is labelled with."""
     frictions = [float(c) for c in frictions_nms]
+    mismatch = getattr(case, "mismatch", None)
+    if mismatch is not None and mismatch.friction_nms is not None:
+        mismatch = dataclasses.replace(mismatch, friction_nms=None)
     env = SectionDeployEnv(
         case,
         len(frictions),
@@ -154,6 +160,7 @@ def evaluate(
         friction_nms=frictions,
         phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
         auto_reset=False,
+        mismatch=mismatch,
     )
     return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 

@@ -14,6 +14,16 @@ and evaluates exactly as before) sets the ranges that each env draws from at eve
 | `delay_probability` p | with probability p the torque lags the command by one control period |
 | `torque_limit_frac` f | u = u_max (1 + U(-f, f)) clip(a, 0, 1): the delivered torque's scale |
 
+One structure, not a range (a real truss to fine-tune on, docs/robustness.md "Fine-tuning"): a
+range [x, x] pins `phi0_deg` and `friction_nms`, `delay_probability` 0 or 1 pins the delay, and
+three keys pin what the fractions above draw (each refused beside its fraction):
+
+| key | every env and episode |
+|---|---|
+| `rod_mass_factors` [f1 .. f8] | the rods' masses x f, in `kernels.section.ROD_NAMES` order |
+| `hinge_friction_factors` [top, diagonal, bottom] | the V hinges' friction c x each factor |
+| `torque_limit_factor` f | u = u_max f clip(a, 0, 1) |
+
 Only the policy's observation is noisy; the critic sees the true state. `EVAL_AXES` are the
 evaluation's axes (`truss-eval --mismatch AXIS`), each a `Mismatch` on its own; "all" is every
 axis at once. Nothing here imports the env: `envs.section_env` applies what this module draws.
@@ -39,6 +49,14 @@ MISMATCH_SCHEMA = {
     "phidot_noise_rad_s": Field(float, low=0.0, required=False, default=0.0),
     "delay_probability": Field(float, low=0.0, high=1.0, required=False, default=0.0),
     "torque_limit_frac": Field(float, low=0.0, high=0.5, required=False, default=0.0),
+    "rod_mass_factors": Field(list, required=False, default=None),
+    "hinge_friction_factors": Field(list, required=False, default=None),
+    "torque_limit_factor": Field(float, low=0.5, high=1.5, required=False, default=None),
+}
+# the pinned keys, each beside the fraction it replaces, and its length and bounds
+PINNED = {
+    "rod_mass_factors": ("rod_mass_frac", len(ROD_NAMES), 0.5, 1.5),
+    "hinge_friction_factors": ("hinge_friction_frac", 3, 0.1, 1.9),
 }
 
 # A 12-bit absolute encoder's quantization noise, q / sqrt(12) with q = 2 pi / 4096, and that of
@@ -59,10 +77,23 @@ class Mismatch:
     phidot_noise_rad_s: float = 0.0
     delay_probability: float = 0.0
     torque_limit_frac: float = 0.0
+    rod_mass_factors: tuple[float, ...] | None = None  # pinned (ROD_NAMES order)
+    hinge_friction_factors: tuple[float, float, float] | None = None  # pinned (top, diagonal, bottom)
+    torque_limit_factor: float | None = None  # pinned
 
     @property
     def enabled(self) -> bool:
         return self != Mismatch()
+
+    @property
+    def per_rod(self) -> bool:
+        """Per-env rod masses (drawn or pinned)."""
+        return bool(self.rod_mass_frac) or self.rod_mass_factors is not None
+
+    @property
+    def per_hinge(self) -> bool:
+        """Per-env hinge frictions (drawn or pinned)."""
+        return bool(self.hinge_friction_frac) or self.hinge_friction_factors is not None
 
     @property
     def noisy(self) -> bool:
@@ -106,6 +137,19 @@ def from_table(table: dict | None, source: str = "[mismatch]") -> Mismatch:
         values[key] = value if value is None else check_value(f"{source}: mismatch.{key}", value, MISMATCH_SCHEMA[key])
     values["phi0_deg"] = _range(f"{source}: mismatch.phi0_deg", values.get("phi0_deg"), 0.5, 170.0, "deg")
     values["friction_nms"] = _range(f"{source}: mismatch.friction_nms", values.get("friction_nms"), 0.0, 1.0, "N m s")
+    for key, (frac, n, low, high) in PINNED.items():
+        v = values.get(key)
+        if v is None:
+            continue
+        if len(v) != n or not all(low <= x <= high for x in v):
+            raise ConfigError(f"{source}: mismatch.{key} must be {n} factors in [{low:g}, {high:g}], got {v!r}")
+        if values.get(frac):
+            raise ConfigError(f"{source}: mismatch.{key} pins what mismatch.{frac} draws: give one of them")
+        values[key] = tuple(v)
+    if values.get("torque_limit_factor") is not None and values.get("torque_limit_frac"):
+        raise ConfigError(
+            f"{source}: mismatch.torque_limit_factor pins what mismatch.torque_limit_frac draws: give one of them"
+        )
     return Mismatch(**{k: v for k, v in values.items() if v is not None})
 
 
@@ -156,12 +200,21 @@ class Draws:
             u = torch.rand(*shape, generator=generator, device=dev, dtype=torch.float64)
             return 1.0 + frac * (2.0 * u - 1.0)
 
+        def pinned(values, like):
+            return torch.tensor(values, dtype=like.dtype, device=dev)
+
         if self.m.rod_mass_frac:
             self.rod_mass_factors[done] = spread(self.m.rod_mass_frac, n, len(ROD_NAMES))
+        elif self.m.rod_mass_factors is not None:
+            self.rod_mass_factors[done] = pinned(self.m.rod_mass_factors, self.rod_mass_factors)
         if self.m.hinge_friction_frac:
             self.hinge_factors[done] = spread(self.m.hinge_friction_frac, n, 3)
+        elif self.m.hinge_friction_factors is not None:
+            self.hinge_factors[done] = pinned(self.m.hinge_friction_factors, self.hinge_factors)
         if self.m.torque_limit_frac:
             self.torque_scale[done] = spread(self.m.torque_limit_frac, n).to(self.torque_scale.dtype)
+        elif self.m.torque_limit_factor is not None:
+            self.torque_scale[done] = self.m.torque_limit_factor
         if self.m.delay_probability:
             p = self.m.delay_probability
             self.delayed[done] = torch.rand(n, generator=generator, device=dev) < p if p < 1.0 else True

@@ -90,12 +90,12 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.mismatch = mismatch if mismatch is not None else getattr(case, "mismatch", None) or Mismatch()
         mm = self.mismatch
         per_env = {}  # per-env kernel arrays only where a mismatch varies them (else shared, as before)
-        if mm.hinge_friction_frac:
+        if mm.per_hinge:
             per_env["hinge_friction_nms"] = np.stack(
                 [np.broadcast_to(np.asarray(friction, dtype=np.float64), (num_envs,))] * 3, axis=1
             )
             friction = 0.0
-        if mm.rod_mass_frac:
+        if mm.per_rod:
             per_env["rod_mass_factors"] = np.ones((num_envs, len(section.ROD_NAMES)))
         self.model = section.make_model(g, num_envs, friction, device=self.wp_device, **per_env)
         self.state = section.make_state(self.model)
@@ -159,7 +159,7 @@ class SectionDeployEnv(DeploymentEpisodes):
             self.friction_base[done] = self._uniform(n, *self.friction_range_nms)
         d = self.draws
         d.draw(done, self.generator)
-        if self.mismatch.hinge_friction_frac:
+        if self.mismatch.per_hinge:
             c = self.friction_base[done].double()
             top, diag, bottom = (c * d.hinge_factors[done, k] for k in range(3))
             mean = 0.5 * (top + bottom)
@@ -167,7 +167,7 @@ class SectionDeployEnv(DeploymentEpisodes):
             self.diag_friction_delta[done] = (diag - mean).to(self.friction.dtype)
         else:
             self.friction[done] = self.friction_base[done]
-        if self.mismatch.rod_mass_frac:
+        if self.mismatch.per_rod:
             m = section.combine_rod_masses(self.rod_mass_weights, d.rod_mass_factors[done])
             for view, v in zip(self.inertia_views, m):
                 view[done] = v.to(view.dtype)
@@ -175,7 +175,7 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     def hinge_friction_nms(self) -> torch.Tensor:
         """Each env's (top, diagonal, bottom) V hinge friction [N m s], as the kernel has it."""
-        if self.draws is None or not self.mismatch.hinge_friction_frac:
+        if self.draws is None or not self.mismatch.per_hinge:
             return self.friction[:, None].expand(-1, 3).clone()
         c = self.friction_base.double()[:, None] * self.draws.hinge_factors
         return c.to(self.friction.dtype)

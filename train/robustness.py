@@ -37,6 +37,13 @@ def add_arguments(parser) -> None:
         help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, or 'axes' (each, then all)",
     )
     g.add_argument("--draws", type=int, default=1000, help="random draws per axis (default 1000)")
+    g.add_argument(
+        "--failing",
+        type=int,
+        default=0,
+        metavar="K",
+        help="list each axis's K worst failing draws, each as the [mismatch] table that pins it (and in --json)",
+    )
     # --seed (the draws' seed) is truss-eval's own, shared with the ring ensemble
     g.add_argument(
         "--baseline",
@@ -65,6 +72,70 @@ def parse_axes(text: str) -> list[str]:
     return names
 
 
+def draw_scores(result, deploy_time_s: float) -> np.ndarray:
+    """Each draw's badness: the criterion's score (> 1 fails), unlatched ones first (stopped farthest short)."""
+    return np.where(
+        result.latched,
+        np.maximum(
+            np.abs(np.nan_to_num(result.t_latch_s) - deploy_time_s) / 0.5,
+            np.nan_to_num(result.latch_velocity_rad_s) / 0.1,
+        ),
+        10.0 + (np.pi - result.phi_end_rad),
+    )
+
+
+def _sig(x: float) -> float:
+    return float(f"{float(x):.6g}")
+
+
+def pinned_table(result, i: int) -> dict:
+    """Draw i of an envs.evaluate.DrawResults as the [mismatch] table of that one structure: each
+    range pinned to what the draw drew (6 significant digits), the noise's spreads kept."""
+    m, p = result.mismatch, result.parameters
+    out = {}
+    if m.rod_mass_frac:
+        out["rod_mass_factors"] = [_sig(f) for f in p["rod_mass_factors"][i]]
+    if m.phi0_deg is not None:
+        out["phi0_deg"] = [_sig(np.degrees(p["phi0_rad"][i]))] * 2
+    if m.friction_nms is not None:  # the drawn c, before the per-hinge factors
+        c = p["hinge_friction_nms"][i][0] / p["hinge_factors"][i][0] if m.hinge_friction_frac else p["friction_nms"][i]
+        out["friction_nms"] = [_sig(c)] * 2
+    if m.hinge_friction_frac:
+        out["hinge_friction_factors"] = [_sig(f) for f in p["hinge_factors"][i]]
+    for key in ("phi_noise_rad", "phidot_noise_rad_s"):
+        if getattr(m, key):
+            out[key] = getattr(m, key)
+    if m.delay_probability:
+        out["delay_probability"] = 1.0 if p["delayed"][i] else 0.0
+    if m.torque_limit_frac:
+        out["torque_limit_factor"] = _sig(p["torque_scale"][i])
+    return out
+
+
+def failing_draws(result, deploy_time_s: float, count: int) -> list[dict]:
+    """The `count` worst draws that fail the criterion, worst first: index, latch figures, and
+    the [mismatch] table that pins that structure (pinned_table)."""
+    score = draw_scores(result, deploy_time_s)
+    failing = np.flatnonzero(~result.success(deploy_time_s=deploy_time_s))
+    worst = failing[np.argsort(-score[failing], kind="stable")][:count]
+    lat = result.latched
+    return [
+        {
+            "index": int(i),
+            "t_latch_s": float(result.t_latch_s[i]) if lat[i] else None,
+            "latch_velocity_rad_s": float(result.latch_velocity_rad_s[i]) if lat[i] else None,
+            "mismatch": pinned_table(result, int(i)),
+        }
+        for i in worst
+    ]
+
+
+def toml_table(table: dict) -> str:
+    """A [mismatch] table as TOML lines."""
+    value = lambda v: "[" + ", ".join(repr(x) for x in v) + "]" if isinstance(v, list) else repr(v)  # noqa: E731
+    return "\n".join(["[mismatch]"] + [f"{k} = {value(v)}" for k, v in table.items()])
+
+
 def summarize(result, deploy_time_s: float) -> dict:
     """The figures of one axis (see the module docstring) from an envs.evaluate.DrawResults."""
     n = result.latched.size
@@ -87,15 +158,7 @@ def summarize(result, deploy_time_s: float) -> dict:
         out["worst_latch_velocity_rad_s"] = float(v.max())
         out["t_latch_range_s"] = [float(t.min()), float(t.max())]
         out["latch_velocity_range_rad_s"] = [float(v.min()), float(v.max())]
-    # the worst draw: unlatched first (stopped farthest short), else by the criterion's score
-    score = np.where(
-        lat,
-        np.maximum(
-            np.abs(np.nan_to_num(result.t_latch_s) - deploy_time_s) / 0.5,
-            np.nan_to_num(result.latch_velocity_rad_s) / 0.1,
-        ),
-        10.0 + (np.pi - result.phi_end_rad),
-    )
+    score = draw_scores(result, deploy_time_s)
     w = int(np.argmax(score))
     out["worst_draw"] = {
         "index": w,
@@ -108,8 +171,11 @@ def summarize(result, deploy_time_s: float) -> dict:
     return out
 
 
-def run_axes(make_controller, case, axes, draws: int, seed: int, geometry, device="cpu", log=print) -> dict:
-    """{axis: summary} for each axis; `make_controller()` gives a fresh controller per axis."""
+def run_axes(
+    make_controller, case, axes, draws: int, seed: int, geometry, device="cpu", log=print, failing: int = 0
+) -> dict:
+    """{axis: summary} for each axis; `make_controller()` gives a fresh controller per axis;
+    `failing` > 0: each summary's "failing_draws" (failing_draws), printed as [mismatch] tables."""
     from envs import mismatch as mm
     from envs.evaluate import evaluate_draws
 
@@ -120,6 +186,15 @@ def run_axes(make_controller, case, axes, draws: int, seed: int, geometry, devic
         out[name] = {"ranges": m.as_dict(), **summarize(res, geometry.deploy_time_s)}
         if log:
             log(format_row(name, out[name]))
+        if failing > 0:
+            out[name]["failing_draws"] = failing_draws(res, geometry.deploy_time_s, failing)
+            for d in out[name]["failing_draws"] if log else ():
+                t = (
+                    "never"
+                    if d["t_latch_s"] is None
+                    else f"{d['t_latch_s']:.3f} s at {d['latch_velocity_rad_s']:.4f} rad/s"
+                )
+                log(f"# {name} draw {d['index']}: {t}\n{toml_table(d['mismatch'])}")
     return out
 
 
@@ -169,6 +244,8 @@ def main_robustness(args) -> None:
     axes = parse_axes(args.mismatch or "axes")
     if isinstance(args.draws, bool) or args.draws < 1:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
+    if isinstance(args.failing, bool) or args.failing < 0:
+        raise UsageError(f"--failing must be >= 0, got {args.failing}")
     if args.json:
         check_writable(args.json, "--json")
     g = load_section()
@@ -190,7 +267,7 @@ def main_robustness(args) -> None:
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     print(f"{label}: {args.draws} draws per axis, seed {args.seed}; {machine()}, {date}")
     print(HEADER)
-    results = run_axes(factory, case, axes, args.draws, args.seed, g, device=args.device)
+    results = run_axes(factory, case, axes, args.draws, args.seed, g, device=args.device, failing=args.failing)
     if args.json:
         with atomic_write(args.json) as f:
             json.dump(

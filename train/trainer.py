@@ -134,11 +134,19 @@ class Trainer:
             v = parse_float_list(args.friction_curriculum, "--friction-curriculum")
             c = self.settings["curriculum"]
             self.curriculum = (v[0], v[1], int(v[2]) if len(v) == 3 else c["widen_iterations"])
-        self.eval_frictions = (
-            [self.curriculum[0], 0.5 * (self.curriculum[0] + self.curriculum[1]), self.curriculum[1]]
-            if self.curriculum
-            else [self.train_friction]
-        )
+        # the ends and middle of the frictions trained on: the curriculum's, else a [mismatch]
+        # range's (one friction where it pins one), else the one friction
+        drawn = self.case.mismatch.friction_nms
+        if self.curriculum:
+            self.eval_frictions = [
+                self.curriculum[0],
+                0.5 * (self.curriculum[0] + self.curriculum[1]),
+                self.curriculum[1],
+            ]
+        elif drawn:
+            self.eval_frictions = sorted({drawn[0], 0.5 * (drawn[0] + drawn[1]), drawn[1]})
+        else:
+            self.eval_frictions = [self.train_friction]
         self.eval_frictions = self.spec.eval_frictions(self, self.eval_frictions)
         self.run_dir = None  # the claim on the directory (rank 0 only)
         if self.is_main:
