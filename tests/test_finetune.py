@@ -82,6 +82,17 @@ def test_bad_pinned_value_is_one_line_from_truss_train(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("error: ") and "hinge_friction_factors" in err[0]
 
 
+@pytest.mark.parametrize("path", sorted(__import__("glob").glob("assets/finetune/*.toml")))
+def test_the_shipped_structures_are_single_draws_of_the_robust_case(path):
+    case, robust = load_case_file(path), load_case_file("assets/curriculum/case3-robust.toml")
+    assert (case.actor, case.observation, case.reward) == (robust.actor, robust.observation, robust.reward)
+    m = case.mismatch
+    assert m.friction_nms[0] == m.friction_nms[1] and case.test_friction_nms == [m.friction_nms[0]]
+    assert case.friction_nms == robust.friction_nms
+    assert not (m.rod_mass_frac or m.hinge_friction_frac or m.torque_limit_frac)
+    assert m.delay_probability in (0.0, 1.0) and (m.phi0_deg is None or m.phi0_deg[0] == m.phi0_deg[1])
+
+
 # --- the env --------------------------------------------------------------------------------------
 def test_a_pinned_structure_is_the_same_in_every_env_episode_and_seed():
     m = load_case_file("assets/finetune/all-455.toml").mismatch
