@@ -378,6 +378,57 @@ def rollout_ring(geometry, params, times_s, tension_n, on_step=None, **kwargs) -
 
 
 # --- truss-bench ----------------------------------------------------------------------------
+def _bench_rings(num_rings: int, sections: int, device: str, dtype, substeps: int | None = None):
+    """The benches' rings: assets/ring.toml with `sections`, per-hinge friction uniform in 0.0005 to
+    0.0015 N m s (seed 0), and what a reset to the fold needs. Also the generator, for the command."""
+    import warp as wp
+
+    from kernels import ring
+    from kernels.geometry import load_section
+
+    geometry = load_section()
+    params = dataclasses.replace(ring.load_ring(), sections=sections)
+    if substeps is not None:
+        params = dataclasses.replace(params, substeps=substeps)
+    rng = np.random.default_rng(0)
+    friction = rng.uniform(0.0005, 0.0015, (num_rings, sections, 3))
+    model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
+    mask = wp.ones(num_rings, dtype=wp.int32, device=device)
+    phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
+    return model, ring.make_ring_state(model), ring.make_ring_control(model), mask, phi0, rng
+
+
+def _time_from_fold(model, state, control, mask, phi0, steps: int, repeats: int, device: str) -> list[float]:
+    """Wall-clock seconds of `steps` control steps from a reset to the fold, `repeats` times after
+    a warm-up run (one CUDA graph of them on cuda), each synchronized before the clock is read."""
+    import warp as wp
+
+    from kernels import ring
+
+    def run_steps():
+        for _ in range(steps):
+            ring.ring_step(model, state, control)
+
+    run_steps()  # compile and load
+    graph = None
+    if wp.get_device(device).is_cuda:
+        with wp.ScopedCapture(device=device) as capture:
+            run_steps()
+        graph = capture.graph
+    times = []
+    for _ in range(repeats):
+        ring.ring_reset(model, state, mask, phi0)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            run_steps()
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
 def bench_ring(
     num_rings: int,
     sections: int,
@@ -392,44 +443,12 @@ def bench_ring(
     import warp as wp
 
     from kernels import ring
-    from kernels.geometry import load_section
 
     dtype = dtype or wp.float32
-    geometry = load_section()
-    params = dataclasses.replace(ring.load_ring(), sections=sections)
-    if substeps is not None:
-        params = dataclasses.replace(params, substeps=substeps)
-    rng = np.random.default_rng(0)
-    friction = rng.uniform(0.0005, 0.0015, (num_rings, sections, 3))
-    model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
-    state = ring.make_ring_state(model)
-    control = ring.make_ring_control(model)
-    command = rng.uniform(0.02, 0.08, (num_rings, params.num_motors))
-    control.tension_n.assign(ring.tension_from_command(command, params.tension_max_n, dtype))
-    mask = wp.ones(num_rings, dtype=wp.int32, device=device)
-    phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
-
-    def run_steps():
-        for _ in range(steps):
-            ring.ring_step(model, state, control)
-
-    run_steps()  # compile and load
-    graph = None
-    if wp.get_device(device).is_cuda:
-        with wp.ScopedCapture(device=device) as capture:
-            run_steps()
-        graph = capture.graph
-    times = []
-    for _ in range(repeats + 1):
-        ring.ring_reset(model, state, mask, phi0)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        if graph is not None:
-            wp.capture_launch(graph)
-        else:
-            run_steps()
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
+    model, state, control, mask, phi0, rng = _bench_rings(num_rings, sections, device, dtype, substeps)
+    command = rng.uniform(0.02, 0.08, (num_rings, model.params.num_motors))
+    control.tension_n.assign(ring.tension_from_command(command, model.params.tension_max_n, dtype))
+    times = _time_from_fold(model, state, control, mask, phi0, steps, repeats + 1, device)
     return num_rings * sections * steps / statistics.median(times[1:])
 
 
@@ -438,49 +457,18 @@ def bench_ring_deployment(
 ) -> tuple[float, float]:
     """Section-steps per second over whole deployments: one episode (geometry.episode_steps control
     steps) of `num_rings` rings of `sections` from the fold, friction as bench_ring's, every motor
-    at tension_n [N]; median of `repeats` (one CUDA graph of the episode on cuda). Also the
-    median over rings of the last latch [s] (NaN where a ring has not deployed)."""
+    at tension_n [N]; median of `repeats`. Also the median over rings of the last latch [s] (NaN
+    where a ring has not deployed)."""
     import warp as wp
 
     from kernels import ring
     from kernels.geometry import load_section
 
     dtype = dtype or wp.float32
-    geometry = load_section()
-    params = dataclasses.replace(ring.load_ring(), sections=sections)
-    friction = np.random.default_rng(0).uniform(0.0005, 0.0015, (num_rings, sections, 3))
-    model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
-    state = ring.make_ring_state(model)
-    control = ring.make_ring_control(model)
+    model, state, control, mask, phi0, _ = _bench_rings(num_rings, sections, device, dtype)
     control.tension_n.fill_(tension_n)
-    mask = wp.ones(num_rings, dtype=wp.int32, device=device)
-    phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
-    steps = geometry.episode_steps
-
-    def episode():
-        for _ in range(steps):
-            ring.ring_step(model, state, control)
-
-    ring.ring_reset(model, state, mask, phi0)
-    graph = None
-    if wp.get_device(device).is_cuda:
-        with wp.ScopedCapture(device=device) as capture:
-            episode()
-        graph = capture.graph
-    else:
-        for _ in range(2):  # compile and load
-            ring.ring_step(model, state, control)
-    times = []
-    for _ in range(repeats):
-        ring.ring_reset(model, state, mask, phi0)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        if graph is not None:
-            wp.capture_launch(graph)
-        else:
-            episode()
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
+    steps = load_section().episode_steps
+    times = _time_from_fold(model, state, control, mask, phi0, steps, repeats, device)
     latched = state.hinge_mode.numpy() == ring.MODE_LATCHED
     last = np.where(latched.all(axis=1), state.t_latch_s.numpy().max(axis=1), np.nan)
     return num_rings * sections * steps / statistics.median(times), float(np.median(last))
