@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 
 from kernels.configfile import ConfigError
-from kernels.geometry import sample_per_step  # noqa: F401  (the tables' per-step lookup, used with them)
 from train.cli import UsageError, atomic_write, parse_float, read_csv_rows
 
 MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (ms for s)

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from kernels.geometry import sample_per_step
 from train import rollout
-from train.schedule import read_schedule, sample_per_step
+from train.schedule import read_schedule
 from train.structures.section import rollout_section
 
 

@@ -25,11 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from kernels.configfile import ConfigError
+from kernels.geometry import sample_per_step
 from train.checkpoints import check_init_from, first_line
 from train.cli import UsageError, atomic_write, removed_on_error
 from train.policy_io import check_section_inputs, file_sha256, load_policy, probe_policy
 from train.run_config import rsl_rl_config, validate_args
-from train.schedule import read_schedule, sample_per_step, write_csv
+from train.schedule import read_schedule, write_csv
 from train.structures.base import Structure, Training
 
 DEFAULT_BENCH_SIZES = {"cuda": [4096, 65536, 1 << 20, 1 << 24], "cpu": [4096, 65536, 1 << 20]}
