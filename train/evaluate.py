@@ -3,6 +3,8 @@
     truss-eval --policy RUNDIR/exported/policy.pt2 --friction-nms 0.0005,0.001,0.0015
                [--plots DIR] [--json FILE] [--mcap FILE [--mcap-envs 0,1]] [--device cpu]
     truss-eval --structure ring --sections 24 --policy P ...     (the full ring)
+    truss-eval --structure ring --governor --ring-control FILE [--governor-told] ...
+                                                  (the model-based ring controller: envs/ring_governor.py)
     truss-eval --policy P|--baseline B --mismatch AXIS [--draws 1000] [--seed 0] [--json F]
                                                   (random model-to-real mismatches: train/robustness.py)
 
@@ -50,6 +52,17 @@ def _parse(argv):
     p.add_argument("--mcap-envs", default="0", help="indices of the evaluated envs (frictions) to log")
     p.add_argument("--ring-policy", default=None, help="ring: a ring-trained policy to compare")
     p.add_argument(
+        "--governor",
+        action="store_true",
+        help="ring: evaluate the model-based controller (envs/ring_governor.py) instead of a policy",
+    )
+    p.add_argument("--ring-control", default=None, help="ring, --governor: the design (a ring-control file)")
+    p.add_argument(
+        "--governor-told",
+        action="store_true",
+        help="--governor: tell it each ring's friction (default: it estimates the friction)",
+    )
+    p.add_argument(
         "--rings-per-friction",
         type=int,
         default=1,
@@ -96,8 +109,17 @@ def _body(argv):
     args = _parse(argv)
     if robustness.wanted(args):
         return robustness.main_robustness(args)
-    if args.policy is None:
+    if args.governor:
+        if args.structure != "ring":
+            raise UsageError("--governor drives the ring: give --structure ring")
+        if args.policy or args.ring_policy:
+            raise UsageError("--governor replaces --policy and --ring-policy: give one or the other")
+        if not args.ring_control:
+            raise UsageError("--governor needs --ring-control FILE (the design it drives)")
+    elif args.policy is None:
         raise UsageError("--policy is required")
+    elif args.ring_control or args.governor_told:
+        raise UsageError("--ring-control and --governor-told go with --governor")
     check_device(args.device)
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")

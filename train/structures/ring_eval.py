@@ -350,6 +350,58 @@ def _print_results(label, path, kind, meta, params, deployments) -> None:
         print(f"{k:>6}  " + "   ".join(f"{c:>18}" for c in cells))
 
 
+def main_governor(args, frictions, base) -> None:
+    """truss-eval --structure ring --governor: the model-based controller (envs/ring_governor.py)
+    on the design of --ring-control, over the rings the ensemble flags ask for."""
+    from envs.cases import load_case
+    from envs.ring_control import load_ring_control
+    from envs.ring_governor import RingGovernor
+    from kernels import section
+    from kernels.geometry import load_section
+
+    if not Path(args.ring_control).is_file():
+        raise UsageError(f"--ring-control file not found: {args.ring_control}")
+    control = load_ring_control(args.ring_control)
+    try:
+        params = dataclasses.replace(base, **{**control.design, "sections": base.sections})
+    except (ConfigError, TypeError) as err:
+        raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
+    section.check_friction(frictions, load_section(), "--friction-nms", substeps=params.substeps)
+    geometry = load_section()
+    ensemble = evaluation_ensemble(args, frictions, params)
+    rings = ensemble.friction_nms if ensemble else frictions
+    ring_kw = {}
+    if ensemble is not None:
+        ring_kw = {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu}
+    governor = RingGovernor(geometry, params, len(rings), friction_nms=rings if args.governor_told else None)
+    case = load_case(3)
+    told = "told" if args.governor_told else "estimating"
+    label = f"governor ({told} the friction), {params.num_motors} motor(s), {params.grading} pulleys"
+    deployments = evaluate_ring(governor, case, rings, geometry, params, args.device, **ring_kw)
+    summary = ensemble_table(label, deployments, case.cost, geometry.deploy_time_s)
+    if args.json:
+        with atomic_write(args.json) as f:
+            json.dump(
+                {
+                    "structure": "ring",
+                    "controller": "governor",
+                    "told_friction": bool(args.governor_told),
+                    "ring_control": str(args.ring_control),
+                    "ring_params": dataclasses.asdict(params),
+                    "rings_per_friction": args.rings_per_friction,
+                    "hinge_scatter": args.hinge_scatter,
+                    "seed": args.seed,
+                    "results": summary,
+                },
+                f,
+                indent=1,
+                default=float,
+            )
+    if args.plots:
+        shown = {"governor": deployments[:: args.rings_per_friction]}
+        print("plots: " + ", ".join(str(p) for p in plot_ring(shown, Path(args.plots), geometry.deploy_time_s)))
+
+
 def main_ring(args, frictions, mcap_envs) -> None:
     """The ring branch of truss-eval (args as train.evaluate parses them)."""
     from envs.cases import load_case
@@ -357,6 +409,8 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from kernels.geometry import load_section
 
     base = _ring_params(args.sections)
+    if args.governor:
+        return main_governor(args, frictions, base)
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
     # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
     # the section's bound (0.0056) keeps the ring inside its stable range too

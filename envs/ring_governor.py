@@ -1,0 +1,194 @@
+"""A model-based ring controller: each motor keeps its sections under the coast limit
+(kernels.ring.symmetric; docs/model.md section 2.20), timed to latch at t_d.
+
+Per control step, for each motor, over its free sections (their mean phi_m, rate phi'_m and
+capstan factor f_m; envs.ring_env.section_factors):
+- the friction c: told (`friction_nms`, per ring), or estimated from the ring's own motion: the
+  symmetric mode's equation solved for c over each step from the mean of the ring's free
+  sections, least squares over the deployment, from a low prior (a slow start is safe);
+- the limit u(phi) of the friction c' = c (1 - friction_margin), for the ring's weaker hinges,
+  built to latch at v_end; the time left riding it, R(phi_m); beta = R(phi_m) / (t_d - t) in
+  [0, 1]; the target rate beta u(phi_m): on time where the limit allows it, as fast as it allows
+  when late. Riding beta u is a pull-only motion: it takes the tension beta (1 - beta) c' c_f u / tau;
+- each motor's own tension: that feed-forward plus a correction that would close `gain` of the
+  rate error in one control period, I(phi_m) (target - phi'_m) gain / (dt tau f_m);
+- the tensions applied: the motors' mean (it drives the ring's common, symmetric mode), plus
+  `differential` of each motor's difference from it (the differences move modes far lighter
+  than the common one, which the full correction would overshoot: with 24 motors the ring then
+  whips at 20-30 rad/s), plus sync_n_per_rad times the motor's lag behind the mean of all free
+  sections (the hinges' friction scatter otherwise spreads the sections apart), clipped to
+  [0, T_max].
+
+Measured per design in docs/ring-results.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from envs.ring_env import motor_groups, section_factors
+from kernels.ring.symmetric import coast_limit, symmetric_mode, time_to_latch
+
+# the frictions the tables span [N m s]; an estimate is clamped into them
+FRICTION_GRID_NMS = np.geomspace(1e-4, 1e-2, 41)
+
+
+@dataclass(frozen=True)
+class GovernorSettings:
+    v_end_rad_s: float = 0.05  # the latch rate the limit is built for (margin under 0.1)
+    gain: float = 0.5  # share of the rate error closed per control period
+    prior_nms: float = 0.0005  # the estimate's start: low, so that the ring starts slow
+    prior_weight: float = 1e-6  # how many (N m s)^2-weights of evidence the start is worth
+    differential: float = 0.01  # share of each motor's own correction beyond the motors' mean
+    friction_margin: float = 0.15  # the limit is built for the friction times 1 - this (the weakest hinges)
+    sync_n_per_rad: float = 2.0  # added tension per rad of a motor's lag behind all free sections' mean
+
+    def __post_init__(self):
+        if not (math.isfinite(self.v_end_rad_s) and 0 < self.v_end_rad_s <= 1):
+            raise ValueError(f"v_end_rad_s must lie in (0, 1], got {self.v_end_rad_s!r}")
+        if not (math.isfinite(self.gain) and 0 < self.gain <= 2):
+            raise ValueError(f"gain must lie in (0, 2], got {self.gain!r}")
+        if not (math.isfinite(self.friction_margin) and 0 <= self.friction_margin < 1):
+            raise ValueError(f"friction_margin must lie in [0, 1), got {self.friction_margin!r}")
+        if not (math.isfinite(self.differential) and 0 <= self.differential <= 1):
+            raise ValueError(f"differential must lie in [0, 1], got {self.differential!r}")
+        if not (math.isfinite(self.sync_n_per_rad) and 0 <= self.sync_n_per_rad <= 1000):
+            raise ValueError(f"sync_n_per_rad must lie in [0, 1000], got {self.sync_n_per_rad!r}")
+
+
+class RingGovernor:
+    """controller(obs, t_s) for envs.evaluate.run_episodes over rings of `params`' design: the
+    motor commands T / T_max (rings, motors)."""
+
+    def __init__(self, geometry, params, num_rings: int, settings=GovernorSettings(), friction_nms=None):
+        self.g, self.params, self.s = geometry, params, settings
+        # told each ring's friction (R,), or None: estimated
+        if friction_nms is not None:
+            friction_nms = torch.as_tensor(friction_nms, dtype=torch.float64).reshape(num_rings)
+        self.told = friction_nms
+        mode = symmetric_mode(geometry, params)
+        self.mode = mode
+        limit = coast_limit(mode, FRICTION_GRID_NMS, settings.v_end_rad_s)  # (F, P)
+        t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+        self.phi_grid, self.limit, self.time_left = t(mode.phi_rad), t(limit), t(time_to_latch(mode, limit))
+        self.log_c_grid = t(np.log(FRICTION_GRID_NMS))
+        self.inertia, self.dinertia = t(mode.inertia_kg_m2), t(mode.dinertia_kg_m2)
+        self.friction_factor, self.torque_arm = t(mode.friction_factor), t(mode.torque_arm_m)
+        self.groups = torch.as_tensor(motor_groups(params))  # (M, N)
+        self.motor_of_section = self.groups.to(torch.int64).argmax(dim=0)  # (N,)
+        self.factors = t(section_factors(params))  # (N,)
+        self.n, self.m = params.sections, params.num_motors
+        self.dt = geometry.control_dt_s
+        self.num_rings = num_rings
+        self.reset()
+
+    def reset(self) -> None:
+        r = self.num_rings
+        self.evidence = torch.full((r,), self.s.prior_weight, dtype=torch.float64)
+        self.weighted = self.evidence * self.s.prior_nms
+        self.last_mean = None  # (phi, rate, free) of the free sections' mean at the last step
+        self.last_drive = None  # the mean tension at the free sections over the last step [N]
+
+    def friction_estimate(self) -> torch.Tensor:
+        if self.told is not None:
+            return self.told
+        return self.weighted / self.evidence
+
+    def _at(self, table: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        """A (P,) table linearly interpolated at phi (any shape)."""
+        x = self.phi_grid
+        k = torch.clamp(torch.searchsorted(x, phi.contiguous()), 1, len(x) - 1)
+        w = torch.clamp((phi - x[k - 1]) / (x[k] - x[k - 1]), 0.0, 1.0)
+        return table[k - 1] * (1 - w) + table[k] * w
+
+    def _at_friction(self, table: torch.Tensor, c: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        """An (F, P) table at friction c and phi (same shape): linear in log c and in phi."""
+        lc = torch.log(torch.clamp(c, FRICTION_GRID_NMS[0], FRICTION_GRID_NMS[-1]))
+        grid = self.log_c_grid
+        i = torch.clamp(torch.searchsorted(grid, lc.contiguous()), 1, len(grid) - 1)
+        wc = (lc - grid[i - 1]) / (grid[i] - grid[i - 1])
+        x = self.phi_grid
+        k = torch.clamp(torch.searchsorted(x, phi.contiguous()), 1, len(x) - 1)
+        w = torch.clamp((phi - x[k - 1]) / (x[k] - x[k - 1]), 0.0, 1.0)
+
+        def row(ii):
+            return table[ii, k - 1] * (1 - w) + table[ii, k] * w
+
+        return row(i - 1) * (1 - wc) + row(i) * wc
+
+    def _observe(self, phi: torch.Tensor, rate: torch.Tensor):
+        """Per ring and motor, over the motor's free sections: their mean phi, rate and capstan
+        factor; whether any is free. (The slowest of them instead can be a section the closure
+        holds at the fold stop: its motor then pulls with T_max and whips the others.)"""
+        free = phi < self.g.phi_latch_rad - 1e-6
+        valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
+        count = torch.clamp(valid.sum(dim=-1), min=1)
+
+        def mean(x):
+            x = x.unsqueeze(1) if x.dim() == 2 else x.expand_as(valid)
+            return torch.where(valid, x, torch.zeros_like(x)).sum(dim=-1) / count
+
+        return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
+
+    def _learn(self, phi: torch.Tensor, rate: torch.Tensor) -> None:
+        """Update each ring's friction estimate from its last step: the symmetric mode's equation
+        for the mean of its free sections (a section's own motion is not the mode's: the closure
+        couples it to the others)."""
+        free = phi < self.g.phi_latch_rad - 1e-6
+        count = free.sum(dim=-1)
+        mean = lambda x: torch.where(free, x, torch.zeros_like(x)).sum(dim=-1) / torch.clamp(count, min=1)  # noqa: E731
+        phi_m, rate_m = mean(phi), mean(rate)
+        last, self.last_mean = self.last_mean, (phi_m, rate_m, free)
+        if self.told is not None or last is None or self.last_drive is None:
+            return
+        phi0, rate0, free0 = last
+        mid, v = 0.5 * (phi0 + phi_m), 0.5 * (rate0 + rate_m)
+        # c c_f v = tau T - I v' - 1/2 I' v^2 over the step, T the mean tension at the free sections
+        drive = self._at(self.torque_arm, mid) * self.last_drive
+        residual = drive - self._at(self.inertia, mid) * (rate_m - rate0) / self.dt
+        residual = residual - 0.5 * self._at(self.dinertia, mid) * v * v
+        basis = self._at(self.friction_factor, mid) * v
+        ok = torch.equal(free, free0) if free.numel() == 0 else (free == free0).all(dim=-1)
+        ok = ok & (v > 1e-3) & (count >= 3)
+        self.evidence = self.evidence + torch.where(ok, basis * basis, torch.zeros_like(basis))
+        self.weighted = self.weighted + torch.where(ok, basis * residual, torch.zeros_like(basis))
+
+    def __call__(self, obs, t_s) -> torch.Tensor:
+        pairs = obs["policy"][:, : 2 * self.n].reshape(-1, self.n, 2).to(torch.float64)
+        phi, rate = pairs[..., 0], pairs[..., 1]
+        t = float(torch.as_tensor(t_s).reshape(-1)[0])
+        phi_j, rate_j, factor_j, active = self._observe(phi, rate)
+        self._learn(phi, rate)
+        c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_j)
+        c_limit = c * (1.0 - self.s.friction_margin)
+        u = self._at_friction(self.limit, c_limit, phi_j)
+        left = self._at_friction(self.time_left, c_limit, phi_j)
+        remaining = self.g.deploy_time_s - t
+        beta = torch.clamp(left / remaining, 0.0, 1.0) if remaining > 0 else torch.ones_like(left)
+        target = beta * u
+        tau = self._at(self.torque_arm, phi_j) * factor_j
+        feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_j) * u / tau
+        correct = self._at(self.inertia, phi_j) * (target - rate_j) * self.s.gain / (self.dt * tau)
+        # the motors' mean drives the ring's common (symmetric) mode; the differences between
+        # motors move modes far lighter than it, which the full correction would overshoot
+        own = feed + correct
+        common = torch.where(active, own, torch.zeros_like(own)).sum(dim=-1, keepdim=True) / torch.clamp(
+            active.sum(dim=-1, keepdim=True), min=1
+        )
+        free = phi < self.g.phi_latch_rad - 1e-6
+        mean_free = torch.where(free, phi, torch.zeros_like(phi)).sum(dim=-1, keepdim=True) / torch.clamp(
+            free.sum(dim=-1, keepdim=True), min=1
+        )
+        sync = self.s.sync_n_per_rad * (mean_free - phi_j)
+        tension = torch.clamp(common + self.s.differential * (own - common) + sync, 0.0, self.params.tension_max_n)
+        tension = torch.where(active, tension, torch.zeros_like(tension))
+        at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
+        free = self.last_mean[2]
+        self.last_drive = torch.where(free, at_sections, torch.zeros_like(at_sections)).sum(dim=-1) / torch.clamp(
+            free.sum(dim=-1), min=1
+        )
+        return (tension / self.params.tension_max_n).to(torch.float32)

@@ -1,0 +1,37 @@
+"""truss-eval --structure ring --governor: the model-based ring controller on a design's rings."""
+
+import json
+
+import pytest
+
+from train.evaluate import main
+
+DESIGN = "assets/ring-control/m24-uniform.toml"
+
+
+def test_governor_on_an_ensemble(tmp_path, capsys):
+    out = tmp_path / "gov.json"
+    argv = ["--structure", "ring", "--governor", "--ring-control", DESIGN, "--friction-nms", "0.001"]
+    argv += ["--rings-per-friction", "2", "--hinge-scatter", "0.1", "--json", str(out)]
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert doc["controller"] == "governor" and doc["ring_params"]["motors"] == 24
+    row = doc["results"]["0.001"]
+    assert row["rings"] == 2 and row["all_latched_share"] == 1.0
+    assert "governor (estimating the friction), 24 motor(s)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--governor", "--ring-control", DESIGN], "--governor drives the ring"),
+        (["--structure", "ring", "--governor"], "--governor needs --ring-control"),
+        (["--structure", "ring", "--governor", "--ring-control", DESIGN, "--policy", "p.pt"], "replaces --policy"),
+        (["--structure", "ring", "--governor", "--ring-control", "nope.toml"], "--ring-control file not found"),
+        (["--structure", "ring", "--policy", "p.pt", "--governor-told"], "go with --governor"),
+    ],
+)
+def test_bad_combinations_are_one_line(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1

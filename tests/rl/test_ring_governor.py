@@ -1,0 +1,72 @@
+"""The model-based ring controller (envs/ring_governor.py) on rings the symmetric mode describes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from envs.cases import load_case
+from envs.evaluate import run_episodes
+from envs.ring_env import RingDeployEnv
+from envs.ring_governor import GovernorSettings, RingGovernor
+from kernels import ring
+from kernels.geometry import load_section
+
+GEOMETRY = load_section()
+
+
+def deploy(params, frictions, told: bool):
+    env = RingDeployEnv(load_case(3), len(frictions), params=params, friction_nms=list(frictions), auto_reset=False)
+    governor = RingGovernor(GEOMETRY, params, len(frictions), friction_nms=frictions if told else None)
+    return run_episodes(env, governor, list(frictions), 3, GEOMETRY.deploy_time_s), governor
+
+
+@pytest.mark.parametrize("motors", [1, 24])
+def test_a_lossless_ring_latches_on_time_and_gently_told_or_not(motors):
+    params = dataclasses.replace(ring.load_ring(), motors=motors, capstan_mu=0.0)
+    for told in (True, False):
+        deployments, governor = deploy(params, [0.001, 0.0015], told)
+        for d in deployments:
+            f = d.figures()
+            assert f["latched"] and f["success"], (motors, told, f)
+            assert f["latch_velocity_rad_s"] <= 0.1 and abs(f["t_latch_s"] - 10.0) <= 0.5
+        if not told:  # the estimate from the ring's own motion
+            assert governor.friction_estimate().numpy() == pytest.approx([0.001, 0.0015], rel=0.02)
+
+
+def test_below_the_limit_friction_it_is_late_not_hard():
+    # at 0.0006 N m s no pull-only deployment latches gently by 10.5 s (truss-limit: 11.0 s)
+    params = dataclasses.replace(ring.load_ring(), capstan_mu=0.0)
+    (d,), _ = deploy(params, [0.0006], told=True)
+    f = d.figures()
+    assert f["latched"] and f["t_latch_s"] > 11.0 and f["latch_velocity_rad_s"] <= 0.1
+
+
+def test_a_drive_per_section_holds_the_hinges_scatter_together():
+    # +-10 % per hinge: under one tension the sections drift apart; the lag term keeps them within 0.1 s
+    params = dataclasses.replace(ring.load_ring(), motors=24, capstan_mu=0.0)
+    hinge = ring.friction_scatter_nms([0.0015] * 2, params.sections, 0.1, np.random.default_rng(3))
+    env = RingDeployEnv(load_case(3), 2, params=params, friction_nms=hinge, auto_reset=False)
+    governor = RingGovernor(GEOMETRY, params, 2, friction_nms=[0.0015, 0.0015])
+    for d in run_episodes(env, governor, [0.0015] * 2, 3, GEOMETRY.deploy_time_s):
+        f = d.figures()
+        assert f["success"] and f["latch_time_spread_s"] < 0.1, f
+
+
+def test_its_commands_are_motor_commands():
+    params = dataclasses.replace(ring.load_ring(), motors=4)
+    governor = RingGovernor(GEOMETRY, params, 3)
+    env = RingDeployEnv(load_case(3), 3, params=params, auto_reset=False)
+    a = governor(env.get_observations(), env.t_s)
+    assert a.shape == (3, 4) and torch.all((a >= 0) & (a <= 1))
+    assert np.isfinite(a.numpy()).all()
+
+
+@pytest.mark.parametrize(
+    "field, bad",
+    [("v_end_rad_s", 0.0), ("gain", 3.0), ("friction_margin", 1.0), ("differential", -0.1), ("sync_n_per_rad", -1.0)],
+)
+def test_bad_settings_are_refused(field, bad):
+    with pytest.raises(ValueError, match=field):
+        GovernorSettings(**{field: bad})
