@@ -68,6 +68,8 @@ SCHEMA = {
         "activation": Field(str, choices=("tanh", "elu", "relu"), **_OPT, default="elu"),
         "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
+        # a residual over the model-based controller (envs.ring_governor): T = T_gov + this * a [N]
+        "governor_residual_n": Field(float, low=1e-4, high=100.0, **_OPT, default=None),
     },
     "ppo": {
         k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA["ppo"].items()
@@ -183,6 +185,7 @@ class RingControlConfig:
     eval_seed: int
     design: dict = field(default_factory=dict)  # RingParams fields the file sets (sections, motors, ...)
     ppo: dict = field(default_factory=dict)  # PPO settings the file sets over assets/train.toml
+    governor_residual_n: float | None = None  # the action a residual over the governor's tension [N]
 
 
 def _range(values, where: str) -> tuple[float, float]:
@@ -247,6 +250,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         ev["seed"],
         design,
         {k: val for k, val in v["ppo"].items() if val is not None},
+        pol["governor_residual_n"],
     )
 
 

@@ -66,11 +66,13 @@ from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
 from envs.ring_control import RingRandomization, RingReward, design_capstan_mu
+from envs.ring_governor import RingGovernor
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
 from kernels import ring
 from kernels.configfile import ConfigError
 from kernels.geometry import SectionGeometry, load_section
+from kernels.ring import section_factors
 
 REDUCTIONS = ("mean", "min")
 
@@ -85,24 +87,15 @@ UNLATCHED_VELOCITY_RAD_S = 10.0
 # (kernels.ring.LATCH_ZONE_RAD). The tolerance also covers phi_latch rounded to float32.
 LATCHED_TOL_RAD = 1e-6
 
+# what a residual controller's governor carries from step to step (envs.ring_governor)
+GOVERNOR_STATE = ("evidence", "weighted", "last_phi", "last_rate", "last_drive", "last_free", "has_last")
+
 # features per motor: the observed (slowest free) section's pair, then the mean and fastest free
 # sections' pairs
 FEATURES = 6
 
 
 # --- the observed section -------------------------------------------------------------------
-def motor_groups(params: ring.RingParams) -> np.ndarray:
-    """(motors, N) bool: the sections each motor's cable drives."""
-    motor, _ = ring.cable_layout(params)
-    return np.stack([motor == m for m in range(params.num_motors)])
-
-
-def section_factors(params: ring.RingParams) -> np.ndarray:
-    """(N,) the mean capstan factor of each section's three pulleys (tension there / motor's),
-    times their radius over r_p (graded pulleys): the hinge torque is r_p f T."""
-    return (ring.pulley_radii(params) / params.pulley_radius_m * ring.cable_layout(params)[1]).mean(axis=1)
-
-
 def ring_features(
     phi: torch.Tensor,
     phidot: torch.Tensor,
@@ -176,6 +169,7 @@ class RingDeployEnv(DeploymentEpisodes):
         ring_reward: RingReward | None = None,
         nominal_tension_n: float | None = None,
         capstan_mu=None,
+        governor_residual_n: float | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -221,6 +215,16 @@ class RingDeployEnv(DeploymentEpisodes):
         if nominal_tension_n is not None and not (math.isfinite(nominal_tension_n) and nominal_tension_n > 0):
             raise ValueError(f"nominal_tension_n must be finite and > 0, got {nominal_tension_n!r}")
         self.nominal_tension_n = nominal_tension_n
+        if governor_residual_n is not None:
+            if not (math.isfinite(governor_residual_n) and governor_residual_n > 0):
+                raise ValueError(f"governor_residual_n must be finite and > 0, got {governor_residual_n!r}")
+            if nominal_tension_n is not None:
+                raise ValueError("give nominal_tension_n or governor_residual_n, not both")
+        self.governor_residual_n = governor_residual_n
+        self.governor = None
+        if governor_residual_n is not None:  # the action is a residual tension over the governor's
+            self.governor = RingGovernor(g, self.params, num_envs, device=self.device)
+            self.cfg["governor_residual_n"] = governor_residual_n
         if randomization is not None:
             self.cfg["randomization"] = dict(randomization.__dict__)
         if nominal_tension_n is not None:
@@ -251,7 +255,9 @@ class RingDeployEnv(DeploymentEpisodes):
         if not (math.isfinite(unlatched_velocity_rad_s) and unlatched_velocity_rad_s >= 0):
             raise ValueError(f"unlatched_velocity_rad_s must be finite and >= 0, got {unlatched_velocity_rad_s!r}")
         self.unlatched_velocity_rad_s = float(unlatched_velocity_rad_s)
-        self.actor_time = bool(case.observation.get("actor_time")) or nominal_tension_n is not None
+        self.actor_time = (
+            bool(case.observation.get("actor_time")) or nominal_tension_n is not None or self.governor is not None
+        )
         self.auto_reset = auto_reset
         self.ring_done = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
         self._reset(torch.ones(num_envs, dtype=torch.bool, device=self.device))
@@ -285,6 +291,8 @@ class RingDeployEnv(DeploymentEpisodes):
         self.ring_done[done] = False
         self.reset_mask.copy_(done.to(torch.int32))
         ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
+        if self.governor is not None:
+            self.governor.reset(done)
         self.episode_length_buf[done] = 0
         self.episode_limit[done] = self.max_episode_length
 
@@ -314,6 +322,8 @@ class RingDeployEnv(DeploymentEpisodes):
         out = {n: getattr(self, n).clone() for n in self._STATE_NAMES}
         out["accumulators"] = [a.clone() for a in self.accumulators]
         out["generator"] = self.generator.get_state()
+        if self.governor is not None:
+            out["governor"] = {n: getattr(self.governor, n).clone() for n in GOVERNOR_STATE}
         out["friction_range_nms"] = self.friction_range_nms
         return out
 
@@ -323,6 +333,9 @@ class RingDeployEnv(DeploymentEpisodes):
                 self.generator.set_state(value)
             elif name == "friction_range_nms":
                 self.friction_range_nms = value
+            elif name == "governor":
+                for n, v in value.items():
+                    getattr(self.governor, n).copy_(v)
             elif name == "accumulators":
                 for a, v in zip(self.accumulators, value):
                     a.copy_(v)
@@ -370,6 +383,9 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom exp(a)
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
+        elif self.governor is not None:  # a residual over the governor: T = T_gov + T_res a
+            base = self.governor(self.get_observations(), self.t_s).to(a.device)
+            a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
         torch.mul(self.command, self._tension_max, out=self.motor_tension)
         was_latched = self.hinge_mode == ring.MODE_LATCHED

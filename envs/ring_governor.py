@@ -2,7 +2,7 @@
 (kernels.ring.symmetric; docs/model.md section 2.20), timed to latch at t_d.
 
 Per control step, for each motor, over its free sections (their mean phi_m, rate phi'_m and
-capstan factor f_m; envs.ring_env.section_factors):
+capstan factor f_m; kernels.ring.section_factors):
 - the friction c: told (`friction_nms`, per ring), or estimated from the ring's own motion: the
   symmetric mode's equation solved for c over each step from the mean of the ring's free
   sections, least squares over the deployment, from a low prior (a slow start is safe);
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from envs.ring_env import motor_groups, section_factors
+from kernels.ring.layout import motor_groups, section_factors
 from kernels.ring.symmetric import coast_limit, symmetric_mode, time_to_latch
 
 # the frictions the tables span [N m s]; an estimate is clamped into them
@@ -62,36 +62,44 @@ class GovernorSettings:
 
 class RingGovernor:
     """controller(obs, t_s) for envs.evaluate.run_episodes over rings of `params`' design: the
-    motor commands T / T_max (rings, motors)."""
+    motor commands T / T_max (rings, motors). t_s: the time since each ring's start (a scalar
+    or (R,)); `reset(mask)` starts the masked rings afresh (an env's resets)."""
 
-    def __init__(self, geometry, params, num_rings: int, settings=GovernorSettings(), friction_nms=None):
+    def __init__(self, geometry, params, num_rings: int, settings=GovernorSettings(), friction_nms=None, device="cpu"):
         self.g, self.params, self.s = geometry, params, settings
+        self.device = torch.device(device)
+        t = lambda a: torch.as_tensor(a, dtype=torch.float64, device=self.device)  # noqa: E731
         # told each ring's friction (R,), or None: estimated
-        if friction_nms is not None:
-            friction_nms = torch.as_tensor(friction_nms, dtype=torch.float64).reshape(num_rings)
-        self.told = friction_nms
+        self.told = None if friction_nms is None else t(friction_nms).reshape(num_rings)
         mode = symmetric_mode(geometry, params)
         self.mode = mode
         limit = coast_limit(mode, FRICTION_GRID_NMS, settings.v_end_rad_s)  # (F, P)
-        t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
         self.phi_grid, self.limit, self.time_left = t(mode.phi_rad), t(limit), t(time_to_latch(mode, limit))
         self.log_c_grid = t(np.log(FRICTION_GRID_NMS))
         self.inertia, self.dinertia = t(mode.inertia_kg_m2), t(mode.dinertia_kg_m2)
         self.friction_factor, self.torque_arm = t(mode.friction_factor), t(mode.torque_arm_m)
-        self.groups = torch.as_tensor(motor_groups(params))  # (M, N)
+        self.groups = torch.as_tensor(motor_groups(params), device=self.device)  # (M, N)
         self.motor_of_section = self.groups.to(torch.int64).argmax(dim=0)  # (N,)
         self.factors = t(section_factors(params))  # (N,)
         self.n, self.m = params.sections, params.num_motors
         self.dt = geometry.control_dt_s
-        self.num_rings = num_rings
+        self.num_rings = r = num_rings
+        # per ring: the friction estimate's sums, and the free sections' mean at the last step
+        self.evidence = torch.empty(r, dtype=torch.float64, device=self.device)
+        self.weighted = torch.empty_like(self.evidence)
+        self.last_phi = torch.zeros_like(self.evidence)
+        self.last_rate = torch.zeros_like(self.evidence)
+        self.last_drive = torch.zeros_like(self.evidence)  # the mean tension at those sections [N]
+        self.last_free = torch.zeros((r, self.n), dtype=torch.bool, device=self.device)
+        self.has_last = torch.zeros(r, dtype=torch.bool, device=self.device)
         self.reset()
 
-    def reset(self) -> None:
-        r = self.num_rings
-        self.evidence = torch.full((r,), self.s.prior_weight, dtype=torch.float64)
-        self.weighted = self.evidence * self.s.prior_nms
-        self.last_mean = None  # (phi, rate, free) of the free sections' mean at the last step
-        self.last_drive = None  # the mean tension at the free sections over the last step [N]
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Start the rings where `mask` (R,) is true afresh (all without one)."""
+        m = torch.ones(self.num_rings, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
+        self.evidence[m] = self.s.prior_weight
+        self.weighted[m] = self.s.prior_weight * self.s.prior_nms
+        self.has_last[m] = False
 
     def friction_estimate(self) -> torch.Tensor:
         if self.told is not None:
@@ -134,61 +142,58 @@ class RingGovernor:
 
         return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
 
-    def _learn(self, phi: torch.Tensor, rate: torch.Tensor) -> None:
+    def _learn(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor) -> None:
         """Update each ring's friction estimate from its last step: the symmetric mode's equation
         for the mean of its free sections (a section's own motion is not the mode's: the closure
         couples it to the others)."""
-        free = phi < self.g.phi_latch_rad - 1e-6
         count = free.sum(dim=-1)
-        mean = lambda x: torch.where(free, x, torch.zeros_like(x)).sum(dim=-1) / torch.clamp(count, min=1)  # noqa: E731
-        phi_m, rate_m = mean(phi), mean(rate)
-        last, self.last_mean = self.last_mean, (phi_m, rate_m, free)
-        if self.told is not None or last is None or self.last_drive is None:
-            return
-        phi0, rate0, free0 = last
-        mid, v = 0.5 * (phi0 + phi_m), 0.5 * (rate0 + rate_m)
-        # c c_f v = tau T - I v' - 1/2 I' v^2 over the step, T the mean tension at the free sections
-        drive = self._at(self.torque_arm, mid) * self.last_drive
-        residual = drive - self._at(self.inertia, mid) * (rate_m - rate0) / self.dt
-        residual = residual - 0.5 * self._at(self.dinertia, mid) * v * v
-        basis = self._at(self.friction_factor, mid) * v
-        ok = torch.equal(free, free0) if free.numel() == 0 else (free == free0).all(dim=-1)
-        ok = ok & (v > 1e-3) & (count >= 3)
-        self.evidence = self.evidence + torch.where(ok, basis * basis, torch.zeros_like(basis))
-        self.weighted = self.weighted + torch.where(ok, basis * residual, torch.zeros_like(basis))
+        phi_m = torch.where(free, phi, torch.zeros_like(phi)).sum(dim=-1) / torch.clamp(count, min=1)
+        rate_m = torch.where(free, rate, torch.zeros_like(rate)).sum(dim=-1) / torch.clamp(count, min=1)
+        if self.told is None:
+            mid, v = 0.5 * (self.last_phi + phi_m), 0.5 * (self.last_rate + rate_m)
+            # c c_f v = tau T - I v' - 1/2 I' v^2 over the step, T the mean tension at the free sections
+            residual = self._at(self.torque_arm, mid) * self.last_drive
+            residual = residual - self._at(self.inertia, mid) * (rate_m - self.last_rate) / self.dt
+            residual = residual - 0.5 * self._at(self.dinertia, mid) * v * v
+            basis = self._at(self.friction_factor, mid) * v
+            ok = self.has_last & (free == self.last_free).all(dim=-1) & (v > 1e-3) & (count >= 3)
+            zero = torch.zeros_like(basis)
+            self.evidence += torch.where(ok, basis * basis, zero)
+            self.weighted += torch.where(ok, basis * residual, zero)
+        self.last_phi, self.last_rate, self.last_free = phi_m, rate_m, free
 
     def __call__(self, obs, t_s) -> torch.Tensor:
-        pairs = obs["policy"][:, : 2 * self.n].reshape(-1, self.n, 2).to(torch.float64)
+        pairs = obs["policy"][:, : 2 * self.n].reshape(-1, self.n, 2).to(device=self.device, dtype=torch.float64)
         phi, rate = pairs[..., 0], pairs[..., 1]
-        t = float(torch.as_tensor(t_s).reshape(-1)[0])
-        phi_j, rate_j, factor_j, active = self._observe(phi, rate)
-        self._learn(phi, rate)
-        c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_j)
+        t = torch.as_tensor(t_s, dtype=torch.float64, device=self.device).reshape(-1, 1)
+        free = phi < self.g.phi_latch_rad - 1e-6
+        self._learn(phi, rate, free)
+        phi_m, rate_m, factor_m, active = self._observe(phi, rate)
+        c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_m)
         c_limit = c * (1.0 - self.s.friction_margin)
-        u = self._at_friction(self.limit, c_limit, phi_j)
-        left = self._at_friction(self.time_left, c_limit, phi_j)
+        u = self._at_friction(self.limit, c_limit, phi_m)
+        left = self._at_friction(self.time_left, c_limit, phi_m)
         remaining = self.g.deploy_time_s - t
-        beta = torch.clamp(left / remaining, 0.0, 1.0) if remaining > 0 else torch.ones_like(left)
+        beta = torch.where(remaining > 0, torch.clamp(left / torch.clamp(remaining, min=1e-9), 0.0, 1.0), 1.0)
         target = beta * u
-        tau = self._at(self.torque_arm, phi_j) * factor_j
-        feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_j) * u / tau
-        correct = self._at(self.inertia, phi_j) * (target - rate_j) * self.s.gain / (self.dt * tau)
+        tau = self._at(self.torque_arm, phi_m) * factor_m
+        feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_m) * u / tau
+        correct = self._at(self.inertia, phi_m) * (target - rate_m) * self.s.gain / (self.dt * tau)
         # the motors' mean drives the ring's common (symmetric) mode; the differences between
         # motors move modes far lighter than it, which the full correction would overshoot
         own = feed + correct
         common = torch.where(active, own, torch.zeros_like(own)).sum(dim=-1, keepdim=True) / torch.clamp(
             active.sum(dim=-1, keepdim=True), min=1
         )
-        free = phi < self.g.phi_latch_rad - 1e-6
         mean_free = torch.where(free, phi, torch.zeros_like(phi)).sum(dim=-1, keepdim=True) / torch.clamp(
             free.sum(dim=-1, keepdim=True), min=1
         )
-        sync = self.s.sync_n_per_rad * (mean_free - phi_j)
+        sync = self.s.sync_n_per_rad * (mean_free - phi_m)
         tension = torch.clamp(common + self.s.differential * (own - common) + sync, 0.0, self.params.tension_max_n)
         tension = torch.where(active, tension, torch.zeros_like(tension))
         at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
-        free = self.last_mean[2]
         self.last_drive = torch.where(free, at_sections, torch.zeros_like(at_sections)).sum(dim=-1) / torch.clamp(
             free.sum(dim=-1), min=1
         )
+        self.has_last[:] = True
         return (tension / self.params.tension_max_n).to(torch.float32)

@@ -183,6 +183,8 @@ class Trainer:
             self.restore(checkpoint)  # the checkpoint has every weight: --init-from is not read again
         elif args.init_from:
             self.load_initial_weights(args.init_from)
+        else:
+            self.spec.initial_weights(self)
         if not self.is_main:
             return
         record = {k: v for k, v in (run_settings or self.run_record()).items() if not k.startswith("_")}

@@ -83,6 +83,7 @@ from kernels.ring.layout import (
     cable_terms_of,
     capstan_mu_array,
     friction_scatter_nms,
+    motor_groups,
     pulley_index,
     pulley_radii,
     regular_base_m,
@@ -90,6 +91,7 @@ from kernels.ring.layout import (
     ring_rod_masses,
     ring_vertices,
     section_directions,
+    section_factors,
 )
 from kernels.ring.model import (
     RingControl,
@@ -177,6 +179,7 @@ __all__ = [
     "make_ring_control",
     "make_ring_model",
     "make_ring_state",
+    "motor_groups",
     "motors_of_layout",
     "pulley_index",
     "pulley_radii",
@@ -189,6 +192,7 @@ __all__ = [
     "ring_step",
     "ring_vertices",
     "section_directions",
+    "section_factors",
     "tension_from_command",
     "tension_per_step",
 ]

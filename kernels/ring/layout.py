@@ -53,6 +53,18 @@ def pulley_radii(params: RingParams) -> np.ndarray:
     return np.full((n, 3), params.pulley_radius_m)
 
 
+def motor_groups(params: RingParams) -> np.ndarray:
+    """(motors, N) bool: the sections each motor's cable drives."""
+    motor, _ = cable_layout(params)
+    return np.stack([motor == m for m in range(params.num_motors)])
+
+
+def section_factors(params: RingParams) -> np.ndarray:
+    """(N,) the mean capstan factor of each section's three pulleys (tension there / motor's),
+    times their radius over r_p (graded pulleys): the hinge torque is r_p f T."""
+    return (pulley_radii(params) / params.pulley_radius_m * cable_layout(params)[1]).mean(axis=1)
+
+
 def cable_arms_m(params: RingParams, capstan_mu=None) -> np.ndarray:
     """The hinge torque per unit motor tension at every pulley, r_i exp(-mu_p beta i) [m]:
     shape (N, 3), or (R, N, 3) for per-ring mu_p (capstan_mu of shape (R,))."""

@@ -1,6 +1,7 @@
 """A whole-ring controller trained for one actuation design (envs/ring_control.py): its file, the
 rings it is trained and judged on, its action and reward, and the commands end to end."""
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -276,3 +277,61 @@ def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].startswith("error:")
+
+
+# --- a residual over the governor --------------------------------------------------------------
+def test_a_zero_residual_is_the_governor():
+    from envs.evaluate import run_episodes
+    from envs.ring_governor import RingGovernor
+    from kernels.geometry import load_section
+
+    g = load_section()
+    params = dataclasses.replace(ring.load_ring(), motors=24, capstan_mu=0.0)
+    frictions = [0.001, 0.0015]
+    env = RingDeployEnv(load_case(3), 2, params=params, friction_nms=frictions, auto_reset=False)
+    alone = run_episodes(env, RingGovernor(g, params, 2), frictions, 3, g.deploy_time_s)
+    env = RingDeployEnv(
+        load_case(3), 2, params=params, friction_nms=frictions, auto_reset=False, governor_residual_n=0.05
+    )
+    zero = run_episodes(env, lambda obs, t_s: torch.zeros(2, 24), frictions, 3, g.deploy_time_s)
+    for a, b in zip(alone, zero):
+        assert np.array_equal(a.t_latch_s, b.t_latch_s) and np.array_equal(a.command, b.command)
+    # a residual moves the tension by residual_n per unit of action, clipped at zero
+    env = RingDeployEnv(
+        load_case(3), 2, params=params, friction_nms=frictions, auto_reset=False, governor_residual_n=0.05
+    )
+    env.step(torch.full((2, 24), -1e3))
+    assert torch.all(env.motor_tension == 0)
+
+
+def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
+    design = tmp_path / "m6.toml"
+    design.write_text(
+        (RING_CONTROL_DIR / "m24-governor.toml")
+        .read_text()
+        .replace("motors = 24", "motors = 6")
+        .replace("rings_per_friction = 8", "rings_per_friction = 1")
+    )
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3"]
+    cmd += ["--ring-control", str(design), "--num-envs", "8", "--iterations", "1", "--out", str(run), "--quiet"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    meta = json.loads((run / "exported" / "policy.json").read_text())
+    assert meta["governor_residual_n"] == 0.05 and meta["nominal_tension_n"] is None
+    # the fresh actor's output is zero: its first evaluation is the governor's
+    summary = json.loads((run / "summary.json").read_text())
+    first = summary["initial_evaluation"]["ensemble"]
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6", "--governor"]
+    cmd += ["--ring-control", str(design), "--friction-nms", "0.0005,0.00075,0.001,0.0015", "--seed", "1234"]
+    cmd += ["--rings-per-friction", "1", "--hinge-scatter", "0.1", "--capstan-mu-scale", "0.7,1.3"]
+    cmd += ["--json", str(tmp_path / "gov.json")]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    governor = json.loads((tmp_path / "gov.json").read_text())["results"]["all"]
+    assert first["worst_latch_velocity_rad_s"] == pytest.approx(governor["worst_latch_velocity_rad_s"], rel=1e-4)
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6"]
+    cmd += ["--policy", str(run / "exported" / "policy.pt2"), "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "ok %" in done.stdout

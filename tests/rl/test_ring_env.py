@@ -21,14 +21,13 @@ from envs.ring_env import (
     RingPolicyExport,
     RingSectionActor,
     load_section_checkpoint,
-    motor_groups,
     ring_actor_kwargs,
     ring_features,
-    section_factors,
 )
 from kernels import ring
 from kernels.configfile import ConfigError
 from kernels.geometry import load_section
+from kernels.ring import motor_groups, section_factors
 from train import evaluate as truss_eval
 from train import rollout
 from train import train as truss_train

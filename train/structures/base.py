@@ -55,6 +55,10 @@ class Training:
     def rsl_rl_config(self, t) -> dict:
         raise NotImplementedError
 
+    def initial_weights(self, t) -> None:
+        """Set the fresh networks' weights where rsl-rl's initialization is not the one wanted
+        (default: keep it)."""
+
     def load_initial_weights(self, t, path) -> None:
         raise NotImplementedError
 

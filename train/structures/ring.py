@@ -262,8 +262,9 @@ class RingControlTraining(RingTraining):
             desync=True,
             randomization=c.randomization,
             ring_reward=c.reward,
-            nominal_tension_n=c.nominal_tension_n,
+            nominal_tension_n=None if c.governor_residual_n else c.nominal_tension_n,
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
+            governor_residual_n=c.governor_residual_n,
         )
 
     def rsl_rl_config(self, t) -> dict:
@@ -279,6 +280,17 @@ class RingControlTraining(RingTraining):
         cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
         cfg["critic"] = dict(mlp)
         return cfg
+
+    def initial_weights(self, t) -> None:
+        """A residual over the governor starts as the governor: the actor's last layer at zero."""
+        if not self.control.governor_residual_n:
+            return
+        import torch
+
+        last = [m for m in t.runner.alg.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.zero_()
 
     def load_initial_weights(self, t, path) -> None:
         """A ring-control run's checkpoint of the same design (check_ring_control_init)."""
@@ -307,8 +319,9 @@ class RingControlTraining(RingTraining):
             self.params,
             device="cpu",
             hinge_friction_nms=self.ensemble.hinge_friction_nms,
-            nominal_tension_n=self.control.nominal_tension_n,
+            nominal_tension_n=None if self.control.governor_residual_n else self.control.nominal_tension_n,
             capstan_mu=self.ensemble.capstan_mu,
+            governor_residual_n=self.control.governor_residual_n,
         )
 
     def judge(self, t, deployments: list) -> dict:
@@ -333,12 +346,19 @@ class RingControlTraining(RingTraining):
         """rsl-rl's TorchScript and ONNX exports of the MLP, and policy.json."""
         out_dir = super().export(t, out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
+        residual = self.control.governor_residual_n
         meta.update(
             controller="mlp",
-            nominal_tension_n=self.control.nominal_tension_n,
+            nominal_tension_n=None if residual else self.control.nominal_tension_n,
+            governor_residual_n=residual,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),
-            output="a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)",
+            output=(
+                "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
+                "(envs.ring_governor)"
+                if residual
+                else "a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)"
+            ),
             observed_section="the whole ring",
             ring_control=str(Path(t.args.ring_control).resolve()),
             motors=self.params.num_motors,

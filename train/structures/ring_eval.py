@@ -65,7 +65,8 @@ def section_controller(module, meta: dict, geometry, params):
     """A section-trained policy driving the ring as the module docstring describes."""
     import torch
 
-    from envs.ring_env import motor_command, motor_groups, ring_features, section_factors
+    from envs.ring_env import motor_command, ring_features
+    from kernels.ring import motor_groups, section_factors
 
     n = params.sections
     groups = torch.as_tensor(motor_groups(params))
@@ -102,13 +103,15 @@ def evaluate_ring(
     hinge_friction_nms=None,
     nominal_tension_n=None,
     capstan_mu=None,
+    governor_residual_n=None,
 ) -> list:
     """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
     run_episodes: `on_step(frame)`, an envs.frames.StepFrame of the rings' kernels.ring
     state, at t = 0 and after every control step). hinge_friction_nms (R, N, 3), if given, is each
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
-    envs.ring_control), not the command T / T_max; capstan_mu: each ring's real mu_p (R,)
+    envs.ring_control), not the command T / T_max; governor_residual_n: the action is a residual
+    tension over the governor's (envs.ring_governor); capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
     from envs.evaluate import run_episodes
     from envs.ring_env import RingDeployEnv
@@ -125,6 +128,7 @@ def evaluate_ring(
         auto_reset=False,
         nominal_tension_n=nominal_tension_n,
         capstan_mu=capstan_mu,
+        governor_residual_n=governor_residual_n,
     )
     return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
@@ -439,7 +443,11 @@ def main_ring(args, frictions, mcap_envs) -> None:
     )
 
     def kw(m):
-        return {**ring_kw, "nominal_tension_n": m.get("nominal_tension_n")}
+        return {
+            **ring_kw,
+            "nominal_tension_n": m.get("nominal_tension_n"),
+            "governor_residual_n": m.get("governor_residual_n"),
+        }
 
     logger = None
     if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
