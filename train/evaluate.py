@@ -58,6 +58,12 @@ def _parse(argv):
     )
     p.add_argument("--ring-control", default=None, help="ring, --governor: the design (a ring-control file)")
     p.add_argument(
+        "--deploy-time-s",
+        default=None,
+        help="--governor: the deadline t_d [s] it deploys for and is judged by (default the section file's 10 s; "
+        "the episode lasts at least t_d + 5 s)",
+    )
+    p.add_argument(
         "--governor-told",
         action="store_true",
         help="--governor: tell it each ring's friction (default: it estimates the friction)",
@@ -118,8 +124,8 @@ def _body(argv):
             raise UsageError("--governor needs --ring-control FILE (the design it drives)")
     elif args.policy is None:
         raise UsageError("--policy is required")
-    elif args.ring_control or args.governor_told:
-        raise UsageError("--ring-control and --governor-told go with --governor")
+    elif args.ring_control or args.governor_told or args.deploy_time_s is not None:
+        raise UsageError("--ring-control, --governor-told and --deploy-time-s go with --governor")
     check_device(args.device)
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")

@@ -19,6 +19,19 @@ def test_governor_on_an_ensemble(tmp_path, capsys):
     row = doc["results"]["0.001"]
     assert row["rings"] == 2 and row["all_latched_share"] == 1.0
     assert "governor (estimating the friction), 24 motor(s)" in capsys.readouterr().out
+    assert doc["deploy_time_s"] == 10.0
+
+
+def test_a_later_deadline_is_kept_and_judged(tmp_path):
+    # 0.0007 N m s cannot deploy gently by 10.5 s (truss-limit: 9.5 s plus the margin); by 13 s it can
+    out = tmp_path / "gov.json"
+    argv = ["--structure", "ring", "--governor", "--ring-control", DESIGN, "--friction-nms", "0.0007"]
+    argv += ["--rings-per-friction", "2", "--hinge-scatter", "0.1", "--deploy-time-s", "13", "--json", str(out)]
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    row = doc["results"]["0.0007"]
+    assert doc["deploy_time_s"] == 13.0 and row["success_share"] == 1.0
+    assert 12.5 <= row["first_latch_s"] and row["last_latch_s"] <= 13.5
 
 
 @pytest.mark.parametrize(
@@ -29,6 +42,8 @@ def test_governor_on_an_ensemble(tmp_path, capsys):
         (["--structure", "ring", "--governor", "--ring-control", DESIGN, "--policy", "p.pt"], "replaces --policy"),
         (["--structure", "ring", "--governor", "--ring-control", "nope.toml"], "--ring-control file not found"),
         (["--structure", "ring", "--policy", "p.pt", "--governor-told"], "go with --governor"),
+        (["--structure", "ring", "--policy", "p.pt", "--deploy-time-s", "13"], "go with --governor"),
+        (["--structure", "ring", "--governor", "--ring-control", DESIGN, "--deploy-time-s", "0.5"], "in [1, 60]"),
     ],
 )
 def test_bad_combinations_are_one_line(argv, message, capsys):

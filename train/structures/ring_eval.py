@@ -54,7 +54,7 @@ import numpy as np
 
 from envs.score import deployment_score
 from kernels.configfile import ConfigError
-from train.cli import UsageError, atomic_write, removed_on_error
+from train.cli import UsageError, atomic_write, parse_float, removed_on_error
 from train.policy_io import check_section_inputs, file_sha256, load_module, probe_policy, read_policy_json
 from train.schedule import MAX_SECTIONS
 
@@ -372,6 +372,11 @@ def main_governor(args, frictions, base) -> None:
         raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
     section.check_friction(frictions, load_section(), "--friction-nms", substeps=params.substeps)
     geometry = load_section()
+    if args.deploy_time_s is not None:
+        t_d = parse_float(args.deploy_time_s, "--deploy-time-s")
+        if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
+            raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {args.deploy_time_s!r}")
+        geometry = dataclasses.replace(geometry, deploy_time_s=t_d, episode_s=max(geometry.episode_s, t_d + 5.0))
     ensemble = evaluation_ensemble(args, frictions, params)
     rings = ensemble.friction_nms if ensemble else frictions
     ring_kw = {}
@@ -380,7 +385,10 @@ def main_governor(args, frictions, base) -> None:
     governor = RingGovernor(geometry, params, len(rings), friction_nms=rings if args.governor_told else None)
     case = load_case(3)
     told = "told" if args.governor_told else "estimating"
-    label = f"governor ({told} the friction), {params.num_motors} motor(s), {params.grading} pulleys"
+    label = (
+        f"governor ({told} the friction), {params.num_motors} motor(s), {params.grading} pulleys, "
+        f"t_d {geometry.deploy_time_s:g} s"
+    )
     deployments = evaluate_ring(governor, case, rings, geometry, params, args.device, **ring_kw)
     summary = ensemble_table(label, deployments, case.cost, geometry.deploy_time_s)
     if args.json:
@@ -395,6 +403,7 @@ def main_governor(args, frictions, base) -> None:
                     "rings_per_friction": args.rings_per_friction,
                     "hinge_scatter": args.hinge_scatter,
                     "seed": args.seed,
+                    "deploy_time_s": geometry.deploy_time_s,
                     "results": summary,
                 },
                 f,
