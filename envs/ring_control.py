@@ -178,7 +178,7 @@ class RingControlConfig:
     unlatched_velocity_rad_s: float
     hidden_dims: list[int]
     activation: str
-    nominal_tension_n: float
+    nominal_tension_n: float | None  # None for a residual over the governor
     init_std: float
     eval_rings_per_friction: int
     eval_friction_nms: list[float]
@@ -243,7 +243,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         rew["unlatched_velocity_rad_s"],
         [int(d) for d in dims],
         pol["activation"],
-        pol["nominal_tension_n"],
+        None if pol["governor_residual_n"] else pol["nominal_tension_n"],  # a residual has no nominal tension
         pol["init_std"],
         ev["rings_per_friction"],
         [float(c) for c in eval_f],

@@ -8,7 +8,10 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   motor tension is T_m = T_max clip(a_m, 0, 1), which the env writes into the kernel's control
   (kernels.ring.RingControl, in newtons). With `nominal_tension_n` (a
   whole-ring controller, envs.ring_control) the action is the log of the tension over a nominal
-  one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s.
+  one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s. With
+  `governor_residual_n` the action is a tension added to the model-based controller's (the env
+  runs an envs.ring_governor.RingGovernor per ring, reset with its ring),
+  T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max); the observation also ends with t_s.
 - rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
   the model's per-ring cable terms) are drawn anew at its every reset.
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,

@@ -22,6 +22,20 @@ def test_governor_on_an_ensemble(tmp_path, capsys):
     assert doc["deploy_time_s"] == 10.0
 
 
+def test_governor_rollouts_are_logged_to_mcap(tmp_path):
+    from mcap.reader import make_reader
+
+    log = tmp_path / "gov.mcap"
+    argv = ["--structure", "ring", "--governor", "--ring-control", DESIGN, "--friction-nms", "0.001"]
+    assert main(argv + ["--mcap", str(log)]) == 0
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        topics = {channel.topic for _, channel, _ in reader.iter_messages()}
+    assert DESIGN in meta["governor"]["ring_control"] and "false" in meta["governor"]["told_friction"].lower()
+    assert topics  # the ring's state after every control step
+
+
 def test_a_later_deadline_is_kept_and_judged(tmp_path):
     # 0.0007 N m s cannot deploy gently by 10.5 s (truss-limit: 9.5 s plus the margin); by 13 s it can
     out = tmp_path / "gov.json"

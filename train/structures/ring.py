@@ -262,7 +262,7 @@ class RingControlTraining(RingTraining):
             desync=True,
             randomization=c.randomization,
             ring_reward=c.reward,
-            nominal_tension_n=None if c.governor_residual_n else c.nominal_tension_n,
+            nominal_tension_n=c.nominal_tension_n,
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
             governor_residual_n=c.governor_residual_n,
         )
@@ -319,7 +319,7 @@ class RingControlTraining(RingTraining):
             self.params,
             device="cpu",
             hinge_friction_nms=self.ensemble.hinge_friction_nms,
-            nominal_tension_n=None if self.control.governor_residual_n else self.control.nominal_tension_n,
+            nominal_tension_n=self.control.nominal_tension_n,
             capstan_mu=self.ensemble.capstan_mu,
             governor_residual_n=self.control.governor_residual_n,
         )
@@ -349,7 +349,7 @@ class RingControlTraining(RingTraining):
         residual = self.control.governor_residual_n
         meta.update(
             controller="mlp",
-            nominal_tension_n=None if residual else self.control.nominal_tension_n,
+            nominal_tension_n=self.control.nominal_tension_n,
             governor_residual_n=residual,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),

@@ -354,7 +354,28 @@ def _print_results(label, path, kind, meta, params, deployments) -> None:
         print(f"{k:>6}  " + "   ".join(f"{c:>18}" for c in cells))
 
 
-def main_governor(args, frictions, base) -> None:
+def ring_logger(args, geometry, params, mcap_envs, rings, case, controller: dict):
+    """truss-eval's RingLogger for --mcap, opened before simulating (and closed by the caller
+    whatever happens: a run cut short keeps its log); controller: what drove the rings, for the
+    file's metadata."""
+    from envs.section_env import warp_device
+    from train.mcap.logger import RingLogger
+
+    return RingLogger(
+        args.mcap,
+        geometry,
+        params,
+        mcap_envs,
+        rings,
+        {"command": "truss-eval --structure ring", "case_number": case.number, "seed": 0, "case": dict(case.raw)}
+        | controller,
+        num_envs=len(rings),
+        sim_dtype="float32",
+        sim_device=warp_device(args.device),
+    )
+
+
+def main_governor(args, frictions, base, mcap_envs) -> None:
     """truss-eval --structure ring --governor: the model-based controller (envs/ring_governor.py)
     on the design of --ring-control, over the rings the ensemble flags ask for."""
     from envs.cases import load_case
@@ -389,7 +410,19 @@ def main_governor(args, frictions, base) -> None:
         f"governor ({told} the friction), {params.num_motors} motor(s), {params.grading} pulleys, "
         f"t_d {geometry.deploy_time_s:g} s"
     )
-    deployments = evaluate_ring(governor, case, rings, geometry, params, args.device, **ring_kw)
+    logger = None
+    if args.mcap:
+        described = {"ring_control": str(args.ring_control), "told_friction": bool(args.governor_told)}
+        logger = ring_logger(args, geometry, params, mcap_envs, rings, case, {"governor": described})
+    with removed_on_error(args.mcap):
+        try:
+            on_step = logger.on_step if logger else None
+            deployments = evaluate_ring(
+                governor, case, rings, geometry, params, args.device, on_step=on_step, **ring_kw
+            )
+        finally:
+            if logger:
+                logger.close()
     summary = ensemble_table(label, deployments, case.cost, geometry.deploy_time_s)
     if args.json:
         with atomic_write(args.json) as f:
@@ -413,6 +446,8 @@ def main_governor(args, frictions, base) -> None:
     if args.plots:
         shown = {"governor": deployments[:: args.rings_per_friction]}
         print("plots: " + ", ".join(str(p) for p in plot_ring(shown, Path(args.plots), geometry.deploy_time_s)))
+    if args.mcap:
+        print(f"mcap: {args.mcap}")
 
 
 def main_ring(args, frictions, mcap_envs) -> None:
@@ -423,7 +458,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
 
     base = _ring_params(args.sections)
     if args.governor:
-        return main_governor(args, frictions, base)
+        return main_governor(args, frictions, base, mcap_envs)
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
     # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
     # the section's bound (0.0056) keeps the ring inside its stable range too
@@ -459,32 +494,14 @@ def main_ring(args, frictions, mcap_envs) -> None:
         }
 
     logger = None
-    if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-        from envs.section_env import warp_device
-        from train.mcap.logger import RingLogger
-
-        logger = RingLogger(
-            args.mcap,
-            geometry,
-            params,
-            mcap_envs,
-            rings,
-            {
-                "command": "truss-eval --structure ring",
-                "case_number": case.number,
-                "seed": 0,
-                "case": dict(case.raw),
-                "policy": {
-                    "path": str(args.policy),
-                    "kind": kind,
-                    "sha256": file_sha256(args.policy),
-                    "policy.json": json.dumps(meta),
-                },
-            },
-            num_envs=len(rings),
-            sim_dtype="float32",
-            sim_device=warp_device(args.device),
-        )
+    if args.mcap:
+        policy = {
+            "path": str(args.policy),
+            "kind": kind,
+            "sha256": file_sha256(args.policy),
+            "policy.json": json.dumps(meta),
+        }
+        logger = ring_logger(args, geometry, params, mcap_envs, rings, case, {"policy": policy})
     with removed_on_error(args.mcap):
         try:
             results = {
