@@ -56,6 +56,10 @@ class GovernorSettings:
             raise ValueError(f"friction_margin must lie in [0, 1), got {self.friction_margin!r}")
         if not (math.isfinite(self.differential) and 0 <= self.differential <= 1):
             raise ValueError(f"differential must lie in [0, 1], got {self.differential!r}")
+        if not (math.isfinite(self.prior_nms) and self.prior_nms > 0 and math.isfinite(self.prior_weight)):
+            raise ValueError(f"prior_nms must be > 0, got {self.prior_nms!r}")
+        if not self.prior_weight > 0:
+            raise ValueError(f"prior_weight must be > 0, got {self.prior_weight!r}")
         if not (math.isfinite(self.sync_n_per_rad) and 0 <= self.sync_n_per_rad <= 1000):
             raise ValueError(f"sync_n_per_rad must lie in [0, 1000], got {self.sync_n_per_rad!r}")
 

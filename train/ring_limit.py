@@ -22,10 +22,9 @@ import json
 import math
 from pathlib import Path
 
+from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from train.cli import UsageError, atomic_write, check_writable, parse_float, parse_float_list, run_main
-
-SUCCESS_TIME_TOL_S = 0.5  # envs.score's: latched within t_d +- 0.5 s
-MAX_SECTIONS = 96
+from train.schedule import MAX_SECTIONS
 
 
 def _parse(argv):
@@ -33,7 +32,11 @@ def _parse(argv):
         prog="truss-limit", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--friction-nms", default="0.0005,0.00075,0.001,0.00125,0.0015", help="hinge frictions [N m s]")
-    p.add_argument("--v-end-rad-s", default="0.1", help="the highest latch rate allowed [rad/s] (default 0.1)")
+    p.add_argument(
+        "--v-end-rad-s",
+        default=str(SUCCESS_VELOCITY_RAD_S),
+        help=f"the highest latch rate allowed [rad/s] (default {SUCCESS_VELOCITY_RAD_S:g}, the criterion's)",
+    )
     p.add_argument("--deploy-time-s", default="10", help="the deadline t_d [s] (default 10)")
     p.add_argument("--ring-file", default=None, help="ring design (default assets/ring.toml)")
     p.add_argument("--sections", default=None, help="number of sections (default the ring file's)")

@@ -33,6 +33,8 @@ from kernels.ring.params import RingParams
 
 # the grid: dense near straight, where I and the coast limit change fastest
 GRID_POINTS = 1200
+# the longest pull fastest_gentle_deployment follows before it calls the tension too weak [s]
+MAX_PULL_S = 60.0
 # the grid stays this far inside [phi_min, phi_latch) [rad] (what make_ring_state takes)
 GRID_END_GAP_RAD = 1e-4
 
@@ -173,6 +175,8 @@ def fastest_gentle_deployment(
     tension = mode.tension_max_n if tension_n is None else float(tension_n)
     if not (phi0_rad >= mode.phi_rad[0] and phi0_rad < mode.phi_latch_rad):
         raise ValueError(f"phi0_rad must lie in [{mode.phi_rad[0]:.4g}, {mode.phi_latch_rad:.4g}), got {phi0_rad!r}")
+    if not (math.isfinite(tension) and tension > 0):
+        raise ValueError(f"tension_n must be > 0 (a cable at rest does not open the ring), got {tension_n!r}")
     limit = coast_limit(mode, friction_nms, v_end_rad_s)
     # the pull, in time (it starts at rest, where phi' is no coordinate): semi-implicit steps
     dt = 1e-4
@@ -185,6 +189,8 @@ def fastest_gentle_deployment(
         t += dt
         if phi >= mode.phi_rad[-1]:
             break
+        if t > MAX_PULL_S:
+            raise ValueError(f"tension_n = {tension:g} N does not bring the ring to its limit in {MAX_PULL_S:g} s")
     # the coast, on the limit: dt = dphi / phi'
     keep = mode.phi_rad > phi
     grid = np.concatenate([[phi], mode.phi_rad[keep]])

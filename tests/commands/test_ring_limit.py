@@ -25,7 +25,7 @@ def test_limit_per_friction_and_the_lowest_friction_on_time(tmp_path, capsys):
         (["--friction-nms", "0,0.001"], "--friction-nms must lie in (0, 0.05]"),
         (["--v-end-rad-s", "-1"], "--v-end-rad-s must lie in (0, 10]"),
         (["--deploy-time-s", "nan"], "--deploy-time-s must lie in (0, 1000]"),
-        (["--sections", "2"], "--sections must be a whole number in [3, 96]"),
+        (["--sections", "2"], "--sections must be a whole number in [3, 256]"),
         (["--ring-file", "missing.toml"], "--ring-file not found"),
     ],
 )

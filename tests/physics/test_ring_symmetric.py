@@ -95,6 +95,11 @@ def test_bad_friction_is_refused(mode, bad):
         coast_limit(mode, bad, 0.1)
 
 
+def test_a_tension_too_weak_to_open_the_ring_is_refused(mode):
+    with pytest.raises(ValueError, match="tension_n must be > 0"):
+        fastest_gentle_deployment(mode, 0.001, 0.1, GEOMETRY.phi0_rad, tension_n=0.0)
+
+
 def test_bad_phi0_is_refused(mode):
     with pytest.raises(ValueError, match="phi0_rad"):
         fastest_gentle_deployment(mode, 0.001, 0.1, math.pi)

@@ -65,7 +65,8 @@ def test_its_commands_are_motor_commands():
 
 @pytest.mark.parametrize(
     "field, bad",
-    [("v_end_rad_s", 0.0), ("gain", 3.0), ("friction_margin", 1.0), ("differential", -0.1), ("sync_n_per_rad", -1.0)],
+    [("v_end_rad_s", 0.0), ("gain", 3.0), ("friction_margin", 1.0), ("differential", -0.1), ("sync_n_per_rad", -1.0)]
+    + [("prior_nms", 0.0), ("prior_weight", 0.0)],
 )
 def test_bad_settings_are_refused(field, bad):
     with pytest.raises(ValueError, match=field):
