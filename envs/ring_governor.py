@@ -42,9 +42,9 @@ class GovernorSettings:
     v_end_rad_s: float = 0.05  # the latch rate the limit is built for (margin under 0.1)
     gain: float = 0.5  # share of the rate error closed per control period
     prior_nms: float = 0.0005  # the estimate's start: low, so that the ring starts slow
-    prior_weight: float = 1e-6  # how many (N m s)^2-weights of evidence the start is worth
+    prior_weight: float = 2.0  # the start's weight, in the estimate's (c_f phi')^2 [rad^2/s^2]: some 20 steps of data
     differential: float = 0.01  # share of each motor's own correction beyond the motors' mean
-    friction_margin: float = 0.10  # the limit is built for the friction times 1 - this (the weakest hinges)
+    friction_margin: float = 0.07  # the limit is built for the friction times 1 - this (the weakest hinges)
     sync_n_per_rad: float = 2.0  # added tension per rad of a motor's lag behind all free sections' mean
 
     def __post_init__(self):
