@@ -37,6 +37,12 @@ from kernels.ring.symmetric import coast_limit, symmetric_mode, time_to_latch
 FRICTION_GRID_NMS = np.geomspace(1e-4, 1e-2, 41)
 
 
+def masked_mean(x: torch.Tensor, mask: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """The mean of x where mask is true, over the last dimension (0 where none is)."""
+    total = torch.where(mask, x, torch.zeros_like(x)).sum(dim=-1, keepdim=keepdim)
+    return total / torch.clamp(mask.sum(dim=-1, keepdim=keepdim), min=1)
+
+
 @dataclass(frozen=True)
 class GovernorSettings:
     v_end_rad_s: float = 0.05  # the latch rate the limit is built for (margin under 0.1)
@@ -138,11 +144,9 @@ class RingGovernor:
         holds at the fold stop: its motor then pulls with T_max and whips the others.)"""
         free = phi < self.g.phi_latch_rad - 1e-6
         valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
-        count = torch.clamp(valid.sum(dim=-1), min=1)
 
         def mean(x):
-            x = x.unsqueeze(1) if x.dim() == 2 else x.expand_as(valid)
-            return torch.where(valid, x, torch.zeros_like(x)).sum(dim=-1) / count
+            return masked_mean((x.unsqueeze(1) if x.dim() == 2 else x).expand_as(valid), valid)
 
         return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
 
@@ -151,8 +155,7 @@ class RingGovernor:
         for the mean of its free sections (a section's own motion is not the mode's: the closure
         couples it to the others)."""
         count = free.sum(dim=-1)
-        phi_m = torch.where(free, phi, torch.zeros_like(phi)).sum(dim=-1) / torch.clamp(count, min=1)
-        rate_m = torch.where(free, rate, torch.zeros_like(rate)).sum(dim=-1) / torch.clamp(count, min=1)
+        phi_m, rate_m = masked_mean(phi, free), masked_mean(rate, free)
         if self.told is None:
             mid, v = 0.5 * (self.last_phi + phi_m), 0.5 * (self.last_rate + rate_m)
             # c c_f v = tau T - I v' - 1/2 I' v^2 over the step, T the mean tension at the free sections
@@ -186,18 +189,11 @@ class RingGovernor:
         # the motors' mean drives the ring's common (symmetric) mode; the differences between
         # motors move modes far lighter than it, which the full correction would overshoot
         own = feed + correct
-        common = torch.where(active, own, torch.zeros_like(own)).sum(dim=-1, keepdim=True) / torch.clamp(
-            active.sum(dim=-1, keepdim=True), min=1
-        )
-        mean_free = torch.where(free, phi, torch.zeros_like(phi)).sum(dim=-1, keepdim=True) / torch.clamp(
-            free.sum(dim=-1, keepdim=True), min=1
-        )
-        sync = self.s.sync_n_per_rad * (mean_free - phi_m)
+        common = masked_mean(own, active, keepdim=True)
+        sync = self.s.sync_n_per_rad * (masked_mean(phi, free, keepdim=True) - phi_m)
         tension = torch.clamp(common + self.s.differential * (own - common) + sync, 0.0, self.params.tension_max_n)
         tension = torch.where(active, tension, torch.zeros_like(tension))
         at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
-        self.last_drive = torch.where(free, at_sections, torch.zeros_like(at_sections)).sum(dim=-1) / torch.clamp(
-            free.sum(dim=-1), min=1
-        )
+        self.last_drive = masked_mean(at_sections, free)
         self.has_last[:] = True
         return (tension / self.params.tension_max_n).to(torch.float32)
