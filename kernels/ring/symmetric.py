@@ -10,7 +10,7 @@ tau the hinge torque of one newton arriving at the section's pulleys, c the hing
 c_f its factor (2 + psi'^2: top and bottom hinges, the diagonal through psi'). All three come
 from the ring kernel's diagnostics in float64 on a grid of phi, so they are the kernel's own.
 
-I falls some 500-fold from folded to straight: folded, the verticals move radially with the
+I falls some 400-fold from folded to straight: folded, the verticals move radially with the
 hinges; straight, they hardly do. A ring left alone speeds up as it opens (the whip), and the
 cable cannot brake it, since it only pulls. `coast_limit` is the highest rate at each phi from
 which the ring, coasting, still latches no faster than v_end: every deployment in this mode that
