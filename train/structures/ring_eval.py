@@ -403,11 +403,12 @@ def main_governor(args, frictions, base, mcap_envs) -> None:
     ring_kw = {}
     if ensemble is not None:
         ring_kw = {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu}
-    governor = RingGovernor(geometry, params, len(rings), friction_nms=rings if args.governor_told else None)
+    told = rings if args.governor_told else None
+    governor = RingGovernor(geometry, params, len(rings), friction_nms=told, device=args.device)
     case = load_case(3)
-    told = "told" if args.governor_told else "estimating"
+    knows = "told" if args.governor_told else "estimating"
     label = (
-        f"governor ({told} the friction), {params.num_motors} motor(s), {params.grading} pulleys, "
+        f"governor ({knows} the friction), {params.num_motors} motor(s), {params.grading} pulleys, "
         f"t_d {geometry.deploy_time_s:g} s"
     )
     logger = None
