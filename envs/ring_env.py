@@ -387,7 +387,7 @@ class RingDeployEnv(DeploymentEpisodes):
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
         elif self.governor is not None:  # a residual over the governor: T = T_gov + T_res a
-            base = self.governor(self.get_observations(), self.t_s).to(a.device)
+            base = self.governor.command(self.phi, self.phidot, self.t_s)
             a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
         torch.mul(self.command, self._tension_max, out=self.motor_tension)

@@ -82,7 +82,6 @@ class RingGovernor:
         # told each ring's friction (R,), or None: estimated
         self.told = None if friction_nms is None else t(friction_nms).reshape(num_rings)
         mode = symmetric_mode(geometry, params)
-        self.mode = mode
         limit = coast_limit(mode, FRICTION_GRID_NMS, settings.v_end_rad_s)  # (F, P)
         self.phi_grid, self.limit, self.time_left = t(mode.phi_rad), t(limit), t(time_to_latch(mode, limit))
         self.log_c_grid = t(np.log(FRICTION_GRID_NMS))
@@ -91,7 +90,7 @@ class RingGovernor:
         self.groups = torch.as_tensor(motor_groups(params), device=self.device)  # (M, N)
         self.motor_of_section = self.groups.to(torch.int64).argmax(dim=0)  # (N,)
         self.factors = t(section_factors(params))  # (N,)
-        self.n, self.m = params.sections, params.num_motors
+        self.n = params.sections
         self.dt = geometry.control_dt_s
         self.num_rings = r = num_rings
         # per ring: the friction estimate's sums, and the free sections' mean at the last step
@@ -138,11 +137,10 @@ class RingGovernor:
 
         return row(i - 1) * (1 - wc) + row(i) * wc
 
-    def _observe(self, phi: torch.Tensor, rate: torch.Tensor):
+    def _observe(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor):
         """Per ring and motor, over the motor's free sections: their mean phi, rate and capstan
         factor; whether any is free. (The slowest of them instead can be a section the closure
         holds at the fold stop: its motor then pulls with T_max and whips the others.)"""
-        free = phi < self.g.phi_latch_rad - 1e-6
         valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
 
         def mean(x):
@@ -170,12 +168,18 @@ class RingGovernor:
         self.last_phi, self.last_rate, self.last_free = phi_m, rate_m, free
 
     def __call__(self, obs, t_s) -> torch.Tensor:
-        pairs = obs["policy"][:, : 2 * self.n].reshape(-1, self.n, 2).to(device=self.device, dtype=torch.float64)
-        phi, rate = pairs[..., 0], pairs[..., 1]
+        """From an env's observation (every section's [phi, phidot] first), as run_episodes calls it."""
+        pairs = obs["policy"][:, : 2 * self.n].reshape(-1, self.n, 2)
+        return self.command(pairs[..., 0], pairs[..., 1], t_s)
+
+    def command(self, phi_rad: torch.Tensor, phidot_rad_s: torch.Tensor, t_s) -> torch.Tensor:
+        """The motor commands T / T_max (R, M) for the rings' state (R, N) at t_s."""
+        phi = phi_rad.to(device=self.device, dtype=torch.float64)
+        rate = phidot_rad_s.to(device=self.device, dtype=torch.float64)
         t = torch.as_tensor(t_s, dtype=torch.float64, device=self.device).reshape(-1, 1)
         free = phi < self.g.phi_latch_rad - 1e-6
         self._learn(phi, rate, free)
-        phi_m, rate_m, factor_m, active = self._observe(phi, rate)
+        phi_m, rate_m, factor_m, active = self._observe(phi, rate, free)
         c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_m)
         c_limit = c * (1.0 - self.s.friction_margin)
         u = self._at_friction(self.limit, c_limit, phi_m)

@@ -188,6 +188,19 @@ def evaluation_ensemble(args, frictions, params):
     return ensemble_rings(randomization, frictions, k, params, args.seed)
 
 
+def evaluation_rings(args, frictions, params):
+    """(ensemble or None, each ring's friction label, evaluate_ring's keywords for the ensemble's
+    hinge frictions and cables)."""
+    ensemble = evaluation_ensemble(args, frictions, params)
+    if ensemble is None:
+        return None, frictions, {}
+    return (
+        ensemble,
+        ensemble.friction_nms,
+        {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu},
+    )
+
+
 def ensemble_table(label: str, deployments: list, cost: int, deploy_time_s: float) -> dict:
     """Print and return the ensemble's figures per friction and over all its rings."""
     rows = {
@@ -375,14 +388,13 @@ def ring_logger(args, geometry, params, mcap_envs, rings, case, controller: dict
     )
 
 
-def main_governor(args, frictions, base, mcap_envs) -> None:
+def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     """truss-eval --structure ring --governor: the model-based controller (envs/ring_governor.py)
-    on the design of --ring-control, over the rings the ensemble flags ask for."""
+    on the design of --ring-control, over the rings the ensemble flags ask for (frictions
+    checked by main_ring)."""
     from envs.cases import load_case
     from envs.ring_control import load_ring_control
     from envs.ring_governor import RingGovernor
-    from kernels import section
-    from kernels.geometry import load_section
 
     if not Path(args.ring_control).is_file():
         raise UsageError(f"--ring-control file not found: {args.ring_control}")
@@ -391,18 +403,12 @@ def main_governor(args, frictions, base, mcap_envs) -> None:
         params = dataclasses.replace(base, **{**control.design, "sections": base.sections})
     except (ConfigError, TypeError) as err:
         raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
-    section.check_friction(frictions, load_section(), "--friction-nms", substeps=params.substeps)
-    geometry = load_section()
     if args.deploy_time_s is not None:
         t_d = parse_float(args.deploy_time_s, "--deploy-time-s")
         if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
             raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {args.deploy_time_s!r}")
         geometry = dataclasses.replace(geometry, deploy_time_s=t_d, episode_s=max(geometry.episode_s, t_d + 5.0))
-    ensemble = evaluation_ensemble(args, frictions, params)
-    rings = ensemble.friction_nms if ensemble else frictions
-    ring_kw = {}
-    if ensemble is not None:
-        ring_kw = {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu}
+    _, rings, ring_kw = evaluation_rings(args, frictions, params)
     told = rings if args.governor_told else None
     governor = RingGovernor(geometry, params, len(rings), friction_nms=told, device=args.device)
     case = load_case(3)
@@ -458,12 +464,13 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from kernels.geometry import load_section
 
     base = _ring_params(args.sections)
-    if args.governor:
-        return main_governor(args, frictions, base, mcap_envs)
+    geometry = load_section()
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
     # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
     # the section's bound (0.0056) keeps the ring inside its stable range too
-    section.check_friction(frictions, load_section(), "--friction-nms", substeps=base.substeps)
+    section.check_friction(frictions, geometry, "--friction-nms", substeps=base.substeps)
+    if args.governor:
+        return main_governor(args, frictions, base, geometry, mcap_envs)
     module, meta, kind, params = load_ring_or_section_policy(args.policy, "--policy", base, args.device)
     second = None
     if args.ring_policy:
@@ -474,18 +481,11 @@ def main_ring(args, frictions, mcap_envs) -> None:
                 f"{params.motor_layout!r}: compare policies on one ring"
             )
     case = load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
-    geometry = load_section()
 
     def controller(mod, m, k, p):
         return section_controller(mod, m, geometry, p) if k == "section" else ring_controller(mod)
 
-    ensemble = evaluation_ensemble(args, frictions, params)
-    rings = ensemble.friction_nms if ensemble else frictions
-    ring_kw = (
-        {}
-        if ensemble is None
-        else {"hinge_friction_nms": ensemble.hinge_friction_nms, "capstan_mu": ensemble.capstan_mu}
-    )
+    ensemble, rings, ring_kw = evaluation_rings(args, frictions, params)
 
     def kw(m):
         return {
