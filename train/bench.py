@@ -2,6 +2,8 @@
 
     truss-bench [--device cuda] [--sizes 4096,65536,1048576,16777216] [--steps 50] [--repeats 5]
     truss-bench --structure ring [--device cuda] [--sizes 4096,65536] [--sections 24] [--deployment]
+                [--ring-kernels serial,lanes]
+    truss-bench --structure training [--ring-control assets/ring-control/m24-uniform.toml] [--iterations 10]
 
 Both implementations integrate the same equations with the same RK4 substeps; each timing runs
 `steps` control steps from a fresh state (one CUDA graph of them on cuda, after a warm-up), is
@@ -29,23 +31,27 @@ from train.run_config import rsl_rl_config
 from train.structures import get_structure
 from train.structures.section import sync
 
+RING_KERNELS = ("serial", "lanes")  # kernels.ring.model.STEP_KERNELS less "auto"
 MAX_ENVS = 1 << 26  # 67M envs: 2 GB of state, the most one GPU is asked to hold here
 
 
 class ZeroCostEnv:
-    """The cheapest possible VecEnv with the section env's shapes: rsl-rl's own ceiling."""
+    """The cheapest possible VecEnv with a real env's shapes (the section env's by default):
+    rsl-rl's own ceiling."""
 
-    num_actions = 1
-
-    def __init__(self, num_envs, device, max_episode_length=300):
+    def __init__(self, num_envs, device, max_episode_length=300, policy_dim=2, critic_dim=3, num_actions=1):
         import torch
         from tensordict import TensorDict
 
         self.num_envs, self.device, self.cfg = num_envs, torch.device(device), {}
+        self.num_actions = num_actions
         self.max_episode_length = max_episode_length
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long, device=device)
         self._obs = TensorDict(
-            {"policy": torch.zeros(num_envs, 2, device=device), "critic": torch.zeros(num_envs, 3, device=device)},
+            {
+                "policy": torch.zeros(num_envs, policy_dim, device=device),
+                "critic": torch.zeros(num_envs, critic_dim, device=device),
+            },
             batch_size=[num_envs],
         )
         self._zeros = torch.zeros(num_envs, device=device)
@@ -58,18 +64,32 @@ class ZeroCostEnv:
         return self._obs, self._zeros, self._zeros, self._extras
 
 
-def bench_training(n, device, iterations, env_kind="section"):
-    """env-steps/s of rsl-rl's OnPolicyRunner (collection + update) on the section env or a zero-cost one."""
+def bench_training(n, device, iterations, env_kind="section", ring_control=None):
+    """env-steps/s of rsl-rl's OnPolicyRunner (collection + update) on the section env, or with
+    `ring_control` (a ring-control file) on its ring env; env_kind "zero": a zero-cost env of the
+    same shapes and networks."""
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
     from envs.cases import load_case, load_train_settings
-    from envs.section_env import SectionDeployEnv
 
     torch.manual_seed(0)
-    case = load_case(3)
-    env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section" else ZeroCostEnv(n, device)
-    cfg = rsl_rl_config(case, load_train_settings(), None)
+    if ring_control is not None:
+        from train.structures.ring import ring_control_env, ring_control_rsl_rl_config
+
+        env, case, control = ring_control_env(ring_control, n, device)
+        cfg = ring_control_rsl_rl_config(case, load_train_settings(), control)
+        if env_kind == "zero":
+            obs = env.get_observations()
+            env = ZeroCostEnv(
+                n, device, env.max_episode_length, obs["policy"].shape[1], obs["critic"].shape[1], env.num_actions
+            )
+    else:
+        from envs.section_env import SectionDeployEnv
+
+        case = load_case(3)
+        env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section" else ZeroCostEnv(n, device)
+        cfg = rsl_rl_config(case, load_train_settings(), None)
     with contextlib.redirect_stdout(io.StringIO()):
         runner = OnPolicyRunner(env, cfg, log_dir=None, device=device)
         runner.learn(2)  # warm-up: compile, allocate
@@ -115,6 +135,17 @@ def _parse(argv):
         action="store_true",
         help="ring: also time whole deployments (an episode from the fold at 0.3 N per motor, latches included)",
     )
+    p.add_argument(
+        "--ring-kernels",
+        default=None,
+        help="ring: step kernels to time, side by side: serial (a thread per ring), lanes (a block per ring, "
+        "a lane per section); default both on cuda, serial on cpu",
+    )
+    p.add_argument(
+        "--ring-control",
+        default=None,
+        help="training: the ring env of this ring-control file (assets/ring-control/) instead of the section env",
+    )
     p.add_argument("--json", default=None, help="also write the results here")
     return p.parse_args(argv)
 
@@ -125,6 +156,20 @@ def _whole(text, name: str, low: int, high: int) -> int:
     if len(values) != 1:
         raise UsageError(f"{name} must be one whole number, got {text!r}")
     return values[0]
+
+
+def _ring_kernels(text, kind: str) -> list[str]:
+    """The ring step kernels to time: both on cuda, the thread per ring on the CPU (where the lanes
+    run as cooperative fibers, for tests), unless named."""
+    if text is None:
+        return ["serial", "lanes"] if kind == "cuda" else ["serial"]
+    names = [t.strip() for t in text.split(",")]
+    for name in names:
+        if name not in RING_KERNELS:
+            raise UsageError(f"--ring-kernels takes {' and '.join(RING_KERNELS)}, got {name!r}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--ring-kernels names a kernel twice: {text!r}")
+    return names
 
 
 def _body(argv):
@@ -145,6 +190,15 @@ def _body(argv):
         )
     if args.deployment and args.structure != "ring":
         raise UsageError(f"--deployment times the ring only, not --structure {args.structure}")
+    if args.ring_kernels is not None and args.structure != "ring":
+        raise UsageError(f"--ring-kernels times the ring only, not --structure {args.structure}")
+    args.ring_kernels = _ring_kernels(args.ring_kernels, kind)
+    if args.ring_control is not None:
+        if args.structure != "training":
+            raise UsageError(f"--ring-control times ring training only (--structure training), not {args.structure}")
+        from envs.ring_control import load_ring_control
+
+        load_ring_control(args.ring_control)  # every key, before any work
     if args.json:
         check_writable(args.json, "--json")
     rows = []
@@ -154,14 +208,17 @@ def _body(argv):
     )
     if args.structure == "training":
         for n in sizes or [4096, 65536]:
-            real = bench_training(n, device, args.iterations, "section")
-            zero = bench_training(n, device, args.iterations, "zero")
+            real = bench_training(n, device, args.iterations, "section", args.ring_control)
+            zero = bench_training(n, device, args.iterations, "zero", args.ring_control)
             rows.append(
                 {"envs": n, "section_env_steps_per_s": real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero}
             )
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
-        print(f"{'envs':>10} {'section env steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
+        env_name = "section env" if args.ring_control is None else "ring env"
+        if args.ring_control is not None:
+            print(f"ring env of {args.ring_control}")
+        print(f"{'envs':>10} {env_name + ' steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
         for r in rows:
             print(
                 f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "

@@ -1,8 +1,9 @@
 """The ring's Warp kernels, built per (scalar type, N) (docs/model.md sections 2.11-2.18).
 
-One thread per ring, its per-section scratch in local memory:
-- `step`: one control period (docs/model.md section 2.11): per substep, pieces of RK4, each
-  ending with its events placed and applied (sections 2.12-2.16);
+- `step`: one control period (docs/model.md section 2.11), one thread per ring: per substep,
+  pieces of RK4, each ending with its events placed and applied (`finish_piece`, sections
+  2.12-2.16);
+- `step_lanes`: the same with a block per ring and a lane per section (section 2.21, lanes.py);
 - `reset`: masked rings back at rest, closed (section 2.18);
 - `diagnostics`: energies, momentum, closure gap, accelerations and powers at the current state.
 """
@@ -15,6 +16,7 @@ import warp as wp
 
 from kernels.ring.events import make_event_funcs
 from kernels.ring.funcs import make_funcs
+from kernels.ring.lanes import make_lane_funcs
 from kernels.ring.params import KERNEL_OPTIONS, MODE_FREE, MODE_LATCHED, PROJECTION_PASSES_SMOOTH
 
 DIAGNOSTIC_NAMES = (
@@ -38,16 +40,18 @@ class RingKernels(NamedTuple):
     ring_diagnostics for their launches)."""
 
     step: object
+    step_lanes: object
     reset: object
     diagnostics: object
 
 
 @functools.cache
-def make_kernels(dtype, n: int) -> RingKernels:
-    """The step, reset and diagnostics kernels of an N-section ring for one scalar type (cached)."""
+def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingKernels:
+    """The step, reset and diagnostics kernels of an N-section ring for one scalar type (cached);
+    lanes_max_registers caps step_lanes' registers per thread on CUDA (None: the compiler's choice)."""
     f = make_funcs(dtype, n)
     ev = make_event_funcs(dtype, n)
-    vec, ivec, vec2, vec3, Params = f.vec, f.ivec, f.vec2, f.vec3, f.Params
+    vec, ivec, vec2, vec3, Params, Loads = f.vec, f.ivec, f.vec2, f.vec3, f.Params, f.Loads
     zero, half = f.zero, f.half
     loads_of, locks_of, solve, momenta, project = f.loads_of, f.locks_of, f.solve, f.momenta, f.project
     piece_length, rk4, closure_gap = f.piece_length, f.rk4, f.closure_gap
@@ -63,6 +67,108 @@ def make_kernels(dtype, n: int) -> RingKernels:
             if event_kind(mode[k], xn[k], p) != MODE_FREE:
                 count = count + 1
         return count
+
+    @wp.func
+    def finish_piece(
+        i: int,
+        x: vec,
+        v: vec,
+        pb: vec2,
+        vb: vec2,
+        mode: ivec,
+        lock: ivec,
+        h_piece: dtype,
+        xn: vec,
+        vn: vec,
+        pbn: vec2,
+        vbn: vec2,
+        wk: vec3,
+        k1a: vec,
+        work: vec3,
+        impact: dtype,
+        t_sub: dtype,
+        t_step_end: dtype,
+        x_start: vec,
+        v_start: vec,
+        vb_start: vec2,
+        ld: Loads,
+        p: Params,
+        t_latch_s: wp.array2d(dtype=dtype),
+        phidot_latch_rad_s: wp.array2d(dtype=dtype),
+        latch_group: wp.array2d(dtype=wp.int32),
+    ):
+        """A piece from (x, v, pb, vb) at t_sub whose RK4 step (xn, vn, pbn, vbn, works wk,
+        accelerations k1a at its start) ends with events: segment 0 is redone up to the first
+        event, the events applied, and segment 1 finishes the piece (its own events placed by
+        interpolation only). Returns the state, the modes and the works after the piece."""
+        rem = h_piece
+        t_in = zero
+        for seg in range(2):
+            if seg == 1:
+                # integrate the finishing segment
+                xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, ld, p)
+                if events_ahead(xn, mode, p) == 0:
+                    x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
+                    pb = pbn
+                    vb = vbn
+                    work = work + wk
+                    break
+            # find the events: when each hinge crosses, from both ends of the segment
+            taus, vels, first_tau = crossing_times(x, v, k1a, xn, vn, mode, rem, lock, ld, p)
+            hit = ivec()  # the mode each hinge meets now (MODE_FREE: none)
+            ke_event = zero  # the ring's kinetic energy there, for latch records
+            accs = vec()  # a hit's acceleration at the event, where known
+            if seg == 0:
+                # place them: redo the segment up to the first crossing; those within the event
+                # window of it happen there
+                xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, ld, p)
+                net = net_work(work, wks, impact)
+                hit, taus, vels, accs, ke_event = place_events(
+                    xs, vs, vbs, net, xn, mode, taus, vels, first_tau, x_start, v_start, vb_start, lock, ld, p
+                )
+                x = xs
+                v = vs
+                pb = pbs
+                vb = vbs
+                work = work + wks
+            else:
+                # the finishing segment: its events happen where it ends
+                net = net_work(work, wk, impact)
+                hit, vels, ke_event = events_at_end(xn, vn, vbn, net, mode, vels, x_start, v_start, vb_start, p)
+                x = xn
+                v = vn
+                pb = pbn
+                vb = vbn
+                work = work + wk
+            # apply them: latch records (bounded by the ring's energy) and stops ...
+            old = mode
+            t_seg = t_sub + t_in
+            mode, first_k, first_tau_k, first_vel = record_latches(
+                i,
+                hit,
+                taus,
+                vels,
+                accs,
+                ke_event,
+                mode,
+                t_seg,
+                t_step_end,
+                t_latch_s,
+                phidot_latch_rad_s,
+                latch_group,
+                p,
+            )
+            if first_k >= 0:
+                # ... the sections the closure then holds straight latch with the first ...
+                mode = latch_group_of(
+                    i, old, mode, first_k, t_seg + first_tau_k, first_vel, t_latch_s, phidot_latch_rad_s, latch_group
+                )
+            # ... and the plastic impact, its kinetic energy booked as impact loss
+            x, v, vb, lock, ke_before, ke_after = plastic_impact(x, v, vb, old, mode, lock, ld, p)
+            impact = impact + ke_before - ke_after
+            t_in = t_in + first_tau
+            rem = rem - first_tau
+        return x, v, pb, vb, mode, work, impact
 
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def step_kernel(
@@ -127,81 +233,42 @@ def make_kernels(dtype, n: int) -> RingKernels:
                 lock = locks_of(mode)
                 # Segment 0 spans the piece; at an event it is redone up to the first event and
                 # segment 1 finishes the piece (its own events are placed by interpolation only).
-                rem = h_piece
-                t_in = zero
-                for seg in range(2):
-                    # integrate the segment
-                    xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, ld, p)
-                    if events_ahead(xn, mode, p) == 0:
-                        # no event: back onto the closure (RK4 drifts off it), and on
-                        x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
-                        pb = pbn
-                        vb = vbn
-                        work = work + wk
-                        break
-                    # find the events: when each hinge crosses, from both ends of the segment
-                    taus, vels, first_tau = crossing_times(x, v, k1a, xn, vn, mode, rem, lock, ld, p)
-                    hit = ivec()  # the mode each hinge meets now (MODE_FREE: none)
-                    ke_event = zero  # the ring's kinetic energy there, for latch records
-                    accs = vec()  # a hit's acceleration at the event, where known
-                    if seg == 0:
-                        # place them: redo the segment up to the first crossing; those within
-                        # the event window of it happen there
-                        xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, ld, p)
-                        net = net_work(work, wks, impact)
-                        hit, taus, vels, accs, ke_event = place_events(
-                            xs, vs, vbs, net, xn, mode, taus, vels, first_tau, x_start, v_start, vb_start, lock, ld, p
-                        )
-                        x = xs
-                        v = vs
-                        pb = pbs
-                        vb = vbs
-                        work = work + wks
-                    else:
-                        # the finishing segment: its events happen where it ends
-                        net = net_work(work, wk, impact)
-                        hit, vels, ke_event = events_at_end(xn, vn, vbn, net, mode, vels, x_start, v_start, vb_start, p)
-                        x = xn
-                        v = vn
-                        pb = pbn
-                        vb = vbn
-                        work = work + wk
-                    # apply them: latch records (bounded by the ring's energy) and stops ...
-                    old = mode
-                    t_seg = t_sub + t_in
-                    mode, first_k, first_tau_k, first_vel = record_latches(
+                xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, h_piece, ld, p)
+                if events_ahead(xn, mode, p) == 0:
+                    # no event: back onto the closure (RK4 drifts off it), and on
+                    x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
+                    pb = pbn
+                    vb = vbn
+                    work = work + wk
+                else:
+                    x, v, pb, vb, mode, work, impact = finish_piece(
                         i,
-                        hit,
-                        taus,
-                        vels,
-                        accs,
-                        ke_event,
+                        x,
+                        v,
+                        pb,
+                        vb,
                         mode,
-                        t_seg,
+                        lock,
+                        h_piece,
+                        xn,
+                        vn,
+                        pbn,
+                        vbn,
+                        wk,
+                        k1a,
+                        work,
+                        impact,
+                        t_sub,
                         t_step_end,
+                        x_start,
+                        v_start,
+                        vb_start,
+                        ld,
+                        p,
                         t_latch_s,
                         phidot_latch_rad_s,
                         latch_group,
-                        p,
                     )
-                    if first_k >= 0:
-                        # ... the sections the closure then holds straight latch with the first ...
-                        mode = latch_group_of(
-                            i,
-                            old,
-                            mode,
-                            first_k,
-                            t_seg + first_tau_k,
-                            first_vel,
-                            t_latch_s,
-                            phidot_latch_rad_s,
-                            latch_group,
-                        )
-                    # ... and the plastic impact, its kinetic energy booked as impact loss
-                    x, v, vb, lock, ke_before, ke_after = plastic_impact(x, v, vb, old, mode, lock, ld, p)
-                    impact = impact + ke_before - ke_after
-                    t_in = t_in + first_tau
-                    rem = rem - first_tau
                 done = done + h_piece
         for k in range(n):
             phi_rad[i, k] = x[k]
@@ -213,6 +280,151 @@ def make_kernels(dtype, n: int) -> RingKernels:
         friction_loss_j[i] = friction_loss_j[i] + work[1]
         motor_work_j[i] = motor_work_j[i] + work[2]
         impact_loss_j[i] = impact_loss_j[i] + impact
+
+    lanes = make_lane_funcs(dtype, n)
+    Packet, block_dim, share, gather, count_lanes = (
+        lanes.Packet,
+        lanes.block_dim,
+        lanes.share,
+        lanes.gather,
+        lanes.count_lanes,
+    )
+    loads_of_lane, piece_length_lane, release_stopped_lane = (
+        lanes.loads_of_lane,
+        lanes.piece_length_lane,
+        lanes.release_stopped_lane,
+    )
+    rk4_lane, events_ahead_lane, project_lane = lanes.rk4_lane, lanes.events_ahead_lane, lanes.project_lane
+
+    @wp.kernel(module="unique", module_options=KERNEL_OPTIONS, cuda_max_registers=lanes_max_registers)
+    def step_lanes_kernel(
+        p: Params,
+        friction_nms: wp.array3d(dtype=dtype),
+        cable_terms: wp.array3d(dtype=dtype),
+        motor_tension_n: wp.array2d(dtype=dtype),
+        phi_rad: wp.array2d(dtype=dtype),
+        phidot_rad_s: wp.array2d(dtype=dtype),
+        hinge_mode: wp.array2d(dtype=wp.int32),
+        t_latch_s: wp.array2d(dtype=dtype),
+        phidot_latch_rad_s: wp.array2d(dtype=dtype),
+        latch_group: wp.array2d(dtype=wp.int32),
+        tension_n: wp.array2d(dtype=dtype),
+        base_pos_m: wp.array(dtype=vec2),
+        base_vel_m_s: wp.array(dtype=vec2),
+        motor_work_j: wp.array(dtype=dtype),
+        hinge_work_j: wp.array(dtype=dtype),
+        friction_loss_j: wp.array(dtype=dtype),
+        impact_loss_j: wp.array(dtype=dtype),
+        step_count: wp.array(dtype=wp.int32),
+    ):
+        """step_kernel with a block per ring and a lane per section (lanes.py): the smooth pieces
+        lane by lane; a piece with events on the whole ring, as step_kernel has it, by every lane."""
+        i, k = wp.tid()
+        s = wp.tile_zeros(shape=block_dim, dtype=Packet, storage="shared")
+        steps_done = step_count[i]
+        ld = loads_of_lane(i, k, motor_tension_n, friction_nms, cable_terms, p)
+        x = zero
+        v = zero
+        mode = int(MODE_LATCHED)  # lanes past N: held, outside every sum
+        if k < n:
+            x = phi_rad[i, k]
+            v = phidot_rad_s[i, k]
+            mode = hinge_mode[i, k]
+            tension_n[i, k] = ld.tension * cable_terms[i, k, 2]  # arriving at the top pulley
+        latched = int(0)
+        if k < n and mode == MODE_LATCHED:
+            latched = 1
+        n_latched = count_lanes(latched)  # every lane has read step_count
+        if k == 0:
+            step_count[i] = steps_done + 1
+        if n_latched == n:
+            return  # a deployed ring does not move
+        pb = base_pos_m[i]
+        vb = base_vel_m_s[i]
+        work = vec3(zero, zero, zero)
+        impact = zero
+        t0 = dtype(steps_done) * p.control_dt
+        t_step_end = t0 + p.control_dt
+        x_start = x
+        v_start = v
+        vb_start = vb
+        for sub in range(p.substeps):
+            done = zero
+            pieces = int(0)
+            last = int(0)
+            while last == 0:
+                h_piece, last = piece_length_lane(x, v, mode, done, pieces, p, k)
+                pieces = pieces + 1
+                t_sub = t0 + dtype(sub) * p.dt_sub + done
+                mode = release_stopped_lane(x, v, mode, ld, p, k, s)
+                lock = int(0)
+                if mode != MODE_FREE:
+                    lock = 1
+                xn, vn, pbn, vbn, wk, k1a = rk4_lane(x, v, pb, vb, lock, h_piece, ld, p, k, s)
+                if events_ahead_lane(xn, mode, p, k) == 0:
+                    x, v = project_lane(xn, vn, lock, p, k, s)
+                    pb = pbn
+                    vb = vbn
+                    work = work + wk
+                else:
+                    # the events: every lane takes the whole ring and does the piece as step_kernel
+                    pk = Packet()
+                    pk[0] = x
+                    pk[1] = v
+                    pk[2] = dtype(mode)
+                    pk[3] = xn
+                    pk[4] = vn
+                    pk[5] = k1a
+                    pk[6] = x_start
+                    pk[7] = v_start
+                    share(s, pk)
+                    ring_mode = ivec()
+                    for j in range(n):
+                        ring_mode[j] = int(wp.tile_extract(s, j)[2])
+                    ring_x, ring_v, pb, vb, ring_mode, work, impact = finish_piece(
+                        i,
+                        gather(s, 0),
+                        gather(s, 1),
+                        pb,
+                        vb,
+                        ring_mode,
+                        locks_of(ring_mode),
+                        h_piece,
+                        gather(s, 3),
+                        gather(s, 4),
+                        pbn,
+                        vbn,
+                        wk,
+                        gather(s, 5),
+                        work,
+                        impact,
+                        t_sub,
+                        t_step_end,
+                        gather(s, 6),
+                        gather(s, 7),
+                        vb_start,
+                        loads_of(i, motor_tension_n, friction_nms, cable_terms, p),
+                        p,
+                        t_latch_s,
+                        phidot_latch_rad_s,
+                        latch_group,
+                    )
+                    if k < n:
+                        x = ring_x[k]
+                        v = ring_v[k]
+                        mode = ring_mode[k]
+                done = done + h_piece
+        if k < n:
+            phi_rad[i, k] = x
+            phidot_rad_s[i, k] = v
+            hinge_mode[i, k] = mode
+        if k == 0:
+            base_pos_m[i] = pb
+            base_vel_m_s[i] = vb
+            hinge_work_j[i] = hinge_work_j[i] + work[0]
+            friction_loss_j[i] = friction_loss_j[i] + work[1]
+            motor_work_j[i] = motor_work_j[i] + work[2]
+            impact_loss_j[i] = impact_loss_j[i] + impact
 
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def reset_kernel(
@@ -306,4 +518,4 @@ def make_kernels(dtype, n: int) -> RingKernels:
         for j in range(12):
             scalars_out[i, j] = vals[j]
 
-    return RingKernels(step_kernel, reset_kernel, diagnostics_kernel)
+    return RingKernels(step_kernel, step_lanes_kernel, reset_kernel, diagnostics_kernel)

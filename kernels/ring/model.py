@@ -15,6 +15,7 @@ import warp as wp
 from kernels.geometry import SectionGeometry
 from kernels.ring.funcs import make_funcs
 from kernels.ring.kernels import DIAGNOSTIC_NAMES, make_kernels
+from kernels.ring.lanes import block_dim_of
 from kernels.ring.layout import cable_layout, cable_terms_of, capstan_mu_array, pulley_radii, section_directions
 from kernels.ring.params import (
     CLOSURE_CUT,
@@ -42,6 +43,7 @@ class RingModel:
     kernel_params: object
     cable_terms: wp.array = None  # (num_rings, N, 3), see layout.cable_terms_of
     capstan_mu: np.ndarray = None  # (num_rings,): each ring's real mu_p
+    step_kernel: str = "auto"  # "serial": a thread per ring; "lanes": a block per ring; "auto": lanes on CUDA
 
     @property
     def num_rings(self) -> int:
@@ -258,16 +260,38 @@ def make_ring_control(model: RingModel) -> RingControl:
     return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype, device=model.device))
 
 
+STEP_KERNELS = ("auto", "serial", "lanes")
+
+
+def uses_lanes(model: RingModel) -> bool:
+    """Does ring_step run the block-per-ring kernel (kernels.step_lanes) for this model?"""
+    if model.step_kernel not in STEP_KERNELS:
+        raise ValueError(f"step_kernel must be one of {', '.join(STEP_KERNELS)}, got {model.step_kernel!r}")
+    if model.step_kernel == "auto":
+        return wp.get_device(model.device).is_cuda
+    return model.step_kernel == "lanes"
+
+
 def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
-    """Advance every ring by one control period, in place (no allocation, no host sync)."""
-    kernel = make_kernels(model.dtype, model.num_sections).step
-    wp.launch(
-        kernel,
-        dim=model.num_rings,
-        inputs=[model.kernel_params, model.friction_nms, model.cable_terms, control.tension_n, *state.arrays()],
-        device=model.device,
-        block_dim=CUDA_BLOCK_DIM,
-    )
+    """Advance every ring by one control period, in place (no allocation, no host sync).
+
+    On CUDA a block of threads per ring, a lane per section (kernels.step_lanes); on the CPU a
+    thread per ring (kernels.step), unless model.step_kernel names the other one."""
+    kernels = make_kernels(model.dtype, model.num_sections)
+    inputs = [model.kernel_params, model.friction_nms, model.cable_terms, control.tension_n, *state.arrays()]
+    if uses_lanes(model):
+        device = wp.get_device(model.device)
+        if device.is_cpu:
+            wp.config.enable_cpu_blocks = True  # the lanes as cooperative fibers (tests)
+        wp.launch_tiled(
+            kernels.step_lanes,
+            dim=[model.num_rings],
+            inputs=inputs,
+            device=device,
+            block_dim=block_dim_of(model.num_sections),
+        )
+        return
+    wp.launch(kernels.step, dim=model.num_rings, inputs=inputs, device=model.device, block_dim=CUDA_BLOCK_DIM)
 
 
 def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.array) -> None:

@@ -500,7 +500,21 @@ def test_bench_of_whole_deployments_times_rings_that_deploy(capsys):
     assert bench.main(argv) == 0
     header, row = capsys.readouterr().out.strip().splitlines()[-2:]
     assert "whole deployment" in header and "last latch s" in header
-    assert len(row.split()) == 5 and 0.0 < float(row.split()[-1]) < 15.0
+    assert len(row.split()) == 6 and row.split()[2] == "serial" and 0.0 < float(row.split()[-1]) < 15.0
+
+
+def test_bench_times_both_step_kernels_side_by_side(capsys):
+    """--ring-kernels: the thread per ring and the block per ring, on the same rings, one row each;
+    both deploy them alike."""
+    from train import bench
+
+    argv = ["--structure", "ring", "--sizes", "2", "--sections", "6", "--steps", "2", "--repeats", "1"]
+    assert bench.main([*argv, "--deployment", "--ring-kernels", "serial,lanes"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.strip().splitlines()[-2:]]
+    assert [r[2] for r in rows] == ["serial", "lanes"]
+    assert rows[0][-1] == rows[1][-1]  # the same median last latch
+    assert bench.main([*argv, "--ring-kernels", "serial,fast"]) == 2
+    assert "--ring-kernels takes serial and lanes, got 'fast'" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")

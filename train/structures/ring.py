@@ -204,6 +204,52 @@ class RingTraining(Training):
         return out_dir
 
 
+def ring_control_rsl_rl_config(case, settings: dict, control, steps_per_env=None) -> dict:
+    """rsl-rl's runner config for a ring-control file: the case's, with the file's PPO settings and
+    its actor and critic MLPs on the whole ring."""
+    cfg = rsl_rl_config(case, settings, steps_per_env)
+    cfg["algorithm"].update(control.ppo)
+    mlp = {
+        "class_name": "MLPModel",
+        "hidden_dims": control.hidden_dims,
+        "activation": control.activation,
+        "obs_normalization": True,
+    }
+    cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": control.init_std}}
+    cfg["critic"] = dict(mlp)
+    return cfg
+
+
+def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
+    """The ring env of a ring-control file as its training draws it (friction, scatter, mu_p, reward),
+    with the case and the file: for benches."""
+    from envs.cases import load_case
+    from envs.ring_control import load_ring_control
+    from envs.ring_env import RingDeployEnv
+    from kernels.geometry import load_section
+    from kernels.ring import load_ring
+
+    control = load_ring_control(path)
+    case = load_case(3)  # the ring-control reward's case
+    case.reward.update(control.case_reward)
+    env = RingDeployEnv(
+        case,
+        num_envs,
+        device=device,
+        seed=seed,
+        geometry=load_section(),
+        params=dataclasses.replace(load_ring(), **control.design),
+        friction_nms=case.friction_nms,
+        desync=True,
+        randomization=control.randomization,
+        ring_reward=control.reward,
+        nominal_tension_n=control.nominal_tension_n,
+        unlatched_velocity_rad_s=control.unlatched_velocity_rad_s,
+        governor_residual_n=control.governor_residual_n,
+    )
+    return env, case, control
+
+
 class RingControlTraining(RingTraining):
     """A whole-ring controller trained from scratch for one actuation design (--ring-control FILE,
     envs.ring_control): the env draws its rings per reset and adds the ring's figures to the
@@ -268,18 +314,7 @@ class RingControlTraining(RingTraining):
         )
 
     def rsl_rl_config(self, t) -> dict:
-        c = self.control
-        cfg = rsl_rl_config(t.case, t.settings, t.args.steps_per_env)
-        cfg["algorithm"].update(c.ppo)
-        mlp = {
-            "class_name": "MLPModel",
-            "hidden_dims": c.hidden_dims,
-            "activation": c.activation,
-            "obs_normalization": True,
-        }
-        cfg["actor"] = {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": c.init_std}}
-        cfg["critic"] = dict(mlp)
-        return cfg
+        return ring_control_rsl_rl_config(t.case, t.settings, self.control, t.args.steps_per_env)
 
     def initial_weights(self, t) -> None:
         """A residual over the governor starts as the governor: the actor's last layer at zero."""
@@ -398,9 +433,12 @@ def rollout_ring(geometry, params, times_s, tension_n, on_step=None, **kwargs) -
 
 
 # --- truss-bench ----------------------------------------------------------------------------
-def _bench_rings(num_rings: int, sections: int, device: str, dtype, substeps: int | None = None):
+def _bench_rings(
+    num_rings: int, sections: int, device: str, dtype, substeps: int | None = None, step_kernel: str = "auto"
+):
     """The benches' rings: assets/ring.toml with `sections`, per-hinge friction uniform in 0.0005 to
-    0.0015 N m s (seed 0), and what a reset to the fold needs. Also the generator, for the command."""
+    0.0015 N m s (seed 0), stepped by `step_kernel` (kernels.ring.RingModel), and what a reset to
+    the fold needs. Also the generator, for the command."""
     import warp as wp
 
     from kernels import ring
@@ -413,6 +451,7 @@ def _bench_rings(num_rings: int, sections: int, device: str, dtype, substeps: in
     rng = np.random.default_rng(0)
     friction = rng.uniform(0.0005, 0.0015, (num_rings, sections, 3))
     model = ring.make_ring_model(geometry, params, num_rings, friction, dtype=dtype, device=device)
+    model.step_kernel = step_kernel
     mask = wp.ones(num_rings, dtype=wp.int32, device=device)
     phi0 = wp.full((num_rings, 1), geometry.phi0_rad, dtype=dtype, device=device)
     return model, ring.make_ring_state(model), ring.make_ring_control(model), mask, phi0, rng
@@ -457,6 +496,7 @@ def bench_ring(
     dtype=None,
     repeats: int = 5,
     substeps: int | None = None,
+    step_kernel: str = "auto",
 ) -> float:
     """Section-steps per second of `num_rings` rings of `sections` (the module docstring); dtype
     a Warp float type (default wp.float32)."""
@@ -465,7 +505,7 @@ def bench_ring(
     from kernels import ring
 
     dtype = dtype or wp.float32
-    model, state, control, mask, phi0, rng = _bench_rings(num_rings, sections, device, dtype, substeps)
+    model, state, control, mask, phi0, rng = _bench_rings(num_rings, sections, device, dtype, substeps, step_kernel)
     command = rng.uniform(0.02, 0.08, (num_rings, model.params.num_motors))
     control.tension_n.assign(ring.tension_from_command(command, model.params.tension_max_n, dtype))
     times = _time_from_fold(model, state, control, mask, phi0, steps, repeats + 1, device)
@@ -473,7 +513,13 @@ def bench_ring(
 
 
 def bench_ring_deployment(
-    num_rings: int, sections: int, device: str = "cpu", dtype=None, repeats: int = 3, tension_n: float = 0.3
+    num_rings: int,
+    sections: int,
+    device: str = "cpu",
+    dtype=None,
+    repeats: int = 3,
+    tension_n: float = 0.3,
+    step_kernel: str = "auto",
 ) -> tuple[float, float]:
     """Section-steps per second over whole deployments: one episode (geometry.episode_steps control
     steps) of `num_rings` rings of `sections` from the fold, friction as bench_ring's, every motor
@@ -485,7 +531,7 @@ def bench_ring_deployment(
     from kernels.geometry import load_section
 
     dtype = dtype or wp.float32
-    model, state, control, mask, phi0, _ = _bench_rings(num_rings, sections, device, dtype)
+    model, state, control, mask, phi0, _ = _bench_rings(num_rings, sections, device, dtype, step_kernel=step_kernel)
     control.tension_n.fill_(tension_n)
     steps = load_section().episode_steps
     times = _time_from_fold(model, state, control, mask, phi0, steps, repeats, device)
@@ -609,17 +655,20 @@ class RingStructure(Structure):
         rows = []
         deployment = getattr(args, "deployment", False)
         for n in sizes or [4096, 65536]:
-            rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats)
-            row = {"rings": n, "sections": args.sections, "section_steps_per_s": rate}
-            if deployment:
-                whole, last = bench_ring_deployment(n, args.sections, device, repeats=args.repeats)
-                row |= {"deployment_section_steps_per_s": whole, "deployment_last_latch_s": last}
-            rows.append(row)
-            print(f"  {n} rings done", flush=True)
-        head = f"{'rings':>10} {'sections':>9} {'section-steps/s':>16}"
+            for kernel in args.ring_kernels:
+                rate = bench_ring(n, args.sections, device, steps, repeats=args.repeats, step_kernel=kernel)
+                row = {"rings": n, "sections": args.sections, "kernel": kernel, "section_steps_per_s": rate}
+                if deployment:
+                    whole, last = bench_ring_deployment(
+                        n, args.sections, device, repeats=args.repeats, step_kernel=kernel
+                    )
+                    row |= {"deployment_section_steps_per_s": whole, "deployment_last_latch_s": last}
+                rows.append(row)
+                print(f"  {n} rings, {kernel} kernel done", flush=True)
+        head = f"{'rings':>10} {'sections':>9} {'kernel':>7} {'section-steps/s':>16}"
         lines = [head + (f" {'whole deployment':>17} {'last latch s':>13}" if deployment else "")]
         for r in rows:
-            line = f"{r['rings']:>10} {r['sections']:>9} {r['section_steps_per_s']:>16.3e}"
+            line = f"{r['rings']:>10} {r['sections']:>9} {r['kernel']:>7} {r['section_steps_per_s']:>16.3e}"
             if deployment:
                 line += f" {r['deployment_section_steps_per_s']:>17.3e} {r['deployment_last_latch_s']:>13.2f}"
             lines.append(line)
