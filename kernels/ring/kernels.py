@@ -16,7 +16,7 @@ import warp as wp
 
 from kernels.ring.events import make_event_funcs
 from kernels.ring.funcs import make_funcs
-from kernels.ring.lanes import make_lane_funcs
+from kernels.ring.lanes import block_barrier, make_lane_funcs
 from kernels.ring.params import KERNEL_OPTIONS, MODE_FREE, MODE_LATCHED, PROJECTION_PASSES_SMOOTH
 
 DIAGNOSTIC_NAMES = (
@@ -318,7 +318,7 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         step_count: wp.array(dtype=wp.int32),
     ):
         """step_kernel with a block per ring and a lane per section (lanes.py): the smooth pieces
-        lane by lane; a piece with events on the whole ring, as step_kernel has it, by every lane."""
+        lane by lane; a piece with events on the whole ring, as step_kernel has it, by lane 0."""
         i, k = wp.tid()
         s = wp.tile_zeros(shape=block_dim, dtype=Packet, storage="shared")
         steps_done = step_count[i]
@@ -367,7 +367,9 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
                     vb = vbn
                     work = work + wk
                 else:
-                    # the events: every lane takes the whole ring and does the piece as step_kernel
+                    # the events: lane 0 takes the whole ring and does the piece as step_kernel,
+                    # handing the sections and the base back through the state's arrays; the
+                    # works stay with lane 0, which books them
                     pk = Packet()
                     pk[0] = x
                     pk[1] = v
@@ -378,41 +380,51 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
                     pk[6] = x_start
                     pk[7] = v_start
                     share(s, pk)
-                    ring_mode = ivec()
-                    for j in range(n):
-                        ring_mode[j] = int(wp.tile_extract(s, j)[2])
-                    ring_x, ring_v, pb, vb, ring_mode, work, impact = finish_piece(
-                        i,
-                        gather(s, 0),
-                        gather(s, 1),
-                        pb,
-                        vb,
-                        ring_mode,
-                        locks_of(ring_mode),
-                        h_piece,
-                        gather(s, 3),
-                        gather(s, 4),
-                        pbn,
-                        vbn,
-                        wk,
-                        gather(s, 5),
-                        work,
-                        impact,
-                        t_sub,
-                        t_step_end,
-                        gather(s, 6),
-                        gather(s, 7),
-                        vb_start,
-                        loads_of(i, motor_tension_n, friction_nms, cable_terms, p),
-                        p,
-                        t_latch_s,
-                        phidot_latch_rad_s,
-                        latch_group,
-                    )
+                    if k == 0:
+                        ring_mode = ivec()
+                        for j in range(n):
+                            ring_mode[j] = int(wp.tile_extract(s, j)[2])
+                        ring_x, ring_v, pb, vb, ring_mode, work, impact = finish_piece(
+                            i,
+                            gather(s, 0),
+                            gather(s, 1),
+                            pb,
+                            vb,
+                            ring_mode,
+                            locks_of(ring_mode),
+                            h_piece,
+                            gather(s, 3),
+                            gather(s, 4),
+                            pbn,
+                            vbn,
+                            wk,
+                            gather(s, 5),
+                            work,
+                            impact,
+                            t_sub,
+                            t_step_end,
+                            gather(s, 6),
+                            gather(s, 7),
+                            vb_start,
+                            loads_of(i, motor_tension_n, friction_nms, cable_terms, p),
+                            p,
+                            t_latch_s,
+                            phidot_latch_rad_s,
+                            latch_group,
+                        )
+                        for j in range(n):
+                            phi_rad[i, j] = ring_x[j]
+                            phidot_rad_s[i, j] = ring_v[j]
+                            hinge_mode[i, j] = ring_mode[j]
+                        base_pos_m[i] = pb
+                        base_vel_m_s[i] = vb
+                    block_barrier()
                     if k < n:
-                        x = ring_x[k]
-                        v = ring_v[k]
-                        mode = ring_mode[k]
+                        x = phi_rad[i, k]
+                        v = phidot_rad_s[i, k]
+                        mode = hinge_mode[i, k]
+                    pb = base_pos_m[i]
+                    vb = base_vel_m_s[i]
                 done = done + h_piece
         if k < n:
             phi_rad[i, k] = x

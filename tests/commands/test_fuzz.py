@@ -331,7 +331,9 @@ def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, s
     )
     monkeypatch.setattr(section_mod, "bench_torch_section", lambda *a, **k: (1.0, 0))
     monkeypatch.setattr(bench, "bench_training", lambda *a, **k: 1.0)
-    monkeypatch.setattr(ring_mod, "bench_ring", lambda n, s, d, steps, repeats: seen.append((n, steps, repeats)) or 1.0)
+    monkeypatch.setattr(
+        ring_mod, "bench_ring", lambda n, s, d, steps, repeats, **k: seen.append((n, steps, repeats)) or 1.0
+    )
     code, out, err = run_cli(bench.main, ["--structure", structure, *[x for p in pairs for x in p]])
     assert_clean_refusal(code, err)
     given_ = dict(pairs)  # argparse keeps a repeated flag's last value, as dict() does
