@@ -362,7 +362,7 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
                     lock = 1
                 xn, vn, pbn, vbn, wk, k1a = rk4_lane(x, v, pb, vb, lock, h_piece, ld, p, k, s)
                 if events_ahead_lane(xn, mode, p, k) == 0:
-                    x, v = project_lane(xn, vn, lock, p, k, s)
+                    x, v = project_lane(xn, vn, lock, ld, p, k, s)
                     pb = pbn
                     vb = vbn
                     work = work + wk

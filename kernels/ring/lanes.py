@@ -77,13 +77,18 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
 
     @wp.struct
     class SectionLoads:
-        """One section's share of funcs.Loads."""
+        """One section's share of funcs.Loads, and its direction and pulley radii (read once per
+        step, not indexed out of Params in every phase)."""
 
         tension: dtype
         arm_hb: dtype
         arm_d: dtype
         ch: dtype
         cd: dtype
+        ex: dtype
+        ey: dtype
+        r_hb: dtype
+        r_d: dtype
 
     @wp.func
     def loads_of_lane(
@@ -102,6 +107,10 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
             ld.arm_d = cable_terms[i, k, 1]
             ld.ch = friction_nms[i, k, 0] + friction_nms[i, k, 2]
             ld.cd = friction_nms[i, k, 1]
+            ld.ex = p.ex[k]
+            ld.ey = p.ey[k]
+            ld.r_hb = p.r_hb[k]
+            ld.r_d = p.r_d[k]
         return ld
 
     @wp.func
@@ -143,8 +152,8 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         if k < n and lock == 0:
             w, w1_, w2, b_e, b_n, db_e, db_n, mu, dmu, dpsi = section_terms(phi, p)
             w1 = w1_
-            ex = p.ex[k]
-            ey = p.ey[k]
+            ex = ld.ex
+            ey = ld.ey
             vv = phid * phid
             tq = ld.tension * (ld.arm_hb + ld.arm_d * dpsi)
             fr = ld.ch + ld.cd * dpsi * dpsi
@@ -164,7 +173,7 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
             pk[11] = tq * phid
             pk[12] = fr * vv
             # the motor reels in r_i dtheta_i at every pulley
-            pk[13] = ld.tension * (p.r_hb[k] + p.r_d[k] * dpsi) * phid
+            pk[13] = ld.tension * (ld.r_hb + ld.r_d * dpsi) * phid
         share(s, pk)
         # backward, in the chain's order: the articulated inertias and biases
         ixx = zero
@@ -249,16 +258,16 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         pk = Packet()
         if k < n and lock == 0:
             pk[0] = one
-            pk[1] = w1 * p.ex[k]
-            pk[2] = w1 * p.ey[k]
+            pk[1] = w1 * ld.ex
+            pk[2] = w1 * ld.ey
             pk[3] = my_ux
             pk[4] = my_uy
             pk[5] = my_d
             pk[6] = my_u
             pk[7] = my_rx
             pk[8] = my_ry
-            pk[9] = cwk * p.ex[k]
-            pk[10] = cwk * p.ey[k]
+            pk[9] = cwk * ld.ex
+            pk[10] = cwk * ld.ey
         share(s, pk)
         ax = a0x
         ay = a0y
@@ -333,7 +342,7 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         return xn, vn, pbn, vbn, wk, k1a
 
     @wp.func
-    def project_lane(x: dtype, v: dtype, lock: int, p: Params, k: int, s: Scratch):
+    def project_lane(x: dtype, v: dtype, lock: int, ld: SectionLoads, p: Params, k: int, s: Scratch):
         """funcs.project with one pass, the velocity rows over the same free hinges."""
         pk = Packet()
         w1 = zero
@@ -343,8 +352,8 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         if k < n:
             w1 = p.a * wp.cos(half * x)
             w = dtype(2.0) * p.a * wp.sin(half * x)
-            ex = p.ex[k]
-            ey = p.ey[k]
+            ex = ld.ex
+            ey = ld.ey
             pk[0] = w * ex
             pk[1] = w * ey
             if free:
