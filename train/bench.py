@@ -64,10 +64,10 @@ class ZeroCostEnv:
         return self._obs, self._zeros, self._zeros, self._extras
 
 
-def bench_training(n, device, iterations, env_kind="section", ring_control=None):
+def bench_training(n, device, iterations, env_kind="real", ring_control=None):
     """env-steps/s of rsl-rl's OnPolicyRunner (collection + update) on the section env, or with
-    `ring_control` (a ring-control file) on its ring env; env_kind "zero": a zero-cost env of the
-    same shapes and networks."""
+    `ring_control` (a ring-control file) on its ring env; env_kind "zero": on a zero-cost env of
+    the same shapes and networks instead."""
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
@@ -88,7 +88,7 @@ def bench_training(n, device, iterations, env_kind="section", ring_control=None)
         from envs.section_env import SectionDeployEnv
 
         case = load_case(3)
-        env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "section" else ZeroCostEnv(n, device)
+        env = SectionDeployEnv(case, n, device=device, desync=True) if env_kind == "real" else ZeroCostEnv(n, device)
         cfg = rsl_rl_config(case, load_train_settings(), None)
     with contextlib.redirect_stdout(io.StringIO()):
         runner = OnPolicyRunner(env, cfg, log_dir=None, device=device)
@@ -208,11 +208,10 @@ def _body(argv):
     )
     if args.structure == "training":
         for n in sizes or [4096, 65536]:
-            real = bench_training(n, device, args.iterations, "section", args.ring_control)
+            real = bench_training(n, device, args.iterations, "real", args.ring_control)
             zero = bench_training(n, device, args.iterations, "zero", args.ring_control)
-            rows.append(
-                {"envs": n, "section_env_steps_per_s": real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero}
-            )
+            env_key = "section_env_steps_per_s" if args.ring_control is None else "ring_env_steps_per_s"
+            rows.append({"envs": n, env_key: real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero})
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
         env_name = "section env" if args.ring_control is None else "ring env"
@@ -220,10 +219,8 @@ def _body(argv):
             print(f"ring env of {args.ring_control}")
         print(f"{'envs':>10} {env_name + ' steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
         for r in rows:
-            print(
-                f"{r['envs']:>10} {r['section_env_steps_per_s']:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} "
-                f"{r['fraction']:>9.2f}"
-            )
+            real = r.get("section_env_steps_per_s", r.get("ring_env_steps_per_s"))
+            print(f"{r['envs']:>10} {real:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} {r['fraction']:>9.2f}")
     else:
         rows, lines = get_structure(args.structure).bench(args, sizes, device, steps)
         print(header)

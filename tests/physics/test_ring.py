@@ -771,3 +771,18 @@ def test_float32_whip_near_straight_is_recorded_within_the_rings_energy():
     np.testing.assert_allclose(t32, s64.t_latch_s.numpy()[0], atol=0.05)
     v32, v64 = s32.phidot_latch_rad_s.numpy()[0], s64.phidot_latch_rad_s.numpy()[0]
     assert v32.max() < 1.5 * v64.max()
+
+
+def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys):
+    """--structure training --ring-control: rsl-rl on the ring env of a design, and on a zero-cost env
+    of the same shapes and networks."""
+    from train import bench
+
+    argv = ["--structure", "training", "--sizes", "8", "--iterations", "1"]
+    assert bench.main([*argv, "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 0
+    header, row = capsys.readouterr().out.strip().splitlines()[-2:]
+    assert "ring env steps/s" in header
+    envs, ring_rate, zero_rate, fraction = (float(x) for x in row.split())
+    assert envs == 8 and ring_rate > 0 and zero_rate > 0 and fraction == pytest.approx(ring_rate / zero_rate, rel=0.01)
+    assert bench.main(["--structure", "ring", "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 2
+    assert "--ring-control times ring training only" in capsys.readouterr().err
