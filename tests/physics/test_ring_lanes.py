@@ -34,13 +34,13 @@ STATE_FIELDS = (
 )
 
 
-def deploy(step_kernel, dtype, sections, motors, support="floating", rings=3):
+def deploy(step_kernel, dtype, sections, motors, support="floating", rings=3, device="cpu"):
     """One episode of `rings` rings from the fold, the command wandering every second (seeded):
     the final state's arrays and the most sections ever at the fold stop at once."""
     params = dataclasses.replace(ring.load_ring(), sections=sections, motors=motors, support=support)
     rng = np.random.default_rng(sections * 10 + motors)
     friction = rng.uniform(0.0005, 0.0015, (rings, sections, 3))
-    model = ring.make_ring_model(GEOMETRY, params, rings, friction, dtype=dtype)
+    model = ring.make_ring_model(GEOMETRY, params, rings, friction, dtype=dtype, device=device)
     model.step_kernel = step_kernel
     state = ring.make_ring_state(model)
     control = ring.make_ring_control(model)
@@ -71,6 +71,17 @@ def test_lanes_deploy_as_the_thread_per_ring(dtype, sections, motors, support):
     tolerance = 1e-12 if dtype == wp.float64 else 1e-6
     for name in STATE_FIELDS:
         np.testing.assert_allclose(lanes[name], serial[name], rtol=0, atol=tolerance, err_msg=name)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
+def test_on_cuda_the_lanes_deploy_as_the_thread_per_ring():
+    """On a GPU the compiler rounds each kernel its own way (fused multiply-adds): in float64 the
+    two kernels still agree to 1e-12 rad over a whole deployment."""
+    serial, stopped = deploy("serial", wp.float64, 24, 1, rings=64, device="cuda:0")
+    lanes, _ = deploy("lanes", wp.float64, 24, 1, rings=64, device="cuda:0")
+    assert stopped > 0 and (serial["hinge_mode"] == ring.MODE_LATCHED).any()
+    for name in ("phi_rad", "phidot_rad_s", "t_latch_s", "phidot_latch_rad_s"):
+        np.testing.assert_allclose(lanes[name], serial[name], rtol=0, atol=1e-12, err_msg=name)
 
 
 def test_an_unknown_step_kernel_is_refused():
