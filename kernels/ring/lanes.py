@@ -16,7 +16,7 @@ square roots and divisions) are computed by all lanes at once.
 - `piece_length_lane`, `events_ahead_lane`, `release_stopped_lane`, `count_lanes`: the piece's
   length, its events, the fold stop's release, and counts over the ring;
 - `share`, `gather`: a packet per lane into the scratch; the whole ring's vectors from it (for
-  the events, which run the serial functions of `events.py`).
+  the events, which run the serial functions of `events.py`); `block_barrier`: the block waits.
 """
 
 import functools
