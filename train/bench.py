@@ -31,7 +31,7 @@ from train.run_config import rsl_rl_config
 from train.structures import get_structure
 from train.structures.section import sync
 
-RING_KERNELS = ("serial", "lanes")  # kernels.ring.model.STEP_KERNELS less "auto"
+RING_KERNELS = ("serial", "lanes")  # kernels.ring.model.STEP_KERNELS
 MAX_ENVS = 1 << 26  # 67M envs: 2 GB of state, the most one GPU is asked to hold here
 
 

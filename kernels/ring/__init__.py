@@ -55,8 +55,8 @@ thousands of rad/s.
 
 In Newton's manner the data are plain: a `RingModel`, a `RingState`, a `RingControl` (the motor
 tensions [N]), and `ring_step()` advancing every ring by one control period (capturable in a CUDA
-graph). Kernels are built per (scalar type, N): on CUDA a block of threads per ring with a lane
-per section, on the CPU one thread per ring (docs/model.md section 2.21).
+graph). Kernels are built per (scalar type, N); the step has two: one thread per ring (the
+default), and a block of threads per ring with a lane per section (docs/model.md section 2.21).
 
 The modules, each one job:
 - `params`: RingParams, load_ring, the hinge modes and the kernels' tolerances;

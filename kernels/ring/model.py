@@ -43,7 +43,7 @@ class RingModel:
     kernel_params: object
     cable_terms: wp.array = None  # (num_rings, N, 3), see layout.cable_terms_of
     capstan_mu: np.ndarray = None  # (num_rings,): each ring's real mu_p
-    step_kernel: str = "auto"  # "serial": a thread per ring; "lanes": a block per ring; "auto": lanes on CUDA
+    step_kernel: str = "serial"  # STEP_KERNELS: "serial", a thread per ring; "lanes", a block per ring
 
     @property
     def num_rings(self) -> int:
@@ -260,23 +260,22 @@ def make_ring_control(model: RingModel) -> RingControl:
     return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype, device=model.device))
 
 
-STEP_KERNELS = ("auto", "serial", "lanes")
+# The thread per ring stays the default until the block per ring has been timed on a GPU
+# (docs/benchmarks.md); both give the same deployments (tests/physics/test_ring_lanes.py).
+STEP_KERNELS = ("serial", "lanes")
 
 
 def uses_lanes(model: RingModel) -> bool:
     """Does ring_step run the block-per-ring kernel (kernels.step_lanes) for this model?"""
     if model.step_kernel not in STEP_KERNELS:
         raise ValueError(f"step_kernel must be one of {', '.join(STEP_KERNELS)}, got {model.step_kernel!r}")
-    if model.step_kernel == "auto":
-        return wp.get_device(model.device).is_cuda
     return model.step_kernel == "lanes"
 
 
 def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
-    """Advance every ring by one control period, in place (no allocation, no host sync).
-
-    On CUDA a block of threads per ring, a lane per section (kernels.step_lanes); on the CPU a
-    thread per ring (kernels.step), unless model.step_kernel names the other one."""
+    """Advance every ring by one control period, in place (no allocation, no host sync), with
+    model.step_kernel: a thread per ring (kernels.step) or a block of threads per ring, a lane per
+    section (kernels.step_lanes; on the CPU as cooperative fibers, for tests)."""
     kernels = make_kernels(model.dtype, model.num_sections)
     inputs = [model.kernel_params, model.friction_nms, model.cable_terms, control.tension_n, *state.arrays()]
     if uses_lanes(model):

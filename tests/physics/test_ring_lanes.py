@@ -87,5 +87,5 @@ def test_on_cuda_the_lanes_deploy_as_the_thread_per_ring():
 def test_an_unknown_step_kernel_is_refused():
     model = ring.make_ring_model(GEOMETRY, ring.load_ring(), 1, 0.001, dtype=wp.float32)
     model.step_kernel = "fast"
-    with pytest.raises(ValueError, match="step_kernel must be one of auto, serial, lanes, got 'fast'"):
+    with pytest.raises(ValueError, match="step_kernel must be one of serial, lanes, got 'fast'"):
         ring.ring_step(model, ring.make_ring_state(model), ring.make_ring_control(model))

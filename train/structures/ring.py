@@ -434,7 +434,7 @@ def rollout_ring(geometry, params, times_s, tension_n, on_step=None, **kwargs) -
 
 # --- truss-bench ----------------------------------------------------------------------------
 def _bench_rings(
-    num_rings: int, sections: int, device: str, dtype, substeps: int | None = None, step_kernel: str = "auto"
+    num_rings: int, sections: int, device: str, dtype, substeps: int | None = None, step_kernel: str = "serial"
 ):
     """The benches' rings: assets/ring.toml with `sections`, per-hinge friction uniform in 0.0005 to
     0.0015 N m s (seed 0), stepped by `step_kernel` (kernels.ring.RingModel), and what a reset to
@@ -496,7 +496,7 @@ def bench_ring(
     dtype=None,
     repeats: int = 5,
     substeps: int | None = None,
-    step_kernel: str = "auto",
+    step_kernel: str = "serial",
 ) -> float:
     """Section-steps per second of `num_rings` rings of `sections` (the module docstring); dtype
     a Warp float type (default wp.float32)."""
@@ -519,7 +519,7 @@ def bench_ring_deployment(
     dtype=None,
     repeats: int = 3,
     tension_n: float = 0.3,
-    step_kernel: str = "auto",
+    step_kernel: str = "serial",
 ) -> tuple[float, float]:
     """Section-steps per second over whole deployments: one episode (geometry.episode_steps control
     steps) of `num_rings` rings of `sections` from the fold, friction as bench_ring's, every motor
