@@ -1,4 +1,4 @@
-"""The block-per-ring step kernel (kernels/ring/lanes.py, what CUDA runs) against the thread per ring.
+"""The block-per-ring step kernel (kernels/ring/lanes.py, for GPUs) against the thread per ring.
 
 Both must give the same deployment: whole episodes from the fold under a wandering command that
 also lets sections fall onto the fold stop, with latches, latch groups and stops, for one motor,
