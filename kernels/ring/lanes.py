@@ -147,11 +147,8 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         on every lane, the base acceleration, the powers and Lambda."""
         # every section's terms at once; packet 0 marks a held section (or a lane past N)
         pk = Packet()
-        w1 = zero
-        cwk = zero
         if k < n and lock == 0:
-            w, w1_, w2, b_e, b_n, db_e, db_n, mu, dmu, dpsi = section_terms(phi, p)
-            w1 = w1_
+            w, w1, w2, b_e, b_n, db_e, db_n, mu, dmu, dpsi = section_terms(phi, p)
             ex = ld.ex
             ey = ld.ey
             vv = phid * phid
@@ -175,6 +172,7 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
             # the motor reels in r_i dtheta_i at every pulley
             pk[13] = ld.tension * (ld.r_hb + ld.r_d * dpsi) * phid
         share(s, pk)
+        own = pk  # the forward pass reuses this section's s_k and w''_k phidot_k^2 e_k
         # backward, in the chain's order: the articulated inertias and biases
         ixx = zero
         ixy = zero
@@ -258,16 +256,16 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
         pk = Packet()
         if k < n and lock == 0:
             pk[0] = one
-            pk[1] = w1 * ld.ex
-            pk[2] = w1 * ld.ey
+            pk[1] = own[1]
+            pk[2] = own[2]
             pk[3] = my_ux
             pk[4] = my_uy
             pk[5] = my_d
             pk[6] = my_u
             pk[7] = my_rx
             pk[8] = my_ry
-            pk[9] = cwk * ld.ex
-            pk[10] = cwk * ld.ey
+            pk[9] = own[3]
+            pk[10] = own[4]
         share(s, pk)
         ax = a0x
         ay = a0y
