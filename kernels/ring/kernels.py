@@ -1,9 +1,9 @@
 """The ring's Warp kernels, built per (scalar type, N) (docs/model.md sections 2.11-2.18).
 
 - `step`: one control period (docs/model.md section 2.11), one thread per ring: per substep,
-  pieces of RK4, each ending with its events placed and applied (`finish_piece`, sections
-  2.12-2.16);
-- `step_lanes`: the same with a block per ring and a lane per section (section 2.21, lanes.py);
+  pieces of RK4, each ending with its events placed and applied (sections 2.12-2.16);
+- `step_lanes`: the same with a block per ring and a lane per section (section 2.21, lanes.py),
+  its pieces with events done by `finish_piece`, step's own sequence;
 - `reset`: masked rings back at rest, closed (section 2.18);
 - `diagnostics`: energies, momentum, closure gap, accelerations and powers at the current state.
 """
@@ -100,7 +100,10 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         """A piece from (x, v, pb, vb) at t_sub whose RK4 step (xn, vn, pbn, vbn, works wk,
         accelerations k1a at its start) ends with events: segment 0 is redone up to the first
         event, the events applied, and segment 1 finishes the piece (its own events placed by
-        interpolation only). Returns the state, the modes and the works after the piece."""
+        interpolation only). Returns the state, the modes and the works after the piece.
+
+        step_kernel's segment loop, for step_lanes. step_kernel keeps its loop inline: calling
+        this instead gave the same results but, for sm_90, a 7.4 KB stack frame against 6.4 KB."""
         rem = h_piece
         t_in = zero
         for seg in range(2):
@@ -233,42 +236,81 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
                 lock = locks_of(mode)
                 # Segment 0 spans the piece; at an event it is redone up to the first event and
                 # segment 1 finishes the piece (its own events are placed by interpolation only).
-                xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, h_piece, ld, p)
-                if events_ahead(xn, mode, p) == 0:
-                    # no event: back onto the closure (RK4 drifts off it), and on
-                    x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
-                    pb = pbn
-                    vb = vbn
-                    work = work + wk
-                else:
-                    x, v, pb, vb, mode, work, impact = finish_piece(
+                rem = h_piece
+                t_in = zero
+                for seg in range(2):
+                    # integrate the segment
+                    xn, vn, pbn, vbn, wk, k1a = rk4(x, v, pb, vb, lock, rem, ld, p)
+                    if events_ahead(xn, mode, p) == 0:
+                        # no event: back onto the closure (RK4 drifts off it), and on
+                        x, v = project(xn, vn, lock, lock, PROJECTION_PASSES_SMOOTH, p)
+                        pb = pbn
+                        vb = vbn
+                        work = work + wk
+                        break
+                    # find the events: when each hinge crosses, from both ends of the segment
+                    taus, vels, first_tau = crossing_times(x, v, k1a, xn, vn, mode, rem, lock, ld, p)
+                    hit = ivec()  # the mode each hinge meets now (MODE_FREE: none)
+                    ke_event = zero  # the ring's kinetic energy there, for latch records
+                    accs = vec()  # a hit's acceleration at the event, where known
+                    if seg == 0:
+                        # place them: redo the segment up to the first crossing; those within
+                        # the event window of it happen there
+                        xs, vs, pbs, vbs, wks, k1s = rk4(x, v, pb, vb, lock, first_tau, ld, p)
+                        net = net_work(work, wks, impact)
+                        hit, taus, vels, accs, ke_event = place_events(
+                            xs, vs, vbs, net, xn, mode, taus, vels, first_tau, x_start, v_start, vb_start, lock, ld, p
+                        )
+                        x = xs
+                        v = vs
+                        pb = pbs
+                        vb = vbs
+                        work = work + wks
+                    else:
+                        # the finishing segment: its events happen where it ends
+                        net = net_work(work, wk, impact)
+                        hit, vels, ke_event = events_at_end(xn, vn, vbn, net, mode, vels, x_start, v_start, vb_start, p)
+                        x = xn
+                        v = vn
+                        pb = pbn
+                        vb = vbn
+                        work = work + wk
+                    # apply them: latch records (bounded by the ring's energy) and stops ...
+                    old = mode
+                    t_seg = t_sub + t_in
+                    mode, first_k, first_tau_k, first_vel = record_latches(
                         i,
-                        x,
-                        v,
-                        pb,
-                        vb,
+                        hit,
+                        taus,
+                        vels,
+                        accs,
+                        ke_event,
                         mode,
-                        lock,
-                        h_piece,
-                        xn,
-                        vn,
-                        pbn,
-                        vbn,
-                        wk,
-                        k1a,
-                        work,
-                        impact,
-                        t_sub,
+                        t_seg,
                         t_step_end,
-                        x_start,
-                        v_start,
-                        vb_start,
-                        ld,
-                        p,
                         t_latch_s,
                         phidot_latch_rad_s,
                         latch_group,
+                        p,
                     )
+                    if first_k >= 0:
+                        # ... the sections the closure then holds straight latch with the first ...
+                        mode = latch_group_of(
+                            i,
+                            old,
+                            mode,
+                            first_k,
+                            t_seg + first_tau_k,
+                            first_vel,
+                            t_latch_s,
+                            phidot_latch_rad_s,
+                            latch_group,
+                        )
+                    # ... and the plastic impact, its kinetic energy booked as impact loss
+                    x, v, vb, lock, ke_before, ke_after = plastic_impact(x, v, vb, old, mode, lock, ld, p)
+                    impact = impact + ke_before - ke_after
+                    t_in = t_in + first_tau
+                    rem = rem - first_tau
                 done = done + h_piece
         for k in range(n):
             phi_rad[i, k] = x[k]
