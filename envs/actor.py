@@ -56,10 +56,17 @@ def expected_clipped(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
 
 
 class ExpectedClippedCommand(nn.Module):
-    """From the network's [..., 2, 1] (mean, std) to the expected applied command [..., 1]."""
+    """From the network's [..., 2, 1] (mean, std) to the expected applied command [..., 1], the
+    std clamped into the distribution's range as in training (a std head at exactly 0 would
+    otherwise divide by zero)."""
+
+    def __init__(self, std_min: float, std_max: float):
+        super().__init__()
+        self.std_min, self.std_max = float(std_min), float(std_max)
 
     def forward(self, mlp_output: torch.Tensor) -> torch.Tensor:
-        return expected_clipped(mlp_output[..., 0, :], mlp_output[..., 1, :])
+        std = torch.clamp(mlp_output[..., 1, :], self.std_min, self.std_max)
+        return expected_clipped(mlp_output[..., 0, :], std)
 
 
 class ClippedCommandGaussian(HeteroscedasticGaussianDistribution):
@@ -70,7 +77,7 @@ class ClippedCommandGaussian(HeteroscedasticGaussianDistribution):
         return expected_clipped(mlp_output[..., 0, :], std)
 
     def as_deterministic_output_module(self) -> nn.Module:
-        return ExpectedClippedCommand()
+        return ExpectedClippedCommand(*self.std_range)
 
 
 class ScaledTanh(nn.Module):

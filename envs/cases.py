@@ -97,6 +97,7 @@ TRAIN_SCHEMA = {
     "runner": {
         "num_steps_per_env": Field(int, low=1, high=STEPS_PER_ENV_MAX),
         "eval_interval": Field(int, low=1, high=ITERATIONS_MAX),
+        "eval_worker_iterations": Field(int, low=0, high=ITERATIONS_MAX, required=False, default=0),
         "save_interval": Field(int, low=1, high=ITERATIONS_MAX),
         "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),

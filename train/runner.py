@@ -11,6 +11,7 @@ iteration in progress.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import os
 import signal
@@ -169,9 +170,14 @@ class TrussRunner(OnPolicyRunner):
                 break
 
     # --- whole-run state: model, optimizer, normalizers, env and RNGs -------------------------
-    def save(self, path: str, infos: dict | None = None) -> None:
-        saved = self.alg.save()
-        saved["iter"] = self.current_learning_iteration
+    def snapshot(self) -> dict:
+        """The networks' and optimizer's state now, copied (what save writes of them)."""
+        return {"models": copy.deepcopy(self.alg.save()), "iter": self.current_learning_iteration}
+
+    def save(self, path: str, infos: dict | None = None, snapshot: dict | None = None) -> None:
+        """The run's state (or, given a snapshot, the networks of that moment) with `infos`."""
+        saved = dict(snapshot["models"]) if snapshot else self.alg.save()
+        saved["iter"] = snapshot["iter"] if snapshot else self.current_learning_iteration
         saved["infos"] = infos
         tmp = f"{path}.tmp{os.getpid()}"
         torch.save(saved, tmp)

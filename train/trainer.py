@@ -4,6 +4,7 @@ per-iteration work (curriculum, deterministic evaluation and best policy, checkp
 
 from __future__ import annotations
 
+import collections
 import copy
 import datetime
 import json
@@ -11,6 +12,7 @@ import math
 import os
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,19 +23,31 @@ import kernels  # noqa: F401  (Warp's log level)
 from envs.cases import load_case, load_case_file, load_train_settings
 from train.checkpoints import first_line
 from train.cli import UsageError, atomic_write, init_warp, parse_float_list
+from train.evaluation_worker import EvaluationError, EvaluationWorker, pack_policy, unpack_policy
 from train.export import quiet_torch
 from train.run_config import parse_overrides
 from train.rundir import RunDir
 from train.runner import Interrupted, TrussRunner
+from train.structures.base import EvalContext
 
 T_START = time.time()
 
 
 class TrainingHooks:
-    """Curriculum, deterministic evaluation and best policy, checkpoints and progress."""
+    """Curriculum, deterministic evaluation and best policy, checkpoints and progress.
+
+    After each iteration its outcome (the evaluation's verdict, the best policy, the first
+    success, the history row, the progress line) is recorded in order. With an evaluation
+    worker (train.evaluation_worker) an iteration's evaluation runs while the next one trains,
+    and its outcome is recorded one iteration later: the same verdicts, the same best policy
+    (saved from a snapshot of the networks taken when it was submitted). A checkpoint, a stop
+    and the run's end wait for the outstanding evaluation, so what they record is complete."""
 
     def __init__(self, trainer):
         self.t = trainer
+        self.worker = None  # an EvaluationWorker, when the run has one (Trainer.start_worker)
+        self.late = 0  # iterations between an iteration's end and its record: 1 with a worker
+        self.pending = collections.deque()  # finished iterations not recorded yet, oldest first
 
     def before_iteration(self, it: int) -> None:
         t = self.t
@@ -47,6 +61,7 @@ class TrainingHooks:
 
     def checkpoint(self) -> None:
         if self.t.is_main:
+            self.settle(math.inf)
             self.t.save_latest()
 
     def after_iteration(self, it: int, total_it: int, iteration_time: float, episode_logs: list) -> bool:
@@ -55,20 +70,99 @@ class TrainingHooks:
         t.run_time += iteration_time
         if not t.is_main:  # only rank 0 evaluates, writes and prints; it decides when to stop
             return t.agree_on_stop(False)
+        due = (it + 1) % t.settings["runner"]["eval_interval"] == 0 or it + 1 == total_it
+        self.submit(it, total_it, episode_logs, due)
+        limit = getattr(t.args, "time_limit_s", None)  # absent in run.json of older runs
+        stop = limit is not None and time.time() - T_START > limit
+        save = (it + 1) % t.checkpoint_interval == 0 or it + 1 == total_it
+        stop = self.settle(it - self.late) or stop
+        if stop or save:
+            stop = self.settle(it) or stop
+            t.save_latest()
+        return t.agree_on_stop(stop)
+
+    def submit(self, it: int, total_it: int, episode_logs: list, due: bool) -> None:
+        """Iteration it's facts as they are now, and its evaluation started (or, without a
+        worker, done)."""
+        t = self.t
+        rew = t.runner.logger.rewbuffer
+        entry = {
+            "it": it,
+            "total_it": total_it,
+            "episode_logs": episode_logs,
+            "facts": {
+                "episodes": t.env_steps / t.env.max_episode_length,
+                "env_steps": t.env_steps,
+                "train_time_s": t.run_time,
+                "mean_return": statistics.mean(rew) / t.case.reward["scale"] if rew else math.nan,
+                "friction_range_nms": t.env.friction_range_nms if t.curriculum else None,
+            },
+            "evaluated": None,
+            "outstanding": False,
+            "snapshot": None,
+        }
+        if due and self.worker_takes_one():
+            entry["policy"] = pack_policy(t.spec.policy_module(t))
+            try:
+                self.worker.submit(entry["policy"], t.eval_frictions)
+            except OSError as err:
+                self.worker_failed(f"the evaluation worker is gone ({err})")
+            entry["outstanding"], entry["snapshot"] = True, t.runner.snapshot()
+        elif due:  # here (also while the worker starts: the same verdict, recorded as late)
+            entry["evaluated"] = t.evaluate_current()
+            entry["snapshot"] = t.runner.snapshot() if self.late else None
+        self.pending.append(entry)
+
+    def settle(self, through) -> bool:
+        """Record the pending iterations up to `through`, in order, waiting for their evaluations;
+        True: the run should stop (the first success of an --until-success run)."""
         stop = False
-        evaluated = None
-        if (it + 1) % t.settings["runner"]["eval_interval"] == 0 or it + 1 == total_it:
-            evaluated = t.evaluate_current()
+        while self.pending and self.pending[0]["it"] <= through:
+            entry = self.pending.popleft()
+            if entry["outstanding"]:
+                entry["evaluated"] = self.outstanding_verdict(entry)
+            stop = self.record(entry) or stop
+        return stop
+
+    def outstanding_verdict(self, entry: dict) -> dict:
+        """The worker's verdict on the entry's policy; if the worker has died, the trainer's own
+        (from here on it evaluates every iteration itself, still one iteration late)."""
+        t = self.t
+        if self.worker is not None:
+            try:
+                return self.worker.result()[1]
+            except EvaluationError as err:
+                self.worker_failed(str(err))
+        return t.spec.run_evaluation(t.eval_context(), unpack_policy(entry["policy"]), t.eval_frictions)
+
+    def worker_takes_one(self) -> bool:
+        """A worker that has started and lives (one that died is replaced by this process)."""
+        if self.worker is None:
+            return False
+        try:
+            return self.worker.ready
+        except EvaluationError as err:
+            self.worker_failed(str(err))
+            return False
+
+    def worker_failed(self, why: str) -> None:
+        print(f"warning: {why}; the evaluations continue in the training process", file=sys.stderr)
+        self.t.close_worker()
+
+    def record(self, entry: dict) -> bool:
+        t, it, evaluated, facts = self.t, entry["it"], entry["evaluated"], entry["facts"]
+        stop = False
+        if evaluated is not None:
             score = evaluated["score"]
             if score < t.best["score"]:
                 t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
-                t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos())
+                t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos(), snapshot=entry["snapshot"])
             mark = {
                 "iteration": it + 1,
-                "wall_clock_s": time.time() - T_START,
-                "train_time_s": t.run_time,
-                "env_steps": t.env_steps,
-                "episodes": t.env_steps / t.env.max_episode_length,
+                "wall_clock_s": time.time() - T_START,  # when the verdict is known
+                "train_time_s": facts["train_time_s"],
+                "env_steps": facts["env_steps"],
+                "episodes": facts["episodes"],
                 "deployments": evaluated["deployments"],
             }
             if evaluated["deadline_met"] and t.first_deadline is None:
@@ -76,15 +170,10 @@ class TrainingHooks:
             if evaluated["success"] and t.first_success is None:
                 t.first_success = mark
                 stop = t.args.until_success
-        limit = getattr(t.args, "time_limit_s", None)  # absent in run.json of older runs
-        if limit is not None and time.time() - T_START > limit:
-            stop = True
-        t.append_history(it, episode_logs, evaluated)
-        if (it + 1) % t.checkpoint_interval == 0 or it + 1 == total_it or stop:
-            t.save_latest()
+        t.append_history(it, facts, evaluated)
         if not t.args.quiet:
-            print(t.progress_line(it, total_it, episode_logs, evaluated), flush=True)
-        return t.agree_on_stop(stop)
+            print(t.progress_line(it, entry["total_it"], facts, entry["episode_logs"], evaluated), flush=True)
+        return stop
 
 
 class Trainer:
@@ -166,12 +255,13 @@ class Trainer:
         init_warp()  # without Warp's CUDA-driver line on a CPU machine
         self.env = self.make_env()
         self.cfg = self.make_rsl_rl_config()
+        self.hooks = TrainingHooks(self)
         self.runner = TrussRunner(
             self.env,
             copy.deepcopy(self.cfg),
             log_dir=str(self.rundir) if self.is_main else None,
             device=args.device,
-            hooks=TrainingHooks(self),
+            hooks=self.hooks,
         )
         self.env_steps = 0
         self.run_time = 0.0
@@ -219,17 +309,29 @@ class Trainer:
         return self.spec.run_record(self, base)
 
     # evaluation ------------------------------------------------------------------------------
-    def policy_fn(self):
-        """The deterministic policy (the exports' output) as a CPU copy, a controller
-        (obs, t_s) -> action: the evaluation is a few envs stepped 300 times, where a GPU would
-        only add launch latency."""
-        return self.spec.policy_fn(self)
+    def eval_context(self) -> EvalContext:
+        return EvalContext(self.case, self.env.geometry, tuple(self.eval_frictions))
 
     def evaluate_current(self, frictions=None) -> dict:
-        """The deterministic evaluation: {"score", "success", "deadline_met", "deployments"} (and
-        what the structure adds), the lowest score the best policy."""
-        deployments = self.spec.evaluate(self, self.policy_fn(), frictions or self.eval_frictions)
-        return self.spec.judge(self, deployments)
+        """The deterministic evaluation of the current policy, here and now: {"score", "success",
+        "deadline_met", "deployments"} (and what the structure adds), the lowest score the best
+        policy. It runs a CPU copy of the policy: the evaluation is a few envs stepped 300 times,
+        where a GPU would only add launch latency."""
+        policy = self.spec.policy_module(self)
+        return self.spec.run_evaluation(self.eval_context(), policy, frictions or self.eval_frictions)
+
+    def start_worker(self, iterations: int) -> None:
+        """The per-iteration evaluations in a worker process, for a run of at least
+        runner.eval_worker_iterations iterations (it costs a few seconds of CPU to start)."""
+        threshold = self.settings["runner"]["eval_worker_iterations"]
+        if self.is_main and threshold and iterations >= threshold:
+            self.hooks.worker = EvaluationWorker(self.spec, self.eval_context())
+            self.hooks.late = 1
+
+    def close_worker(self) -> None:
+        if self.hooks.worker is not None:
+            self.hooks.worker.close()
+            self.hooks.worker = None
 
     def agree_on_stop(self, stop: bool) -> bool:
         """Rank 0's decision, on every rank (they must leave the loop together)."""
@@ -296,18 +398,18 @@ class Trainer:
         "eval_success",
     )
 
-    def append_history(self, it, episode_logs, evaluated) -> None:
-        """One row per iteration in RUNDIR/history.csv (reward against episode, for plots)."""
+    def append_history(self, it, facts, evaluated) -> None:
+        """One row per iteration in RUNDIR/history.csv (reward against episode, for plots);
+        facts: the iteration's counts as TrainingHooks.submit took them."""
         path = self.rundir / "history.csv"
-        rew = self.runner.logger.rewbuffer
         d = evaluated["deployments"] if evaluated else []
         worst = max(d, key=lambda x: abs(x["t_latch_s"] - 10.0) if x["latched"] else 1e9) if d else None
         row = [
             it + 1,
-            self.env_steps / self.env.max_episode_length,
-            self.env_steps,
-            self.run_time,
-            statistics.mean(rew) / self.case.reward["scale"] if rew else math.nan,
+            facts["episodes"],
+            facts["env_steps"],
+            facts["train_time_s"],
+            facts["mean_return"],
             evaluated["score"] if evaluated else math.nan,
             worst["t_latch_s"] if worst else math.nan,
             worst["latch_velocity_rad_s"] if worst else math.nan,
@@ -320,15 +422,15 @@ class Trainer:
             f.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
 
     # progress --------------------------------------------------------------------------------
-    def progress_line(self, it, total_it, episode_logs, evaluated) -> str:
+    def progress_line(self, it, total_it, facts, episode_logs, evaluated) -> str:
         done = it + 1 - self.start_iteration
         left = (time.time() - self.resume_time) / max(done, 1) * (total_it - it - 1)
-        rate = self.env_steps / max(self.run_time, 1e-9)
-        rew = self.runner.logger.rewbuffer
+        rate = facts["env_steps"] / max(facts["train_time_s"], 1e-9)
+        ret = facts["mean_return"]
         parts = [
             f"it {it + 1}/{total_it}",
             f"{rate:.3g} steps/s",
-            f"return {statistics.mean(rew) / self.case.reward['scale']:.1f}" if rew else "return -",
+            f"return {ret:.1f}" if math.isfinite(ret) else "return -",
         ]
         latch = [e["/deploy/latch_time_s"] for e in episode_logs if "/deploy/latch_time_s" in e]
         if latch:
@@ -341,8 +443,9 @@ class Trainer:
             parts.append(f"eval {tl} s @ {vl} rad/s score {evaluated['score']:.2f}")
         parts.append(f"best {self.best['score']:.2f}@{self.best['iteration']}")
         parts.append(f"left {datetime.timedelta(seconds=int(left))}")
-        if self.curriculum:
-            parts.append(f"friction [{self.env.friction_range_nms[0]:.5f}, {self.env.friction_range_nms[1]:.5f}]")
+        if facts["friction_range_nms"]:
+            low, high = facts["friction_range_nms"]
+            parts.append(f"friction [{low:.5f}, {high:.5f}]")
         return " | ".join(parts)
 
     # the run ---------------------------------------------------------------------------------
@@ -362,21 +465,27 @@ class Trainer:
                 self.run_dir.release()
 
     def _run(self, iterations_total: int) -> dict:
-        if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
-            self.initial_evaluation = self.evaluate_current()
-        if self.runner.stop_signal is not None:
-            raise Interrupted(self.runner.stop_signal, "the first evaluation")
-        self.start_iteration = self.runner.current_learning_iteration
-        self.resume_time = time.time()
-        remaining = iterations_total - self.start_iteration
-        print(
-            f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
-            f"{f' per process x {self.world}' if self.world > 1 else ''} on "
-            f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, run dir {self.rundir}",
-            flush=True,
-        )
+        remaining = iterations_total - self.runner.current_learning_iteration
         if remaining > 0:
-            self.runner.learn(remaining)
+            self.start_worker(remaining)  # it starts while the first evaluation runs here
+        try:
+            if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
+                self.initial_evaluation = self.evaluate_current()
+            if self.runner.stop_signal is not None:
+                raise Interrupted(self.runner.stop_signal, "the first evaluation")
+            self.start_iteration = self.runner.current_learning_iteration
+            self.resume_time = time.time()
+            print(
+                f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
+                f"{f' per process x {self.world}' if self.world > 1 else ''} on "
+                f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, "
+                f"run dir {self.rundir}",
+                flush=True,
+            )
+            if remaining > 0:
+                self.runner.learn(remaining)
+        finally:
+            self.close_worker()
         return self.finish()
 
     def interrupted_message(self, stop) -> str:

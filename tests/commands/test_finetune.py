@@ -186,6 +186,7 @@ def test_fine_tuning_trains_and_judges_on_the_pinned_structure_and_stops_at_the_
     out = tmp_path / "ft"
     argv = ["--case-file", str(path), "--init-from", str(small_policy / "model_best.pt"), "--until-success"]
     argv += ["--num-envs", "4", "--steps-per-env", "8", "--iterations", "50", "--out", str(out), "--quiet"]
+    argv += ["--set", "runner.eval_worker_iterations=0"]  # the patched judge runs in this process
     assert truss_train.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
     first = summary["initial_evaluation"]["deployments"]

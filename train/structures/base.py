@@ -7,6 +7,7 @@ truss-rollout runs without torch.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +42,23 @@ class Structure:
         raise NotImplementedError
 
 
+@dataclass(frozen=True)
+class EvalContext:
+    """What the deterministic evaluation of a run needs besides the policy: the case, the section
+    geometry and the run's evaluation frictions. Picklable, with the Training spec itself: the
+    trainer may run the evaluation in a worker process (train.evaluation_worker)."""
+
+    case: object  # envs.cases.Case
+    geometry: object  # kernels.geometry.SectionGeometry
+    eval_frictions: tuple
+
+
 class Training:
     """The hooks through which train.trainer.Trainer (`t`) trains one structure: one contract
-    for every structure. The controller policy_fn gives maps (obs, t_s) to the env's action,
-    as envs.evaluate.run_episodes calls it; evaluate returns envs.evaluate.Deployment records."""
+    for every structure. policy_module gives a CPU copy of the deterministic policy (observation
+    group "policy" -> the env's action); evaluate runs it as a controller (obs, t_s) -> action
+    (envs.evaluate.run_episodes) and returns envs.evaluate.Deployment records; judge gives the
+    verdict. evaluate and judge read the run through an EvalContext, never the trainer."""
 
     def default_rundir(self, t) -> Path:
         raise NotImplementedError
@@ -62,11 +76,17 @@ class Training:
     def load_initial_weights(self, t, path) -> None:
         raise NotImplementedError
 
-    def policy_fn(self, t):
+    def policy_module(self, t):
+        """A CPU, eval-mode copy of the deterministic policy (what the exports compute)."""
         raise NotImplementedError
 
-    def evaluate(self, t, controller, frictions) -> list:
+    def evaluate(self, ctx: EvalContext, controller, frictions) -> list:
         raise NotImplementedError
+
+    def run_evaluation(self, ctx: EvalContext, policy, frictions) -> dict:
+        """The deterministic evaluation of a policy module at `frictions`: judge's verdict."""
+        deployments = self.evaluate(ctx, lambda obs, t_s: policy(obs["policy"]), frictions)
+        return self.judge(ctx, deployments)
 
     def export(self, t, out_dir: Path) -> Path:
         raise NotImplementedError
@@ -87,11 +107,11 @@ class Training:
         """One deployment as summary.json and the checkpoints keep it."""
         return d.figures()
 
-    def judge(self, t, deployments: list) -> dict:
+    def judge(self, ctx: EvalContext, deployments: list) -> dict:
         """The evaluation's verdict: the worst deployment's score (lower is better), success at
         every friction, the deadline met (every section within t_d +- 0.5 s) at every friction."""
-        t_d = t.env.geometry.deploy_time_s
-        scores = [deployment_score(d, t.case.cost, t_d) for d in deployments]
+        t_d = ctx.geometry.deploy_time_s
+        scores = [deployment_score(d, ctx.case.cost, t_d) for d in deployments]
         deadline = all(bool(d.latched.all()) and float(np.abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
         return {
             "score": max(scores),

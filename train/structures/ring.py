@@ -145,15 +145,16 @@ class RingTraining(Training):
     def run_record(self, t, base: dict) -> dict:
         return {**base, "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
 
-    def policy_fn(self, t):
+    def policy_module(self, t):
         """The deterministic ring command (the exports' output) of a CPU copy of the actor."""
+        import copy
+
         from envs.ring_env import RingPolicyExport
 
-        policy = RingPolicyExport(t.runner.alg.get_policy()).cpu().eval()
-        return lambda obs, t_s: policy(obs["policy"].cpu())
+        return copy.deepcopy(RingPolicyExport(t.runner.alg.get_policy())).cpu().eval()
 
-    def evaluate(self, t, controller, frictions) -> list:
-        return ring_eval.evaluate_ring(controller, t.case, frictions, self.geometry, self.params, device="cpu")
+    def evaluate(self, ctx, controller, frictions) -> list:
+        return ring_eval.evaluate_ring(controller, ctx.case, frictions, self.geometry, self.params, device="cpu")
 
     def summary_record(self, t, base: dict) -> dict:
         return {
@@ -341,15 +342,14 @@ class RingControlTraining(RingTraining):
     def run_record(self, t, base: dict) -> dict:
         return {**super().run_record(t, base), "ring_control": self.control.raw}
 
-    def policy_fn(self, t):
-        policy = t.runner.alg.get_policy().as_jit().cpu().eval()  # the exported module, a copy
-        return lambda obs, t_s: policy(obs["policy"].cpu())
+    def policy_module(self, t):
+        return t.runner.alg.get_policy().as_jit().cpu().eval()  # the exported module, a copy
 
-    def evaluate(self, t, controller, frictions) -> list:
+    def evaluate(self, ctx, controller, frictions) -> list:
         return ring_eval.evaluate_ring(
             controller,
-            t.case,
-            t.eval_frictions,
+            ctx.case,
+            list(ctx.eval_frictions),
             self.geometry,
             self.params,
             device="cpu",
@@ -359,14 +359,14 @@ class RingControlTraining(RingTraining):
             governor_residual_n=self.control.governor_residual_n,
         )
 
-    def judge(self, t, deployments: list) -> dict:
+    def judge(self, ctx, deployments: list) -> dict:
         """The mean score over the ensemble; success: 95 % of its rings succeed."""
         t_d = self.geometry.deploy_time_s
-        ens = ring_eval.ensemble_figures(deployments, t.case.cost, t_d)
+        ens = ring_eval.ensemble_figures(deployments, ctx.case.cost, t_d)
         per_friction = []
-        for c in sorted(set(t.eval_frictions)):
+        for c in sorted(set(ctx.eval_frictions)):
             group = [d for d in deployments if d.friction_nms == c]
-            per_friction.append({"friction_nms": c, **ring_eval.ensemble_figures(group, t.case.cost, t_d)})
+            per_friction.append({"friction_nms": c, **ring_eval.ensemble_figures(group, ctx.case.cost, t_d)})
         deadline = all(bool(d.latched.all()) and float(abs(d.t_latch_s - t_d).max()) <= 0.5 for d in deployments)
         return {
             "score": ens["score"],

@@ -12,7 +12,6 @@ The envs, torch and the kernels are imported where used (train/structures/base.p
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import datetime
 import json
@@ -89,15 +88,13 @@ class SectionTraining(Training):
                 f"--init-from: {path} does not fit this case's actor and critic ({first_line(err)})"
             ) from None
 
-    def policy_fn(self, t):
-        policy = t.runner.alg.get_policy()
-        mlp, normalizer = copy.deepcopy(policy.mlp).cpu().eval(), copy.deepcopy(policy.obs_normalizer).cpu().eval()
-        return lambda obs, t_s: policy.distribution.deterministic_output(mlp(normalizer(obs["policy"])))
+    def policy_module(self, t):
+        return t.runner.alg.get_policy().as_jit().cpu().eval()  # the exports' module, a copy
 
-    def evaluate(self, t, controller, frictions) -> list:
+    def evaluate(self, ctx, controller, frictions) -> list:
         from envs.evaluate import evaluate
 
-        return evaluate(controller, t.case, frictions, device="cpu", geometry=t.env.geometry)
+        return evaluate(controller, ctx.case, frictions, device="cpu", geometry=ctx.geometry)
 
     def record(self, d) -> dict:
         return record(d)
