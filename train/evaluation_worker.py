@@ -93,11 +93,16 @@ class EvaluationWorker:
         # the caller's main script again), in a session of its own: a Ctrl-C at the terminal
         # reaches the trainer alone, which stops at a safe point and ends the worker
         ours, theirs = socket.socketpair()
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(_ROOT), os.environ.get("PYTHONPATH")])),
+            "CUDA_VISIBLE_DEVICES": "",  # the evaluation runs on the CPU: no CUDA context, no GPU memory
+        }
         self._process = subprocess.Popen(
             [sys.executable, "-m", "train.evaluation_worker", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
             start_new_session=True,
-            env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(_ROOT), os.environ.get("PYTHONPATH")]))},
+            env=env,
         )
         theirs.close()
         self._conn = Connection(ours.detach())

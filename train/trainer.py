@@ -354,6 +354,9 @@ class Trainer:
             "first_deadline": self.first_deadline,
             "initial_evaluation": self.initial_evaluation,
             "logger_sums": (self.runner.logger.cur_reward_sum.clone(), self.runner.logger.cur_episode_length.clone()),
+            # the last 100 episodes' returns and lengths: history.csv's mean_return goes on as if
+            # the run had not stopped
+            "logger_buffers": (list(self.runner.logger.rewbuffer), list(self.runner.logger.lenbuffer)),
         }
 
     def save_latest(self) -> None:
@@ -374,6 +377,10 @@ class Trainer:
             self.first_deadline, self.initial_evaluation = info["first_deadline"], info["initial_evaluation"]
             self.runner.logger.cur_reward_sum.copy_(info["logger_sums"][0])
             self.runner.logger.cur_episode_length.copy_(info["logger_sums"][1])
+            for buffer, saved in zip(
+                (self.runner.logger.rewbuffer, self.runner.logger.lenbuffer), info.get("logger_buffers", ((), ()))
+            ):
+                buffer.extend(float(v) for v in saved)
         except (RuntimeError, KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
             raise UsageError(f"--resume: {where} does not fit the run of its run.json ({first_line(err)})") from None
         self.runner.current_learning_iteration = loaded["iter"]

@@ -208,11 +208,15 @@ def test_a_killed_trainer_leaves_no_worker_behind(tmp_path):
         proc.communicate()
 
 
-def test_a_ctrl_c_stops_the_run_at_a_safe_point_and_the_worker_with_it(tmp_path):
+def test_a_ctrl_c_stops_at_a_safe_point_and_resume_ends_with_the_uninterrupted_run(tmp_path):
     """A terminal's Ctrl-C goes to the trainer's process group; the worker has a session of its
-    own, so it cannot die first and leave the trainer waiting."""
+    own, so it cannot die first and leave the trainer waiting. The checkpoint holds every
+    iteration's verdict up to it, and --resume (with a worker again) ends where a run never
+    interrupted, evaluating in the trainer, ends."""
+    reference = tmp_path / "reference"
+    assert truss_train.main(BASE + ["--iterations", "60", "--out", str(reference), "--quiet"] + IN_TRAINER) == 0
     out = tmp_path / "run"
-    proc = run_with_worker(out, 500)
+    proc = run_with_worker(out, 60)
     try:
         wait_for_line(proc, "it 3/")
         (worker,) = children(proc.pid)
@@ -223,11 +227,19 @@ def test_a_ctrl_c_stops_the_run_at_a_safe_point_and_the_worker_with_it(tmp_path)
         assert len(lines) == 1 and "--resume" in lines[0], err
         assert "Traceback" not in err
         assert wait_until(lambda: ended(worker), 30.0)
-        saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)
-        rows = history_rows(out)
-        assert [int(r["iteration"]) for r in rows] == list(range(1, saved["iter"] + 1))  # nothing left pending
     finally:
         proc.kill()
+    saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)
+    assert 3 <= saved["iter"] < 60
+    rows = history_rows(out)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, saved["iter"] + 1))  # nothing left pending
+    resumed = subprocess.run(
+        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"], capture_output=True, text=True
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert history_rows(out) == history_rows(reference)
+    assert same_state(actor(out / "model_best.pt"), actor(reference / "model_best.pt"))
+    assert same_state(actor(out / "checkpoint_latest.pt"), actor(reference / "checkpoint_latest.pt"))
 
 
 def test_a_worker_that_dies_is_replaced_by_evaluating_in_the_trainer(in_trainer, tmp_path):
