@@ -12,12 +12,13 @@ TORCHRUN = shutil.which("torchrun")
 
 
 @pytest.mark.skipif(TORCHRUN is None, reason="torchrun not on PATH")
-def test_two_process_run_keeps_ranks_identical_and_only_rank_0_writes(tmp_path):
+@pytest.mark.parametrize("worker", [0, 1], ids=["evaluated by rank 0", "evaluated by rank 0's worker"])
+def test_two_process_run_keeps_ranks_identical_and_only_rank_0_writes(tmp_path, worker):
     out = tmp_path / "run"
     cmd = [
         TORCHRUN,
         "--nproc_per_node=2",
-        "--master_port=29517",
+        f"--master_port={29517 + worker}",
         "-m",
         "train.train",
         "--case",
@@ -31,6 +32,8 @@ def test_two_process_run_keeps_ranks_identical_and_only_rank_0_writes(tmp_path):
         "--out",
         str(out),
         "--quiet",
+        "--set",
+        f"runner.eval_worker_iterations={worker}",
     ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
