@@ -105,6 +105,7 @@ set_keys = st.sampled_from(
         "ppo.max_grad_norm",
         "runner.num_steps_per_env",
         "runner.eval_interval",
+        "runner.eval_worker_iterations",
         "runner.save_interval",
         "curriculum.low_nms",
         "curriculum.high_nms",
