@@ -111,13 +111,16 @@ def parse_env_ids(text: str, num_envs: int, name: str = "--mcap-envs", what: str
 
 
 # --- devices ---------------------------------------------------------------------------------
-_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+# what Warp writes where CUDA is absent: no driver, or a driver and no device (CUDA_VISIBLE_DEVICES
+# empty, as for the evaluation worker of train.evaluation_worker)
+_NO_CUDA_LINES = ("Could not find or load the NVIDIA CUDA driver", "no CUDA-capable device is detected")
 
 
 def init_warp() -> None:
-    """Initialize Warp once, without its 'Warp CUDA warning: Could not find or load the NVIDIA CUDA
-    driver' line on a machine without a GPU (the native library writes it to fd 2 itself, so the
-    fd is redirected for the call); anything else it writes there is passed on."""
+    """Initialize Warp once, without its line that CUDA is absent ('Could not find or load the
+    NVIDIA CUDA driver' on a machine without a GPU, 'no CUDA-capable device is detected' where no
+    device is visible; the native library writes it to fd 2 itself, so the fd is redirected for
+    the call); anything else it writes there is passed on."""
     import warp as wp
 
     import kernels  # noqa: F401  (Warp's log level)
@@ -137,7 +140,7 @@ def init_warp() -> None:
             os.close(saved)
         captured.seek(0)
         text = captured.read().decode(errors="replace")
-    rest = [line for line in text.splitlines(keepends=True) if _DRIVER_WARNING not in line]
+    rest = [line for line in text.splitlines(keepends=True) if not any(s in line for s in _NO_CUDA_LINES)]
     if rest:
         sys.stderr.write("".join(rest))
 
