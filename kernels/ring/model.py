@@ -260,8 +260,8 @@ def make_ring_control(model: RingModel) -> RingControl:
     return RingControl(wp.zeros((model.num_rings, model.params.num_motors), dtype=model.dtype, device=model.device))
 
 
-# The thread per ring stays the default until the block per ring has been timed on a GPU
-# (docs/benchmarks.md); both give the same deployments (tests/physics/test_ring_lanes.py).
+# The thread per ring is the kernel: the block per ring was 4.6 to 7 times slower on an H200 and
+# matches it to the bit only on the CPU, not on the GPU (docs/benchmarks.md, "A block per ring").
 STEP_KERNELS = ("serial", "lanes")
 
 
