@@ -609,7 +609,7 @@ class RingPolicyExport(nn.Module):
         d = 2 + int(actor.actor_time)
         if actor.obs_normalization:
             norm = actor.obs_normalizer
-            mean, std, eps = norm.mean.detach().cpu(), norm.std.detach().cpu(), norm.eps  # copies
+            mean, std, eps = norm.mean.detach().clone().cpu(), norm.std.detach().clone().cpu(), norm.eps  # copies
         else:
             mean, std, eps = torch.zeros(d), torch.ones(d), 0.0
         self.register_buffer("in_mean", mean)

@@ -207,10 +207,10 @@ def _body(argv):
         f"median of {args.repeats}"
     )
     if args.structure == "training":
+        env_key = "section_env_steps_per_s" if args.ring_control is None else "ring_env_steps_per_s"
         for n in sizes or [4096, 65536]:
             real = bench_training(n, device, args.iterations, "real", args.ring_control)
             zero = bench_training(n, device, args.iterations, "zero", args.ring_control)
-            env_key = "section_env_steps_per_s" if args.ring_control is None else "ring_env_steps_per_s"
             rows.append({"envs": n, env_key: real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero})
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
@@ -219,8 +219,7 @@ def _body(argv):
             print(f"ring env of {args.ring_control}")
         print(f"{'envs':>10} {env_name + ' steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
         for r in rows:
-            real = r.get("section_env_steps_per_s", r.get("ring_env_steps_per_s"))
-            print(f"{r['envs']:>10} {real:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} {r['fraction']:>9.2f}")
+            print(f"{r['envs']:>10} {r[env_key]:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} {r['fraction']:>9.2f}")
     else:
         rows, lines = get_structure(args.structure).bench(args, sizes, device, steps)
         print(header)

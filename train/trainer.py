@@ -133,7 +133,7 @@ class TrainingHooks:
                 return self.worker.result()[1]
             except EvaluationError as err:
                 self.worker_failed(str(err))
-        return t.spec.run_evaluation(t.eval_context(), unpack_policy(entry["policy"]), t.eval_frictions)
+        return t.evaluate_policy(unpack_policy(entry["policy"]))
 
     def worker_takes_one(self) -> bool:
         """A worker that has started and lives (one that died is replaced by this process)."""
@@ -317,7 +317,10 @@ class Trainer:
         "deadline_met", "deployments"} (and what the structure adds), the lowest score the best
         policy. It runs a CPU copy of the policy: the evaluation is a few envs stepped 300 times,
         where a GPU would only add launch latency."""
-        policy = self.spec.policy_module(self)
+        return self.evaluate_policy(self.spec.policy_module(self), frictions)
+
+    def evaluate_policy(self, policy, frictions=None) -> dict:
+        """evaluate_current's verdict for a given policy module (the structure's policy_module)."""
         return self.spec.run_evaluation(self.eval_context(), policy, frictions or self.eval_frictions)
 
     def start_worker(self, iterations: int) -> None:

@@ -77,8 +77,9 @@ class Training:
         raise NotImplementedError
 
     def policy_module(self, t):
-        """A CPU, eval-mode copy of the deterministic policy (what the exports compute)."""
-        raise NotImplementedError
+        """A CPU, eval-mode copy of the deterministic policy: the actor's as_jit module, what the
+        exports compute (rsl-rl's MLP, the section's and the ring's actors alike)."""
+        return t.runner.alg.get_policy().as_jit().cpu().eval()
 
     def evaluate(self, ctx: EvalContext, controller, frictions) -> list:
         raise NotImplementedError

@@ -145,14 +145,6 @@ class RingTraining(Training):
     def run_record(self, t, base: dict) -> dict:
         return {**base, "ring": dataclasses.asdict(self.params), "init_kind": self.init_kind}
 
-    def policy_module(self, t):
-        """The deterministic ring command (the exports' output) of a CPU copy of the actor."""
-        import copy
-
-        from envs.ring_env import RingPolicyExport
-
-        return copy.deepcopy(RingPolicyExport(t.runner.alg.get_policy())).cpu().eval()
-
     def evaluate(self, ctx, controller, frictions) -> list:
         return ring_eval.evaluate_ring(controller, ctx.case, frictions, self.geometry, self.params, device="cpu")
 
@@ -341,9 +333,6 @@ class RingControlTraining(RingTraining):
 
     def run_record(self, t, base: dict) -> dict:
         return {**super().run_record(t, base), "ring_control": self.control.raw}
-
-    def policy_module(self, t):
-        return t.runner.alg.get_policy().as_jit().cpu().eval()  # the exported module, a copy
 
     def evaluate(self, ctx, controller, frictions) -> list:
         return ring_eval.evaluate_ring(

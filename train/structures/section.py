@@ -88,9 +88,6 @@ class SectionTraining(Training):
                 f"--init-from: {path} does not fit this case's actor and critic ({first_line(err)})"
             ) from None
 
-    def policy_module(self, t):
-        return t.runner.alg.get_policy().as_jit().cpu().eval()  # the exports' module, a copy
-
     def evaluate(self, ctx, controller, frictions) -> list:
         from envs.evaluate import evaluate
 
