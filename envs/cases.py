@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.actor import OUTPUTS
+from envs.episodes import EPISODE_ENDS
 from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
 from kernels.section import max_friction_nms
@@ -98,6 +99,8 @@ TRAIN_SCHEMA = {
         "num_steps_per_env": Field(int, low=1, high=STEPS_PER_ENV_MAX),
         "eval_interval": Field(int, low=1, high=ITERATIONS_MAX),
         "eval_worker_iterations": Field(int, low=0, high=ITERATIONS_MAX, required=False, default=0),
+        # a run.json written before the key existed trained with every episode's end a time-out
+        "episode_end": Field(str, choices=EPISODE_ENDS, required=False, default="time_out"),
         "save_interval": Field(int, low=1, high=ITERATIONS_MAX),
         "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),

@@ -1,5 +1,5 @@
 """What the section and the ring envs share: the case's reward terms, the per-env friction
-draws of a curriculum, and desynchronized first episodes."""
+draws of a curriculum, desynchronized first episodes, and what an episode's end tells PPO."""
 
 from __future__ import annotations
 
@@ -9,11 +9,30 @@ import torch
 
 from envs.rewards import COSTS, latch_penalty
 
+# How a full episode's end (its 15 s run out) is reported to PPO (docs/model.md section 3.1):
+# "time_out": every end is a time-out, and rsl-rl adds gamma V(s) to the last reward of every
+# episode; "terminal": the deployment is over, nothing follows, and only a desynchronized first
+# episode, cut short, is a time-out that PPO bootstraps.
+EPISODE_ENDS = ("time_out", "terminal")
+
 
 class DeploymentEpisodes:
     """Mixin over an env with `device`, `generator`, `num_envs`, `max_episode_length`, `episode_limit`."""
 
     friction_range_nms: tuple[float, float] | None = None  # (low, high) while a curriculum draws frictions
+    episode_end: str = "time_out"  # EPISODE_ENDS
+
+    def _set_episode_end(self, episode_end: str) -> None:
+        if episode_end not in EPISODE_ENDS:
+            raise ValueError(f"episode_end must be one of {', '.join(EPISODE_ENDS)}, got {episode_end!r}")
+        self.episode_end = episode_end
+
+    def _time_outs(self, ended: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+        """Of the episodes ending now (`ended`; `full`: those that ran the whole 15 s), the ones
+        PPO should bootstrap as cut short (extras["time_outs"]). The critic observes t, so a full
+        episode's value ends with it; bootstrapping its last step with gamma V(s) would make the
+        critic chase its own fixed point V = r / (1 - gamma) there (500 r at gamma = 0.998)."""
+        return ended & ~full if self.episode_end == "terminal" else ended
 
     def _setup_reward(self, case, geometry) -> None:
         r = case.reward

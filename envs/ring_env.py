@@ -23,8 +23,9 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   latch-velocity penalty, the mean charges -w v_k^2 / N at each section's latch, so a ring's
   episode carries the same -w mean(v_k^2) as a section's; a section still unlatched when a full
   episode ends is charged as a latch at UNLATCHED_VELOCITY_RAD_S (see there).
-- episodes of 15 s end by time only (`extras["time_outs"]`), finished rings are reset inside
-  `step`; `desync=True` cuts each ring's first episode at a random length, as the section env.
+- episodes of 15 s end by time only (`extras["time_outs"]`; with `episode_end="terminal"` only
+  the cut first episodes), finished rings are reset inside `step`; `desync=True` cuts each
+  ring's first episode at a random length, as the section env.
 - per finished episode, `extras["log"]` holds the section env's /deploy/* keys (over all sections)
   and /ring/*: the fraction of sections latched, the spread (max - min) of the latch times and
   velocities, the worst section's latch velocity and timing error, and the section that was worst
@@ -173,6 +174,7 @@ class RingDeployEnv(DeploymentEpisodes):
         nominal_tension_n: float | None = None,
         capstan_mu=None,
         governor_residual_n: float | None = None,
+        episode_end: str = "time_out",
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -194,6 +196,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.max_episode_length = g.episode_steps
         self.dt = g.control_dt_s
         self.reduce = reduce
+        self._set_episode_end(episode_end)
         self.cfg = {
             "case": case.raw,
             "num_envs": num_envs,
@@ -201,6 +204,7 @@ class RingDeployEnv(DeploymentEpisodes):
             "sections": n,
             "motor_layout": self.params.motor_layout,
             "reduce": reduce,
+            "episode_end": episode_end,
         }
 
         friction = case.friction_nms if friction_nms is None else friction_nms
@@ -418,7 +422,7 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.ring_reward.active:
             reward = reward + self._ring_figure_terms(latched & ~was_latched, latched, full)
         reward = reward * self.reward_scale
-        extras = {"time_outs": time_outs, "log": {}}
+        extras = {"time_outs": self._time_outs(time_outs, full), "log": {}}
         if bool(full.any()):
             extras["log"] = self.episode_statistics(full)
         if self.auto_reset:

@@ -5,8 +5,9 @@ Observations (a TensorDict of groups):
 - "critic": [phi_rad, phidot_rad_s, t_s / episode_s]: the value of a fixed-deadline task depends
   on time, which the actor need not see.
 Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1).
-Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`); finished
-envs are reset inside `step`, and their latch time, latch velocity and success are logged.
+Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`; with
+`episode_end="terminal"` only a cut first episode, envs.episodes); finished envs are reset inside
+`step`, and their latch time, latch velocity and success are logged.
 
 With `desync=True` (training) each env's first episode is cut short at a random length (a
 time-out, so PPO bootstraps it): afterwards the envs are spread over the episode's phases, and
@@ -69,6 +70,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         desync: bool = False,
         critic_friction: bool = False,
         mismatch: Mismatch | None = None,
+        episode_end: str = "time_out",
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -83,7 +85,8 @@ class SectionDeployEnv(DeploymentEpisodes):
         g = self.geometry
         self.max_episode_length = g.episode_steps
         self.dt = g.control_dt_s
-        self.cfg = {"case": case.raw, "num_envs": num_envs}
+        self._set_episode_end(episode_end)
+        self.cfg = {"case": case.raw, "num_envs": num_envs, "episode_end": episode_end}
 
         friction = case.friction_nms if friction_nms is None else friction_nms
         # the case's [mismatch] table, or the one given (an evaluation's draws)
@@ -263,7 +266,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         if self.latch_velocity_weight:
             reward = reward + self._latch_terms(latched & ~was_latched, self.v_latch, full & ~latched)
         reward = reward * self.reward_scale
-        extras = {"time_outs": time_outs, "log": {}}
+        extras = {"time_outs": self._time_outs(time_outs, full), "log": {}}
         if bool(full.any()):
             extras["log"] = self.episode_statistics(full)
         if self.auto_reset:

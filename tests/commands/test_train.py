@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.cases import CASE_NUMBERS, ConfigError, load_case, load_case_file, load_train_settings
+from envs.cases import CASE_NUMBERS, ConfigError, check_train_settings, load_case, load_case_file, load_train_settings
 from kernels.configfile import ASSETS_DIR
 from train import evaluate as truss_eval
 from train import run_config
@@ -263,6 +263,37 @@ def test_case_file_ppo_and_runner_tables_override_train_toml(tmp_path, capsys):
     assert run_config.rsl_rl_config(case, settings, None)["algorithm"]["gamma"] == 0.98
     plain = run_config.rsl_rl_config(load_case(3), load_train_settings(case=load_case(3)), None)
     assert plain["algorithm"]["gamma"] == 0.99, "a case without the tables trains with train.toml's"
+
+
+def test_episode_end_setting_reaches_the_env_and_old_runs_keep_time_outs(tmp_path, monkeypatch, capsys):
+    """train.toml's runner.episode_end is what the training env reports at a full episode's end; a
+    run.json written before the key existed trained (and so resumes) with every end a time-out."""
+    from envs.section_env import SectionDeployEnv
+
+    built = []
+    init = SectionDeployEnv.__init__
+
+    def spy(self, *a, **kw):
+        built.append(kw.get("episode_end"))
+        init(self, *a, **kw)
+
+    monkeypatch.setattr(SectionDeployEnv, "__init__", spy)
+    base = ["--case", "3", "--num-envs", "8", "--iterations", "1", "--quiet"]
+    for given, want in ((None, "time_out"), ('"terminal"', "terminal")):
+        out = tmp_path / f"run-{want}"
+        extra = [] if given is None else ["--set", f"runner.episode_end={given}"]
+        assert truss_train.main(base + extra + ["--out", str(out)]) == 0
+        record = json.loads((out / "run.json").read_text())
+        assert record["settings"]["runner"]["episode_end"] == want
+        assert built[0] == want, "the training env (built first) reports episode ends as set"
+        built.clear()
+    old = load_train_settings(overrides={"runner": {"episode_end": "terminal"}})
+    del old["runner"]["episode_end"]
+    assert check_train_settings(old, "run.json")["runner"]["episode_end"] == "time_out"
+    assert truss_train.main(base + ["--set", 'runner.episode_end="never"', "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [err[0]] and "runner.episode_end must be one of time_out, terminal, got 'never'" in err[0]
+    assert not (tmp_path / "bad").exists()
 
 
 @pytest.mark.parametrize(

@@ -109,6 +109,34 @@ def test_desynchronized_first_episodes_spread_the_phases():
     assert len(np.unique(t)) > 200, "after one episode the envs sit at many different phases"
 
 
+def test_only_a_cut_first_episode_is_a_time_out_that_ppo_bootstraps():
+    """With episode_end="terminal" a full 15 s episode is over (the critic sees t): it ends done,
+    not timed out, and only the desynchronized first episodes, cut short, are time-outs; with
+    "time_out" (the default) every end is one."""
+    for episode_end in ("terminal", "time_out"):
+        env = SectionDeployEnv(load_case(3), 64, desync=True, seed=3, episode_end=episode_end)
+        first_limit = env.episode_limit.clone()
+        ended_at = torch.full((64,), -1)
+        timed_out = torch.zeros(64, dtype=torch.bool)
+        for k in range(1, 2 * 300 + 1):
+            _, _, dones, extras = env.step(torch.full((64, 1), 0.1))
+            assert (extras["time_outs"] <= dones.bool()).all(), "a time-out is an episode's end"
+            if k > first_limit.max():  # every env is in a full episode now
+                full_end = dones.bool()
+                want = full_end if episode_end == "time_out" else torch.zeros_like(full_end)
+                assert torch.equal(extras["time_outs"], want)
+            first = (ended_at < 0) & dones.bool()
+            ended_at[first] = k
+            timed_out[first] = extras["time_outs"][first]
+        assert torch.equal(ended_at, first_limit), "each first episode ends at its drawn length"
+        cut = first_limit < 300
+        assert cut.any()
+        want = torch.ones(64, dtype=torch.bool) if episode_end == "time_out" else cut
+        assert torch.equal(timed_out, want), episode_end
+    with pytest.raises(ValueError, match="episode_end must be one of time_out, terminal, got 'never'"):
+        SectionDeployEnv(load_case(3), 4, episode_end="never")
+
+
 def test_expected_clipped_command_is_the_mean_applied_command():
     mean = torch.tensor([-0.1, 0.0, 0.03, 0.5, 0.99, 1.3])
     std = torch.tensor([0.05, 0.1, 0.1, 0.01, 0.1, 0.2])

@@ -178,6 +178,24 @@ def test_desync_spreads_the_phases_and_state_dict_continues_exactly():
     torch.testing.assert_close(torch.stack(a), torch.stack(b), rtol=0, atol=0)
 
 
+def test_with_terminal_ends_a_full_ring_episode_ends_done_and_only_cut_ones_time_out():
+    env = RingDeployEnv(CASE, 64, params=PARAMS, desync=True, seed=3, episode_end="terminal")
+    limit = env.episode_limit.clone()
+    assert (limit < 300).any()
+    action = torch.full((64, 1), 0.05)
+    seen = torch.zeros(64, dtype=torch.bool)
+    for _ in range(300):
+        _, _, dones, extras = env.step(action)
+        new = dones.bool() & ~seen
+        assert torch.equal(extras["time_outs"][new], (limit < 300)[new])
+        seen |= new
+    assert seen.all()
+    default = RingDeployEnv(CASE, 4, params=PARAMS)  # every end a time-out
+    for _ in range(299):
+        default.step(torch.full((4, 1), 0.05))
+    assert default.step(torch.full((4, 1), 0.05))[3]["time_outs"].all()
+
+
 def test_ring_features_pick_the_slowest_free_section():
     phi = torch.tensor([[math.pi, 1.0, 0.5, 2.0, math.pi, 1.5], [math.pi] * 6])
     phidot = torch.tensor([[0.0, 0.1, 0.2, 0.3, 0.0, 0.5], [0.0] * 6])

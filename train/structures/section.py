@@ -73,6 +73,7 @@ class SectionTraining(Training):
             friction_nms=t.train_friction,
             desync=True,
             critic_friction=t.curriculum is not None and t.settings["curriculum"]["critic_friction"],
+            episode_end=t.settings["runner"]["episode_end"],
         )
 
     def rsl_rl_config(self, t) -> dict:
