@@ -7,7 +7,8 @@ the next row's; the first row is at t = 0 and the last row's time ends the rollo
 step takes the torque in force at its start. OUT.csv has t_s,phi_rad,phidot_rad_s,latched, one
 row per control step (0.05 s) from t = 0 to the last input time.
 
-The ring: --structure ring (train/structures/ring.py has its table and CSV).
+The ring: --structure ring [--ring-file DESIGN.toml] (train/structures/ring.py has its table and
+CSV: one tension for every motor, or a column per motor).
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ def _parse(argv):
     )
     p.add_argument("--phi0-deg", default=None, help="initial fold angle [deg], in (0, 180)")
     p.add_argument("--sections", default=None, help="ring: number of sections (>= 3)")
+    p.add_argument(
+        "--ring-file", default=None, help="ring: the ring and its actuation design (default assets/ring.toml)"
+    )
     p.add_argument("--out", required=True, help="output CSV")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda[:N]")
     p.add_argument("--mcap", default=None, help="also log the rollout to this MCAP file")
@@ -48,6 +52,11 @@ def check_args(args) -> None:
         check_writable(args.mcap, "--mcap")
         parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
     table = ("--tension-csv", args.tension_csv) if args.structure == "ring" else ("--torque-csv", args.torque_csv)
+    if args.ring_file is not None:
+        if args.structure != "ring":
+            raise UsageError("--ring-file is for --structure ring")
+        if not Path(args.ring_file).is_file():
+            raise UsageError(f"--ring-file not found: {args.ring_file}")
     check_distinct({"--out": args.out, "--mcap": args.mcap}, {table[0]: table[1]})
     if args.friction_nms is not None:
         args.friction_nms = parse_float(args.friction_nms, "--friction-nms")

@@ -27,9 +27,9 @@ has score <= 1.
 Outputs, written when the search ends or on Ctrl-C (the best profile so far):
 - BEST.csv: the tension in force over every control step, one row per step start and a last
   row ending the schedule; header t_s,tension_n when there is one profile (one motor, or
-  --profiles shared), which `truss-rollout --structure ring --tension-csv BEST.csv` replays
-  (same --sections and --friction-nms, the default ring file); with several profiles
-  t_s,tension_0_n,..,tension_<M-1>_n.
+  --profiles shared), with several t_s,tension_0_n,..,tension_<M-1>_n. `truss-rollout
+  --structure ring --tension-csv BEST.csv` replays either (with the same --ring-file, --sections
+  and --friction-nms: the summary's "replay" is that command).
 - SUMMARY.json: the best profile's figures at the nominal friction as `truss-rollout` replays it
   (float64) and in the search's precision, over the ensemble, and with --eval-rings R over R
   fresh random rings; the objective's history, generations, evaluations, wall clock.
@@ -51,6 +51,7 @@ import dataclasses
 import functools
 import json
 import math
+import shlex
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -783,14 +784,11 @@ def _body(argv):
         nominal = replay_nominal(geometry, params, res, friction, args.device)
         ens = ensemble_summary(batch_figures(geometry, params, res, draws, dtype, args.device), draws)
         success = bool(nominal["figures"]["success"] and ens["rings_succeeding"] == ens["rings"])
+        design = "" if args.ring_file is None else f"--ring-file {shlex.quote(str(args.ring_file))} "
         replay = (
-            f"truss-rollout --structure ring --sections {params.sections} --friction-nms {friction:.10g} "
-            f"--tension-csv {csv_path} --out ROLLOUT.csv"
+            f"truss-rollout --structure ring {design}--sections {params.sections} --friction-nms {friction:.10g} "
+            f"--tension-csv {shlex.quote(str(csv_path))} --out ROLLOUT.csv"
         )
-        if res.space.profiles > 1:
-            replay = "none: several profiles, and truss-rollout reads one tension column"
-        elif dataclasses.replace(load_ring(), sections=params.sections) != params:
-            replay = f"none: truss-rollout simulates {RING_FILE}, not this design ({doc['ring_file']})"
         summary = {
             **doc,
             **extra,

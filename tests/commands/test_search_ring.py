@@ -8,6 +8,7 @@ keep the best profile so far when interrupted.
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -18,6 +19,7 @@ import pytest
 
 from train import rollout, search_ring
 from train.schedule import read_schedule
+from train.structures.ring import tension_headers
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = ["--sections", "6", "--knots", "6", "--popsize", "6", "--ensemble", "2", "--print-every", "1"]
@@ -182,30 +184,48 @@ def two_motor_ring_file(tmp_path):
     return path
 
 
-def test_two_motors_one_column_per_profile(tmp_path):
+def replay(summary, out, capsys) -> str:
+    """Run the summary's replay command (truss-rollout) with its ROLLOUT.csv at `out`; its output."""
+    argv = shlex.split(summary["replay"])
+    assert argv[:1] == ["truss-rollout"] and argv[-2:] == ["--out", "ROLLOUT.csv"]
+    capsys.readouterr()
+    assert rollout.main(argv[1:-1] + [str(out)]) == 0
+    printed = capsys.readouterr().out
+    nominal = summary["nominal_float64"]
+    if nominal["sections_latched"] == nominal["sections"]:
+        assert f"the last at t = {nominal['last_latch_s']:.4f} s" in printed
+    else:
+        assert f"{nominal['sections_latched']} of {nominal['sections']} sections latched" in printed
+    return printed
+
+
+def test_two_motors_one_column_per_profile_replayed_by_truss_rollout(tmp_path, capsys):
+    """A design of its own (a ring file with two motors): one profile per motor, a column each,
+    and the summary's replay command (truss-rollout --ring-file ...) reproduces its latches."""
     ring_file = two_motor_ring_file(tmp_path)
     rc, csv, js = run_search(tmp_path, "--ring-file", str(ring_file), "--generations", "2", "--ensemble", "1")
     assert rc == 0
     assert csv.read_text().splitlines()[0] == "t_s,tension_0_n,tension_1_n"
     summary = json.loads(js.read_text())
-    assert summary["num_motors"] == 2 and summary["profiles"] == 2 and summary["replay"].startswith("none")
-    table = np.genfromtxt(csv, delimiter=",", names=True)
+    assert summary["num_motors"] == 2 and summary["profiles"] == 2
+    assert f"--ring-file {ring_file} --sections 6 " in summary["replay"]
+    nominal = summary["nominal_float64"]
+    replay(summary, tmp_path / "replay.csv", capsys)
+    # per section, to rounding: the rollout CSV's tensions are the ones the search applied
+    table = np.genfromtxt(tmp_path / "replay.csv", delimiter=",", names=True)
+    times, tension = read_schedule(csv, tension_headers(2))
+    assert tension.shape == (times.size, 2)
     import dataclasses
 
     from kernels.geometry import load_section
     from kernels.ring import load_ring, ring_rollout
 
     out = ring_rollout(
-        load_section(),
-        dataclasses.replace(load_ring(ring_file), sections=6),
-        table["t_s"],
-        np.column_stack([table["tension_0_n"], table["tension_1_n"]]),
-        friction_nms=0.001,
+        load_section(), dataclasses.replace(load_ring(ring_file), sections=6), times, tension, friction_nms=0.001
     )
-    np.testing.assert_allclose(
-        out["t_latch_s"], np.array(summary["nominal_float64"]["t_latch_s"], dtype=float), atol=1e-9
-    )
-    rc, csv, _ = run_search(
+    np.testing.assert_allclose(out["t_latch_s"], np.array(nominal["t_latch_s"], dtype=float), atol=1e-9)
+    np.testing.assert_allclose(table["phi_5_rad"], out["phi_rad"][:, 5], rtol=0, atol=1e-8)
+    rc, csv, js = run_search(
         tmp_path,
         "--ring-file",
         str(ring_file),
@@ -218,6 +238,7 @@ def test_two_motors_one_column_per_profile(tmp_path):
         name="shared",
     )
     assert rc == 0 and csv.read_text().splitlines()[0] == "t_s,tension_n"
+    replay(json.loads(js.read_text()), tmp_path / "replay-shared.csv", capsys)
 
 
 BAD = {

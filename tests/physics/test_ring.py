@@ -16,6 +16,7 @@ Tolerances are float64 unless a test says otherwise; float32 is checked against 
 import dataclasses
 import functools
 import math
+import re
 
 import numpy as np
 import pytest
@@ -480,6 +481,48 @@ def test_rollout_csv_command(tmp_path):
         rollout_cli.main(["--structure", "ring", "--sections", "2", "--tension-csv", str(schedule), "--out", str(out)])
         == 2
     )
+
+
+def test_rollout_cli_replays_a_design_file_with_a_tension_per_motor(tmp_path, capsys):
+    """--ring-file: a design of its own (here three motors on a 6-section ring); the table gives
+    one tension for every motor or a column per motor, and motor m's cable carries its own."""
+    from train import rollout as rollout_cli
+
+    design = tmp_path / "m3.toml"
+    design.write_text(re.sub(r"^motors = 1\b", "motors = 3", ring.RING_FILE.read_text(), flags=re.M))
+    per_motor = tmp_path / "per-motor.csv"
+    per_motor.write_text("t_s,tension_0_n,tension_1_n,tension_2_n\n0,0.3,0.6,0.9\n1.0,0.3,0.6,0.9\n")
+    out = tmp_path / "out.csv"
+    base = ["--structure", "ring", "--ring-file", str(design), "--sections", "6", "--out", str(out)]
+    assert rollout_cli.main(base + ["--tension-csv", str(per_motor)]) == 0
+    row = np.array(out.read_text().splitlines()[1].split(","), dtype=float)
+    tension = row[13:19]  # tension_<k>_n arriving at each section's top pulley at t = 0
+    assert tension[0] == pytest.approx(0.3) and tension[2] == pytest.approx(0.6) and tension[4] == pytest.approx(0.9)
+    assert tension[1] < tension[0] and tension[3] < tension[2], "capstan loss along each motor's two sections"
+    one = tmp_path / "one.csv"
+    one.write_text("t_s,tension_n\n0,0.6\n1.0,0.6\n")
+    assert rollout_cli.main(base + ["--tension-csv", str(one)]) == 0
+    row = np.array(out.read_text().splitlines()[1].split(","), dtype=float)
+    np.testing.assert_allclose(row[13:19:2], 0.6)
+    capsys.readouterr()
+    # a column per motor of another design, a ring file for the section, a missing file: one line each
+    two = tmp_path / "two.csv"
+    two.write_text("t_s,tension_0_n,tension_1_n\n0,0.3,0.6\n1.0,0.3,0.6\n")
+    for argv, message in (
+        (base + ["--tension-csv", str(two)], "header must be t_s,tension_n or t_s,tension_0_n,tension_1_n,tension_2_n"),
+        (
+            ["--structure", "section", "--ring-file", str(design), "--torque-csv", str(one), "--out", str(out)],
+            "--ring-file is for --structure ring",
+        ),
+        (
+            base[:2] + ["--ring-file", str(tmp_path / "nope.toml"), "--tension-csv", str(one), "--out", str(out)],
+            "--ring-file not found",
+        ),
+        (base[:4] + ["--sections", "8", "--tension-csv", str(one), "--out", str(out)], "--sections 8 with"),
+    ):
+        assert rollout_cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (argv, err)
 
 
 def test_bench_ring_reports_a_rate():

@@ -114,6 +114,7 @@ class RingTraining(Training):
             params=self.params,
             friction_nms=t.train_friction,
             desync=True,
+            episode_end=t.settings["runner"]["episode_end"],
         )
 
     def rsl_rl_config(self, t) -> dict:
@@ -304,6 +305,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=c.nominal_tension_n,
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
             governor_residual_n=c.governor_residual_n,
+            episode_end=t.settings["runner"]["episode_end"],
         )
 
     def rsl_rl_config(self, t) -> dict:
@@ -392,6 +394,13 @@ class RingControlTraining(RingTraining):
 
 
 # --- truss-rollout --------------------------------------------------------------------------
+def tension_headers(num_motors: int) -> list[tuple[str, ...]]:
+    """The headers a ring's tension table may have: one tension for every motor, or (with several
+    motors) a column per motor, as truss-search writes them."""
+    one = ("t_s", "tension_n")
+    return [one] if num_motors == 1 else [one, ("t_s", *(f"tension_{m}_n" for m in range(num_motors)))]
+
+
 def ring_csv_columns(num_sections: int) -> list[str]:
     n = range(num_sections)
     return ["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n] + [f"tension_{k}_n" for k in n]
@@ -567,21 +576,27 @@ class RingStructure(Structure):
     def rollout_command(self, args, out: Path) -> None:
         from kernels import section
         from kernels.geometry import load_section
-        from kernels.ring import load_ring
+        from kernels.ring import RING_FILE, load_ring
 
         if not args.tension_csv:
             raise UsageError("--tension-csv is required for --structure ring")
         geometry = load_section()
-        params = load_ring()
+        ring_file = Path(args.ring_file or RING_FILE)
+        params = load_ring(ring_file)
         if args.sections is not None:
-            params = dataclasses.replace(params, sections=args.sections)
+            try:
+                params = dataclasses.replace(params, sections=args.sections)
+            except ConfigError as err:  # RingParams' own checks (the motors must divide the sections)
+                raise UsageError(f"--sections {args.sections} with {ring_file}: {err}") from None
         friction = params.friction_nms if args.friction_nms is None else args.friction_nms
         # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
         # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
         # the section's bound (0.0056) keeps the ring inside its stable range too
         section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
         times, tension = read_schedule(
-            args.tension_csv, ("t_s", "tension_n"), (params.tension_max_n, "tension_max_n in assets/ring.toml")
+            args.tension_csv,
+            tension_headers(params.num_motors),
+            (params.tension_max_n, f"tension_max_n in {ring_file}"),
         )
         phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
         logger = None
@@ -603,6 +618,7 @@ class RingStructure(Structure):
                 {
                     "command": "truss-rollout --structure ring",
                     "tension_csv": str(args.tension_csv),
+                    "ring_file": str(ring_file),
                     "phi0_rad": geometry.phi0_rad if phi0 is None else phi0,
                     "seed": "none (open loop)",
                 },
