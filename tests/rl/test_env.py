@@ -109,7 +109,7 @@ def test_desynchronized_first_episodes_spread_the_phases():
     assert len(np.unique(t)) > 200, "after one episode the envs sit at many different phases"
 
 
-def test_only_a_cut_first_episode_is_a_time_out_that_ppo_bootstraps():
+def test_with_terminal_ends_only_a_cut_first_episode_is_a_time_out_that_ppo_bootstraps():
     """With episode_end="terminal" a full 15 s episode is over (the critic sees t): it ends done,
     not timed out, and only the desynchronized first episodes, cut short, are time-outs; with
     "time_out" (the default) every end is one."""
