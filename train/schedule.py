@@ -17,6 +17,17 @@ MAX_ROLLOUT_S = 3600.0  # a deployment takes seconds; longer tables are typos (m
 MAX_SECTIONS = 256  # each ring size compiles its own kernel
 
 
+def tension_columns(profiles: int) -> tuple[str, ...]:
+    """A ring's tension table header: t_s,tension_n for one tension (every motor alike), else a
+    column per motor, t_s,tension_0_n,.. (truss-search writes it, truss-rollout reads it)."""
+    return ("t_s", "tension_n") if profiles == 1 else ("t_s", *(f"tension_{m}_n" for m in range(profiles)))
+
+
+def tension_headers(num_motors: int) -> list[tuple[str, ...]]:
+    """The headers a tension table for a ring of `num_motors` motors may have."""
+    return [tension_columns(1)] + ([tension_columns(num_motors)] if num_motors > 1 else [])
+
+
 def read_schedule(
     path: str | Path, columns, max_value: tuple[float, str] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -62,7 +62,7 @@ import numpy as np
 from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
 from envs.score import UNLATCHED_SCORE, latched_scores
 from train.cli import UsageError, atomic_write, check_writable, parse_float_list, run_main
-from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS
+from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS, tension_columns
 
 UNLATCHED_SLOPE = 100.0  # per rad short of straight: a gradient toward latching
 MEAN_WEIGHT = 0.1
@@ -505,9 +505,8 @@ def csv_rows(res: SearchResult) -> tuple[np.ndarray, np.ndarray]:
 def write_profile_csv(path: Path, res: SearchResult) -> None:
     times, tension = csv_rows(res)
     tension = tension.reshape(times.size, -1)
-    names = ["tension_n"] if tension.shape[1] == 1 else [f"tension_{m}_n" for m in range(tension.shape[1])]
     with atomic_write(path) as f:
-        f.write(",".join(["t_s"] + names) + "\n")
+        f.write(",".join(tension_columns(tension.shape[1])) + "\n")
         for t, row in zip(times, tension):
             # a tension's 17 digits: the replay reads exactly the float64 the search ran
             f.write(f"{t:.10g}," + ",".join(repr(float(v)) for v in row) + "\n")

@@ -18,8 +18,7 @@ import numpy as np
 import pytest
 
 from train import rollout, search_ring
-from train.schedule import read_schedule
-from train.structures.ring import tension_headers
+from train.schedule import read_schedule, tension_headers
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = ["--sections", "6", "--knots", "6", "--popsize", "6", "--ensemble", "2", "--print-every", "1"]

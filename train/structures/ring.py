@@ -52,7 +52,7 @@ from kernels.configfile import ConfigError
 from train.checkpoints import check_init_from, first_line, load_checkpoint
 from train.cli import UsageError, atomic_write, parse_env_ids, parse_float_list, removed_on_error
 from train.run_config import rsl_rl_config, validate_args
-from train.schedule import MAX_SECTIONS, read_schedule
+from train.schedule import MAX_SECTIONS, read_schedule, tension_headers
 from train.structures import ring_eval
 from train.structures.base import Structure, Training
 
@@ -394,13 +394,6 @@ class RingControlTraining(RingTraining):
 
 
 # --- truss-rollout --------------------------------------------------------------------------
-def tension_headers(num_motors: int) -> list[tuple[str, ...]]:
-    """The headers a ring's tension table may have: one tension for every motor, or (with several
-    motors) a column per motor, as truss-search writes them."""
-    one = ("t_s", "tension_n")
-    return [one] if num_motors == 1 else [one, ("t_s", *(f"tension_{m}_n" for m in range(num_motors)))]
-
-
 def ring_csv_columns(num_sections: int) -> list[str]:
     n = range(num_sections)
     return ["t_s"] + [f"phi_{k}_rad" for k in n] + [f"phidot_{k}_rad_s" for k in n] + [f"tension_{k}_n" for k in n]
