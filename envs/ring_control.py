@@ -32,6 +32,8 @@ from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, valida
 from kernels.ring import friction_scatter_nms
 
 RING_CONTROL_DIR = ASSETS_DIR / "ring-control"
+# a residual over the governor: an action per motor, or one added to every motor's tension
+RESIDUAL_OUTPUTS = ("per-motor", "shared")
 
 _OPT = dict(required=False)
 SCHEMA = {
@@ -62,6 +64,8 @@ SCHEMA = {
         "spread_weight": Field(float, low=0.0, high=1e6, **_OPT, default=0.0),
         "unlatched_velocity_rad_s": Field(float, low=0.0, high=100.0, **_OPT, default=10.0),
         "latch_velocity_cap_rad_s": Field(float, low=0.0, high=100.0, low_open=True, **_OPT, default=5.0),
+        # the latch-time charge saturates at this lateness (none by default)
+        "latch_time_cap_s": Field(float, low=0.0, high=100.0, low_open=True, **_OPT, default=None),
     },
     "policy": {
         "hidden_dims": Field(list, **_OPT, default=[128.0, 128.0]),
@@ -70,6 +74,8 @@ SCHEMA = {
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
         # a residual over the model-based controller (envs.ring_governor): T = T_gov + this * a [N]
         "governor_residual_n": Field(float, low=1e-4, high=100.0, **_OPT, default=None),
+        # that residual per motor, or one added to every motor's tension (envs.ring_env)
+        "residual_outputs": Field(str, choices=RESIDUAL_OUTPUTS, **_OPT, default="per-motor"),
     },
     "ppo": {
         k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA["ppo"].items()
@@ -140,6 +146,14 @@ class RingRandomization:
         return lo + (hi - lo) * torch.rand(rings, generator=generator, device=device, dtype=torch.float64)
 
 
+def saturated(x: torch.Tensor, cap: float) -> torch.Tensor:
+    """x_c sqrt(1 - exp(-(x / x_c)^2)) for x >= 0: x for x << x_c, growing smoothly to x_c (a
+    gradient everywhere, a bounded charge); x itself where the cap is infinite."""
+    if not math.isfinite(cap):
+        return x
+    return cap * torch.sqrt(-torch.expm1(-((x / cap) ** 2)))
+
+
 @dataclass(frozen=True)
 class RingReward:
     """The ring's figures in the reward, added to the case's per-section cost [per s^2]:
@@ -154,14 +168,19 @@ class RingReward:
     # straight at 10 to 40 rad/s, and a charge growing without bound there makes leaving them
     # unlatched (charged at unlatched_velocity_rad_s) the better deal
     latch_velocity_cap_rad_s: float = math.inf
+    # the latch-time charge saturates at this lateness |t_latch - t_d|: where the friction is too
+    # low for a gentle latch on time, a late gentle latch then pays less than a hard one on time
+    latch_time_cap_s: float = math.inf
 
     def charged_velocity(self, v: torch.Tensor) -> torch.Tensor:
-        """The speed the latch charge -w v^2 sees: v_c sqrt(1 - exp(-(v / v_c)^2)), which is v
-        for v << v_c and grows smoothly to v_c (a gradient everywhere, a bounded charge)."""
-        vc = self.latch_velocity_cap_rad_s
-        if not math.isfinite(vc):
-            return v
-        return vc * torch.sqrt(-torch.expm1(-((v / vc) ** 2)))
+        """The speed the latch charge -w v^2 sees (`saturated` at latch_velocity_cap_rad_s)."""
+        return saturated(v, self.latch_velocity_cap_rad_s)
+
+    def charged_lateness_sq(self, dt_s: torch.Tensor) -> torch.Tensor:
+        """What the latch-time charge -w dt^2 sees of dt = t_latch - t_d, squared."""
+        if not math.isfinite(self.latch_time_cap_s):
+            return dt_s**2
+        return saturated(dt_s.abs(), self.latch_time_cap_s) ** 2
 
     @property
     def active(self) -> bool:
@@ -186,6 +205,7 @@ class RingControlConfig:
     design: dict = field(default_factory=dict)  # RingParams fields the file sets (sections, motors, ...)
     ppo: dict = field(default_factory=dict)  # PPO settings the file sets over assets/train.toml
     governor_residual_n: float | None = None  # the action a residual over the governor's tension [N]
+    residual_outputs: str = "per-motor"  # that residual per motor, or one for every motor ("shared")
 
 
 def _range(values, where: str) -> tuple[float, float]:
@@ -233,7 +253,17 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
             f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
             f"unlatched must cost more than any latch"
         )
-    ring_reward = RingReward(rew["latch_time_weight"], rew["spread_weight"], rew["latch_velocity_cap_rad_s"])
+    if pol["residual_outputs"] != "per-motor" and not pol["governor_residual_n"]:
+        raise ConfigError(
+            f"{path}: policy.residual_outputs = {pol['residual_outputs']!r} is a residual over the "
+            f"governor: set policy.governor_residual_n too"
+        )
+    ring_reward = RingReward(
+        rew["latch_time_weight"],
+        rew["spread_weight"],
+        rew["latch_velocity_cap_rad_s"],
+        math.inf if rew["latch_time_cap_s"] is None else rew["latch_time_cap_s"],
+    )
     return RingControlConfig(
         path,
         v,
@@ -251,6 +281,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         design,
         {k: val for k, val in v["ppo"].items() if val is not None},
         pol["governor_residual_n"],
+        pol["residual_outputs"],
     )
 
 

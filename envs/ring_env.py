@@ -12,6 +12,9 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   `governor_residual_n` the action is a tension added to the model-based controller's (the env
   runs an envs.ring_governor.RingGovernor per ring, reset with its ring),
   T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max); the observation also ends with t_s.
+  With `residual_outputs="shared"` the residual is one action a added to every motor's tension
+  (the ring's common mode; per-motor actions also drive the modes in which the motors differ,
+  far lighter than the common one, which the governor itself keeps to 1 % of its correction).
 - rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
   the model's per-ring cable terms) are drawn anew at its every reset.
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
@@ -69,7 +72,7 @@ from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
-from envs.ring_control import RingRandomization, RingReward, design_capstan_mu
+from envs.ring_control import RESIDUAL_OUTPUTS, RingRandomization, RingReward, design_capstan_mu
 from envs.ring_governor import RingGovernor
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
@@ -175,6 +178,7 @@ class RingDeployEnv(DeploymentEpisodes):
         capstan_mu=None,
         governor_residual_n: float | None = None,
         episode_end: str = "time_out",
+        residual_outputs: str = "per-motor",
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -227,11 +231,18 @@ class RingDeployEnv(DeploymentEpisodes):
                 raise ValueError(f"governor_residual_n must be finite and > 0, got {governor_residual_n!r}")
             if nominal_tension_n is not None:
                 raise ValueError("give nominal_tension_n or governor_residual_n, not both")
+        if residual_outputs not in RESIDUAL_OUTPUTS:
+            raise ValueError(f"residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)}, got {residual_outputs!r}")
+        if residual_outputs == "shared" and governor_residual_n is None:
+            raise ValueError("residual_outputs='shared' is a residual over the governor: give governor_residual_n")
         self.governor_residual_n = governor_residual_n
         self.governor = None
         if governor_residual_n is not None:  # the action is a residual tension over the governor's
             self.governor = RingGovernor(g, self.params, num_envs, device=self.device)
             self.cfg["governor_residual_n"] = governor_residual_n
+            self.cfg["residual_outputs"] = residual_outputs
+            if residual_outputs == "shared":
+                self.num_actions = 1  # added to every motor's tension (broadcast in step)
         if randomization is not None:
             self.cfg["randomization"] = dict(randomization.__dict__)
         if nominal_tension_n is not None:
@@ -390,7 +401,7 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom exp(a)
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
-        elif self.governor is not None:  # a residual over the governor: T = T_gov + T_res a
+        elif self.governor is not None:  # a residual over the governor: T = T_gov + T_res a (a shared one broadcasts)
             base = self.governor.command(self.phi, self.phidot, self.t_s)
             a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
@@ -435,7 +446,7 @@ class RingDeployEnv(DeploymentEpisodes):
         t_end = self.t_s.unsqueeze(-1).expand_as(self.t_latch)
         t_latch = torch.where(latched, self.t_latch.to(torch.float32), t_end)  # unlatched: at the episode's end
         counted = just_latched | (full.unsqueeze(-1) & ~latched)
-        out = -rr.latch_time_weight * (counted.float() * (t_latch - t_d) ** 2).mean(dim=-1)
+        out = -rr.latch_time_weight * (counted.float() * rr.charged_lateness_sq(t_latch - t_d)).mean(dim=-1)
         all_latched = latched.all(dim=-1)
         finished = (all_latched & ~self.ring_done) | (full & ~all_latched)
         spread = t_latch.max(dim=-1).values - t_latch.min(dim=-1).values

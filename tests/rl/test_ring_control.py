@@ -74,6 +74,9 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
         (MINIMAL + "[reward]\ntracking_weights = [1.0]\n", "[q_phi, q_phidot]"),
         (MINIMAL + "[policy]\nhidden_dims = [64.5]\n", "integers in [1, 4096]"),
         (MINIMAL + "[policy]\nnominal_tension_n = 1e308\n", "nominal_tension_n must be <= 100"),
+        (MINIMAL + '[policy]\nresidual_outputs = "shared"\n', "set policy.governor_residual_n too"),
+        (MINIMAL + '[policy]\ngovernor_residual_n = 0.05\nresidual_outputs = "one"\n', "residual_outputs"),
+        (MINIMAL + "[reward]\nlatch_time_cap_s = 0.0\n", "latch_time_cap_s"),
     ],
 )
 def test_bad_files_are_refused_with_the_key_named(tmp_path, text, says):
@@ -159,6 +162,15 @@ def test_the_latch_charge_saturates_but_keeps_a_gradient():
     seen.sum().backward()
     assert bool(torch.all(v.grad[:5] > 0))
     assert torch.equal(RingReward().charged_velocity(v.detach()), v.detach())
+
+
+def test_the_latch_time_charge_saturates_at_its_cap():
+    dt = torch.tensor([-3.0, -0.1, 0.0, 0.1, 0.5, 3.0, 30.0])
+    assert torch.equal(RingReward().charged_lateness_sq(dt), dt**2)  # no cap: (t_latch - t_d)^2
+    seen = RingReward(latch_time_cap_s=1.0).charged_lateness_sq(dt)
+    assert torch.allclose(seen[1:5], dt[1:5] ** 2, rtol=0.15)  # near t_d as it was
+    assert float(seen.max()) <= 1.0 and seen[0] == seen[5]  # bounded, early and late alike
+    assert bool(torch.all(seen[4:] >= seen[3:-1]))  # never less for a later latch
 
 
 def test_latch_times_and_the_spread_are_charged_once_per_ring():
@@ -304,6 +316,33 @@ def test_a_zero_residual_is_the_governor():
     assert torch.all(env.motor_tension == 0)
 
 
+def test_a_shared_residual_adds_one_tension_to_every_motor():
+    params = dataclasses.replace(ring.load_ring(), sections=6, motors=6)
+    frictions = [0.001, 0.0015]
+
+    def env(outputs):
+        return RingDeployEnv(
+            load_case(3),
+            2,
+            params=params,
+            friction_nms=frictions,
+            auto_reset=False,
+            governor_residual_n=0.05,
+            residual_outputs=outputs,
+        )
+
+    shared, per_motor = env("shared"), env("per-motor")
+    assert shared.num_actions == 1 and per_motor.num_actions == 6
+    a = torch.tensor([[0.3], [-0.7]])
+    for _ in range(3):
+        shared.step(a)
+        per_motor.step(a.expand(2, 6))  # the same residual on each motor: the same ring
+        assert torch.equal(shared.motor_tension, per_motor.motor_tension)
+        assert torch.equal(shared.phi, per_motor.phi)
+    with pytest.raises(ValueError, match="give governor_residual_n"):
+        RingDeployEnv(load_case(3), 2, params=params, residual_outputs="shared")
+
+
 def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
     design = tmp_path / "m6.toml"
     design.write_text(
@@ -335,3 +374,10 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "ok %" in done.stdout
+    # one residual for all motors (the shipped file's): policy.json says so, and a damaged record is refused
+    assert meta["residual_outputs"] == "shared" and meta["output_shape"] == [None, 1]
+    meta["residual_outputs"] = "both"
+    (run / "exported" / "policy.json").write_text(json.dumps(meta))
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0 and "residual_outputs must be one of" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1

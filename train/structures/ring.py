@@ -176,7 +176,7 @@ class RingTraining(Training):
             "inputs": inputs,
             "input_shape": [None, len(inputs)],
             "output": "a per motor",
-            "output_shape": [None, self.params.num_motors],
+            "output_shape": [None, t.env.num_actions],
             "tension": "T_n = tension_max_n * clip(a, 0, 1) at each motor",
             "tension_max_n": self.params.tension_max_n,
             "u_max_nm": g.u_max_nm,
@@ -240,6 +240,7 @@ def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
         nominal_tension_n=control.nominal_tension_n,
         unlatched_velocity_rad_s=control.unlatched_velocity_rad_s,
         governor_residual_n=control.governor_residual_n,
+        residual_outputs=control.residual_outputs,
     )
     return env, case, control
 
@@ -305,6 +306,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=c.nominal_tension_n,
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
             governor_residual_n=c.governor_residual_n,
+            residual_outputs=c.residual_outputs,
             episode_end=t.settings["runner"]["episode_end"],
         )
 
@@ -348,6 +350,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=self.control.nominal_tension_n,
             capstan_mu=self.ensemble.capstan_mu,
             governor_residual_n=self.control.governor_residual_n,
+            residual_outputs=self.control.residual_outputs,
         )
 
     def judge(self, ctx, deployments: list) -> dict:
@@ -373,14 +376,19 @@ class RingControlTraining(RingTraining):
         out_dir = super().export(t, out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
         residual = self.control.governor_residual_n
+        shared = residual and self.control.residual_outputs == "shared"
         meta.update(
             controller="mlp",
             nominal_tension_n=self.control.nominal_tension_n,
             governor_residual_n=residual,
+            residual_outputs=self.control.residual_outputs if residual else None,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),
             output=(
-                "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
+                "one a for every motor: tension T_m = clip(T_governor,m + governor_residual_n * a, 0, tension_max_n) "
+                "(envs.ring_governor)"
+                if shared
+                else "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
                 "(envs.ring_governor)"
                 if residual
                 else "a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)"

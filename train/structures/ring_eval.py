@@ -104,6 +104,7 @@ def evaluate_ring(
     nominal_tension_n=None,
     capstan_mu=None,
     governor_residual_n=None,
+    residual_outputs="per-motor",
 ) -> list:
     """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
     run_episodes: `on_step(frame)`, an envs.frames.StepFrame of the rings' kernels.ring
@@ -111,7 +112,8 @@ def evaluate_ring(
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
     envs.ring_control), not the command T / T_max; governor_residual_n: the action is a residual
-    tension over the governor's (envs.ring_governor); capstan_mu: each ring's real mu_p (R,)
+    tension over the governor's (envs.ring_governor), per motor or shared (`residual_outputs`);
+    capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
     from envs.evaluate import run_episodes
     from envs.ring_env import RingDeployEnv
@@ -129,6 +131,7 @@ def evaluate_ring(
         nominal_tension_n=nominal_tension_n,
         capstan_mu=capstan_mu,
         governor_residual_n=governor_residual_n,
+        residual_outputs=residual_outputs,
     )
     return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
@@ -296,6 +299,7 @@ def _ring_params(sections):
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
+    from envs.ring_control import RESIDUAL_OUTPUTS
     from kernels.ring import motors_of_layout
 
     if not Path(path).is_file():
@@ -330,7 +334,13 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 f"{meta_path}: policy.json inputs must be phi_k_rad, phidot_k_rad_s for k = 0.."
                 f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names"
             )
-        probe_policy(module, len(meta["inputs"]), ring_params.num_motors, path, flag)
+        outputs = meta.get("residual_outputs") or "per-motor"
+        if outputs not in RESIDUAL_OUTPUTS or (outputs == "shared" and not meta.get("governor_residual_n")):
+            raise UsageError(
+                f"{meta_path}: policy.json residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)} "
+                f"(shared with a governor_residual_n), got {outputs!r}"
+            )
+        probe_policy(module, len(meta["inputs"]), 1 if outputs == "shared" else ring_params.num_motors, path, flag)
         return module, meta, "ring", ring_params
     check_section_inputs(meta, str(meta_path))
     u_max = meta.get("u_max_nm")
@@ -492,6 +502,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
             **ring_kw,
             "nominal_tension_n": m.get("nominal_tension_n"),
             "governor_residual_n": m.get("governor_residual_n"),
+            "residual_outputs": m.get("residual_outputs") or "per-motor",
         }
 
     logger = None
