@@ -177,9 +177,8 @@ class RingReward:
         return saturated(v, self.latch_velocity_cap_rad_s)
 
     def charged_lateness_sq(self, dt_s: torch.Tensor) -> torch.Tensor:
-        """What the latch-time charge -w dt^2 sees of dt = t_latch - t_d, squared."""
-        if not math.isfinite(self.latch_time_cap_s):
-            return dt_s**2
+        """What the latch-time charge -w dt^2 sees of dt = t_latch - t_d, squared (`saturated`
+        at latch_time_cap_s; with no cap |dt|^2, which is dt^2 to the bit)."""
         return saturated(dt_s.abs(), self.latch_time_cap_s) ** 2
 
     @property

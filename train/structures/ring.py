@@ -376,7 +376,18 @@ class RingControlTraining(RingTraining):
         out_dir = super().export(t, out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
         residual = self.control.governor_residual_n
-        shared = residual and self.control.residual_outputs == "shared"
+        if not residual:
+            output = "a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)"
+        elif self.control.residual_outputs == "shared":
+            output = (
+                "one a for every motor: tension T_m = clip(T_governor,m + governor_residual_n * a, 0, "
+                "tension_max_n) (envs.ring_governor)"
+            )
+        else:
+            output = (
+                "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
+                "(envs.ring_governor)"
+            )
         meta.update(
             controller="mlp",
             nominal_tension_n=self.control.nominal_tension_n,
@@ -384,15 +395,7 @@ class RingControlTraining(RingTraining):
             residual_outputs=self.control.residual_outputs if residual else None,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),
-            output=(
-                "one a for every motor: tension T_m = clip(T_governor,m + governor_residual_n * a, 0, tension_max_n) "
-                "(envs.ring_governor)"
-                if shared
-                else "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
-                "(envs.ring_governor)"
-                if residual
-                else "a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)"
-            ),
+            output=output,
             observed_section="the whole ring",
             ring_control=str(Path(t.args.ring_control).resolve()),
             motors=self.params.num_motors,
