@@ -4,7 +4,9 @@ Observations (a TensorDict of groups):
 - "policy": [phi_rad, phidot_rad_s] as in the paper (with t_s appended if the case asks for it);
 - "critic": [phi_rad, phidot_rad_s, t_s / episode_s]: the value of a fixed-deadline task depends
   on time, which the actor need not see.
-Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1).
+Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1); with a case's
+`[tracking]` table a residual over the model-based tracking law instead (envs/tracking.py: the
+law's command moved by residual (2 clip(a, 0, 1) - 1), the law fed the measured phi and phidot).
 Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`; with
 `episode_end="terminal"` only a cut first episode, envs.episodes); finished envs are reset inside
 `step`, and their latch time, latch velocity and success are logged.
@@ -34,6 +36,7 @@ from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame
 from envs.mismatch import Draws, Mismatch
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
+from envs.tracking import TrackingLaw, residual_command
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 
@@ -131,6 +134,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.episode_limit = torch.full((num_envs,), self.max_episode_length, dtype=torch.long, device=self.device)
 
         self._setup_reward(case, g)
+        self.tracking_law = TrackingLaw(g, num_envs, case.tracking, self.device) if case.tracking.enabled else None
         self.actor_time = bool(case.observation.get("actor_time"))
         self.critic_friction = bool(critic_friction)
         self.auto_reset = auto_reset  # False: finished envs keep their final state (for evaluation)
@@ -205,6 +209,9 @@ class SectionDeployEnv(DeploymentEpisodes):
             for name in ("friction_base", "diag_friction_delta", "command_prev", "noise"):
                 out[name] = getattr(self, name).clone()
             out["inertia"] = [v.clone() for v in self.inertia_views]
+        if self.tracking_law is not None:  # where each env's profile starts
+            law = self.tracking_law
+            out["tracking_start"] = [law.phi0.clone(), law.amp.clone(), law.t_end.clone()]
         return out
 
     def load_state_dict(self, saved: dict) -> None:
@@ -218,6 +225,9 @@ class SectionDeployEnv(DeploymentEpisodes):
             elif name == "inertia":
                 for view, v in zip(self.inertia_views, value):
                     view.copy_(v)
+            elif name == "tracking_start":
+                law = self.tracking_law
+                law.phi0, law.amp, law.t_end = (v.clone().to(self.device) for v in value)
             else:
                 getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
 
@@ -248,7 +258,9 @@ class SectionDeployEnv(DeploymentEpisodes):
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions: torch.Tensor):
-        u_n = torch.clamp(actions[:, 0], 0.0, 1.0)
+        u_n = (
+            torch.clamp(actions[:, 0], 0.0, 1.0) if self.tracking_law is None else self._residual_command(actions[:, 0])
+        )
         if self.draws is None:
             self.torque.copy_(u_n * self.geometry.u_max_nm)
         else:
@@ -274,6 +286,14 @@ class SectionDeployEnv(DeploymentEpisodes):
         if self.draws is not None and self.mismatch.noisy:
             self._draw_noise()
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def _residual_command(self, a: torch.Tensor) -> torch.Tensor:
+        """The tracking law's command from what the sensors give, moved by the actor's residual; the
+        law aims its profile from the measured phi at each episode's first step."""
+        phi, phidot = self.measured()
+        self.tracking_law.start(phi, self.episode_length_buf == 0)
+        law_n = self.tracking_law.torque_nm(phi, phidot, self.t_s) / self.geometry.u_max_nm
+        return residual_command(law_n, a.double(), self.case.tracking.residual).to(self.phi.dtype)
 
     def _actuate(self, u_n: torch.Tensor) -> None:
         """The torque a real drive delivers: scaled by the drawn torque limit, one period late where delayed."""

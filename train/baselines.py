@@ -10,11 +10,11 @@ before the episode (envs.evaluate.evaluate_draws). Three baselines and the learn
   latch time and velocity equality constraints). The lowest latch velocity has no minimum (any
   creep speed can be held against the friction with a positive torque):
   `lowest_latch_velocity()` walks the target down to show it.
-- `Tracking`: the paper's parabolic profile, tracked by computed torque: feedforward from the
-  model's inverse dynamics, M(phi_r) phiddot_r + 1/2 M'(phi_r) phidot_r^2 + friction, over
-  (2 + psi'), plus PD feedback scaled by the same inertia. `friction="true"` is told each
-  draw's hinge frictions (tracking-true), a number is the friction it assumes (tracking-nominal:
-  the case's 0.001 N m s). Its model's rod masses are the nominal ones.
+- `Tracking`: the paper's parabolic profile, tracked by computed torque (envs.tracking's law:
+  feedforward from the model's inverse dynamics, M(phi_r) phiddot_r + 1/2 M'(phi_r) phidot_r^2 +
+  friction, over (2 + psi'), plus PD feedback scaled by the same inertia). `friction="true"` is
+  told each draw's hinge frictions (tracking-true), a number is the friction it assumes
+  (tracking-nominal: the case's 0.001 N m s). Its model's rod masses are the nominal ones.
 - `PolicyController`: an exported policy (u = u_max clip(a, 0, 1)).
 
     python3 -m train.baselines optimize --v-latch 0.02 --out assets/baselines/open_loop_nominal.csv
@@ -88,84 +88,41 @@ def read_schedule(path: str | Path) -> np.ndarray:
     return data[:, 1]
 
 
-# --- the parabolic reference, ending in a latch at t_d at a chosen velocity ------------------------
-def crossing_profile(phi0_rad: torch.Tensor, phi_d_rad: float, t_d_s: float, v_latch_rad_s: float):
-    """(S, T) of phi_r(t) = phi0 + S (3 s^2 - 2 s^3), s = min(t/T, 1): the paper's parabolic
-    profile aimed a little past phi_d, so that it crosses phi_d at t_d at `v_latch_rad_s` (the
-    printed profile arrives at rest, which a tracking controller cannot latch at a set time).
-
-    With x = 1 - t_d/T: S (1 - 3x^2 + 2x^3) = phi_d - phi0 and 6 S (1 - x)^2 x / t_d = v_latch;
-    x by bisection (v grows with x on (0, 1/3)).
-    """
-    span = phi_d_rad - phi0_rad.double()
-    lo, hi = torch.zeros_like(span), torch.full_like(span, 1.0 / 3.0)
-    for _ in range(60):
-        x = 0.5 * (lo + hi)
-        s_amp = span / (1.0 - 3.0 * x * x + 2.0 * x**3)
-        v = 6.0 * s_amp * (1.0 - x) ** 2 * x / t_d_s
-        lo, hi = torch.where(v < v_latch_rad_s, x, lo), torch.where(v < v_latch_rad_s, hi, x)
-    x = 0.5 * (lo + hi)
-    return span / (1.0 - 3.0 * x * x + 2.0 * x**3), t_d_s / (1.0 - x)
-
-
 class Tracking:
-    """Computed-torque tracking of the parabolic profile from the measured phi0 (see the module)."""
+    """The tracking law (envs.tracking) as a baseline: told each env's hinge frictions at
+    `reset(env)` (friction="true") or assuming one friction for every hinge (a number)."""
 
     def __init__(
         self, geometry, friction="true", omega_rad_s: float = 12.0, zeta: float = 1.0, v_latch_rad_s: float = 0.02
     ):
-        import warp as wp
+        from envs.tracking import TrackingSettings
 
-        from kernels import section
+        assumed = NOMINAL_FRICTION_NMS if friction == "true" else float(friction)
+        self.g, self.friction = geometry, friction
+        self.settings = TrackingSettings(
+            residual=None, friction_nms=assumed, omega_rad_s=omega_rad_s, zeta=zeta, v_latch_rad_s=v_latch_rad_s
+        )
+        self.law, self.told = None, None
 
-        self.g = geometry
-        self.friction = friction
-        self.kp, self.kd = omega_rad_s**2, 2.0 * zeta * omega_rad_s
-        self.v_latch = v_latch_rad_s
-        self.model = section.make_model(geometry, 1, 0.0, dtype=wp.float64)  # the nominal rod masses
-        self._inertia = section.inertia_terms
-        self.hinges = None
-        self.phi0 = None
+    @property
+    def hinges(self):
+        """The (envs, 3) hinge frictions the law assumes (None before the first episode)."""
+        return None if self.law is None else self.law.hinge_friction_nms
 
     def reset(self, env) -> None:
-        n = env.num_envs
-        if self.friction == "true":
-            self.hinges = env.hinge_friction_nms().double().cpu()
-        else:
-            self.hinges = torch.full((n, 3), float(self.friction), dtype=torch.float64)
-        self.phi0 = None
-
-    def _terms(self, phi):
-        out = self._inertia(self.model, phi.numpy())
-        return (torch.from_numpy(out[:, k].copy()) for k in range(3))
+        self.law = None
+        self.told = env.hinge_friction_nms().double().cpu() if self.friction == "true" else None
 
     def __call__(self, obs):
+        from envs.tracking import TrackingLaw
+
         device, obs = obs.device, obs.double().cpu()
-        phi, phidot, t = obs[:, 0], obs[:, 1], obs[:, 2]
-        if self.phi0 is None:  # the first observation: at rest, the fold angle it starts from
-            self.phi0 = phi.clone()
-            self.amp, self.t_end = crossing_profile(self.phi0, self.g.phi_latch_rad, self.g.deploy_time_s, self.v_latch)
-            if self.hinges is None:
-                self.hinges = torch.full(
-                    (phi.shape[0], 3),
-                    float(self.friction if self.friction != "true" else NOMINAL_FRICTION_NMS),
-                    dtype=torch.float64,
-                )
-        # the reference at the middle of the coming hold period: the torque holds for all of it
-        tm = t + 0.5 * self.g.control_dt_s
-        s = torch.clamp(tm / self.t_end, max=1.0)
-        phi_r = self.phi0 + self.amp * (3 * s**2 - 2 * s**3)
-        v_r = 6 * self.amp * s * (1 - s) / self.t_end
-        a_r = torch.where(tm < self.t_end, 6 * self.amp * (1 - 2 * s) / self.t_end**2, torch.zeros(()))
-        phi_q = torch.clamp(phi_r, max=self.g.phi_latch_rad)
-        m, dm, dpsi = self._terms(phi_q)
-        c_rate = self.hinges[:, 0] + self.hinges[:, 2] + self.hinges[:, 1] * dpsi * dpsi
-        s_now = torch.clamp(t / self.t_end, max=1.0)
-        e = self.phi0 + self.amp * (3 * s_now**2 - 2 * s_now**3) - phi
-        e_dot = 6 * self.amp * s_now * (1 - s_now) / self.t_end - phidot
-        q = m * (a_r + self.kp * e + self.kd * e_dot) + 0.5 * dm * v_r * v_r + c_rate * v_r
-        u = q / (2.0 + dpsi)
-        return torch.clamp(u, 0.0, self.g.u_max_nm).float().to(device)
+        if self.law is None:  # the first observation: at rest, the fold angle it starts from
+            self.law = TrackingLaw(self.g, obs.shape[0], self.settings)
+            if self.told is not None:
+                self.law.hinge_friction_nms = self.told
+            self.law.start(obs[:, 0])
+        return self.law.torque_nm(obs[:, 0], obs[:, 1], obs[:, 2]).float().to(device)
 
 
 # --- the open-loop optimum ----------------------------------------------------------------------

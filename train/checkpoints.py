@@ -56,11 +56,29 @@ def load_checkpoint(path, flag: str) -> dict:
     return saved
 
 
-def check_init_from(path, actor_time: bool, structure: str = "ring") -> dict:
+def check_init_from(path, actor_time: bool, structure: str = "ring", residual: bool = False) -> dict:
     """--init-from: a checkpoint whose actor takes the case's inputs (before any simulation).
-    Section training takes a section run's; ring training a section run's or a ring run's."""
+    Section training takes a section run's, a residual over the tracking law (a case's
+    [tracking]) only a residual's; ring training a section run's that commands the torque
+    itself, or a ring run's."""
     saved = load_checkpoint(path, "--init-from")
     actor = saved["actor_state_dict"]
+    env_state = (saved.get("infos") or {}).get("env_state") if isinstance(saved.get("infos"), dict) else None
+    was_residual = isinstance(env_state, dict) and "tracking_start" in env_state  # its env ran the law
+    if was_residual and structure == "ring":
+        raise UsageError(
+            f"--init-from: {path} is a residual over the section's tracking law; ring training starts "
+            f"from a section policy that commands the torque itself"
+        )
+    if structure == "section" and was_residual and not residual:
+        raise UsageError(
+            f"--init-from: {path} is a residual over the tracking law; train it with a case whose [tracking] is its own"
+        )
+    if structure == "section" and residual and not was_residual:
+        raise UsageError(
+            f"--init-from: {path} commands the torque itself; a case with [tracking] trains a residual "
+            f"over the law (start it from a residual's checkpoint, or from scratch)"
+        )
     if structure == "section" and "context.weight" in actor:
         raise UsageError(
             f"--init-from: {path} is a ring run's checkpoint; section training takes a section "

@@ -52,6 +52,37 @@ def read_policy_json(policy_path: str | Path, flag: str = "--policy") -> tuple[P
     return meta_path, meta
 
 
+def policy_case(meta: dict, meta_path="policy.json", note=None):
+    """The case a section policy was trained on: its case file where it is here (else the case
+    number's, and `note` is told so), with the observation policy.json lists (a --case-file run
+    may have added time to a case that does not) and the tracking law its residual acts over."""
+    import dataclasses
+
+    from envs.cases import load_case, load_case_file
+    from envs.tracking import TRACKING_SCHEMA, settings_from_table
+    from kernels.configfile import ConfigError, validate
+
+    paper_form = bool(meta.get("paper_form", False))
+    case_file = meta.get("case_file")
+    if case_file and Path(case_file).is_file():
+        case = load_case_file(case_file, paper_form=paper_form)
+    else:
+        if case_file and note:
+            number = meta.get("case", 3)
+            note(f"note: the policy's case file {case_file} is not here; episode returns use case {number}'s reward")
+        case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
+    record = meta.get("tracking")
+    if record is not None and not isinstance(record, dict):
+        raise UsageError(f"{meta_path}: policy.json tracking must be a table of the law's settings, got {record!r}")
+    try:
+        checked = validate({"tracking": record or {}}, {"tracking": TRACKING_SCHEMA}, f"{meta_path}: policy.json")
+        tracking = settings_from_table(record, checked["tracking"], f"{meta_path}: policy.json")
+    except ConfigError as err:
+        raise UsageError(str(err)) from None
+    observation = {**case.observation, "actor_time": "t_s" in meta["inputs"]}
+    return dataclasses.replace(case, observation=observation, tracking=tracking)
+
+
 def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
     """The policy module in `path`: a torch.export program (.pt2) or TorchScript (any other name),
     loaded without torch's deprecation warnings; UsageError naming the file if it is neither."""

@@ -21,6 +21,7 @@ import datetime
 import json
 import os
 import platform
+from pathlib import Path
 
 import numpy as np
 
@@ -220,18 +221,6 @@ def machine() -> str:
     return f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()})"
 
 
-def _policy_case(meta: dict):
-    """The policy's case (its nominal friction; the draws replace its [mismatch], if any)."""
-    from pathlib import Path
-
-    from envs.cases import load_case, load_case_file
-
-    case_file = meta.get("case_file")
-    if case_file and Path(case_file).is_file():
-        return load_case_file(case_file, paper_form=bool(meta.get("paper_form", False)))
-    return load_case(int(meta.get("case", 3)), paper_form=bool(meta.get("paper_form", False)))
-
-
 def main_robustness(args) -> None:
     """truss-eval with --mismatch or --baseline (train/evaluate.py hands over here)."""
     from kernels.geometry import load_section
@@ -261,11 +250,11 @@ def main_robustness(args) -> None:
         factory = lambda: make_controller(args.baseline, g, args.open_loop_csv)  # noqa: E731
         label = f"baseline {args.baseline}"
     else:
-        from train.policy_io import check_section_inputs, load_policy
+        from train.policy_io import check_section_inputs, load_policy, policy_case
 
         module, meta = load_policy(args.policy, args.device)
         check_section_inputs(meta, "--policy")
-        case = _policy_case(meta)
+        case = policy_case(meta, Path(args.policy).with_name("policy.json"))
         factory = lambda: PolicyController(module, meta["inputs"], g.u_max_nm)  # noqa: E731
         label = f"policy {args.policy}"
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -14,6 +14,7 @@ import torch
 from envs import mismatch as mm
 from envs.cases import load_case
 from envs.evaluate import evaluate_draws
+from envs.tracking import crossing_profile
 from kernels.geometry import load_section
 from train import baselines as B
 from train import evaluate as truss_eval
@@ -29,7 +30,7 @@ def at_friction(c):
 
 def test_reference_crosses_phi_d_at_t_d_at_the_chosen_velocity():
     phi0 = torch.tensor([G.phi0_rad, 0.1, 0.25], dtype=torch.float64)
-    amp, t_end = B.crossing_profile(phi0, G.phi_latch_rad, 10.0, 0.02)
+    amp, t_end = crossing_profile(phi0, G.phi_latch_rad, 10.0, 0.02)
     s = 10.0 / t_end
     assert torch.allclose(phi0 + amp * (3 * s**2 - 2 * s**3), torch.full_like(phi0, G.phi_latch_rad), atol=1e-12)
     assert torch.allclose(6 * amp * s * (1 - s) / t_end, torch.full_like(phi0, 0.02), rtol=1e-9)

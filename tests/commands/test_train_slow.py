@@ -22,19 +22,24 @@ def test_case3_reaches_success_within_the_readme_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_curriculum_policy_meets_its_target_over_the_whole_friction_range(tmp_path):
-    """assets/curriculum/case3-robust.toml, as its header says: one policy, not told the friction,
-    latches within 10 +- 0.3 s at no more than 0.05 rad/s from 0.0005 to 0.0015 N m s."""
+@pytest.mark.parametrize("recipe, seed", [("case3-robust.toml", 0), ("case3-tracking.toml", 3)])
+def test_the_curriculum_policy_meets_its_target_over_the_whole_friction_range(tmp_path, recipe, seed):
+    """assets/curriculum/case3-robust.toml (seed 0) and the residual over the tracking law,
+    case3-tracking.toml (seed 3, where the plain recipe misses most), as their headers say: one
+    controller, not told the friction, latches within 10 +- 0.3 s at no more than 0.05 rad/s from
+    0.0005 to 0.0015 N m s."""
     out = tmp_path / "robust"
     argv = [
         "--case-file",
-        str(ASSETS_DIR / "curriculum" / "case3-robust.toml"),
+        str(ASSETS_DIR / "curriculum" / recipe),
         "--friction-curriculum",
         "0.0005,0.0015,250",
         "--num-envs",
         "1024",
         "--iterations",
         "1000",
+        "--seed",
+        str(seed),
         "--out",
         str(out),
         "--quiet",

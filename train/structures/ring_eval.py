@@ -343,6 +343,11 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
         probe_policy(module, len(meta["inputs"]), 1 if outputs == "shared" else ring_params.num_motors, path, flag)
         return module, meta, "ring", ring_params
     check_section_inputs(meta, str(meta_path))
+    if meta.get("tracking") is not None:
+        raise UsageError(
+            f"{flag}: {path} is a residual over the section's tracking law (policy.json tracking); "
+            f"on the ring a section policy commands the tension itself"
+        )
     u_max = meta.get("u_max_nm")
     if not isinstance(u_max, (int, float)) or isinstance(u_max, bool) or not (math.isfinite(u_max) and u_max > 0):
         raise UsageError(f"{meta_path}: policy.json u_max_nm must be a number > 0, got {u_max!r}")

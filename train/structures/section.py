@@ -12,7 +12,6 @@ The envs, torch and the kernels are imported where used (train/structures/base.p
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import json
 import math
@@ -27,7 +26,7 @@ from kernels.configfile import ConfigError
 from kernels.geometry import sample_per_step
 from train.checkpoints import check_init_from, first_line
 from train.cli import UsageError, atomic_write, removed_on_error
-from train.policy_io import check_section_inputs, file_sha256, load_policy, probe_policy
+from train.policy_io import check_section_inputs, file_sha256, load_policy, policy_case, probe_policy
 from train.run_config import rsl_rl_config, validate_args
 from train.schedule import read_schedule, write_csv
 from train.structures.base import Structure, Training
@@ -80,7 +79,9 @@ class SectionTraining(Training):
         return rsl_rl_config(t.case, t.settings, t.args.steps_per_env)
 
     def load_initial_weights(self, t, path) -> None:
-        loaded = check_init_from(path, bool(t.case.observation.get("actor_time")), "section")
+        loaded = check_init_from(
+            path, bool(t.case.observation.get("actor_time")), "section", residual=t.case.tracking.enabled
+        )
         try:
             t.runner.alg.actor.load_state_dict(loaded["actor_state_dict"])
             t.runner.alg.critic.load_state_dict(loaded["critic_state_dict"])
@@ -292,13 +293,14 @@ class SectionStructure(Structure):
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --structure ring only")
         case, _ = validate_args(args)
         if args.init_from is not None:
-            check_init_from(args.init_from, bool(case.observation.get("actor_time")), "section")
+            check_init_from(
+                args.init_from, bool(case.observation.get("actor_time")), "section", residual=case.tracking.enabled
+            )
 
     def training(self, args, run_settings: dict | None) -> Training:
         return SectionTraining()
 
     def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
-        from envs.cases import load_case, load_case_file
         from envs.evaluate import evaluate
         from kernels import section
         from kernels.geometry import load_section
@@ -307,21 +309,7 @@ class SectionStructure(Structure):
         policy, meta = load_policy(args.policy, args.device)
         check_section_inputs(meta, str(Path(args.policy).with_name("policy.json")))
         probe_policy(policy, len(meta["inputs"]), 1, args.policy)
-        paper_form = bool(meta.get("paper_form", False))
-        case_file = meta.get("case_file")
-        if case_file and Path(case_file).is_file():
-            case = load_case_file(case_file, paper_form=paper_form)
-        else:
-            if case_file:
-                print(
-                    f"note: the policy's case file {case_file} is not here; episode returns use case "
-                    f"{meta.get('case', 3)}'s reward",
-                    file=sys.stderr,
-                )
-            case = load_case(int(meta.get("case", 3)), paper_form=paper_form)
-        # the observation is what the policy was trained on, as policy.json lists it (a --case-file run
-        # may have added time to a case that does not)
-        case = dataclasses.replace(case, observation={**case.observation, "actor_time": "t_s" in meta["inputs"]})
+        case = policy_case(meta, Path(args.policy).with_name("policy.json"), note=lambda m: print(m, file=sys.stderr))
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
             from envs.section_env import warp_device
