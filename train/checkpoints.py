@@ -63,7 +63,8 @@ def check_init_from(path, actor_time: bool, structure: str = "ring", residual: b
     itself, or a ring run's."""
     saved = load_checkpoint(path, "--init-from")
     actor = saved["actor_state_dict"]
-    env_state = (saved.get("infos") or {}).get("env_state") if isinstance(saved.get("infos"), dict) else None
+    infos = saved.get("infos")
+    env_state = infos.get("env_state") if isinstance(infos, dict) else None
     was_residual = isinstance(env_state, dict) and "tracking_start" in env_state  # its env ran the law
     if was_residual and structure == "ring":
         raise UsageError(
