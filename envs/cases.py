@@ -4,7 +4,8 @@ A case file states the case exactly as the paper prints it; its optional [varian
 the documented changes that make it train. `load_case(n)` applies them, `load_case(n,
 paper_form=True)` does not. An optional [mismatch] table randomizes what differs between the
 model and a real truss (envs/mismatch.py; none by default). An optional [tracking] table makes
-the actor's command a residual over the model-based tracking law (envs/tracking.py). Optional
+the actor's command a residual over the model-based tracking law (envs/tracking.py). An optional
+[selection] table chooses a section run's best policy over seeded mismatch draws. Optional
 [ppo] and [runner] tables set keys of assets/train.toml's tables for this case
 (`load_train_settings(case=...)`; --set still overrides them). Every key is validated
 (kernels.configfile) before any work.
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from envs.actor import OUTPUTS
 from envs.episodes import EPISODE_ENDS
-from envs.mismatch import MISMATCH_SCHEMA, Mismatch, from_table
+from envs.mismatch import MISMATCH_SCHEMA, SELECTION_SCHEMA, Mismatch, Selection, from_table, selection_from_table
 from envs.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
 from kernels.section import max_friction_nms
@@ -82,6 +83,7 @@ CASE_SCHEMA = {
     },
     "mismatch": MISMATCH_SCHEMA,
     "tracking": TRACKING_SCHEMA,
+    "selection": SELECTION_SCHEMA,
 }
 
 TRAIN_SCHEMA = {
@@ -164,6 +166,7 @@ class Case:
     mismatch: Mismatch = field(default_factory=Mismatch)  # the [mismatch] table's draws (none by default)
     train_settings: dict = field(default_factory=dict)  # its [ppo] / [runner] keys over assets/train.toml's
     tracking: TrackingSettings = field(default_factory=TrackingSettings)  # a residual's law (none by default)
+    selection: Selection = field(default_factory=Selection)  # the draws that choose the best policy (none)
 
     @property
     def training_case(self) -> int:
@@ -247,6 +250,7 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
         mismatch=from_table(merged.get("mismatch"), source),
         train_settings={t: dict(merged[t]) for t in TRAIN_TABLES_IN_CASE if merged.get(t)},
         tracking=settings_from_table(merged.get("tracking"), v["tracking"], source),
+        selection=selection_from_table(merged.get("selection"), v["selection"], source),
     )
 
 

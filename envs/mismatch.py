@@ -11,12 +11,14 @@ and evaluates exactly as before) sets the ranges that each env draws from at eve
 | `hinge_friction_frac` f | each of the three V hinges' friction c x U(1 - f, 1 + f), independently |
 | `phi_noise_rad` s | the measured phi = phi + N(0, s^2), fresh at every control step |
 | `phidot_noise_rad_s` s | the measured phidot = phidot + N(0, s^2), fresh at every control step |
+| `noise_probability` p | with probability p an episode's sensors have that noise (default 1: every episode) |
 | `delay_probability` p | with probability p the torque lags the command by one control period |
 | `torque_limit_frac` f | u = u_max (1 + U(-f, f)) clip(a, 0, 1): the delivered torque's scale |
 
 One structure, not a range (a real truss to fine-tune on, docs/robustness.md "Fine-tuning"): a
-range [x, x] pins `phi0_deg` and `friction_nms`, `delay_probability` 0 or 1 pins the delay, and
-three keys pin what the fractions above draw (each refused beside its fraction):
+range [x, x] pins `phi0_deg` and `friction_nms`, `delay_probability` and `noise_probability`
+0 or 1 pin the delay and the noise, and three keys pin what the fractions above draw (each
+refused beside its fraction):
 
 | key | every env and episode |
 |---|---|
@@ -47,6 +49,7 @@ MISMATCH_SCHEMA = {
     "hinge_friction_frac": Field(float, low=0.0, high=0.9, required=False, default=0.0),
     "phi_noise_rad": Field(float, low=0.0, required=False, default=0.0),
     "phidot_noise_rad_s": Field(float, low=0.0, required=False, default=0.0),
+    "noise_probability": Field(float, low=0.0, high=1.0, required=False, default=1.0),
     "delay_probability": Field(float, low=0.0, high=1.0, required=False, default=0.0),
     "torque_limit_frac": Field(float, low=0.0, high=0.5, required=False, default=0.0),
     "rod_mass_factors": Field(list, required=False, default=None),
@@ -75,6 +78,7 @@ class Mismatch:
     hinge_friction_frac: float = 0.0
     phi_noise_rad: float = 0.0
     phidot_noise_rad_s: float = 0.0
+    noise_probability: float = 1.0  # the share of episodes whose sensors are noisy
     delay_probability: float = 0.0
     torque_limit_frac: float = 0.0
     rod_mass_factors: tuple[float, ...] | None = None  # pinned (ROD_NAMES order)
@@ -146,6 +150,12 @@ def from_table(table: dict | None, source: str = "[mismatch]") -> Mismatch:
         if values.get(frac):
             raise ConfigError(f"{source}: mismatch.{key} pins what mismatch.{frac} draws: give one of them")
         values[key] = tuple(v)
+    noisy = values.get("phi_noise_rad") or values.get("phidot_noise_rad_s")
+    if values.get("noise_probability", 1.0) < 1.0 and not noisy:
+        raise ConfigError(
+            f"{source}: mismatch.noise_probability = {values['noise_probability']!r} needs "
+            f"mismatch.phi_noise_rad or mismatch.phidot_noise_rad_s"
+        )
     if values.get("torque_limit_factor") is not None and values.get("torque_limit_frac"):
         raise ConfigError(
             f"{source}: mismatch.torque_limit_factor pins what mismatch.torque_limit_frac draws: give one of them"
@@ -166,6 +176,40 @@ EVAL_AXES = {
 }
 
 
+AXIS_NAMES = ("all", "nominal", *EVAL_AXES)
+
+# A case's [selection] table: the best policy of a section run is the one that fails the
+# criterion on the fewest of these seeded draws (train/structures/section.py), not the one
+# with the best worst deployment at the evaluation's frictions.
+SELECTION_SCHEMA = {
+    "axis": Field(str, choices=AXIS_NAMES, required=False, default=None),
+    "draws": Field(int, low=1, high=100_000, required=False, default=256),
+    "seed": Field(int, low=0, high=2**62, required=False, default=1234),  # not truss-eval's 0
+}
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The draws that choose a run's best policy (a `[selection]` table; none by default)."""
+
+    axis: str | None = None
+    draws: int = 256
+    seed: int = 1234
+
+    @property
+    def enabled(self) -> bool:
+        return self.axis is not None
+
+
+def selection_from_table(table: dict | None, checked: dict, source: str) -> Selection:
+    """The `[selection]` table as written (`table`, None if absent) and as validated (`checked`)."""
+    if table is None:
+        return Selection()
+    if checked["axis"] is None:
+        raise ConfigError(f"{source}: [selection] needs selection.axis (one of {', '.join(AXIS_NAMES)})")
+    return Selection(**checked)
+
+
 def axis(name: str) -> Mismatch:
     """An evaluation axis by name, "all" of them together, or "nominal" (none)."""
     if name == "nominal":
@@ -181,7 +225,7 @@ def axis(name: str) -> Mismatch:
 
 
 class Draws:
-    """Per-env draws of the physical mismatches (masses, hinge factors, torque scale, delay)."""
+    """Per-env draws of the mismatches (masses, hinge factors, torque scale, delay, noisy sensors)."""
 
     def __init__(self, mismatch: Mismatch, num_envs: int, device):
         self.m = mismatch
@@ -190,6 +234,7 @@ class Draws:
         self.hinge_factors = ones(num_envs, 3)  # top, diagonal, bottom
         self.torque_scale = torch.ones(num_envs, device=device)
         self.delayed = torch.zeros(num_envs, dtype=torch.bool, device=device)
+        self.noisy = torch.ones(num_envs, dtype=torch.bool, device=device)  # this episode's sensors have the noise
 
     def draw(self, done: torch.Tensor, generator: torch.Generator) -> None:
         """New draws for the envs where `done`, in a fixed order (reproducible from the env's seed)."""
@@ -218,9 +263,13 @@ class Draws:
         if self.m.delay_probability:
             p = self.m.delay_probability
             self.delayed[done] = torch.rand(n, generator=generator, device=dev) < p if p < 1.0 else True
+        if self.m.noisy and self.m.noise_probability < 1.0:
+            p = self.m.noise_probability
+            self.noisy[done] = torch.rand(n, generator=generator, device=dev) < p if p > 0.0 else False
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).clone() for k in ("rod_mass_factors", "hinge_factors", "torque_scale", "delayed")}
+        names = ("rod_mass_factors", "hinge_factors", "torque_scale", "delayed", "noisy")
+        return {k: getattr(self, k).clone() for k in names}
 
     def load_state_dict(self, saved: dict) -> None:
         for k, v in saved.items():

@@ -246,6 +246,8 @@ class SectionDeployEnv(DeploymentEpisodes):
         mm = self.mismatch
         z = torch.randn(self.num_envs, 2, generator=self.generator, device=self.device)
         self.noise.copy_(z * torch.tensor([mm.phi_noise_rad, mm.phidot_noise_rad_s], device=self.device))
+        if mm.noise_probability < 1.0:  # the episodes drawn without noise see the true state
+            self.noise.mul_(self.draws.noisy[:, None])
 
     def get_observations(self) -> TensorDict:
         t = self.t_s

@@ -263,13 +263,15 @@ def tracking_schedule(geometry, friction_nms: float, steps: int) -> np.ndarray:
     return out
 
 
-def make_controller(name: str, geometry, open_loop_csv=None):
+def make_controller(name: str, geometry, open_loop_csv=None, tracking_gains=None):
+    """A baseline by name; `tracking_gains` (omega [rad/s], zeta) for the tracking ones (None: 12, 1)."""
     if name == "open-loop":
         return OpenLoop(read_schedule(open_loop_csv or OPEN_LOOP_FILE), geometry.control_dt_s)
+    gains = {} if tracking_gains is None else {"omega_rad_s": tracking_gains[0], "zeta": tracking_gains[1]}
     if name == "tracking-true":
-        return Tracking(geometry, friction="true")
+        return Tracking(geometry, friction="true", **gains)
     if name == "tracking-nominal":
-        return Tracking(geometry, friction=NOMINAL_FRICTION_NMS)
+        return Tracking(geometry, friction=NOMINAL_FRICTION_NMS, **gains)
     raise UsageError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
 
 

@@ -57,6 +57,12 @@ def add_arguments(parser) -> None:
         help="a classical baseline instead of --policy: open-loop, tracking-true, tracking-nominal",
     )
     g.add_argument(
+        "--tracking-gains",
+        default=None,
+        metavar="OMEGA,ZETA",
+        help="tracking-true, tracking-nominal: the law's omega [rad/s] and zeta (default 12,1)",
+    )
+    g.add_argument(
         "--open-loop-csv",
         default=None,
         help="open-loop: the t_s,torque_nm schedule (default assets/baselines/open_loop_nominal.csv)",
@@ -89,6 +95,34 @@ def draw_scores(result, deploy_time_s: float) -> np.ndarray:
     )
 
 
+def selection_verdict(policy, case, geometry) -> dict:
+    """A section policy module over the case's [selection] draws (envs.mismatch.Selection): the
+    score that chooses the best policy (lower is better), the share of the draws that fail the
+    criterion with the mean draw score (clipped at 10) / 11 as a fraction of one more failure to
+    order equal counts, and the figures behind it."""
+    from envs import mismatch as mm
+    from envs.evaluate import evaluate_draws
+    from train.baselines import PolicyController
+
+    sel = case.selection
+    inputs = ["phi_rad", "phidot_rad_s"] + (["t_s"] if case.observation.get("actor_time") else [])
+    controller = PolicyController(policy, inputs, geometry.u_max_nm)
+    res = evaluate_draws(controller, case, mm.axis(sel.axis), draws=sel.draws, seed=sel.seed, geometry=geometry)
+    t_d = geometry.deploy_time_s
+    success = res.success(deploy_time_s=t_d)
+    mean_score = float(np.minimum(draw_scores(res, t_d), 10.0).mean())
+    return {
+        "score": (float((~success).sum()) + mean_score / 11.0) / sel.draws,  # the tie-break < one failure
+        "selection": {
+            "axis": sel.axis,
+            "draws": sel.draws,
+            "seed": sel.seed,
+            "success_share": float(success.mean()),
+            "mean_draw_score": mean_score,
+        },
+    }
+
+
 def _sig(x: float) -> float:
     return float(f"{float(x):.6g}")
 
@@ -112,6 +146,8 @@ def pinned_table(result, i: int) -> dict:
             out[key] = getattr(m, key)
     if m.delay_probability:
         out["delay_probability"] = 1.0 if p["delayed"][i] else 0.0
+    if m.noisy and m.noise_probability < 1.0:
+        out["noise_probability"] = 1.0 if p["noisy"][i] else 0.0
     if m.torque_limit_frac:
         out["torque_limit_factor"] = _sig(p["torque_scale"][i])
     return out
@@ -217,6 +253,23 @@ def format_row(name: str, s: dict) -> str:
     )
 
 
+def parse_tracking_gains(text, baseline):
+    """--tracking-gains OMEGA,ZETA: two positive numbers, for a tracking baseline only (None: the default)."""
+    if text is None:
+        return None
+    if baseline not in ("tracking-true", "tracking-nominal"):
+        raise UsageError(
+            "--tracking-gains sets a tracking baseline's gains (--baseline tracking-true or tracking-nominal)"
+        )
+    try:
+        omega, zeta = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--tracking-gains must be OMEGA,ZETA (two numbers), got {text!r}") from None
+    if not (0.0 < omega < 1e3 and 0.0 < zeta < 1e2):
+        raise UsageError(f"--tracking-gains: omega and zeta must be > 0 (omega < 1000, zeta < 100), got {text!r}")
+    return omega, zeta
+
+
 def machine() -> str:
     return f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()})"
 
@@ -239,6 +292,7 @@ def main_robustness(args) -> None:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:
         raise UsageError(f"--failing must be >= 0, got {args.failing}")
+    gains = parse_tracking_gains(args.tracking_gains, args.baseline)
     if args.json:
         check_writable(args.json, "--json")
     g = load_section()
@@ -246,9 +300,12 @@ def main_robustness(args) -> None:
         from envs.cases import load_case
 
         case = load_case(3)
-        make_controller(args.baseline, g, args.open_loop_csv)  # a missing or bad schedule fails here
-        factory = lambda: make_controller(args.baseline, g, args.open_loop_csv)  # noqa: E731
-        label = f"baseline {args.baseline}"
+        make = lambda: make_controller(args.baseline, g, args.open_loop_csv, gains)  # noqa: E731
+        make()  # a missing or bad schedule fails here
+        factory = make
+        label = f"baseline {args.baseline}" + (
+            "" if gains is None else f" (omega {gains[0]:g} rad/s, zeta {gains[1]:g})"
+        )
     else:
         from train.policy_io import check_section_inputs, load_policy, policy_case
 

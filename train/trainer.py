@@ -156,6 +156,8 @@ class TrainingHooks:
             score = evaluated["score"]
             if score < t.best["score"]:
                 t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
+                if "selection" in evaluated:  # the figures its score stands for (a case's [selection])
+                    t.best["selection"] = evaluated["selection"]
                 t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos(), snapshot=entry["snapshot"])
             mark = {
                 "iteration": it + 1,
@@ -450,8 +452,10 @@ class Trainer:
             d = evaluated["deployments"]
             tl = "/".join("-" if not x["latched"] else f"{x['t_latch_s']:.2f}" for x in d)
             vl = "/".join("-" if not x["latched"] else f"{x['latch_velocity_rad_s']:.3f}" for x in d)
-            parts.append(f"eval {tl} s @ {vl} rad/s score {evaluated['score']:.2f}")
-        parts.append(f"best {self.best['score']:.2f}@{self.best['iteration']}")
+            parts.append(f"eval {tl} s @ {vl} rad/s score {evaluated['score']:.3g}")
+            if "selection" in evaluated:  # the score is the share of its draws that fail
+                parts.append(f"selection {100 * evaluated['selection']['success_share']:.1f}% ok")
+        parts.append(f"best {self.best['score']:.3g}@{self.best['iteration']}")
         parts.append(f"left {datetime.timedelta(seconds=int(left))}")
         if facts["friction_range_nms"]:
             low, high = facts["friction_range_nms"]

@@ -124,6 +124,20 @@ def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
     assert "machine" in data and "date" in data
 
 
+def test_tracking_gains_reach_the_baseline(tmp_path):
+    law = B.make_controller("tracking-nominal", G, tracking_gains=(10.0, 0.5))
+    assert (law.settings.omega_rad_s, law.settings.zeta) == (10.0, 0.5)
+    runs = {}
+    for gains in (None, "12,0.7"):
+        out = tmp_path / f"{gains}.json"
+        argv = ["--baseline", "tracking-nominal", "--mismatch", "noise", "--draws", "8", "--json", str(out)]
+        assert truss_eval.main(argv + ([] if gains is None else ["--tracking-gains", gains])) == 0
+        runs[gains] = json.loads(out.read_text())
+    assert runs["12,0.7"]["controller"] == "baseline tracking-nominal (omega 12 rad/s, zeta 0.7)"
+    worst = [r["axes"]["noise"]["worst_latch_velocity_rad_s"] for r in runs.values()]
+    assert worst[0] != worst[1]  # a lower damping, another deployment
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -133,6 +147,9 @@ def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
         (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
         (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
         (["--mismatch", "all"], "--policy or --baseline is required"),
+        (["--baseline", "open-loop", "--tracking-gains", "12,1"], "--tracking-gains sets a tracking baseline"),
+        (["--baseline", "tracking-true", "--tracking-gains", "12"], "must be OMEGA,ZETA"),
+        (["--baseline", "tracking-true", "--tracking-gains", "12,-1"], "must be > 0"),
     ],
 )
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):

@@ -133,6 +133,17 @@ def test_a_failing_draw_pinned_runs_as_it_did_among_the_draws():
     )
 
 
+def test_a_pinned_draw_keeps_whether_its_sensors_were_noisy():
+    m = mm.Mismatch(phi_noise_rad=1e-3, phidot_noise_rad_s=0.02, noise_probability=0.5)
+    draws = evaluate_draws(constant(0.2), load_case(3), m, draws=40, seed=0)
+    noisy = draws.parameters["noisy"]
+    assert noisy.any() and not noisy.all()
+    for i in range(40):
+        table = mm.from_table(robustness.pinned_table(draws, i))
+        assert table.noise_probability == (1.0 if noisy[i] else 0.0)
+        assert (table.phi_noise_rad, table.phidot_noise_rad_s) == (1e-3, 0.02)
+
+
 def test_truss_eval_lists_failing_draws_as_tables(tmp_path, capsys):
     from train import evaluate as truss_eval
 

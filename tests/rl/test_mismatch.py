@@ -183,6 +183,8 @@ def test_mismatch_table_is_read(tmp_path):
         ("friction_nms = [0.001]", "friction_nms must be"),
         ("delay_probability = 2", "delay_probability must be <= 1"),
         ("phi_noise_rad = -1e-3", "phi_noise_rad must be >= 0"),
+        ("phi_noise_rad = 1e-3\nnoise_probability = 1.5", "noise_probability must be <= 1"),
+        ("noise_probability = 0.5", "noise_probability = 0.5 needs mismatch.phi_noise_rad"),
     ],
 )
 def test_bad_mismatch_table_is_one_clear_error(tmp_path, table, message):
@@ -260,12 +262,30 @@ def test_sensor_noise_reaches_the_policy_not_the_critic():
     assert not torch.equal(errs[0], errs[1])  # fresh noise every step
 
 
-def test_mismatch_env_state_round_trips():
-    a = SectionDeployEnv(load_case(3), 32, mismatch=mm.axis("all"), seed=5, desync=True)
+def test_noise_in_a_share_of_the_episodes_only():
+    """noise_probability p: each episode's sensors are noisy with probability p, the others exact;
+    drawn again at every reset."""
+    m = mm.Mismatch(phi_noise_rad=1e-3, phidot_noise_rad_s=0.02, noise_probability=0.3)
+    env = SectionDeployEnv(load_case(3), N, mismatch=m, seed=2)
+    first = env.draws.noisy.clone()
+    assert first.float().mean().item() == pytest.approx(0.3, abs=0.03)
+    for _ in range(env.max_episode_length):
+        obs = env.get_observations()
+        exact = (obs["policy"][:, :2] == torch.stack([env.phi, env.phidot], -1)).all(-1)
+        assert torch.equal(exact, ~env.draws.noisy)
+        env.step(torch.full((N, 1), 0.1))
+    assert not torch.equal(first, env.draws.noisy)  # new draws after the episode's reset
+    assert env.draws.noisy.float().mean().item() == pytest.approx(0.3, abs=0.03)
+
+
+@pytest.mark.parametrize("noise_probability", [1.0, 0.5])
+def test_mismatch_env_state_round_trips(noise_probability):
+    m = dataclasses.replace(mm.axis("all"), noise_probability=noise_probability)
+    a = SectionDeployEnv(load_case(3), 32, mismatch=m, seed=5, desync=True)
     for _ in range(40):
         a.step(torch.full((32, 1), 0.2))
     saved = a.state_dict()
-    b = SectionDeployEnv(load_case(3), 32, mismatch=mm.axis("all"), seed=9, desync=True)
+    b = SectionDeployEnv(load_case(3), 32, mismatch=m, seed=9, desync=True)
     b.load_state_dict(saved)
     for _ in range(300):
         oa, ra, _, _ = a.step(torch.full((32, 1), 0.2))
@@ -297,7 +317,10 @@ def test_success_is_the_projects_criterion():
     assert math.isfinite(r.latch_velocity_rad_s[0])
 
 
-def test_a_case_file_with_mismatches_trains(tmp_path):
+@pytest.mark.parametrize(
+    "path", ["assets/curriculum/case3-robust-mismatch.toml", "assets/curriculum/case3-tracking-mismatch.toml"]
+)
+def test_a_case_file_with_mismatches_trains(tmp_path, path):
     from train import train as truss_train
 
     out = tmp_path / "run"
@@ -305,7 +328,7 @@ def test_a_case_file_with_mismatches_trains(tmp_path):
         truss_train.main(
             [
                 "--case-file",
-                "assets/curriculum/case3-robust-mismatch.toml",
+                path,
                 "--num-envs",
                 "16",
                 "--iterations",
@@ -320,9 +343,11 @@ def test_a_case_file_with_mismatches_trains(tmp_path):
         == 0
     )
     assert (out / "exported" / "policy.pt").is_file()
-    case = load_case_file("assets/curriculum/case3-robust-mismatch.toml")
-    # the evaluation's "all" ranges, but half the episodes delayed (so that both are trained)
-    trained, evaluated = case.mismatch.combine(mm.Mismatch(delay_probability=1.0)).as_dict(), mm.axis("all").as_dict()
+    case = load_case_file(path)
+    # the evaluation's "all" ranges, but half the episodes delayed (so that both are trained), and
+    # in the residual's recipe the sensor noise in half of them
+    every_episode = dataclasses.replace(case.mismatch, delay_probability=1.0, noise_probability=1.0)
+    trained, evaluated = every_episode.as_dict(), mm.axis("all").as_dict()
     assert trained.keys() == evaluated.keys()
     for key, value in evaluated.items():
         assert np.allclose(trained[key], value, rtol=1e-3), key

@@ -543,6 +543,14 @@ def bench_ring_deployment(
 
 
 # --- the structure --------------------------------------------------------------------------
+def refuse_selection(case) -> None:
+    if case.selection.enabled:
+        raise UsageError(
+            "[selection] chooses a section run's best policy over mismatch draws; a ring run's is "
+            "chosen at the ring's evaluation frictions (or a ring-control file's ensemble)"
+        )
+
+
 class RingStructure(Structure):
     name = "ring"
 
@@ -552,12 +560,13 @@ class RingStructure(Structure):
 
             load_ring_control(args.ring_control)  # every key, before any work
             sections = ring_params(args).sections
-            validate_args(args, sections)
+            refuse_selection(validate_args(args, sections)[0])
             if args.init_from is not None:
                 check_ring_control_init(args.init_from, sections)
             return
         params = ring_params(args)
         case, _ = validate_args(args, params.sections)  # memory: rings of this many sections
+        refuse_selection(case)
         if args.init_from is not None:
             check_init_from(args.init_from, bool(case.observation.get("actor_time")), "ring")
 

@@ -95,6 +95,16 @@ class SectionTraining(Training):
 
         return evaluate(controller, ctx.case, frictions, device="cpu", geometry=ctx.geometry)
 
+    def run_evaluation(self, ctx, policy, frictions) -> dict:
+        """The deployments at the evaluation's frictions; with the case's [selection] table the
+        score that chooses the best policy is its draws' (train.robustness.selection_verdict)."""
+        verdict = super().run_evaluation(ctx, policy, frictions)
+        if ctx.case.selection.enabled:
+            from train.robustness import selection_verdict
+
+            verdict.update(selection_verdict(policy, ctx.case, ctx.geometry))
+        return verdict
+
     def record(self, d) -> dict:
         return record(d)
 
