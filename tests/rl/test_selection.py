@@ -10,6 +10,7 @@ fewest structures.
 import csv
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ RECIPE = "assets/curriculum/case3-tracking-mismatch.toml"
 
 
 def write_case(tmp_path, table: str):
-    text = open("assets/cases/case3.toml").read() + "\n[selection]\n" + table + "\n"
+    text = Path("assets/cases/case3.toml").read_text() + "\n[selection]\n" + table + "\n"
     path = tmp_path / "case.toml"
     path.write_text(text)
     return path
@@ -72,7 +73,8 @@ def test_the_score_is_the_share_of_failing_draws():
 
 
 def test_a_run_keeps_the_policy_that_fails_the_fewest_draws(tmp_path):
-    text = open(RECIPE).read().replace("draws = 256", "draws = 12").replace("eval_interval = 5", "eval_interval = 1")
+    text = Path(RECIPE).read_text().replace("draws = 256", "draws = 12")
+    text = text.replace("eval_interval = 5", "eval_interval = 1")  # 12 draws after every iteration
     path = tmp_path / "case.toml"
     path.write_text(text)
     out = tmp_path / "run"
