@@ -103,9 +103,10 @@ def selection_verdict(policy, case, geometry) -> dict:
     from envs import mismatch as mm
     from envs.evaluate import evaluate_draws
     from train.baselines import PolicyController
+    from train.policy_io import SECTION_INPUTS
 
     sel = case.selection
-    inputs = ["phi_rad", "phidot_rad_s"] + (["t_s"] if case.observation.get("actor_time") else [])
+    inputs = SECTION_INPUTS[bool(case.observation.get("actor_time"))]  # what the exported policy takes
     controller = PolicyController(policy, inputs, geometry.u_max_nm)
     res = evaluate_draws(controller, case, mm.axis(sel.axis), draws=sel.draws, seed=sel.seed, geometry=geometry)
     t_d = geometry.deploy_time_s
