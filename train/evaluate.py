@@ -5,7 +5,7 @@
     truss-eval --structure ring --sections 24 --policy P ...     (the full ring)
     truss-eval --structure ring --governor --ring-control FILE [--governor-told] ...
                                                   (the model-based ring controller: envs/ring_governor.py)
-    truss-eval --policy P|--baseline B --mismatch AXIS [--draws 1000] [--seed 0] [--json F]
+    truss-eval --policy P|--baseline B --mismatch AXIS|RANGES.toml [--draws 1000] [--seed 0] [--json F]
                                                   (random model-to-real mismatches: train/robustness.py)
 
 For each friction: latch time, latch velocity, peak torque and control energy (the work of the

@@ -3,9 +3,11 @@
     truss-eval --policy P --mismatch all|mass|phi0|friction|hinge-friction|noise|delay|torque-limit|nominal|axes
                [--draws 1000] [--seed 0] [--failing K] [--json F]
     truss-eval --baseline open-loop|tracking-true|tracking-nominal --mismatch axes ...
+    truss-eval --policy P --mismatch RANGES.toml ...      (the ranges of a file's [mismatch] table)
 
-Each axis (envs/mismatch.py EVAL_AXES; "all": every axis at once; "axes": each axis, then all)
-is N seeded draws, one env each, one episode. Reported per axis: the success rate (latch within
+Each axis (envs/mismatch.py EVAL_AXES; "all": every axis at once; "axes": each axis, then all;
+a .toml file: the ranges of its [mismatch] table, as a case file's) is N seeded draws, one env
+each, one episode. Reported per axis: the success rate (latch within
 10 +- 0.5 s at no more than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at
 0.05 rad/s, the robust recipe's target), the draws that never latch, the worst latch time (the
 farthest from 10 s) and the worst latch velocity, and what the worst draw drew. --failing K
@@ -21,6 +23,7 @@ import datetime
 import json
 import os
 import platform
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +42,8 @@ def add_arguments(parser) -> None:
         "--mismatch",
         default=None,
         metavar="AXIS",
-        help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, or 'axes' (each, then all)",
+        help=f"evaluate over random draws of a mismatch: {', '.join(AXES)}, 'axes' (each, then all), "
+        "or a .toml file whose [mismatch] table gives the ranges",
     )
     g.add_argument("--draws", type=int, default=1000, help="random draws per axis (default 1000)")
     g.add_argument(
@@ -76,11 +80,34 @@ def wanted(args) -> bool:
 def parse_axes(text: str) -> list[str]:
     names = list(AXES) if text == "axes" else [t.strip() for t in text.split(",") if t.strip()]
     for name in names:
-        if name not in AXES + EXTRA_AXES:
-            raise UsageError(f"--mismatch: unknown axis {name!r} (known: {', '.join(AXES + EXTRA_AXES)}, axes)")
+        if name not in AXES + EXTRA_AXES and not name.endswith(".toml"):
+            raise UsageError(
+                f"--mismatch: unknown axis {name!r} (known: {', '.join(AXES + EXTRA_AXES)}, axes, or a .toml file)"
+            )
     if not names:
         raise UsageError("--mismatch is empty")
     return names
+
+
+def axis_mismatch(name: str):
+    """The envs.mismatch.Mismatch of an axis: by name (envs.mismatch.axis), or the ranges of a
+    .toml file's [mismatch] table (checked as a case file's)."""
+    from envs import mismatch as mm
+    from kernels.configfile import ConfigError
+
+    if not name.endswith(".toml"):
+        return mm.axis(name)
+    try:
+        with open(name, "rb") as f:
+            table = tomllib.load(f).get("mismatch")
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise UsageError(f"--mismatch: cannot read {name} ({type(err).__name__}: {err})") from None
+    if not isinstance(table, dict):
+        raise UsageError(f"--mismatch: {name} has no [mismatch] table")
+    try:
+        return mm.from_table(table, source=name)
+    except ConfigError as err:
+        raise UsageError(str(err)) from None
 
 
 def draw_scores(result, deploy_time_s: float) -> np.ndarray:
@@ -218,12 +245,11 @@ def run_axes(
 ) -> dict:
     """{axis: summary} for each axis; `make_controller()` gives a fresh controller per axis;
     `failing` > 0: each summary's "failing_draws" (failing_draws), printed as [mismatch] tables."""
-    from envs import mismatch as mm
     from envs.evaluate import evaluate_draws
 
     out = {}
     for name in axes:
-        m = mm.axis(name)
+        m = axis_mismatch(name)
         res = evaluate_draws(make_controller(), case, m, draws=draws, seed=seed, device=device, geometry=geometry)
         out[name] = {"ranges": m.as_dict(), **summarize(res, geometry.deploy_time_s)}
         if log:
@@ -289,6 +315,8 @@ def main_robustness(args) -> None:
     if args.structure != "section":
         raise UsageError("--mismatch and --baseline evaluate the section only (--structure section)")
     axes = parse_axes(args.mismatch or "axes")
+    for name in axes:  # a bad ranges file: one line, before the policy is loaded
+        axis_mismatch(name)
     if isinstance(args.draws, bool) or args.draws < 1:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:

@@ -124,6 +124,22 @@ def test_truss_eval_reports_each_axis_as_a_table_and_json(tmp_path, capsys):
     assert "machine" in data and "date" in data
 
 
+def test_truss_eval_draws_the_ranges_of_a_files_mismatch_table(tmp_path):
+    """--mismatch FILE.toml: the draws of its [mismatch] ranges, the same as a named axis of those ranges."""
+    ranges = tmp_path / "ranges.toml"
+    ranges.write_text("[mismatch]\nfriction_nms = [0.0003, 0.002]\n")
+    runs = {}
+    for axis in ("friction", str(ranges)):
+        out = tmp_path / "r.json"
+        assert (
+            truss_eval.main(["--baseline", "tracking-true", "--mismatch", axis, "--draws", "8", "--json", str(out)])
+            == 0
+        )
+        runs[axis] = json.loads(out.read_text())["axes"][axis]
+    assert runs["friction"] == runs[str(ranges)]
+    assert runs["friction"]["ranges"] == {"friction_nms": [0.0003, 0.002]}
+
+
 def test_tracking_gains_reach_the_baseline(tmp_path):
     law = B.make_controller("tracking-nominal", G, tracking_gains=(10.0, 0.5))
     assert (law.settings.omega_rad_s, law.settings.zeta) == (10.0, 0.5)
@@ -147,6 +163,9 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
         (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
         (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
         (["--mismatch", "all"], "--policy or --baseline is required"),
+        (["--baseline", "open-loop", "--mismatch", "missing.toml"], "cannot read missing.toml"),
+        (["--baseline", "open-loop", "--mismatch", "assets/ring.toml"], "has no [mismatch] table"),
+        (["--baseline", "open-loop", "--mismatch", "RANGES"], "mismatch.friction_nms must be [low, high]"),
         (["--baseline", "open-loop", "--tracking-gains", "12,1"], "--tracking-gains sets a tracking baseline"),
         (["--baseline", "tracking-true", "--tracking-gains", "12"], "must be OMEGA,ZETA"),
         (["--baseline", "tracking-true", "--tracking-gains", "12,-1"], "must be > 0"),
@@ -154,6 +173,10 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
 )
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):
     out = tmp_path / "r.json"
+    if "RANGES" in argv:  # a ranges file with a bad range
+        ranges = tmp_path / "bad.toml"
+        ranges.write_text("[mismatch]\nfriction_nms = [0.002, 0.0003]\n")
+        argv = [str(ranges) if a == "RANGES" else a for a in argv]
     assert truss_eval.main([*argv, "--json", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and message in err and "\n" not in err
