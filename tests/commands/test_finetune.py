@@ -14,6 +14,7 @@ import torch
 from envs import mismatch as mm
 from envs.cases import ConfigError, load_case, load_case_file
 from envs.evaluate import evaluate, evaluate_draws
+from envs.score import deployment_score
 from envs.section_env import SectionDeployEnv
 from kernels import section
 from kernels.geometry import load_section
@@ -233,3 +234,39 @@ def test_a_mismatch_friction_range_is_evaluated_at_its_ends_and_middle(tmp_path)
     finally:
         t.run_dir.abandon()
         t.run_dir.release()
+
+
+# --- the shipped robust policy (assets/policies/case3-robust) -------------------------------------
+ROBUST = "assets/policies/case3-robust"
+# the structures of assets/finetune/ that the shipped policy fails (docs/robustness.md, "Fine-tuning")
+FAILED_BY_ROBUST = ["all-139", "all-214", "all-253", "all-424", "all-455", "all-883", "all-930", "friction-0.002"]
+
+
+def robust_policy():
+    module, meta = load_policy(f"{ROBUST}/exported/policy.pt", "cpu")
+    return (lambda obs, t_s: module(obs["policy"])), meta
+
+
+def test_the_shipped_robust_policy_meets_the_criterion_on_the_model_and_fails_the_shipped_structures():
+    policy, meta = robust_policy()
+    robust = load_case_file("assets/curriculum/case3-robust.toml")
+    assert meta["case_file"] == "assets/curriculum/case3-robust.toml"
+    on_model = evaluate(policy, robust, [0.0005, 0.001, 0.0015])
+    assert [deployment_score(d, 3, G.deploy_time_s) <= 1.0 for d in on_model] == [True] * 3
+    for name in ("friction-0.0003", "friction-0.002", *FAILED_BY_ROBUST):
+        case = load_case_file(f"assets/finetune/{name}.toml")
+        d = evaluate(policy, case, case.test_friction_nms)[0]
+        assert (deployment_score(d, 3, G.deploy_time_s) > 1.0) == (name in FAILED_BY_ROBUST), name
+
+
+def test_fine_tuning_starts_from_the_shipped_checkpoint_as_from_its_exported_policy(tmp_path):
+    policy, _ = robust_policy()
+    case = load_case_file("assets/finetune/all-455.toml")
+    exported = evaluate(policy, case, case.test_friction_nms)[0]
+    out = tmp_path / "ft"
+    argv = ["--case-file", "assets/finetune/all-455.toml", "--init-from", f"{ROBUST}/model_best.pt"]
+    argv += ["--num-envs", "4", "--steps-per-env", "8", "--iterations", "1", "--out", str(out), "--quiet"]
+    assert truss_train.main(argv) == 0
+    first = json.loads((out / "summary.json").read_text())["initial_evaluation"]["deployments"][0]
+    assert first["t_latch_s"] == pytest.approx(float(exported.t_latch_s[0]), abs=1e-6)
+    assert first["latch_velocity_rad_s"] == pytest.approx(float(exported.latch_velocity_rad_s[0]), abs=1e-6)
