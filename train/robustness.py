@@ -7,9 +7,9 @@
 
 Each axis (envs/mismatch.py EVAL_AXES; "all": every axis at once; "axes": each axis, then all;
 a .toml file: the ranges of its [mismatch] table, as a case file's) is N seeded draws, one env
-each, one episode. Reported per axis: the success rate (latch within
-10 +- 0.5 s at no more than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at
-0.05 rad/s, the robust recipe's target), the draws that never latch, the worst latch time (the
+each, one episode. Reported per axis: the success rate (latch within 10 +- 0.5 s at no more
+than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at 0.05 rad/s, the
+robust recipe's target), the draws that never latch, the worst latch time (the
 farthest from 10 s) and the worst latch velocity, and what the worst draw drew. --failing K
 lists each axis's K worst failing draws, each as the [mismatch] table that pins that one
 structure (a case file to fine-tune on: docs/robustness.md, "Fine-tuning").
