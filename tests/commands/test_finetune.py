@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -253,7 +254,9 @@ def test_the_shipped_robust_policy_meets_the_criterion_on_the_model_and_fails_th
     assert meta["case_file"] == "assets/curriculum/case3-robust.toml"
     on_model = evaluate(policy, robust, [0.0005, 0.001, 0.0015])
     assert [deployment_score(d, 3, G.deploy_time_s) <= 1.0 for d in on_model] == [True] * 3
-    for name in ("friction-0.0003", "friction-0.002", *FAILED_BY_ROBUST):
+    structures = sorted(p.stem for p in Path("assets/finetune").glob("*.toml"))
+    assert set(FAILED_BY_ROBUST) < set(structures)
+    for name in structures:  # it fails the listed ones and succeeds on the others
         case = load_case_file(f"assets/finetune/{name}.toml")
         d = evaluate(policy, case, case.test_friction_nms)[0]
         assert (deployment_score(d, 3, G.deploy_time_s) > 1.0) == (name in FAILED_BY_ROBUST), name
