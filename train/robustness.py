@@ -23,7 +23,6 @@ import datetime
 import json
 import os
 import platform
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -93,18 +92,14 @@ def axis_mismatch(name: str):
     """The envs.mismatch.Mismatch of an axis: by name (envs.mismatch.axis), or the ranges of a
     .toml file's [mismatch] table (checked as a case file's)."""
     from envs import mismatch as mm
-    from kernels.configfile import ConfigError
+    from kernels.configfile import ConfigError, read_toml
 
     if not name.endswith(".toml"):
         return mm.axis(name)
     try:
-        with open(name, "rb") as f:
-            table = tomllib.load(f).get("mismatch")
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise UsageError(f"--mismatch: cannot read {name} ({type(err).__name__}: {err})") from None
-    if not isinstance(table, dict):
-        raise UsageError(f"--mismatch: {name} has no [mismatch] table")
-    try:
+        table = read_toml(name).get("mismatch")
+        if not isinstance(table, dict):
+            raise ConfigError(f"--mismatch: {name} has no [mismatch] table")
         return mm.from_table(table, source=name)
     except ConfigError as err:
         raise UsageError(str(err)) from None
@@ -241,15 +236,15 @@ def summarize(result, deploy_time_s: float) -> dict:
 
 
 def run_axes(
-    make_controller, case, axes, draws: int, seed: int, geometry, device="cpu", log=print, failing: int = 0
+    make_controller, case, axes: dict, draws: int, seed: int, geometry, device="cpu", log=print, failing: int = 0
 ) -> dict:
-    """{axis: summary} for each axis; `make_controller()` gives a fresh controller per axis;
+    """{axis: summary} for each axis of `axes` ({name: envs.mismatch.Mismatch}, axis_mismatch's);
+    `make_controller()` gives a fresh controller per axis;
     `failing` > 0: each summary's "failing_draws" (failing_draws), printed as [mismatch] tables."""
     from envs.evaluate import evaluate_draws
 
     out = {}
-    for name in axes:
-        m = axis_mismatch(name)
+    for name, m in axes.items():
         res = evaluate_draws(make_controller(), case, m, draws=draws, seed=seed, device=device, geometry=geometry)
         out[name] = {"ranges": m.as_dict(), **summarize(res, geometry.deploy_time_s)}
         if log:
@@ -314,9 +309,7 @@ def main_robustness(args) -> None:
         raise UsageError(f"--baseline: unknown baseline {args.baseline!r} (known: {', '.join(BASELINES)})")
     if args.structure != "section":
         raise UsageError("--mismatch and --baseline evaluate the section only (--structure section)")
-    axes = parse_axes(args.mismatch or "axes")
-    for name in axes:  # a bad ranges file: one line, before the policy is loaded
-        axis_mismatch(name)
+    axes = {name: axis_mismatch(name) for name in parse_axes(args.mismatch or "axes")}  # before the policy loads
     if isinstance(args.draws, bool) or args.draws < 1:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:

@@ -163,7 +163,7 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
         (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
         (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
         (["--mismatch", "all"], "--policy or --baseline is required"),
-        (["--baseline", "open-loop", "--mismatch", "missing.toml"], "cannot read missing.toml"),
+        (["--baseline", "open-loop", "--mismatch", "missing.toml"], "config file not found: missing.toml"),
         (["--baseline", "open-loop", "--mismatch", "assets/ring.toml"], "has no [mismatch] table"),
         (["--baseline", "open-loop", "--mismatch", "RANGES"], "mismatch.friction_nms must be [low, high]"),
         (["--baseline", "open-loop", "--tracking-gains", "12,1"], "--tracking-gains sets a tracking baseline"),
