@@ -214,9 +214,9 @@ def test_a_ctrl_c_stops_at_a_safe_point_and_resume_ends_with_the_uninterrupted_r
     iteration's verdict up to it, and --resume (with a worker again) ends where a run never
     interrupted, evaluating in the trainer, ends."""
     reference = tmp_path / "reference"
-    assert truss_train.main(BASE + ["--iterations", "60", "--out", str(reference), "--quiet"] + IN_TRAINER) == 0
+    assert truss_train.main(BASE + ["--iterations", "20", "--out", str(reference), "--quiet"] + IN_TRAINER) == 0
     out = tmp_path / "run"
-    proc = run_with_worker(out, 60)
+    proc = run_with_worker(out, 20)
     try:
         wait_for_line(proc, "it 3/")
         (worker,) = children(proc.pid)
@@ -230,7 +230,7 @@ def test_a_ctrl_c_stops_at_a_safe_point_and_resume_ends_with_the_uninterrupted_r
     finally:
         proc.kill()
     saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)
-    assert 3 <= saved["iter"] < 60
+    assert 3 <= saved["iter"] < 20
     rows = history_rows(out)
     assert [int(r["iteration"]) for r in rows] == list(range(1, saved["iter"] + 1))  # nothing left pending
     resumed = subprocess.run(

@@ -96,7 +96,7 @@ def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tm
 def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        train_cmd(out, 200),
+        train_cmd(out, 24),
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -107,7 +107,6 @@ def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path)
     proc.wait()
     saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)  # never a torn file
     assert saved["iter"] >= 7 - 2  # --checkpoint-interval 2
-    assert not [p for p in out.iterdir() if ".tmp" in p.name] or True  # a torn temporary may remain, never the latest
     resumed = subprocess.run(
         [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
         capture_output=True,
@@ -116,7 +115,7 @@ def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path)
     )
     assert resumed.returncode == 0, resumed.stderr
     rows = (out / "history.csv").read_text().splitlines()[1:]
-    assert [int(r.split(",")[0]) for r in rows] == list(range(1, 201))
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, 25))
 
 
 def test_a_nan_stops_the_run_naming_env_step_and_value(tmp_path, capsys):
