@@ -273,3 +273,57 @@ def test_fine_tuning_starts_from_the_shipped_checkpoint_as_from_its_exported_pol
     first = json.loads((out / "summary.json").read_text())["initial_evaluation"]["deployments"][0]
     assert first["t_latch_s"] == pytest.approx(float(exported.t_latch_s[0]), abs=1e-6)
     assert first["latch_velocity_rad_s"] == pytest.approx(float(exported.latch_velocity_rad_s[0]), abs=1e-6)
+
+
+# --- the shipped residual policy (assets/policies/case3-tracking-mismatch) ------------------------
+RESIDUAL = "assets/policies/case3-tracking-mismatch"
+RESIDUAL_CASE = "assets/curriculum/case3-tracking-mismatch.toml"
+# the draws of `truss-eval --mismatch all` that it fails on truss-train's evaluation of the draw
+RESIDUAL_STRUCTURES = sorted(Path("assets/finetune/residual").glob("*.toml"))
+
+
+def residual_policy():
+    module, meta = load_policy(f"{RESIDUAL}/exported/policy.pt", "cpu")
+    return (lambda obs, t_s: module(obs["policy"])), meta
+
+
+@pytest.mark.parametrize("path", RESIDUAL_STRUCTURES, ids=lambda p: p.stem)
+def test_the_residual_structures_are_single_draws_of_the_residual_case(path):
+    case, residual = load_case_file(path), load_case_file(RESIDUAL_CASE)
+    assert (case.actor, case.observation, case.reward) == (residual.actor, residual.observation, residual.reward)
+    assert case.tracking == residual.tracking and case.tracking.enabled
+    m = case.mismatch
+    assert m.friction_nms[0] == m.friction_nms[1] and case.test_friction_nms == [m.friction_nms[0]]
+    assert not (m.rod_mass_frac or m.hinge_friction_frac or m.torque_limit_frac)
+    assert m.delay_probability in (0.0, 1.0) and m.phi0_deg[0] == m.phi0_deg[1]
+
+
+def test_the_shipped_residual_policy_meets_the_criterion_on_the_model_and_fails_its_structures():
+    policy, meta = residual_policy()
+    assert meta["case_file"] == RESIDUAL_CASE and meta["tracking"]["residual"] == 0.1
+    on_model = dataclasses.replace(load_case_file(RESIDUAL_CASE), mismatch=mm.Mismatch())
+    assert all(deployment_score(d, 3, G.deploy_time_s) <= 1.0 for d in evaluate(policy, on_model, [0.0005, 0.0015]))
+    assert [p.stem for p in RESIDUAL_STRUCTURES] == ["all-139", "all-214", "all-424", "all-930"]
+    for path in RESIDUAL_STRUCTURES:
+        case = load_case_file(path)
+        d = evaluate(policy, case, case.test_friction_nms)[0]
+        assert deployment_score(d, 3, G.deploy_time_s) > 1.0, path
+
+
+def test_the_residual_checkpoint_fine_tunes_as_a_residual_from_its_exported_policy(tmp_path, capsys):
+    policy, _ = residual_policy()
+    case = load_case_file("assets/finetune/residual/all-930.toml")
+    exported = evaluate(policy, case, case.test_friction_nms)[0]
+    out = tmp_path / "ft"
+    argv = ["--case-file", "assets/finetune/residual/all-930.toml", "--init-from", f"{RESIDUAL}/model_best.pt"]
+    argv += ["--num-envs", "4", "--steps-per-env", "8", "--iterations", "1", "--out", str(out), "--quiet"]
+    assert truss_train.main(argv) == 0
+    first = json.loads((out / "summary.json").read_text())["initial_evaluation"]["deployments"][0]
+    assert first["t_latch_s"] == pytest.approx(float(exported.t_latch_s[0]), abs=1e-6)
+    assert first["latch_velocity_rad_s"] == pytest.approx(float(exported.latch_velocity_rad_s[0]), abs=1e-6)
+    # a structure of the plain policy commands the torque itself: the residual is refused there
+    argv = ["--case-file", "assets/finetune/all-930.toml", "--init-from", f"{RESIDUAL}/model_best.pt"]
+    capsys.readouterr()
+    assert truss_train.main(argv + ["--num-envs", "4", "--out", str(tmp_path / "plain"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "residual over the tracking law" in err[0], err
