@@ -262,17 +262,22 @@ def test_the_shipped_robust_policy_meets_the_criterion_on_the_model_and_fails_th
         assert (deployment_score(d, 3, G.deploy_time_s) > 1.0) == (name in FAILED_BY_ROBUST), name
 
 
-def test_fine_tuning_starts_from_the_shipped_checkpoint_as_from_its_exported_policy(tmp_path):
-    policy, _ = robust_policy()
-    case = load_case_file("assets/finetune/all-455.toml")
+def assert_fine_tuning_starts_from_the_exported_policy(policy, shipped: str, structure: str, out: Path):
+    """One iteration of fine-tuning from the shipped checkpoint: its first evaluation on the
+    structure is the exported policy's deployment there."""
+    case = load_case_file(structure)
     exported = evaluate(policy, case, case.test_friction_nms)[0]
-    out = tmp_path / "ft"
-    argv = ["--case-file", "assets/finetune/all-455.toml", "--init-from", f"{ROBUST}/model_best.pt"]
+    argv = ["--case-file", structure, "--init-from", f"{shipped}/model_best.pt"]
     argv += ["--num-envs", "4", "--steps-per-env", "8", "--iterations", "1", "--out", str(out), "--quiet"]
     assert truss_train.main(argv) == 0
     first = json.loads((out / "summary.json").read_text())["initial_evaluation"]["deployments"][0]
     assert first["t_latch_s"] == pytest.approx(float(exported.t_latch_s[0]), abs=1e-6)
     assert first["latch_velocity_rad_s"] == pytest.approx(float(exported.latch_velocity_rad_s[0]), abs=1e-6)
+
+
+def test_fine_tuning_starts_from_the_shipped_checkpoint_as_from_its_exported_policy(tmp_path):
+    policy, _ = robust_policy()
+    assert_fine_tuning_starts_from_the_exported_policy(policy, ROBUST, "assets/finetune/all-455.toml", tmp_path / "ft")
 
 
 # --- the shipped residual policy (assets/policies/case3-tracking-mismatch) ------------------------
@@ -312,15 +317,8 @@ def test_the_shipped_residual_policy_meets_the_criterion_on_the_model_and_fails_
 
 def test_the_residual_checkpoint_fine_tunes_as_a_residual_from_its_exported_policy(tmp_path, capsys):
     policy, _ = residual_policy()
-    case = load_case_file("assets/finetune/residual/all-930.toml")
-    exported = evaluate(policy, case, case.test_friction_nms)[0]
-    out = tmp_path / "ft"
-    argv = ["--case-file", "assets/finetune/residual/all-930.toml", "--init-from", f"{RESIDUAL}/model_best.pt"]
-    argv += ["--num-envs", "4", "--steps-per-env", "8", "--iterations", "1", "--out", str(out), "--quiet"]
-    assert truss_train.main(argv) == 0
-    first = json.loads((out / "summary.json").read_text())["initial_evaluation"]["deployments"][0]
-    assert first["t_latch_s"] == pytest.approx(float(exported.t_latch_s[0]), abs=1e-6)
-    assert first["latch_velocity_rad_s"] == pytest.approx(float(exported.latch_velocity_rad_s[0]), abs=1e-6)
+    structure = "assets/finetune/residual/all-930.toml"
+    assert_fine_tuning_starts_from_the_exported_policy(policy, RESIDUAL, structure, tmp_path / "ft")
     # a structure of the plain policy commands the torque itself: the residual is refused there
     argv = ["--case-file", "assets/finetune/all-930.toml", "--init-from", f"{RESIDUAL}/model_best.pt"]
     capsys.readouterr()
