@@ -7,6 +7,7 @@ here runs without them.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import csv
 import json
@@ -18,6 +19,7 @@ import stat
 import sys
 import tempfile
 import threading
+import weakref
 from pathlib import Path
 
 from kernels.configfile import ConfigError
@@ -116,6 +118,19 @@ def parse_env_ids(text: str, num_envs: int, name: str = "--mcap-envs", what: str
 _NO_CUDA_LINES = ("Could not find or load the NVIDIA CUDA driver", "no CUDA-capable device is detected")
 
 
+_warp_cleanup_registered = False
+
+
+def _remove_warp_header_dirs() -> None:
+    """Warp (1.20) keeps a temporary directory per compiling thread for its precompiled headers
+    and leaves it to the interpreter's shutdown, which reports each one as a ResourceWarning
+    (shown under -W default); removed at exit instead, where this Warp has them."""
+    runtime = getattr(sys.modules.get("warp._src.context"), "runtime", None)
+    for directory in list(getattr(runtime, "_pch_dirs", {}).values()):
+        with contextlib.suppress(Exception):
+            directory.cleanup()
+
+
 def init_warp() -> None:
     """Initialize Warp once, without its line that CUDA is absent ('Could not find or load the
     NVIDIA CUDA driver' on a machine without a GPU, 'no CUDA-capable device is detected' where no
@@ -124,6 +139,14 @@ def init_warp() -> None:
     import warp as wp
 
     import kernels  # noqa: F401  (Warp's log level)
+
+    global _warp_cleanup_registered
+    if not _warp_cleanup_registered:
+        # The directories' own finalizers run in weakref's exit hook; a finalizer made here makes
+        # sure that hook is registered first, so this cleanup, registered after it, runs before it.
+        weakref.finalize(_remove_warp_header_dirs, lambda: None)
+        atexit.register(_remove_warp_header_dirs)
+        _warp_cleanup_registered = True
 
     sys.stderr.flush()  # wp.init() is a no-op once Warp runs: calling it again costs nothing
     try:

@@ -184,8 +184,10 @@ def run_quietly(argv, cwd):
     )
 
 
-def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
-    """A fresh process each (Warp initializes once per process): stderr stays empty."""
+def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported, monkeypatch):
+    """A fresh process each (Warp initializes once per process): stderr stays empty, on a first
+    run that compiles the kernels into an empty cache (Warp's temporary header directories) too."""
+    monkeypatch.setenv("WARP_CACHE_PATH", str(tmp_path / "empty-cache"))
     done = run_quietly(
         [
             "-m",
@@ -200,6 +202,8 @@ def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
         tmp_path,
     )
     assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert any((tmp_path / "empty-cache").iterdir()), "the run compiled its kernels"
+    monkeypatch.undo()
     policy = copy_policy(exported, tmp_path / "p")
     for name in ("policy.pt2", "policy.pt"):  # TorchScript's loader is deprecated in torch 2.13: not shown
         done = run_quietly(
