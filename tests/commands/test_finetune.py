@@ -84,15 +84,21 @@ def test_bad_pinned_value_is_one_line_from_truss_train(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("error: ") and "hinge_friction_factors" in err[0]
 
 
+def assert_pins_one_draw(case):
+    """A fine-tuning structure: every range of its [mismatch] table a single value, the friction
+    also the one its evaluation runs at."""
+    m = case.mismatch
+    assert m.friction_nms[0] == m.friction_nms[1] and case.test_friction_nms == [m.friction_nms[0]]
+    assert not (m.rod_mass_frac or m.hinge_friction_frac or m.torque_limit_frac)
+    assert m.delay_probability in (0.0, 1.0) and (m.phi0_deg is None or m.phi0_deg[0] == m.phi0_deg[1])
+
+
 @pytest.mark.parametrize("path", sorted(__import__("glob").glob("assets/finetune/*.toml")))
 def test_the_shipped_structures_are_single_draws_of_the_robust_case(path):
     case, robust = load_case_file(path), load_case_file("assets/curriculum/case3-robust.toml")
     assert (case.actor, case.observation, case.reward) == (robust.actor, robust.observation, robust.reward)
-    m = case.mismatch
-    assert m.friction_nms[0] == m.friction_nms[1] and case.test_friction_nms == [m.friction_nms[0]]
     assert case.friction_nms == robust.friction_nms
-    assert not (m.rod_mass_frac or m.hinge_friction_frac or m.torque_limit_frac)
-    assert m.delay_probability in (0.0, 1.0) and (m.phi0_deg is None or m.phi0_deg[0] == m.phi0_deg[1])
+    assert_pins_one_draw(case)
 
 
 # --- the env --------------------------------------------------------------------------------------
@@ -243,13 +249,14 @@ ROBUST = "assets/policies/case3-robust"
 FAILED_BY_ROBUST = ["all-139", "all-214", "all-253", "all-424", "all-455", "all-883", "all-930", "friction-0.002"]
 
 
-def robust_policy():
-    module, meta = load_policy(f"{ROBUST}/exported/policy.pt", "cpu")
+def shipped_policy(directory: str):
+    """A shipped policy's exported TorchScript as an evaluation controller, and its metadata."""
+    module, meta = load_policy(f"{directory}/exported/policy.pt", "cpu")
     return (lambda obs, t_s: module(obs["policy"])), meta
 
 
 def test_the_shipped_robust_policy_meets_the_criterion_on_the_model_and_fails_the_shipped_structures():
-    policy, meta = robust_policy()
+    policy, meta = shipped_policy(ROBUST)
     robust = load_case_file("assets/curriculum/case3-robust.toml")
     assert meta["case_file"] == "assets/curriculum/case3-robust.toml"
     on_model = evaluate(policy, robust, [0.0005, 0.001, 0.0015])
@@ -276,7 +283,7 @@ def assert_fine_tuning_starts_from_the_exported_policy(policy, shipped: str, str
 
 
 def test_fine_tuning_starts_from_the_shipped_checkpoint_as_from_its_exported_policy(tmp_path):
-    policy, _ = robust_policy()
+    policy, _ = shipped_policy(ROBUST)
     assert_fine_tuning_starts_from_the_exported_policy(policy, ROBUST, "assets/finetune/all-455.toml", tmp_path / "ft")
 
 
@@ -287,24 +294,17 @@ RESIDUAL_CASE = "assets/curriculum/case3-tracking-mismatch.toml"
 RESIDUAL_STRUCTURES = sorted(Path("assets/finetune/residual").glob("*.toml"))
 
 
-def residual_policy():
-    module, meta = load_policy(f"{RESIDUAL}/exported/policy.pt", "cpu")
-    return (lambda obs, t_s: module(obs["policy"])), meta
-
-
 @pytest.mark.parametrize("path", RESIDUAL_STRUCTURES, ids=lambda p: p.stem)
 def test_the_residual_structures_are_single_draws_of_the_residual_case(path):
     case, residual = load_case_file(path), load_case_file(RESIDUAL_CASE)
     assert (case.actor, case.observation, case.reward) == (residual.actor, residual.observation, residual.reward)
     assert case.tracking == residual.tracking and case.tracking.enabled
-    m = case.mismatch
-    assert m.friction_nms[0] == m.friction_nms[1] and case.test_friction_nms == [m.friction_nms[0]]
-    assert not (m.rod_mass_frac or m.hinge_friction_frac or m.torque_limit_frac)
-    assert m.delay_probability in (0.0, 1.0) and m.phi0_deg[0] == m.phi0_deg[1]
+    assert case.mismatch.phi0_deg is not None
+    assert_pins_one_draw(case)
 
 
 def test_the_shipped_residual_policy_meets_the_criterion_on_the_model_and_fails_its_structures():
-    policy, meta = residual_policy()
+    policy, meta = shipped_policy(RESIDUAL)
     assert meta["case_file"] == RESIDUAL_CASE and meta["tracking"]["residual"] == 0.1
     on_model = dataclasses.replace(load_case_file(RESIDUAL_CASE), mismatch=mm.Mismatch())
     assert all(deployment_score(d, 3, G.deploy_time_s) <= 1.0 for d in evaluate(policy, on_model, [0.0005, 0.0015]))
@@ -316,7 +316,7 @@ def test_the_shipped_residual_policy_meets_the_criterion_on_the_model_and_fails_
 
 
 def test_the_residual_checkpoint_fine_tunes_as_a_residual_from_its_exported_policy(tmp_path, capsys):
-    policy, _ = residual_policy()
+    policy, _ = shipped_policy(RESIDUAL)
     structure = "assets/finetune/residual/all-930.toml"
     assert_fine_tuning_starts_from_the_exported_policy(policy, RESIDUAL, structure, tmp_path / "ft")
     # a structure of the plain policy commands the torque itself: the residual is refused there

@@ -173,21 +173,20 @@ def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torq
     assert files_in(tmp_path) == before, "no output file, no empty MCAP, no plots directory"
 
 
-def run_quietly(argv, cwd):
+def run_quietly(argv, cwd, **env):
     return subprocess.run(
         [sys.executable, "-W", "default", *argv],
         cwd=cwd,
         capture_output=True,
         text=True,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env={**os.environ, "PYTHONPATH": str(REPO), **env},
         timeout=300,
     )
 
 
-def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported, monkeypatch):
+def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
     """A fresh process each (Warp initializes once per process): stderr stays empty, on a first
     run that compiles the kernels into an empty cache (Warp's temporary header directories) too."""
-    monkeypatch.setenv("WARP_CACHE_PATH", str(tmp_path / "empty-cache"))
     done = run_quietly(
         [
             "-m",
@@ -200,10 +199,10 @@ def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported, monke
             str(tmp_path / "o.mcap"),
         ],
         tmp_path,
+        WARP_CACHE_PATH=str(tmp_path / "empty-cache"),
     )
     assert done.returncode == 0 and done.stderr == "", done.stderr
     assert any((tmp_path / "empty-cache").iterdir()), "the run compiled its kernels"
-    monkeypatch.undo()
     policy = copy_policy(exported, tmp_path / "p")
     for name in ("policy.pt2", "policy.pt"):  # TorchScript's loader is deprecated in torch 2.13: not shown
         done = run_quietly(
