@@ -353,7 +353,9 @@ class RingDeployEnv(DeploymentEpisodes):
                 self.friction_range_nms = value
             elif name == "governor":
                 for n, v in value.items():
-                    getattr(self.governor, n).copy_(v)
+                    mine = getattr(self.governor, n, None)
+                    if mine is not None and mine.shape == v.shape:  # a run of an older estimate starts afresh
+                        mine.copy_(v)
             elif name == "accumulators":
                 for a, v in zip(self.accumulators, value):
                     a.copy_(v)

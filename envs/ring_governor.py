@@ -4,8 +4,10 @@
 Per control step, for each motor, over its free sections (their mean phi_m, rate phi'_m and
 capstan factor f_m; kernels.ring.section_factors):
 - the friction c: told (`friction_nms`, per ring), or estimated from the ring's own motion: the
-  symmetric mode's equation solved for c over each step from the mean of the ring's free
-  sections, least squares over the deployment, from a low prior (a slow start is safe);
+  symmetric mode's equation over each step for the mean of the ring's free sections, solved by
+  least squares over the deployment for c together with a scale s of the cable's drive (the real
+  cable's capstan loss differs from the design's: taken for friction, a drive 1 % off moves the
+  early estimate by 10 to 20 %), from weak priors c = prior_nms and s = 1;
 - the limit u(phi) of the friction c' = c (1 - friction_margin), for the ring's weaker hinges,
   built to latch at v_end; the time left riding it, R(phi_m); beta = R(phi_m) / (t_d - t) in
   [0, 1]; the target rate beta u(phi_m): on time where the limit allows it, as fast as it allows
@@ -48,7 +50,8 @@ class GovernorSettings:
     v_end_rad_s: float = 0.05  # the latch rate the limit is built for (margin under 0.1)
     gain: float = 0.5  # share of the rate error closed per control period
     prior_nms: float = 0.0005  # the estimate's start: low, so that the ring starts slow
-    prior_weight: float = 2.0  # the start's weight, in the estimate's (c_f phi')^2 [rad^2/s^2]: some 20 steps of data
+    prior_weight: float = 0.01  # the start's weight, in (c_f phi')^2 [rad^2/s^2]: a tenth of a step's data
+    drive_prior_weight: float = 1e-6  # the weight of s = 1, in (tau T)^2 [N^2 m^2]: a fraction of the first step's
     differential: float = 0.01  # share of each motor's own correction beyond the motors' mean
     friction_margin: float = 0.07  # the limit is built for the friction times 1 - this (the weakest hinges)
     sync_n_per_rad: float = 2.0  # added tension per rad of a motor's lag behind all free sections' mean
@@ -66,6 +69,8 @@ class GovernorSettings:
             raise ValueError(f"prior_nms must be > 0, got {self.prior_nms!r}")
         if not self.prior_weight > 0:
             raise ValueError(f"prior_weight must be > 0, got {self.prior_weight!r}")
+        if not (math.isfinite(self.drive_prior_weight) and self.drive_prior_weight > 0):
+            raise ValueError(f"drive_prior_weight must be > 0, got {self.drive_prior_weight!r}")
         if not (math.isfinite(self.sync_n_per_rad) and 0 <= self.sync_n_per_rad <= 1000):
             raise ValueError(f"sync_n_per_rad must lie in [0, 1000], got {self.sync_n_per_rad!r}")
 
@@ -93,12 +98,13 @@ class RingGovernor:
         self.n = params.sections
         self.dt = geometry.control_dt_s
         self.num_rings = r = num_rings
-        # per ring: the friction estimate's sums, and the free sections' mean at the last step
-        self.evidence = torch.empty(r, dtype=torch.float64, device=self.device)
-        self.weighted = torch.empty_like(self.evidence)
-        self.last_phi = torch.zeros_like(self.evidence)
-        self.last_rate = torch.zeros_like(self.evidence)
-        self.last_drive = torch.zeros_like(self.evidence)  # the mean tension at those sections [N]
+        # per ring: the least squares' sums for (s, c), X'X (R, 2, 2) and X'y (R, 2), and the free
+        # sections' mean at the last step
+        self.evidence = torch.empty((r, 2, 2), dtype=torch.float64, device=self.device)
+        self.weighted = torch.empty((r, 2), dtype=torch.float64, device=self.device)
+        self.last_phi = torch.zeros(r, dtype=torch.float64, device=self.device)
+        self.last_rate = torch.zeros_like(self.last_phi)
+        self.last_drive = torch.zeros_like(self.last_phi)  # the mean tension at those sections [N]
         self.last_free = torch.zeros((r, self.n), dtype=torch.bool, device=self.device)
         self.has_last = torch.zeros(r, dtype=torch.bool, device=self.device)
         self.reset()
@@ -106,14 +112,19 @@ class RingGovernor:
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Start the rings where `mask` (R,) is true afresh (all without one)."""
         m = torch.ones(self.num_rings, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
-        self.evidence[m] = self.s.prior_weight
-        self.weighted[m] = self.s.prior_weight * self.s.prior_nms
+        w_s, w_c = self.s.drive_prior_weight, self.s.prior_weight
+        self.evidence[m] = torch.tensor([[w_s, 0.0], [0.0, w_c]], dtype=torch.float64, device=self.device)
+        self.weighted[m] = torch.tensor([w_s, w_c * self.s.prior_nms], dtype=torch.float64, device=self.device)
         self.has_last[m] = False
+
+    def estimates(self) -> torch.Tensor:
+        """(R, 2): each ring's drive scale s and friction c [N m s] from its motion so far."""
+        return torch.linalg.solve(self.evidence, self.weighted)
 
     def friction_estimate(self) -> torch.Tensor:
         if self.told is not None:
             return self.told
-        return self.weighted / self.evidence
+        return self.estimates()[:, 1]
 
     def _at(self, table: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
         """A (P,) table linearly interpolated at phi (any shape)."""
@@ -149,22 +160,22 @@ class RingGovernor:
         return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
 
     def _learn(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor) -> None:
-        """Update each ring's friction estimate from its last step: the symmetric mode's equation
-        for the mean of its free sections (a section's own motion is not the mode's: the closure
+        """Update each ring's estimates (drive scale, friction) from its last step: the symmetric
+        mode's equation for the mean of its free sections (a section's own motion is not the mode's: the closure
         couples it to the others)."""
         count = free.sum(dim=-1)
         phi_m, rate_m = masked_mean(phi, free), masked_mean(rate, free)
         if self.told is None:
             mid, v = 0.5 * (self.last_phi + phi_m), 0.5 * (self.last_rate + rate_m)
-            # c c_f v = tau T - I v' - 1/2 I' v^2 over the step, T the mean tension at the free sections
-            residual = self._at(self.torque_arm, mid) * self.last_drive
-            residual = residual - self._at(self.inertia, mid) * (rate_m - self.last_rate) / self.dt
-            residual = residual - 0.5 * self._at(self.dinertia, mid) * v * v
-            basis = self._at(self.friction_factor, mid) * v
+            # s tau T - c c_f v = I v' + 1/2 I' v^2 over the step, T the mean tension at the free sections
+            drive = self._at(self.torque_arm, mid) * self.last_drive
+            inertial = self._at(self.inertia, mid) * (rate_m - self.last_rate) / self.dt
+            inertial = inertial + 0.5 * self._at(self.dinertia, mid) * v * v
+            x = torch.stack([drive, -self._at(self.friction_factor, mid) * v], dim=-1)  # (R, 2)
             ok = self.has_last & (free == self.last_free).all(dim=-1) & (v > 1e-3) & (count >= 3)
-            zero = torch.zeros_like(basis)
-            self.evidence += torch.where(ok, basis * basis, zero)
-            self.weighted += torch.where(ok, basis * residual, zero)
+            x = torch.where(ok.unsqueeze(-1), x, torch.zeros_like(x))
+            self.evidence += x.unsqueeze(-1) * x.unsqueeze(-2)
+            self.weighted += x * inertial.unsqueeze(-1)
         self.last_phi, self.last_rate, self.last_free = phi_m, rate_m, free
 
     def __call__(self, obs, t_s) -> torch.Tensor:

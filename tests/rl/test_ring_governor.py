@@ -35,6 +35,30 @@ def test_a_lossless_ring_latches_on_time_and_gently_told_or_not(motors):
             assert governor.friction_estimate().numpy() == pytest.approx([0.001, 0.0015], rel=0.02)
 
 
+def test_the_estimate_takes_the_real_cables_drive_apart_from_the_friction():
+    # the real mu_p 30 % under and over the design's 0.01: the cable delivers more and less drive
+    # than the governor's model; taken for friction, that would put the estimate 10-20 % off
+    params = dataclasses.replace(ring.load_ring(), motors=24)
+    real_mu = [0.7 * params.capstan_mu, 1.3 * params.capstan_mu]
+    env = RingDeployEnv(
+        load_case(3), 2, params=params, friction_nms=[0.001, 0.001], capstan_mu=real_mu, auto_reset=False
+    )
+    governor = RingGovernor(GEOMETRY, params, 2)
+    early = []
+
+    def control(obs, t_s):
+        if not early and float(torch.as_tensor(t_s).reshape(-1)[0]) >= 1.0:
+            early.append(governor.friction_estimate().clone())
+        return governor(obs, t_s)
+
+    for d in run_episodes(env, control, [0.001, 0.001], 3, GEOMETRY.deploy_time_s):
+        assert d.figures()["success"], d.figures()
+    assert early[0].numpy() == pytest.approx([0.001, 0.001], rel=0.03)  # one second in
+    drive_scale, friction = governor.estimates().numpy().T
+    assert friction == pytest.approx([0.001, 0.001], rel=0.02)
+    assert drive_scale[0] > 1.0 > drive_scale[1]
+
+
 def test_below_the_limit_friction_it_is_late_not_hard():
     # at 0.0006 N m s no pull-only deployment latches gently by 10.5 s (truss-limit: 11.0 s)
     params = dataclasses.replace(ring.load_ring(), capstan_mu=0.0)
@@ -66,7 +90,7 @@ def test_its_commands_are_motor_commands():
 @pytest.mark.parametrize(
     "field, bad",
     [("v_end_rad_s", 0.0), ("gain", 3.0), ("friction_margin", 1.0), ("differential", -0.1), ("sync_n_per_rad", -1.0)]
-    + [("prior_nms", 0.0), ("prior_weight", 0.0)],
+    + [("prior_nms", 0.0), ("prior_weight", 0.0), ("drive_prior_weight", 0.0)],
 )
 def test_bad_settings_are_refused(field, bad):
     with pytest.raises(ValueError, match=field):
