@@ -161,8 +161,8 @@ class RingGovernor:
 
     def _learn(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor) -> None:
         """Update each ring's estimates (drive scale, friction) from its last step: the symmetric
-        mode's equation for the mean of its free sections (a section's own motion is not the mode's: the closure
-        couples it to the others)."""
+        mode's equation for the mean of its free sections (a section's own motion is not the
+        mode's: the closure couples it to the others)."""
         count = free.sum(dim=-1)
         phi_m, rate_m = masked_mean(phi, free), masked_mean(rate, free)
         if self.told is None:
