@@ -107,14 +107,17 @@ class RingGovernor:
         self.last_drive = torch.zeros_like(self.last_phi)  # the mean tension at those sections [N]
         self.last_free = torch.zeros((r, self.n), dtype=torch.bool, device=self.device)
         self.has_last = torch.zeros(r, dtype=torch.bool, device=self.device)
+        # the priors' sums a reset ring starts from (made once: the env resets every step)
+        w_s, w_c = settings.drive_prior_weight, settings.prior_weight
+        self.prior_evidence = t([[w_s, 0.0], [0.0, w_c]])
+        self.prior_weighted = t([w_s, w_c * settings.prior_nms])
         self.reset()
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Start the rings where `mask` (R,) is true afresh (all without one)."""
         m = torch.ones(self.num_rings, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
-        w_s, w_c = self.s.drive_prior_weight, self.s.prior_weight
-        self.evidence[m] = torch.tensor([[w_s, 0.0], [0.0, w_c]], dtype=torch.float64, device=self.device)
-        self.weighted[m] = torch.tensor([w_s, w_c * self.s.prior_nms], dtype=torch.float64, device=self.device)
+        self.evidence[m] = self.prior_evidence
+        self.weighted[m] = self.prior_weighted
         self.has_last[m] = False
 
     def estimates(self) -> torch.Tensor:
