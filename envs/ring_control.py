@@ -16,6 +16,9 @@ zero and the ring stopped deploying for good: docs/ring-results.md).
 
 A `[ppo]` table replaces keys of assets/train.toml's for this controller (its horizon is the
 whole 300-step episode: the charges for a section left unlatched come at its end).
+A `[governor]` table sets the model-based controller's settings for this design
+(envs.ring_governor.GovernorSettings; its defaults where absent): what `truss-eval --governor`
+runs and what a residual (`policy.governor_residual_n`) is added to.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 from envs.cases import TRAIN_SCHEMA
+from envs.ring_governor import GovernorSettings
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
 
@@ -79,6 +83,18 @@ SCHEMA = {
     },
     "ppo": {
         k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA["ppo"].items()
+    },
+    "governor": {  # GovernorSettings fields (it checks the values)
+        "v_end_rad_s": Field(float, **_OPT),
+        "gain": Field(float, **_OPT),
+        "prior_nms": Field(float, **_OPT),
+        "prior_weight": Field(float, **_OPT),
+        "drive_prior_weight": Field(float, **_OPT),
+        "differential": Field(float, **_OPT),
+        "friction_margin": Field(float, **_OPT),
+        "sync_n_per_rad": Field(float, **_OPT),
+        "section_guard": Field(bool, **_OPT),
+        "lead_s": Field(float, **_OPT),
     },
     "evaluation": {
         "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),
@@ -205,6 +221,7 @@ class RingControlConfig:
     ppo: dict = field(default_factory=dict)  # PPO settings the file sets over assets/train.toml
     governor_residual_n: float | None = None  # the action a residual over the governor's tension [N]
     residual_outputs: str = "per-motor"  # that residual per motor, or one for every motor ("shared")
+    governor: GovernorSettings = GovernorSettings()  # the model-based controller's settings for this design
 
 
 def _range(values, where: str) -> tuple[float, float]:
@@ -257,6 +274,10 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
             f"{path}: policy.residual_outputs = {pol['residual_outputs']!r} is a residual over the "
             f"governor: set policy.governor_residual_n too"
         )
+    try:
+        governor = GovernorSettings(**{k: val for k, val in v["governor"].items() if val is not None})
+    except ValueError as err:
+        raise ConfigError(f"{path}: governor: {err}") from None
     ring_reward = RingReward(
         rew["latch_time_weight"],
         rew["spread_weight"],
@@ -281,6 +302,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         {k: val for k, val in v["ppo"].items() if val is not None},
         pol["governor_residual_n"],
         pol["residual_outputs"],
+        governor,
     )
 
 

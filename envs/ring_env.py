@@ -11,7 +11,8 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s. With
   `governor_residual_n` the action is a tension added to the model-based controller's (the env
   runs an envs.ring_governor.RingGovernor per ring, reset with its ring),
-  T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max); the observation also ends with t_s.
+  T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max), the governor of `governor_settings`;
+  the observation also ends with t_s.
   With `residual_outputs="shared"` the residual is one action a added to every motor's tension
   (the ring's common mode; per-motor actions also drive the modes in which the motors differ,
   far lighter than the common one, which the governor itself keeps to 1 % of its correction).
@@ -58,6 +59,7 @@ section policy commands, and fine-tuning may then use the spread.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -73,7 +75,7 @@ from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
 from envs.ring_control import RESIDUAL_OUTPUTS, RingRandomization, RingReward, design_capstan_mu
-from envs.ring_governor import RingGovernor
+from envs.ring_governor import GovernorSettings, RingGovernor
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
 from kernels import ring
@@ -179,6 +181,7 @@ class RingDeployEnv(DeploymentEpisodes):
         governor_residual_n: float | None = None,
         episode_end: str = "time_out",
         residual_outputs: str = "per-motor",
+        governor_settings: GovernorSettings | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -238,8 +241,10 @@ class RingDeployEnv(DeploymentEpisodes):
         self.governor_residual_n = governor_residual_n
         self.governor = None
         if governor_residual_n is not None:  # the action is a residual tension over the governor's
-            self.governor = RingGovernor(g, self.params, num_envs, device=self.device)
+            settings = governor_settings or GovernorSettings()
+            self.governor = RingGovernor(g, self.params, num_envs, settings=settings, device=self.device)
             self.cfg["governor_residual_n"] = governor_residual_n
+            self.cfg["governor"] = dataclasses.asdict(settings)
             self.cfg["residual_outputs"] = residual_outputs
             if residual_outputs == "shared":
                 self.num_actions = 1  # added to every motor's tension (broadcast in step)

@@ -10,10 +10,14 @@ capstan factor f_m; kernels.ring.section_factors):
   early estimate by 10 to 20 %), from weak priors c = prior_nms and s = 1;
 - the limit u(phi) of the friction c' = c (1 - friction_margin), for the ring's weaker hinges,
   built to latch at v_end; the time left riding it, R(phi_m); beta = R(phi_m) / (t_d - t) in
-  [0, 1]; the target rate beta u(phi_m): on time where the limit allows it, as fast as it allows
-  when late. Riding beta u is a pull-only motion: it takes the tension beta (1 - beta) c' c_f u / tau;
+  [0, 1] (t_d less `lead_s`, for a cable whose latches spread about t_d); the target rate
+  beta u(phi_m): on time where the limit allows it, as fast as it allows when late. Riding
+  beta u is a pull-only motion: it takes the tension beta (1 - beta) c' c_f u / tau;
 - each motor's own tension: that feed-forward plus a correction that would close `gain` of the
-  rate error in one control period, I(phi_m) (target - phi'_m) gain / (dt tau f_m);
+  rate error in one control period, I(phi_m) (target - phi'_m) gain / (dt tau f_m); with
+  `section_guard` the rate error is at most the least margin of any of the motor's free sections
+  under its own limit, min_k (u(phi_k) - phi'_k): a cable shared by sections of different
+  hinge friction then holds back for the one running ahead instead of driving their mean;
 - the tensions applied: the motors' mean (it drives the ring's common, symmetric mode), plus
   `differential` of each motor's difference from it (the differences move modes far lighter
   than the common one, which the full correction would overshoot: with 24 motors the ring then
@@ -55,6 +59,8 @@ class GovernorSettings:
     differential: float = 0.01  # share of each motor's own correction beyond the motors' mean
     friction_margin: float = 0.07  # the limit is built for the friction times 1 - this (the weakest hinges)
     sync_n_per_rad: float = 2.0  # added tension per rad of a motor's lag behind all free sections' mean
+    section_guard: bool = False  # no section of a cable above its own limit (for several sections per motor)
+    lead_s: float = 0.0  # the deployment aimed this much before t_d [s]
 
     def __post_init__(self):
         if not (math.isfinite(self.v_end_rad_s) and 0 < self.v_end_rad_s <= 1):
@@ -73,6 +79,10 @@ class GovernorSettings:
             raise ValueError(f"drive_prior_weight must be > 0, got {self.drive_prior_weight!r}")
         if not (math.isfinite(self.sync_n_per_rad) and 0 <= self.sync_n_per_rad <= 1000):
             raise ValueError(f"sync_n_per_rad must lie in [0, 1000], got {self.sync_n_per_rad!r}")
+        if not isinstance(self.section_guard, bool):
+            raise ValueError(f"section_guard must be true or false, got {self.section_guard!r}")
+        if not (math.isfinite(self.lead_s) and 0 <= self.lead_s <= 5):
+            raise ValueError(f"lead_s must lie in [0, 5] s, got {self.lead_s!r}")
 
 
 class RingGovernor:
@@ -162,6 +172,14 @@ class RingGovernor:
 
         return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
 
+    def _least_margin(self, phi, rate, free, c_limit):
+        """Per ring and motor (R, M): the least of its free sections' margins under their own limit
+        at their own phi, u(phi_k) - phi'_k, for the ring's friction c_limit (R, 1) (inf where none is free)."""
+        margin = self._at_friction(self.limit, c_limit.expand_as(phi), phi) - rate  # (R, N)
+        valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
+        per_motor = margin.unsqueeze(1).expand_as(valid)
+        return torch.where(valid, per_motor, torch.full_like(per_motor, math.inf)).min(dim=-1).values
+
     def _learn(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor) -> None:
         """Update each ring's estimates (drive scale, friction) from its last step: the symmetric
         mode's equation for the mean of its free sections (a section's own motion is not the
@@ -198,12 +216,14 @@ class RingGovernor:
         c_limit = c * (1.0 - self.s.friction_margin)
         u = self._at_friction(self.limit, c_limit, phi_m)
         left = self._at_friction(self.time_left, c_limit, phi_m)
-        remaining = self.g.deploy_time_s - t
+        remaining = self.g.deploy_time_s - self.s.lead_s - t
         beta = torch.where(remaining > 0, torch.clamp(left / torch.clamp(remaining, min=1e-9), 0.0, 1.0), 1.0)
-        target = beta * u
+        error = beta * u - rate_m
+        if self.s.section_guard:
+            error = torch.minimum(error, self._least_margin(phi, rate, free, c_limit[:, :1]))
         tau = self._at(self.torque_arm, phi_m) * factor_m
         feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_m) * u / tau
-        correct = self._at(self.inertia, phi_m) * (target - rate_m) * self.s.gain / (self.dt * tau)
+        correct = self._at(self.inertia, phi_m) * error * self.s.gain / (self.dt * tau)
         # the motors' mean drives the ring's common (symmetric) mode; the differences between
         # motors move modes far lighter than it, which the full correction would overshoot
         own = feed + correct

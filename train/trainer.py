@@ -485,6 +485,12 @@ class Trainer:
         try:
             if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
                 self.initial_evaluation = self.evaluate_current()
+                if self.spec.start_is_a_candidate(self):
+                    start = self.initial_evaluation
+                    self.best = {"score": start["score"], "iteration": 0, "deployments": start["deployments"]}
+                    if "selection" in start:
+                        self.best["selection"] = start["selection"]
+                    self.runner.save(str(self.rundir / "model_best.pt"), infos=self.infos())
             if self.runner.stop_signal is not None:
                 raise Interrupted(self.runner.stop_signal, "the first evaluation")
             self.start_iteration = self.runner.current_learning_iteration

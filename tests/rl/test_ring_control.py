@@ -22,6 +22,7 @@ from envs.ring_control import (
     load_ring_control,
 )
 from envs.ring_env import RingDeployEnv
+from envs.ring_governor import GovernorSettings
 from kernels import ring
 from kernels.configfile import ConfigError
 
@@ -58,6 +59,7 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
     assert c.randomization.hinge_scatter == 0.0 and c.randomization.capstan_mu_scale == (1.0, 1.0)
     assert c.case_reward == {} and c.design == {}
     assert c.eval_friction_nms == [0.0005, 0.001, 0.0015]
+    assert c.governor == GovernorSettings()
 
 
 @pytest.mark.parametrize(
@@ -77,6 +79,9 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
         (MINIMAL + '[policy]\nresidual_outputs = "shared"\n', "set policy.governor_residual_n too"),
         (MINIMAL + '[policy]\ngovernor_residual_n = 0.05\nresidual_outputs = "one"\n', "residual_outputs"),
         (MINIMAL + "[reward]\nlatch_time_cap_s = 0.0\n", "latch_time_cap_s"),
+        (MINIMAL + "[governor]\nfriction_margin = 1.5\n", "governor: friction_margin must lie in [0, 1)"),
+        (MINIMAL + "[governor]\nsection_guard = 1\n", "governor.section_guard must be of type bool"),
+        (MINIMAL + "[governor]\nmargin = 0.1\n", "unknown key governor.margin"),
     ],
 )
 def test_bad_files_are_refused_with_the_key_named(tmp_path, text, says):
@@ -350,6 +355,7 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
         .read_text()
         .replace("motors = 24", "motors = 6")
         .replace("rings_per_friction = 8", "rings_per_friction = 1")
+        + "\n[governor]\nlead_s = 0.2\n"  # the file's governor, in training and in both evaluations
     )
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3"]
@@ -358,9 +364,12 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     meta = json.loads((run / "exported" / "policy.json").read_text())
     assert meta["governor_residual_n"] == 0.05 and meta["nominal_tension_n"] is None
+    assert meta["governor"] == dataclasses.asdict(GovernorSettings(lead_s=0.2))
     # the fresh actor's output is zero: its first evaluation is the governor's
     summary = json.loads((run / "summary.json").read_text())
     first = summary["initial_evaluation"]["ensemble"]
+    # the start competes for the best policy: the result is never worse than the governor on its ensemble
+    assert summary["best"]["score"] <= summary["initial_evaluation"]["score"]
     cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6", "--governor"]
     cmd += ["--ring-control", str(design), "--friction-nms", "0.0005,0.00075,0.001,0.0015", "--seed", "1234"]
     cmd += ["--rings-per-friction", "1", "--hinge-scatter", "0.1", "--capstan-mu-scale", "0.7,1.3"]
@@ -380,4 +389,9 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
     (run / "exported" / "policy.json").write_text(json.dumps(meta))
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode != 0 and "residual_outputs must be one of" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    meta["residual_outputs"], meta["governor"] = "shared", {"lead_s": -1.0}
+    (run / "exported" / "policy.json").write_text(json.dumps(meta))
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0 and "policy.json governor: lead_s must lie in [0, 5] s" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1

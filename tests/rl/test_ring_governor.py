@@ -78,6 +78,30 @@ def test_a_drive_per_section_holds_the_hinges_scatter_together():
         assert f["success"] and f["latch_time_spread_s"] < 0.1, f
 
 
+def test_a_cable_over_several_sections_holds_back_for_the_one_running_ahead():
+    # two motors, 12 sections a cable, +-10 % per hinge: driving the cable's mean, the sections
+    # that run ahead of it latch hard; with the section guard (and the margin and lead of
+    # assets/ring-control/m2-governor.toml) every section latches gently and on time
+    from envs.ring_control import RING_CONTROL_DIR, load_ring_control
+
+    control = load_ring_control(RING_CONTROL_DIR / "m2-governor.toml")
+    params = dataclasses.replace(ring.load_ring(), **control.design)
+    assert params.num_motors == 2 and control.governor.section_guard
+    frictions = [0.001] * 4
+    hinge = ring.friction_scatter_nms(frictions, params.sections, 0.1, np.random.default_rng(5))
+    worst = {}
+    for name, settings in (("mean", GovernorSettings()), ("guarded", control.governor)):
+        env = RingDeployEnv(load_case(3), 4, params=params, friction_nms=hinge, auto_reset=False)
+        governor = RingGovernor(GEOMETRY, params, 4, settings)
+        deployments = run_episodes(env, governor, frictions, 3, GEOMETRY.deploy_time_s)
+        figures = [d.figures() for d in deployments]
+        assert all(f["latched"] for f in figures), name
+        worst[name] = max(f["latch_velocity_rad_s"] for f in figures)
+        if name == "guarded":
+            assert all(f["success"] for f in figures), figures
+    assert worst["mean"] > 0.1 >= worst["guarded"], worst
+
+
 def test_its_commands_are_motor_commands():
     params = dataclasses.replace(ring.load_ring(), motors=4)
     governor = RingGovernor(GEOMETRY, params, 3)
@@ -90,7 +114,8 @@ def test_its_commands_are_motor_commands():
 @pytest.mark.parametrize(
     "field, bad",
     [("v_end_rad_s", 0.0), ("gain", 3.0), ("friction_margin", 1.0), ("differential", -0.1), ("sync_n_per_rad", -1.0)]
-    + [("prior_nms", 0.0), ("prior_weight", 0.0), ("drive_prior_weight", 0.0)],
+    + [("prior_nms", 0.0), ("prior_weight", 0.0), ("drive_prior_weight", 0.0)]
+    + [("section_guard", 1), ("lead_s", -0.1), ("lead_s", 6.0)],
 )
 def test_bad_settings_are_refused(field, bad):
     with pytest.raises(ValueError, match=field):

@@ -76,6 +76,11 @@ class Training:
     def load_initial_weights(self, t, path) -> None:
         raise NotImplementedError
 
+    def start_is_a_candidate(self, t) -> bool:
+        """Whether the policy the run starts from competes for the best policy (its first
+        evaluation then counts as iteration 0). Default no: a fresh network's start is random."""
+        return False
+
     def policy_module(self, t):
         """A CPU, eval-mode copy of the deterministic policy: the actor's as_jit module, what the
         exports compute (rsl-rl's MLP, the section's and the ring's actors alike)."""

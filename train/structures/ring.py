@@ -241,6 +241,7 @@ def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
         unlatched_velocity_rad_s=control.unlatched_velocity_rad_s,
         governor_residual_n=control.governor_residual_n,
         residual_outputs=control.residual_outputs,
+        governor_settings=control.governor,
     )
     return env, case, control
 
@@ -307,6 +308,7 @@ class RingControlTraining(RingTraining):
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
             governor_residual_n=c.governor_residual_n,
             residual_outputs=c.residual_outputs,
+            governor_settings=c.governor,
             episode_end=t.settings["runner"]["episode_end"],
         )
 
@@ -323,6 +325,10 @@ class RingControlTraining(RingTraining):
         with torch.no_grad():
             last.weight.zero_()
             last.bias.zero_()
+
+    def start_is_a_candidate(self, t) -> bool:
+        """A residual starts as the governor: if no update beats it, the governor is the result."""
+        return bool(self.control.governor_residual_n)
 
     def load_initial_weights(self, t, path) -> None:
         """A ring-control run's checkpoint of the same design (check_ring_control_init)."""
@@ -351,6 +357,7 @@ class RingControlTraining(RingTraining):
             capstan_mu=self.ensemble.capstan_mu,
             governor_residual_n=self.control.governor_residual_n,
             residual_outputs=self.control.residual_outputs,
+            governor_settings=self.control.governor,
         )
 
     def judge(self, ctx, deployments: list) -> dict:
@@ -393,6 +400,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=self.control.nominal_tension_n,
             governor_residual_n=residual,
             residual_outputs=self.control.residual_outputs if residual else None,
+            governor=dataclasses.asdict(self.control.governor) if residual else None,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),
             output=output,

@@ -105,6 +105,7 @@ def evaluate_ring(
     capstan_mu=None,
     governor_residual_n=None,
     residual_outputs="per-motor",
+    governor_settings=None,
 ) -> list:
     """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
     run_episodes: `on_step(frame)`, an envs.frames.StepFrame of the rings' kernels.ring
@@ -112,7 +113,8 @@ def evaluate_ring(
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
     envs.ring_control), not the command T / T_max; governor_residual_n: the action is a residual
-    tension over the governor's (envs.ring_governor), per motor or shared (`residual_outputs`);
+    tension over the governor's (envs.ring_governor, of `governor_settings`), per motor or shared
+    (`residual_outputs`);
     capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
     from envs.evaluate import run_episodes
@@ -132,6 +134,7 @@ def evaluate_ring(
         capstan_mu=capstan_mu,
         governor_residual_n=governor_residual_n,
         residual_outputs=residual_outputs,
+        governor_settings=governor_settings,
     )
     return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
@@ -340,6 +343,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 f"{meta_path}: policy.json residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)} "
                 f"(shared with a governor_residual_n), got {outputs!r}"
             )
+        governor_settings_of(meta, meta_path)
         probe_policy(module, len(meta["inputs"]), 1 if outputs == "shared" else ring_params.num_motors, path, flag)
         return module, meta, "ring", ring_params
     check_section_inputs(meta, str(meta_path))
@@ -353,6 +357,20 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
         raise UsageError(f"{meta_path}: policy.json u_max_nm must be a number > 0, got {u_max!r}")
     probe_policy(module, len(meta["inputs"]), 1, path, flag)
     return module, meta, "section", params
+
+
+def governor_settings_of(meta: dict, meta_path):
+    """The governor a residual policy was trained over (policy.json "governor"; the defaults for
+    a policy.json without one)."""
+    from envs.ring_governor import GovernorSettings
+
+    saved = meta.get("governor") or {}
+    if not isinstance(saved, dict):
+        raise UsageError(f"{meta_path}: policy.json governor must be a table of settings, got {saved!r}")
+    try:
+        return GovernorSettings(**saved)
+    except (TypeError, ValueError) as err:
+        raise UsageError(f"{meta_path}: policy.json governor: {err}") from None
 
 
 def _print_results(label, path, kind, meta, params, deployments) -> None:
@@ -425,7 +443,7 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
         geometry = dataclasses.replace(geometry, deploy_time_s=t_d, episode_s=max(geometry.episode_s, t_d + 5.0))
     _, rings, ring_kw = evaluation_rings(args, frictions, params)
     told = rings if args.governor_told else None
-    governor = RingGovernor(geometry, params, len(rings), friction_nms=told, device=args.device)
+    governor = RingGovernor(geometry, params, len(rings), control.governor, friction_nms=told, device=args.device)
     case = load_case(3)
     knows = "told" if args.governor_told else "estimating"
     label = (
@@ -434,7 +452,11 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     )
     logger = None
     if args.mcap:
-        described = {"ring_control": str(args.ring_control), "told_friction": bool(args.governor_told)}
+        described = {
+            "ring_control": str(args.ring_control),
+            "told_friction": bool(args.governor_told),
+            "settings": dataclasses.asdict(control.governor),
+        }
         logger = ring_logger(args, geometry, params, mcap_envs, rings, case, {"governor": described})
     with removed_on_error(args.mcap):
         try:
@@ -454,6 +476,7 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
                     "controller": "governor",
                     "told_friction": bool(args.governor_told),
                     "ring_control": str(args.ring_control),
+                    "governor_settings": dataclasses.asdict(control.governor),
                     "ring_params": dataclasses.asdict(params),
                     "rings_per_friction": args.rings_per_friction,
                     "hinge_scatter": args.hinge_scatter,
@@ -508,6 +531,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
             "nominal_tension_n": m.get("nominal_tension_n"),
             "governor_residual_n": m.get("governor_residual_n"),
             "residual_outputs": m.get("residual_outputs") or "per-motor",
+            "governor_settings": governor_settings_of(m, "policy.json"),
         }
 
     logger = None
