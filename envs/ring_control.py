@@ -24,7 +24,7 @@ runs and what a residual (`policy.governor_residual_n`) is added to.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -84,17 +84,8 @@ SCHEMA = {
     "ppo": {
         k: Field(f.kind, f.low, f.high, f.low_open, f.choices, required=False) for k, f in TRAIN_SCHEMA["ppo"].items()
     },
-    "governor": {  # GovernorSettings fields (it checks the values)
-        "v_end_rad_s": Field(float, **_OPT),
-        "gain": Field(float, **_OPT),
-        "prior_nms": Field(float, **_OPT),
-        "prior_weight": Field(float, **_OPT),
-        "drive_prior_weight": Field(float, **_OPT),
-        "differential": Field(float, **_OPT),
-        "friction_margin": Field(float, **_OPT),
-        "sync_n_per_rad": Field(float, **_OPT),
-        "section_guard": Field(bool, **_OPT),
-        "lead_s": Field(float, **_OPT),
+    "governor": {  # every GovernorSettings field, of its type (GovernorSettings checks the values)
+        f.name: Field({"float": float, "bool": bool}[f.type], **_OPT) for f in fields(GovernorSettings)
     },
     "evaluation": {
         "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),

@@ -161,22 +161,22 @@ class RingGovernor:
 
         return row(i - 1) * (1 - wc) + row(i) * wc
 
-    def _observe(self, phi: torch.Tensor, rate: torch.Tensor, free: torch.Tensor):
-        """Per ring and motor, over the motor's free sections: their mean phi, rate and capstan
-        factor; whether any is free. (The slowest of them instead can be a section the closure
-        holds at the fold stop: its motor then pulls with T_max and whips the others.)"""
-        valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
+    def _observe(self, phi: torch.Tensor, rate: torch.Tensor, valid: torch.Tensor):
+        """Per ring and motor, over the motor's free sections (`valid`, (R, M, N)): their mean
+        phi, rate and capstan factor; whether any is free. (The slowest of them instead can be a
+        section the closure holds at the fold stop: its motor then pulls with T_max and whips the
+        others.)"""
 
         def mean(x):
             return masked_mean((x.unsqueeze(1) if x.dim() == 2 else x).expand_as(valid), valid)
 
         return mean(phi), mean(rate), mean(self.factors), valid.any(dim=-1)
 
-    def _least_margin(self, phi, rate, free, c_limit):
-        """Per ring and motor (R, M): the least of its free sections' margins under their own limit
-        at their own phi, u(phi_k) - phi'_k, for the ring's friction c_limit (R, 1) (inf where none is free)."""
+    def _least_margin(self, phi, rate, valid, c_limit):
+        """Per ring and motor (R, M): the least of its free sections' (`valid`) margins under their
+        own limit at their own phi, u(phi_k) - phi'_k, for the ring's friction c_limit (R, 1) (inf
+        where none is free)."""
         margin = self._at_friction(self.limit, c_limit.expand_as(phi), phi) - rate  # (R, N)
-        valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N)
         per_motor = margin.unsqueeze(1).expand_as(valid)
         return torch.where(valid, per_motor, torch.full_like(per_motor, math.inf)).min(dim=-1).values
 
@@ -211,7 +211,8 @@ class RingGovernor:
         t = torch.as_tensor(t_s, dtype=torch.float64, device=self.device).reshape(-1, 1)
         free = phi < self.g.phi_latch_rad - 1e-6
         self._learn(phi, rate, free)
-        phi_m, rate_m, factor_m, active = self._observe(phi, rate, free)
+        valid = free.unsqueeze(1) & self.groups.unsqueeze(0)  # (R, M, N): each motor's free sections
+        phi_m, rate_m, factor_m, active = self._observe(phi, rate, valid)
         c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_m)
         c_limit = c * (1.0 - self.s.friction_margin)
         u = self._at_friction(self.limit, c_limit, phi_m)
@@ -220,7 +221,7 @@ class RingGovernor:
         beta = torch.where(remaining > 0, torch.clamp(left / torch.clamp(remaining, min=1e-9), 0.0, 1.0), 1.0)
         error = beta * u - rate_m
         if self.s.section_guard:
-            error = torch.minimum(error, self._least_margin(phi, rate, free, c_limit[:, :1]))
+            error = torch.minimum(error, self._least_margin(phi, rate, valid, c_limit[:, :1]))
         tau = self._at(self.torque_arm, phi_m) * factor_m
         feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_m) * u / tau
         correct = self._at(self.inertia, phi_m) * error * self.s.gain / (self.dt * tau)

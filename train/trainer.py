@@ -155,10 +155,7 @@ class TrainingHooks:
         if evaluated is not None:
             score = evaluated["score"]
             if score < t.best["score"]:
-                t.best = {"score": score, "iteration": it + 1, "deployments": evaluated["deployments"]}
-                if "selection" in evaluated:  # the figures its score stands for (a case's [selection])
-                    t.best["selection"] = evaluated["selection"]
-                t.runner.save(str(t.rundir / "model_best.pt"), infos=t.infos(), snapshot=entry["snapshot"])
+                t.keep_best(evaluated, it + 1, entry["snapshot"])
             mark = {
                 "iteration": it + 1,
                 "wall_clock_s": time.time() - T_START,  # when the verdict is known
@@ -313,6 +310,14 @@ class Trainer:
     # evaluation ------------------------------------------------------------------------------
     def eval_context(self) -> EvalContext:
         return EvalContext(self.case, self.env.geometry, tuple(self.eval_frictions))
+
+    def keep_best(self, evaluated: dict, iteration: int, snapshot: dict | None = None) -> None:
+        """Make `evaluated` the best policy and save its networks (those of `snapshot`, else the
+        current ones) as model_best.pt."""
+        self.best = {"score": evaluated["score"], "iteration": iteration, "deployments": evaluated["deployments"]}
+        if "selection" in evaluated:  # the figures its score stands for (a case's [selection])
+            self.best["selection"] = evaluated["selection"]
+        self.runner.save(str(self.rundir / "model_best.pt"), infos=self.infos(), snapshot=snapshot)
 
     def evaluate_current(self, frictions=None) -> dict:
         """The deterministic evaluation of the current policy, here and now: {"score", "success",
@@ -486,11 +491,7 @@ class Trainer:
             if self.is_main and self.runner.current_learning_iteration == 0 and self.initial_evaluation is None:
                 self.initial_evaluation = self.evaluate_current()
                 if self.spec.start_is_a_candidate(self):
-                    start = self.initial_evaluation
-                    self.best = {"score": start["score"], "iteration": 0, "deployments": start["deployments"]}
-                    if "selection" in start:
-                        self.best["selection"] = start["selection"]
-                    self.runner.save(str(self.rundir / "model_best.pt"), infos=self.infos())
+                    self.keep_best(self.initial_evaluation, 0)
             if self.runner.stop_signal is not None:
                 raise Interrupted(self.runner.stop_signal, "the first evaluation")
             self.start_iteration = self.runner.current_learning_iteration
