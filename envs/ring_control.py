@@ -18,7 +18,9 @@ A `[ppo]` table replaces keys of assets/train.toml's for this controller (its ho
 whole 300-step episode: the charges for a section left unlatched come at its end).
 A `[governor]` table sets the model-based controller's settings for this design
 (envs.ring_governor.GovernorSettings; its defaults where absent): what `truss-eval --governor`
-runs and what a residual (`policy.governor_residual_n`) is added to.
+runs and what a residual adds to (`policy.governor_residual_n`, in newtons) or scales
+(`policy.governor_residual_fraction`: T = T_gov (1 + f clip(a, -1, 1)), a reach in proportion to the
+governor's own tension).
 """
 
 from __future__ import annotations
@@ -78,6 +80,8 @@ SCHEMA = {
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
         # a residual over the model-based controller (envs.ring_governor): T = T_gov + this * a [N]
         "governor_residual_n": Field(float, low=1e-4, high=100.0, **_OPT, default=None),
+        # or a residual that scales the governor's tension: T = T_gov (1 + this * clip(a, -1, 1))
+        "governor_residual_fraction": Field(float, low=1e-4, high=1.0, **_OPT, default=None),
         # that residual per motor, or one added to every motor's tension (envs.ring_env)
         "residual_outputs": Field(str, choices=RESIDUAL_OUTPUTS, **_OPT, default="per-motor"),
     },
@@ -213,6 +217,12 @@ class RingControlConfig:
     governor_residual_n: float | None = None  # the action a residual over the governor's tension [N]
     residual_outputs: str = "per-motor"  # that residual per motor, or one for every motor ("shared")
     governor: GovernorSettings = GovernorSettings()  # the model-based controller's settings for this design
+    governor_residual_fraction: float | None = None  # or a residual scaling the governor's tension
+
+    @property
+    def is_residual(self) -> bool:
+        """Whether the policy's action is a residual over the governor (either form)."""
+        return self.governor_residual_n is not None or self.governor_residual_fraction is not None
 
 
 def _range(values, where: str) -> tuple[float, float]:
@@ -260,10 +270,16 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
             f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
             f"unlatched must cost more than any latch"
         )
-    if pol["residual_outputs"] != "per-motor" and not pol["governor_residual_n"]:
+    residual = pol["governor_residual_n"] is not None or pol["governor_residual_fraction"] is not None
+    if pol["governor_residual_n"] is not None and pol["governor_residual_fraction"] is not None:
+        raise ConfigError(
+            f"{path}: policy.governor_residual_n and policy.governor_residual_fraction are two forms of "
+            f"the residual over the governor: set one"
+        )
+    if pol["residual_outputs"] != "per-motor" and not residual:
         raise ConfigError(
             f"{path}: policy.residual_outputs = {pol['residual_outputs']!r} is a residual over the "
-            f"governor: set policy.governor_residual_n too"
+            f"governor: set policy.governor_residual_n or policy.governor_residual_fraction too"
         )
     try:
         governor = GovernorSettings(**{k: val for k, val in v["governor"].items() if val is not None})
@@ -284,7 +300,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         rew["unlatched_velocity_rad_s"],
         [int(d) for d in dims],
         pol["activation"],
-        None if pol["governor_residual_n"] else pol["nominal_tension_n"],  # a residual has no nominal tension
+        None if residual else pol["nominal_tension_n"],  # a residual has no nominal tension
         pol["init_std"],
         ev["rings_per_friction"],
         [float(c) for c in eval_f],
@@ -294,6 +310,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         pol["governor_residual_n"],
         pol["residual_outputs"],
         governor,
+        pol["governor_residual_fraction"],
     )
 
 

@@ -12,7 +12,11 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   `governor_residual_n` the action is a tension added to the model-based controller's (the env
   runs an envs.ring_governor.RingGovernor per ring, reset with its ring),
   T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max), the governor of `governor_settings`;
-  the observation also ends with t_s.
+  the observation also ends with t_s. With `governor_residual_fraction` f instead the residual
+  scales the governor's tension, T_m = clip(T_gov,m (1 + f clip(a_m, -1, 1)), 0, T_max): its reach
+  is in proportion to the governor's own tension (some 0.02 N with 4 motors, where an added
+  -0.05 N slackens the cable): it can neither slacken a cable the governor pulls (f < 1) nor
+  pull harder than (1 + f) times the governor.
   With `residual_outputs="shared"` the residual is one action a added to every motor's tension
   (the ring's common mode; per-motor actions also drive the modes in which the motors differ,
   far lighter than the common one, which the governor itself keeps to 1 % of its correction).
@@ -182,6 +186,7 @@ class RingDeployEnv(DeploymentEpisodes):
         episode_end: str = "time_out",
         residual_outputs: str = "per-motor",
         governor_settings: GovernorSettings | None = None,
+        governor_residual_fraction: float | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -232,18 +237,31 @@ class RingDeployEnv(DeploymentEpisodes):
         if governor_residual_n is not None:
             if not (math.isfinite(governor_residual_n) and governor_residual_n > 0):
                 raise ValueError(f"governor_residual_n must be finite and > 0, got {governor_residual_n!r}")
-            if nominal_tension_n is not None:
-                raise ValueError("give nominal_tension_n or governor_residual_n, not both")
+        if governor_residual_fraction is not None:
+            if not (math.isfinite(governor_residual_fraction) and 0 < governor_residual_fraction <= 1):
+                raise ValueError(f"governor_residual_fraction must lie in (0, 1], got {governor_residual_fraction!r}")
+            if governor_residual_n is not None:
+                raise ValueError("give governor_residual_n or governor_residual_fraction, not both")
+        residual = governor_residual_n is not None or governor_residual_fraction is not None
+        if residual and nominal_tension_n is not None:
+            raise ValueError("give nominal_tension_n or a governor residual, not both")
         if residual_outputs not in RESIDUAL_OUTPUTS:
             raise ValueError(f"residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)}, got {residual_outputs!r}")
-        if residual_outputs == "shared" and governor_residual_n is None:
-            raise ValueError("residual_outputs='shared' is a residual over the governor: give governor_residual_n")
+        if residual_outputs == "shared" and not residual:
+            raise ValueError(
+                "residual_outputs='shared' is a residual over the governor: give governor_residual_n or "
+                "governor_residual_fraction"
+            )
         self.governor_residual_n = governor_residual_n
+        self.governor_residual_fraction = governor_residual_fraction
         self.governor = None
-        if governor_residual_n is not None:  # the action is a residual tension over the governor's
+        if residual:  # the action is a residual over the governor's tension
             settings = governor_settings or GovernorSettings()
             self.governor = RingGovernor(g, self.params, num_envs, settings=settings, device=self.device)
-            self.cfg["governor_residual_n"] = governor_residual_n
+            if governor_residual_n is not None:
+                self.cfg["governor_residual_n"] = governor_residual_n
+            else:
+                self.cfg["governor_residual_fraction"] = governor_residual_fraction
             self.cfg["governor"] = dataclasses.asdict(settings)
             self.cfg["residual_outputs"] = residual_outputs
             if residual_outputs == "shared":
@@ -408,9 +426,12 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.nominal_tension_n is not None:  # a whole-ring controller's action: T = T_nom exp(a)
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
-        elif self.governor is not None:  # a residual over the governor: T = T_gov + T_res a (a shared one broadcasts)
+        elif self.governor is not None:  # a residual over the governor's tension (a shared one broadcasts)
             base = self.governor.command(self.phi, self.phidot, self.t_s)
-            a = base + self.governor_residual_n / self.params.tension_max_n * a
+            if self.governor_residual_fraction is not None:  # T = T_gov (1 + f clip(a, -1, 1))
+                a = base * (1.0 + self.governor_residual_fraction * torch.clamp(a, -1.0, 1.0))
+            else:  # T = T_gov + T_res a
+                a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
         torch.mul(self.command, self._tension_max, out=self.motor_tension)
         was_latched = self.hinge_mode == ring.MODE_LATCHED

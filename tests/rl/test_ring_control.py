@@ -76,8 +76,16 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
         (MINIMAL + "[reward]\ntracking_weights = [1.0]\n", "[q_phi, q_phidot]"),
         (MINIMAL + "[policy]\nhidden_dims = [64.5]\n", "integers in [1, 4096]"),
         (MINIMAL + "[policy]\nnominal_tension_n = 1e308\n", "nominal_tension_n must be <= 100"),
-        (MINIMAL + '[policy]\nresidual_outputs = "shared"\n', "set policy.governor_residual_n too"),
+        (
+            MINIMAL + '[policy]\nresidual_outputs = "shared"\n',
+            "set policy.governor_residual_n or policy.governor_residual_fraction too",
+        ),
         (MINIMAL + '[policy]\ngovernor_residual_n = 0.05\nresidual_outputs = "one"\n', "residual_outputs"),
+        (
+            MINIMAL + "[policy]\ngovernor_residual_n = 0.05\ngovernor_residual_fraction = 0.25\n",
+            "two forms of the residual over the governor: set one",
+        ),
+        (MINIMAL + "[policy]\ngovernor_residual_fraction = 1.5\n", "governor_residual_fraction must be <= 1"),
         (MINIMAL + "[reward]\nlatch_time_cap_s = 0.0\n", "latch_time_cap_s"),
         (MINIMAL + "[governor]\nfriction_margin = 1.5\n", "governor: friction_margin must lie in [0, 1)"),
         (MINIMAL + "[governor]\nsection_guard = 1\n", "governor.section_guard must be of type bool"),
@@ -321,6 +329,29 @@ def test_a_zero_residual_is_the_governor():
     assert torch.all(env.motor_tension == 0)
 
 
+def test_a_scaling_residual_moves_the_governors_tension_by_its_fraction_at_most():
+    params = dataclasses.replace(ring.load_ring(), sections=6, motors=6)
+    frictions = [0.001, 0.0015]
+
+    def env(**residual):
+        return RingDeployEnv(load_case(3), 2, params=params, friction_nms=frictions, auto_reset=False, **residual)
+
+    plain = env(governor_residual_n=0.05)
+    plain.step(torch.zeros(2, 6))
+    governor = plain.motor_tension.clone()  # the governor's own first tensions
+    assert bool((governor > 0).all())
+    for a, factor in [(0.0, 1.0), (0.5, 1.125), (1.0, 1.25), (1e3, 1.25), (-1.0, 0.75), (-1e3, 0.75)]:
+        scaled = env(governor_residual_fraction=0.25)
+        scaled.step(torch.full((2, 6), a))
+        # T = T_gov (1 + 0.25 clip(a, -1, 1)): never zero where the governor pulls, never more than 1.25 T_gov
+        assert torch.allclose(scaled.motor_tension, governor * factor, rtol=1e-6), a
+    assert scaled.cfg["governor_residual_fraction"] == 0.25 and "governor_residual_n" not in scaled.cfg
+    with pytest.raises(ValueError, match="not both"):
+        env(governor_residual_n=0.05, governor_residual_fraction=0.25)
+    with pytest.raises(ValueError, match=r"governor_residual_fraction must lie in \(0, 1\]"):
+        env(governor_residual_fraction=0.0)
+
+
 def test_a_shared_residual_adds_one_tension_to_every_motor():
     params = dataclasses.replace(ring.load_ring(), sections=6, motors=6)
     frictions = [0.001, 0.0015]
@@ -348,22 +379,31 @@ def test_a_shared_residual_adds_one_tension_to_every_motor():
         RingDeployEnv(load_case(3), 2, params=params, residual_outputs="shared")
 
 
-def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
+@pytest.mark.parametrize("form", ["added", "scaling"])
+def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, form):
     design = tmp_path / "m6.toml"
-    design.write_text(
+    text = (
         (RING_CONTROL_DIR / "m24-governor.toml")
         .read_text()
         .replace("motors = 24", "motors = 6")
         .replace("rings_per_friction = 8", "rings_per_friction = 1")
         + "\n[governor]\nlead_s = 0.2\n"  # the file's governor, in training and in both evaluations
     )
+    if form == "scaling":
+        text = text.replace("governor_residual_n = 0.05", "governor_residual_fraction = 0.25")
+    design.write_text(text)
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3"]
     cmd += ["--ring-control", str(design), "--num-envs", "8", "--iterations", "1", "--out", str(run), "--quiet"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     meta = json.loads((run / "exported" / "policy.json").read_text())
-    assert meta["governor_residual_n"] == 0.05 and meta["nominal_tension_n"] is None
+    if form == "added":
+        assert meta["governor_residual_n"] == 0.05 and meta["governor_residual_fraction"] is None
+    else:
+        assert meta["governor_residual_fraction"] == 0.25 and meta["governor_residual_n"] is None
+        assert "T_governor,m * (1 + governor_residual_fraction * clip(a, -1, 1))" in meta["output"]
+    assert meta["nominal_tension_n"] is None
     assert meta["governor"] == dataclasses.asdict(GovernorSettings(lead_s=0.2))
     # the fresh actor's output is zero: its first evaluation is the governor's
     summary = json.loads((run / "summary.json").read_text())
@@ -395,3 +435,14 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path):
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode != 0 and "policy.json governor: lead_s must lie in [0, 5] s" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+    if form == "scaling":
+        meta["governor"], meta["governor_residual_fraction"] = None, 2.0
+        (run / "exported" / "policy.json").write_text(json.dumps(meta))
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert done.returncode != 0 and "governor_residual_fraction must lie in (0, 1], got 2.0" in done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+        meta["governor_residual_fraction"], meta["governor_residual_n"] = 0.25, 0.05
+        (run / "exported" / "policy.json").write_text(json.dumps(meta))
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert done.returncode != 0 and "a residual has one form" in done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1

@@ -240,6 +240,7 @@ def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
         nominal_tension_n=control.nominal_tension_n,
         unlatched_velocity_rad_s=control.unlatched_velocity_rad_s,
         governor_residual_n=control.governor_residual_n,
+        governor_residual_fraction=control.governor_residual_fraction,
         residual_outputs=control.residual_outputs,
         governor_settings=control.governor,
     )
@@ -307,6 +308,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=c.nominal_tension_n,
             unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
             governor_residual_n=c.governor_residual_n,
+            governor_residual_fraction=c.governor_residual_fraction,
             residual_outputs=c.residual_outputs,
             governor_settings=c.governor,
             episode_end=t.settings["runner"]["episode_end"],
@@ -317,7 +319,7 @@ class RingControlTraining(RingTraining):
 
     def initial_weights(self, t) -> None:
         """A residual over the governor starts as the governor: the actor's last layer at zero."""
-        if not self.control.governor_residual_n:
+        if not self.control.is_residual:
             return
         import torch
 
@@ -328,7 +330,7 @@ class RingControlTraining(RingTraining):
 
     def start_is_a_candidate(self, t) -> bool:
         """A residual starts as the governor: if no update beats it, the governor is the result."""
-        return bool(self.control.governor_residual_n)
+        return self.control.is_residual
 
     def load_initial_weights(self, t, path) -> None:
         """A ring-control run's checkpoint of the same design (check_ring_control_init)."""
@@ -356,6 +358,7 @@ class RingControlTraining(RingTraining):
             nominal_tension_n=self.control.nominal_tension_n,
             capstan_mu=self.ensemble.capstan_mu,
             governor_residual_n=self.control.governor_residual_n,
+            governor_residual_fraction=self.control.governor_residual_fraction,
             residual_outputs=self.control.residual_outputs,
             governor_settings=self.control.governor,
         )
@@ -382,25 +385,25 @@ class RingControlTraining(RingTraining):
         """rsl-rl's TorchScript and ONNX exports of the MLP, and policy.json."""
         out_dir = super().export(t, out_dir)
         meta = json.loads((out_dir / "policy.json").read_text())
-        residual = self.control.governor_residual_n
+        c = self.control
+        residual = c.is_residual
+        shared = c.residual_outputs == "shared"
+        a = "a" if shared else "a_m"
         if not residual:
             output = "a per motor: tension T_m = min(nominal_tension_n * exp(a_m), tension_max_n)"
-        elif self.control.residual_outputs == "shared":
-            output = (
-                "one a for every motor: tension T_m = clip(T_governor,m + governor_residual_n * a, 0, "
-                "tension_max_n) (envs.ring_governor)"
-            )
+        elif c.governor_residual_fraction is not None:
+            output = f"T_m = clip(T_governor,m * (1 + governor_residual_fraction * clip({a}, -1, 1)), 0, tension_max_n)"
         else:
-            output = (
-                "a per motor: tension T_m = clip(T_governor,m + governor_residual_n * a_m, 0, tension_max_n) "
-                "(envs.ring_governor)"
-            )
+            output = f"T_m = clip(T_governor,m + governor_residual_n * {a}, 0, tension_max_n)"
+        if residual:
+            output = f"{'one a for every motor' if shared else 'a per motor'}: tension {output} (envs.ring_governor)"
         meta.update(
             controller="mlp",
-            nominal_tension_n=self.control.nominal_tension_n,
-            governor_residual_n=residual,
-            residual_outputs=self.control.residual_outputs if residual else None,
-            governor=dataclasses.asdict(self.control.governor) if residual else None,
+            nominal_tension_n=c.nominal_tension_n,
+            governor_residual_n=c.governor_residual_n,
+            governor_residual_fraction=c.governor_residual_fraction,
+            residual_outputs=c.residual_outputs if residual else None,
+            governor=dataclasses.asdict(c.governor) if residual else None,
             tension="see output",
             ring_params=dataclasses.asdict(self.params),
             output=output,

@@ -106,15 +106,16 @@ def evaluate_ring(
     governor_residual_n=None,
     residual_outputs="per-motor",
     governor_settings=None,
+    governor_residual_fraction=None,
 ) -> list:
     """One deterministic episode per friction, one ring each (all in one batch; envs.evaluate.
     run_episodes: `on_step(frame)`, an envs.frames.StepFrame of the rings' kernels.ring
     state, at t = 0 and after every control step). hinge_friction_nms (R, N, 3), if given, is each
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
-    envs.ring_control), not the command T / T_max; governor_residual_n: the action is a residual
-    tension over the governor's (envs.ring_governor, of `governor_settings`), per motor or shared
-    (`residual_outputs`);
+    envs.ring_control), not the command T / T_max; governor_residual_n (or _fraction): the action
+    is a residual tension over the governor's (envs.ring_governor, of `governor_settings`), added
+    in newtons (or scaling it), per motor or shared (`residual_outputs`);
     capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
     from envs.evaluate import run_episodes
@@ -133,6 +134,7 @@ def evaluate_ring(
         nominal_tension_n=nominal_tension_n,
         capstan_mu=capstan_mu,
         governor_residual_n=governor_residual_n,
+        governor_residual_fraction=governor_residual_fraction,
         residual_outputs=residual_outputs,
         governor_settings=governor_settings,
     )
@@ -338,10 +340,23 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names"
             )
         outputs = meta.get("residual_outputs") or "per-motor"
-        if outputs not in RESIDUAL_OUTPUTS or (outputs == "shared" and not meta.get("governor_residual_n")):
+        residual = meta.get("governor_residual_n") or meta.get("governor_residual_fraction")
+        if outputs not in RESIDUAL_OUTPUTS or (outputs == "shared" and not residual):
             raise UsageError(
                 f"{meta_path}: policy.json residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)} "
-                f"(shared with a governor_residual_n), got {outputs!r}"
+                f"(shared with a governor_residual_n or _fraction), got {outputs!r}"
+            )
+        fraction = meta.get("governor_residual_fraction")
+        if fraction is not None and not (
+            isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
+        ):
+            raise UsageError(
+                f"{meta_path}: policy.json governor_residual_fraction must lie in (0, 1], got {fraction!r}"
+            )
+        if fraction is not None and meta.get("governor_residual_n") is not None:
+            raise UsageError(
+                f"{meta_path}: policy.json sets governor_residual_n and governor_residual_fraction: "
+                f"a residual has one form"
             )
         governor_settings_of(meta, meta_path)
         probe_policy(module, len(meta["inputs"]), 1 if outputs == "shared" else ring_params.num_motors, path, flag)
@@ -530,6 +545,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
             **ring_kw,
             "nominal_tension_n": m.get("nominal_tension_n"),
             "governor_residual_n": m.get("governor_residual_n"),
+            "governor_residual_fraction": m.get("governor_residual_fraction"),
             "residual_outputs": m.get("residual_outputs") or "per-motor",
             "governor_settings": governor_settings_of(m, "policy.json"),
         }
