@@ -225,6 +225,31 @@ class RingControlConfig:
         return self.governor_residual_n is not None or self.governor_residual_fraction is not None
 
 
+def check_governor_residual(residual_n, fraction, outputs: str) -> bool:
+    """Whether the action is a residual over the governor: added (`residual_n` [N]) or scaling
+    its tension (`fraction`), per motor or shared (`outputs`). ValueError names a bad value (the
+    ring env's arguments and a policy.json's keys alike)."""
+
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    if residual_n is not None and not (number(residual_n) and residual_n > 0):
+        raise ValueError(f"governor_residual_n must be finite and > 0, got {residual_n!r}")
+    if fraction is not None and not (number(fraction) and 0 < fraction <= 1):
+        raise ValueError(f"governor_residual_fraction must lie in (0, 1], got {fraction!r}")
+    if residual_n is not None and fraction is not None:
+        raise ValueError("give governor_residual_n or governor_residual_fraction, not both: a residual has one form")
+    if outputs not in RESIDUAL_OUTPUTS:
+        raise ValueError(f"residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)}, got {outputs!r}")
+    residual = residual_n is not None or fraction is not None
+    if outputs == "shared" and not residual:
+        raise ValueError(
+            "residual_outputs='shared' is a residual over the governor: give governor_residual_n or "
+            "governor_residual_fraction"
+        )
+    return residual
+
+
 def _range(values, where: str) -> tuple[float, float]:
     if len(values) != 2 or values[0] > values[1]:
         raise ConfigError(f"{where} must be [low, high] with low <= high, got {values}")

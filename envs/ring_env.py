@@ -78,7 +78,7 @@ from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
-from envs.ring_control import RESIDUAL_OUTPUTS, RingRandomization, RingReward, design_capstan_mu
+from envs.ring_control import RingRandomization, RingReward, check_governor_residual, design_capstan_mu
 from envs.ring_governor import GovernorSettings, RingGovernor
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
@@ -234,24 +234,9 @@ class RingDeployEnv(DeploymentEpisodes):
         if nominal_tension_n is not None and not (math.isfinite(nominal_tension_n) and nominal_tension_n > 0):
             raise ValueError(f"nominal_tension_n must be finite and > 0, got {nominal_tension_n!r}")
         self.nominal_tension_n = nominal_tension_n
-        if governor_residual_n is not None:
-            if not (math.isfinite(governor_residual_n) and governor_residual_n > 0):
-                raise ValueError(f"governor_residual_n must be finite and > 0, got {governor_residual_n!r}")
-        if governor_residual_fraction is not None:
-            if not (math.isfinite(governor_residual_fraction) and 0 < governor_residual_fraction <= 1):
-                raise ValueError(f"governor_residual_fraction must lie in (0, 1], got {governor_residual_fraction!r}")
-            if governor_residual_n is not None:
-                raise ValueError("give governor_residual_n or governor_residual_fraction, not both")
-        residual = governor_residual_n is not None or governor_residual_fraction is not None
+        residual = check_governor_residual(governor_residual_n, governor_residual_fraction, residual_outputs)
         if residual and nominal_tension_n is not None:
             raise ValueError("give nominal_tension_n or a governor residual, not both")
-        if residual_outputs not in RESIDUAL_OUTPUTS:
-            raise ValueError(f"residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)}, got {residual_outputs!r}")
-        if residual_outputs == "shared" and not residual:
-            raise ValueError(
-                "residual_outputs='shared' is a residual over the governor: give governor_residual_n or "
-                "governor_residual_fraction"
-            )
         self.governor_residual_n = governor_residual_n
         self.governor_residual_fraction = governor_residual_fraction
         self.governor = None

@@ -304,7 +304,7 @@ def _ring_params(sections):
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
-    from envs.ring_control import RESIDUAL_OUTPUTS
+    from envs.ring_control import check_governor_residual
     from kernels.ring import motors_of_layout
 
     if not Path(path).is_file():
@@ -340,24 +340,10 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 f"{params.sections - 1} (and t_s) for a ring policy, got {len(meta['inputs'])} names"
             )
         outputs = meta.get("residual_outputs") or "per-motor"
-        residual = meta.get("governor_residual_n") or meta.get("governor_residual_fraction")
-        if outputs not in RESIDUAL_OUTPUTS or (outputs == "shared" and not residual):
-            raise UsageError(
-                f"{meta_path}: policy.json residual_outputs must be one of {', '.join(RESIDUAL_OUTPUTS)} "
-                f"(shared with a governor_residual_n or _fraction), got {outputs!r}"
-            )
-        fraction = meta.get("governor_residual_fraction")
-        if fraction is not None and not (
-            isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
-        ):
-            raise UsageError(
-                f"{meta_path}: policy.json governor_residual_fraction must lie in (0, 1], got {fraction!r}"
-            )
-        if fraction is not None and meta.get("governor_residual_n") is not None:
-            raise UsageError(
-                f"{meta_path}: policy.json sets governor_residual_n and governor_residual_fraction: "
-                f"a residual has one form"
-            )
+        try:  # the checks the ring env makes of these, before any work
+            check_governor_residual(meta.get("governor_residual_n"), meta.get("governor_residual_fraction"), outputs)
+        except ValueError as err:
+            raise UsageError(f"{meta_path}: policy.json {err}") from None
         governor_settings_of(meta, meta_path)
         probe_policy(module, len(meta["inputs"]), 1 if outputs == "shared" else ring_params.num_motors, path, flag)
         return module, meta, "ring", ring_params
