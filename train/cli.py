@@ -45,6 +45,21 @@ def run_main(body, argv=None) -> int:
     return 0
 
 
+# --- flags -----------------------------------------------------------------------------------
+def check_flags_apply(parser, args, reads: dict[str, set[str]], mode: str, mode_names: dict[str, str]) -> None:
+    """UsageError naming the first flag set away from its default that `mode` does not read.
+
+    reads: per mode, the dests of the mode-specific flags it reads; a dest in none of them is
+    shared by every mode and not checked. A flag that changes nothing is refused, not ignored."""
+    for dest, value in vars(args).items():
+        if dest in reads[mode] or not any(dest in r for r in reads.values()):
+            continue
+        if value != parser.get_default(dest):
+            where = " or ".join(mode_names[m] for m in reads if dest in reads[m])
+            flag = "--" + dest.replace("_", "-")
+            raise UsageError(f"{flag} is not read with {mode_names[mode]} (it goes with {where})")
+
+
 # --- numbers ---------------------------------------------------------------------------------
 # What float() takes beyond a plain decimal: "0_002" (PEP 515 digit grouping) reads as 2.0, a typo
 # of 0.002 a thousand times too large; such a cell is refused rather than read.

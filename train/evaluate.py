@@ -24,6 +24,7 @@ from train.cli import (
     UsageError,
     check_device,
     check_distinct,
+    check_flags_apply,
     check_output_dir,
     check_writable,
     parse_env_ids,
@@ -33,7 +34,7 @@ from train.cli import (
 from train.structures import get_structure
 
 
-def _parse(argv):
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="truss-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -93,7 +94,32 @@ def _parse(argv):
         help="seed of the random rings (ring ensemble) or of the mismatch draws (default 0)",
     )
     robustness.add_arguments(p)
-    return p.parse_args(argv)
+    return p
+
+
+# The flags each kind of evaluation reads, beyond --policy, --structure, --device and --json. A flag
+# set away from its default where it is not read is refused in one line: it would change nothing.
+_READS = {
+    "section": {"friction_nms", "plots", "mcap", "mcap_envs"},
+    "ring": {
+        "sections",
+        "friction_nms",
+        "plots",
+        "mcap",
+        "mcap_envs",
+        "ring_policy",
+        "governor",
+        "ring_control",
+        "deploy_time_s",
+        "governor_told",
+        "rings_per_friction",
+        "hinge_scatter",
+        "capstan_mu_scale",
+        "seed",
+    },
+    "mismatch": {"mismatch", "draws", "failing", "baseline", "tracking_gains", "open_loop_csv", "seed"},
+}
+_MODE_NAMES = {"section": "--structure section", "ring": "--structure ring", "mismatch": "--mismatch or --baseline"}
 
 
 def check_outputs(args) -> None:
@@ -112,12 +138,12 @@ def check_outputs(args) -> None:
 
 
 def _body(argv):
-    args = _parse(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    check_flags_apply(parser, args, _READS, "mismatch" if robustness.wanted(args) else args.structure, _MODE_NAMES)
     if robustness.wanted(args):
         return robustness.main_robustness(args)
-    if args.governor:
-        if args.structure != "ring":
-            raise UsageError("--governor drives the ring: give --structure ring")
+    if args.governor:  # --structure ring: check_flags_apply refuses it elsewhere
         if args.policy or args.ring_policy:
             raise UsageError("--governor replaces --policy and --ring-policy: give one or the other")
         if not args.ring_control:

@@ -17,12 +17,21 @@ import argparse
 import math
 from pathlib import Path
 
-from train.cli import UsageError, check_device, check_distinct, check_writable, parse_env_ids, parse_float, run_main
+from train.cli import (
+    UsageError,
+    check_device,
+    check_distinct,
+    check_flags_apply,
+    check_writable,
+    parse_env_ids,
+    parse_float,
+    run_main,
+)
 from train.schedule import MAX_SECTIONS
 from train.structures import get_structure
 
 
-def _parse(argv):
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="truss-rollout", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -41,7 +50,12 @@ def _parse(argv):
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda[:N]")
     p.add_argument("--mcap", default=None, help="also log the rollout to this MCAP file")
     p.add_argument("--mcap-envs", default="0", help="env indices to log (a rollout has env 0 only)")
-    return p.parse_args(argv)
+    return p
+
+
+# The flags each structure's rollout reads of those that are not shared; any other is refused.
+_READS = {"section": {"torque_csv"}, "ring": {"tension_csv", "sections", "ring_file"}}
+_MODE_NAMES = {"section": "--structure section", "ring": "--structure ring"}
 
 
 def check_args(args) -> None:
@@ -53,8 +67,6 @@ def check_args(args) -> None:
         parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
     table = ("--tension-csv", args.tension_csv) if args.structure == "ring" else ("--torque-csv", args.torque_csv)
     if args.ring_file is not None:
-        if args.structure != "ring":
-            raise UsageError("--ring-file is for --structure ring")
         if not Path(args.ring_file).is_file():
             raise UsageError(f"--ring-file not found: {args.ring_file}")
     check_distinct({"--out": args.out, "--mcap": args.mcap}, {table[0]: table[1]})
@@ -76,7 +88,9 @@ def check_args(args) -> None:
 
 
 def _body(argv):
-    args = _parse(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    check_flags_apply(parser, args, _READS, args.structure, _MODE_NAMES)
     check_args(args)
     get_structure(args.structure).rollout_command(args, Path(args.out))
 

@@ -169,6 +169,14 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
         (["--baseline", "open-loop", "--tracking-gains", "12,1"], "--tracking-gains sets a tracking baseline"),
         (["--baseline", "tracking-true", "--tracking-gains", "12"], "must be OMEGA,ZETA"),
         (["--baseline", "tracking-true", "--tracking-gains", "12,-1"], "must be > 0"),
+        # a flag that this evaluation does not read is refused, not ignored
+        (["--baseline", "open-loop", "--mcap", "x.mcap"], "--mcap is not read with --mismatch or --baseline"),
+        (["--policy", "p.pt", "--mismatch", "all", "--plots", "d"], "--plots is not read with --mismatch"),
+        (["--baseline", "open-loop", "--friction-nms", "0.001"], "--friction-nms is not read with --mismatch"),
+        (["--policy", "p.pt", "--hinge-scatter", "0.1"], "--hinge-scatter is not read with --structure section"),
+        (["--policy", "p.pt", "--draws", "5"], "--draws is not read with --structure section"),
+        (["--policy", "p.pt", "--seed", "3"], "(it goes with --structure ring or --mismatch or --baseline)"),
+        (["--structure", "ring", "--policy", "p.pt", "--failing", "2"], "--failing is not read with --structure ring"),
     ],
 )
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):

@@ -51,7 +51,7 @@ def test_a_later_deadline_is_kept_and_judged(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--governor", "--ring-control", DESIGN], "--governor drives the ring"),
+        (["--governor", "--ring-control", DESIGN], "--governor is not read with --structure section"),
         (["--structure", "ring", "--governor"], "--governor needs --ring-control"),
         (["--structure", "ring", "--governor", "--ring-control", DESIGN, "--policy", "p.pt"], "replaces --policy"),
         (["--structure", "ring", "--governor", "--ring-control", "nope.toml"], "--ring-control file not found"),

@@ -95,6 +95,11 @@ def exported(tmp_path_factory):
     return folder, [str(w.message) for w in caught], err.getvalue()
 
 
+def structure_flags(structure: str) -> list[str]:
+    """truss-eval's flags for a structure: a ring of 4 sections (a fast one), or the section."""
+    return ["--structure", "ring", "--sections", "4"] if structure == "ring" else ["--structure", "section"]
+
+
 def copy_policy(exported, dest: Path) -> Path:
     dest.mkdir(parents=True, exist_ok=True)
     for name in ("policy.pt2", "policy.pt", "policy.json"):
@@ -151,10 +156,7 @@ def test_a_device_this_machine_lacks_is_refused_before_any_output(tmp_path, torq
         code, _, err = run(
             truss_eval.main,
             [
-                "--structure",
-                structure,
-                "--sections",
-                "4",
+                *structure_flags(structure),
                 "--policy",
                 str(policy),
                 "--device",
@@ -302,10 +304,7 @@ def test_eval_output_paths_are_checked_before_work(tmp_path, exported, case, str
     code, _, err = run(
         truss_eval.main,
         [
-            "--structure",
-            structure,
-            "--sections",
-            "4",
+            *structure_flags(structure),
             "--policy",
             str(p / "policy.pt"),
             "--friction-nms",
@@ -475,10 +474,7 @@ def test_a_damaged_policy_is_named_in_one_line(tmp_path, exported, kind, structu
     code, _, err = run(
         truss_eval.main,
         [
-            "--structure",
-            structure,
-            "--sections",
-            "4",
+            *structure_flags(structure),
             "--policy",
             str(policy),
             "--friction-nms",

@@ -512,8 +512,13 @@ def test_rollout_cli_replays_a_design_file_with_a_tension_per_motor(tmp_path, ca
         (base + ["--tension-csv", str(two)], "header must be t_s,tension_n or t_s,tension_0_n,tension_1_n,tension_2_n"),
         (
             ["--structure", "section", "--ring-file", str(design), "--torque-csv", str(one), "--out", str(out)],
-            "--ring-file is for --structure ring",
+            "--ring-file is not read with --structure section (it goes with --structure ring)",
         ),
+        (
+            ["--structure", "section", "--tension-csv", str(one), "--torque-csv", str(one), "--out", str(out)],
+            "--tension-csv is not read with --structure section",
+        ),
+        (base + ["--torque-csv", str(one)], "--torque-csv is not read with --structure ring"),
         (
             base[:2] + ["--ring-file", str(tmp_path / "nope.toml"), "--tension-csv", str(one), "--out", str(out)],
             "--ring-file not found",

@@ -445,6 +445,7 @@ def test_ring_rollout_streams_to_mcap_and_keeps_its_csv(tmp_path, capsys):
         (["--motor-layout", "two", "--sections", "7"], "even number of sections, got 7"),
         (["--structure", "torus"], "--structure must be section or ring, got 'torus'"),
         (["--structure", "section", "--sections", "6"], "--sections applies to --structure ring only"),
+        (["--structure", "section", "--ring-control", "assets/ring-control/m4-capstan.toml"], "--ring-control applies"),
     ],
 )
 def test_truss_train_ring_refuses_bad_input(tmp_path, capsys, argv, message):

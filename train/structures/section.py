@@ -298,7 +298,7 @@ class SectionStructure(Structure):
     name = "section"
 
     def check_training_args(self, args) -> None:
-        for flag in ("sections", "motor_layout"):
+        for flag in ("sections", "motor_layout", "ring_control"):
             if getattr(args, flag, None) is not None:
                 raise UsageError(f"--{flag.replace('_', '-')} applies to --structure ring only")
         case, _ = validate_args(args)
