@@ -4,12 +4,14 @@
     truss-bench --structure ring [--device cuda] [--sizes 4096,65536] [--sections 24] [--deployment]
                 [--ring-kernels serial,lanes]
     truss-bench --structure training [--ring-control assets/ring-control/m24-uniform.toml] [--iterations 10]
+                [--repeats 5]
 
 Both implementations integrate the same equations with the same RK4 substeps; each timing runs
 `steps` control steps from a fresh state (one CUDA graph of them on cuda, after a warm-up), is
 synchronized before the clock is read, and the median of `repeats` is reported. The torque is
 light (5% of u_max) so that no env latches inside the timed window: a latched env does no work
-and would inflate the figure. The table is printed last.
+and would inflate the figure. Training: the median of `repeats` timings of `iterations` PPO
+iterations each (collection and update), after 2 of warm-up. The table is printed last.
 
 torch, rsl-rl, Warp and the envs are imported where used: the flags are checked, and a bad
 one refused, before they load.
@@ -24,9 +26,18 @@ import io
 import json
 import os
 import platform
+import statistics
 import time
 
-from train.cli import UsageError, atomic_write, check_device, check_writable, parse_int_list, run_main
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_device,
+    check_flags_apply,
+    check_writable,
+    parse_int_list,
+    run_main,
+)
 from train.run_config import rsl_rl_config
 from train.structures import get_structure
 from train.structures.section import sync
@@ -64,10 +75,11 @@ class ZeroCostEnv:
         return self._obs, self._zeros, self._zeros, self._extras
 
 
-def bench_training(n, device, iterations, env_kind="real", ring_control=None):
+def bench_training(n, device, iterations, env_kind="real", ring_control=None, repeats=1):
     """env-steps/s of rsl-rl's OnPolicyRunner (collection + update) on the section env, or with
     `ring_control` (a ring-control file) on its ring env; env_kind "zero": on a zero-cost env of
-    the same shapes and networks instead."""
+    the same shapes and networks instead. The median of `repeats` timings of `iterations`
+    iterations each, after 2 of warm-up."""
     import torch
     from rsl_rl.runners import OnPolicyRunner
 
@@ -93,11 +105,14 @@ def bench_training(n, device, iterations, env_kind="real", ring_control=None):
     with contextlib.redirect_stdout(io.StringIO()):
         runner = OnPolicyRunner(env, cfg, log_dir=None, device=device)
         runner.learn(2)  # warm-up: compile, allocate
-        sync(device)
-        t0 = time.perf_counter()
-        runner.learn(iterations)
-        sync(device)
-    return n * cfg["num_steps_per_env"] * iterations / (time.perf_counter() - t0)
+        seconds = []
+        for _ in range(repeats):
+            sync(device)
+            t0 = time.perf_counter()
+            runner.learn(iterations)
+            sync(device)
+            seconds.append(time.perf_counter() - t0)
+    return n * cfg["num_steps_per_env"] * iterations / statistics.median(seconds)
 
 
 def _device_name(device):
@@ -113,7 +128,7 @@ MAX_REPEATS = 1000
 MAX_ITERATIONS = 10_000
 
 
-def _parse(argv):
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="truss-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -147,7 +162,16 @@ def _parse(argv):
         help="training: the ring env of this ring-control file (assets/ring-control/) instead of the section env",
     )
     p.add_argument("--json", default=None, help="also write the results here")
-    return p.parse_args(argv)
+    return p
+
+
+# The flags each --structure reads of those that are not shared; any other is refused in one line.
+_READS = {
+    "section": {"steps", "no_torch"},
+    "ring": {"steps", "sections", "deployment", "ring_kernels"},
+    "training": {"iterations", "ring_control"},
+}
+_MODE_NAMES = {s: f"--structure {s}" for s in _READS}
 
 
 def _whole(text, name: str, low: int, high: int) -> int:
@@ -173,7 +197,9 @@ def _ring_kernels(text, kind: str) -> list[str]:
 
 
 def _body(argv):
-    args = _parse(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    check_flags_apply(parser, args, _READS, args.structure, _MODE_NAMES)
     device = check_device(args.device)
     kind = "cuda" if device.startswith("cuda") else "cpu"
     steps = 50 if kind == "cuda" else 10
@@ -188,14 +214,8 @@ def _body(argv):
             f"--sizes {max(sizes)} rings of {args.sections} sections exceed {MAX_ENVS} sections "
             f"(the state one GPU is asked to hold here)"
         )
-    if args.deployment and args.structure != "ring":
-        raise UsageError(f"--deployment times the ring only, not --structure {args.structure}")
-    if args.ring_kernels is not None and args.structure != "ring":
-        raise UsageError(f"--ring-kernels times the ring only, not --structure {args.structure}")
     args.ring_kernels = _ring_kernels(args.ring_kernels, kind)
     if args.ring_control is not None:
-        if args.structure != "training":
-            raise UsageError(f"--ring-control times ring training only (--structure training), not {args.structure}")
         from envs.ring_control import load_ring_control
 
         load_ring_control(args.ring_control)  # every key, before any work
@@ -209,8 +229,8 @@ def _body(argv):
     if args.structure == "training":
         env_key = "section_env_steps_per_s" if args.ring_control is None else "ring_env_steps_per_s"
         for n in sizes or [4096, 65536]:
-            real = bench_training(n, device, args.iterations, "real", args.ring_control)
-            zero = bench_training(n, device, args.iterations, "zero", args.ring_control)
+            real = bench_training(n, device, args.iterations, "real", args.ring_control, args.repeats)
+            zero = bench_training(n, device, args.iterations, "zero", args.ring_control, args.repeats)
             rows.append({"envs": n, env_key: real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero})
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))

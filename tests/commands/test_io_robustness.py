@@ -415,6 +415,23 @@ def test_bench_numbers_are_refused_not_rounded(monkeypatch, argv, message):
     assert_one_line_error(code, err, message)
 
 
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--iterations", "3"], "--iterations is not read with --structure section"),
+        (["--sections", "6"], "--sections is not read with --structure section (it goes with --structure ring)"),
+        (["--structure", "training", "--steps", "5"], "--steps is not read with --structure training"),
+        (["--structure", "training", "--deployment"], "--deployment is not read with --structure training"),
+        (["--structure", "ring", "--no-torch"], "--no-torch is not read with --structure ring"),
+    ],
+)
+def test_bench_refuses_a_flag_of_another_structure(monkeypatch, argv, message):
+    monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: pytest.fail("timed despite bad input"))
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite bad input"))
+    code, _, err = run(bench.main, argv)
+    assert_one_line_error(code, err, message)
+
+
 def test_bench_runs_the_steps_it_is_given(monkeypatch):
     seen = []
     monkeypatch.setattr(section_mod, "bench_warp_section", lambda n, d, steps, *a: seen.append(steps) or (1.0, 0))

@@ -826,11 +826,14 @@ def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys):
     of the same shapes and networks."""
     from train import bench
 
-    argv = ["--structure", "training", "--sizes", "8", "--iterations", "1"]
+    argv = ["--structure", "training", "--sizes", "8", "--iterations", "1", "--repeats", "2"]
     assert bench.main([*argv, "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 0
     header, row = capsys.readouterr().out.strip().splitlines()[-2:]
     assert "ring env steps/s" in header
     envs, ring_rate, zero_rate, fraction = (float(x) for x in row.split())
     assert envs == 8 and ring_rate > 0 and zero_rate > 0 and fraction == pytest.approx(ring_rate / zero_rate, rel=0.01)
     assert bench.main(["--structure", "ring", "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 2
-    assert "--ring-control times ring training only" in capsys.readouterr().err
+    assert (
+        "--ring-control is not read with --structure ring (it goes with --structure training)"
+        in capsys.readouterr().err
+    )
