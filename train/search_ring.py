@@ -61,7 +61,7 @@ import numpy as np
 
 from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
 from envs.score import UNLATCHED_SCORE, latched_scores
-from train.cli import UsageError, atomic_write, check_writable, parse_float_list, run_main
+from train.cli import UsageError, atomic_write, check_flags_apply, check_writable, parse_float_list, run_main
 from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS, tension_columns
 
 UNLATCHED_SLOPE = 100.0  # per rad short of straight: a gradient toward latching
@@ -607,7 +607,7 @@ def bisect_deadline(attempt, lo: float, hi: float, tol_s: float):
 
 
 # --- the command -----------------------------------------------------------------------------
-def _parse(argv):
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="truss-search", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -638,7 +638,12 @@ def _parse(argv):
     p.add_argument("--print-every", type=int, default=10, help="one progress line per N generations (0: none)")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda[:N]")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    return p.parse_args(argv)
+    return p
+
+
+# one deadline, or the bisection for the shortest: the flags only one of them reads
+_READS = {"search": {"deadline_s"}, "bisection": {"shortest_deadline", "deadline_tol_s"}}
+_MODE_NAMES = {"search": "a search at one deadline", "bisection": "--shortest-deadline"}
 
 
 def _check(args, geometry, params) -> None:
@@ -693,7 +698,10 @@ def _settings(args, deadline_s: float, dim: int) -> SearchSettings:
 
 
 def _body(argv):
-    args = _parse(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    mode = "search" if args.shortest_deadline is None else "bisection"
+    check_flags_apply(parser, args, _READS, mode, _MODE_NAMES)
     csv_path = check_writable(args.csv, "--csv")
     json_path = check_writable(args.json, "--json")
     if args.plots:

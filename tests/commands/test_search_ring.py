@@ -255,6 +255,11 @@ BAD = {
     "two sections": (["--sections", "2"], "sections"),
     "missing ring file": (["--ring-file", "nope.toml"], "--ring-file not found"),
     "unknown device": (["--device", "tpu"], "--device"),
+    "a deadline beside the bisection": (
+        ["--shortest-deadline", "10,14", "--deadline-s", "12"],
+        "--deadline-s is not read with --shortest-deadline",
+    ),
+    "a bisection tolerance without one": (["--deadline-tol-s", "0.2"], "--deadline-tol-s is not read"),
 }
 
 
