@@ -224,6 +224,20 @@ class RingControlConfig:
         """Whether the policy's action is a residual over the governor (either form)."""
         return self.governor_residual_n is not None or self.governor_residual_fraction is not None
 
+    def env_kwargs(self) -> dict:
+        """The keywords of envs.ring_env.RingDeployEnv that this file sets: its rings, reward
+        terms and the policy's action (a tension, or a residual over the governor)."""
+        return {
+            "randomization": self.randomization,
+            "ring_reward": self.reward,
+            "nominal_tension_n": self.nominal_tension_n,
+            "unlatched_velocity_rad_s": self.unlatched_velocity_rad_s,
+            "governor_residual_n": self.governor_residual_n,
+            "governor_residual_fraction": self.governor_residual_fraction,
+            "residual_outputs": self.residual_outputs,
+            "governor_settings": self.governor,
+        }
+
 
 def check_governor_residual(residual_n, fraction, outputs: str) -> bool:
     """Whether the action is a residual over the governor: added (`residual_n` [N]) or scaling

@@ -235,14 +235,7 @@ def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
         params=dataclasses.replace(load_ring(), **control.design),
         friction_nms=case.friction_nms,
         desync=True,
-        randomization=control.randomization,
-        ring_reward=control.reward,
-        nominal_tension_n=control.nominal_tension_n,
-        unlatched_velocity_rad_s=control.unlatched_velocity_rad_s,
-        governor_residual_n=control.governor_residual_n,
-        governor_residual_fraction=control.governor_residual_fraction,
-        residual_outputs=control.residual_outputs,
-        governor_settings=control.governor,
+        **control.env_kwargs(),
     )
     return env, case, control
 
@@ -303,15 +296,8 @@ class RingControlTraining(RingTraining):
             params=self.params,
             friction_nms=t.train_friction,
             desync=True,
-            randomization=c.randomization,
-            ring_reward=c.reward,
-            nominal_tension_n=c.nominal_tension_n,
-            unlatched_velocity_rad_s=c.unlatched_velocity_rad_s,
-            governor_residual_n=c.governor_residual_n,
-            governor_residual_fraction=c.governor_residual_fraction,
-            residual_outputs=c.residual_outputs,
-            governor_settings=c.governor,
             episode_end=t.settings["runner"]["episode_end"],
+            **c.env_kwargs(),
         )
 
     def rsl_rl_config(self, t) -> dict:
