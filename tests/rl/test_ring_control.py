@@ -446,3 +446,29 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, 
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert done.returncode != 0 and "a residual has one form" in done.stderr
         assert len(done.stderr.strip().splitlines()) == 1
+
+
+# --- the shipped drive-per-section residual (assets/policies/ring-m24-residual) ----------------
+SHIPPED_M24 = ROOT / "assets" / "policies" / "ring-m24-residual" / "exported"
+
+
+def test_the_shipped_m24_residual_deploys_random_rings_on_time_and_gently(tmp_path):
+    """The best residual of m24-governor-feasible.toml (seed 0, docs/ring-results.md) on random rings
+    of the target (+-10 % per hinge, mu_p +-30 %) at 0.0007 N m s, where the governor alone is late
+    on half of its rings, and at 0.001: every section of every ring within 10 +- 0.5 s at <= 0.1 rad/s."""
+    meta = json.loads((SHIPPED_M24 / "policy.json").read_text())
+    trained_by = load_ring_control(ROOT / meta["ring_control"])
+    assert (meta["governor_residual_n"], meta["residual_outputs"], meta["motors"]) == (
+        trained_by.governor_residual_n,
+        trained_by.residual_outputs,
+        24,
+    )
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--policy", str(SHIPPED_M24 / "policy.pt")]
+    cmd += ["--friction-nms", "0.0007,0.001", "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
+    cmd += ["--capstan-mu-scale", "0.7,1.3", "--json", str(tmp_path / "e.json")]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = json.loads((tmp_path / "e.json").read_text())["results"]["policy"]
+    for friction in ("0.0007", "0.001"):
+        assert results[friction]["success_share"] == 1.0, (friction, results[friction])
+        assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
