@@ -143,7 +143,7 @@ def _body(argv):
     check_flags_apply(parser, args, _READS, "mismatch" if robustness.wanted(args) else args.structure, _MODE_NAMES)
     if robustness.wanted(args):
         return robustness.main_robustness(args)
-    if args.governor:  # --structure ring: check_flags_apply refuses it elsewhere
+    if args.governor:  # with --structure ring only (check_flags_apply)
         if args.policy or args.ring_policy:
             raise UsageError("--governor replaces --policy and --ring-policy: give one or the other")
         if not args.ring_control:
