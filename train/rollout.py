@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
 
 # The flags each structure's rollout reads of those that are not shared; any other is refused.
 _READS = {"section": {"torque_csv"}, "ring": {"tension_csv", "sections", "ring_file"}}
-_MODE_NAMES = {"section": "--structure section", "ring": "--structure ring"}
+_MODE_NAMES = {s: f"--structure {s}" for s in _READS}
 
 
 def check_args(args) -> None:
