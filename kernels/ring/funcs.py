@@ -85,6 +85,7 @@ def make_funcs(dtype, n: int) -> RingFuncs:
         ey: vec
         r_hb: vec  # top + bottom pulley radii [m]
         r_d: vec  # diagonal pulley radius [m]
+        damper: dtype  # the passive damper at every V hinge, beside its friction [N m s]
 
     @wp.struct
     class Loads:
@@ -93,7 +94,7 @@ def make_funcs(dtype, n: int) -> RingFuncs:
         tension: vec  # tension at the section's cable's motor [N]
         arm_hb: vec  # hinge torque per unit motor tension, top + bottom: r_i exp(-mu_p beta i) [m]
         arm_d: vec  # at the diagonal hinge [m]
-        ch: vec  # viscous friction, top + bottom hinges [N m s]
+        ch: vec  # viscous friction and dampers, top + bottom hinges [N m s]
         cd: vec  # diagonal hinge [N m s]
 
     zero = dtype(0.0)
@@ -116,8 +117,8 @@ def make_funcs(dtype, n: int) -> RingFuncs:
             ld.tension[k] = wp.clamp(motor_tension_n[i, k // p.per_motor], zero, p.tension_max)
             ld.arm_hb[k] = cable_terms[i, k, 0]
             ld.arm_d[k] = cable_terms[i, k, 1]
-            ld.ch[k] = friction_nms[i, k, 0] + friction_nms[i, k, 2]
-            ld.cd[k] = friction_nms[i, k, 1]
+            ld.ch[k] = friction_nms[i, k, 0] + friction_nms[i, k, 2] + p.damper + p.damper
+            ld.cd[k] = friction_nms[i, k, 1] + p.damper
         return ld
 
     @wp.func

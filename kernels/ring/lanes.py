@@ -105,8 +105,8 @@ def make_lane_funcs(dtype, n: int) -> RingLaneFuncs:
             ld.tension = wp.clamp(motor_tension_n[i, k // p.per_motor], zero, p.tension_max)
             ld.arm_hb = cable_terms[i, k, 0]
             ld.arm_d = cable_terms[i, k, 1]
-            ld.ch = friction_nms[i, k, 0] + friction_nms[i, k, 2]
-            ld.cd = friction_nms[i, k, 1]
+            ld.ch = friction_nms[i, k, 0] + friction_nms[i, k, 2] + p.damper + p.damper
+            ld.cd = friction_nms[i, k, 1] + p.damper
             ld.ex = p.ex[k]
             ld.ey = p.ey[k]
             ld.r_hb = p.r_hb[k]

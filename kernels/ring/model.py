@@ -197,6 +197,7 @@ def make_ring_model(
     p.ey = funcs.vec(*e[:, 1])
     p.r_hb = funcs.vec(*(radii[:, 0] + radii[:, 2]))
     p.r_d = funcs.vec(*radii[:, 1])
+    p.damper = params.hinge_damper_nms
     np_dtype = wp.dtype_to_numpy(dtype)
     as_array = lambda a: wp.array(np.ascontiguousarray(a, dtype=np_dtype), dtype=dtype, device=device)  # noqa: E731
     return RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)

@@ -88,6 +88,7 @@ RING_SCHEMA = {
     },
     "hinges": {
         "friction_nms": Field(float, low=0.0),
+        "damper_nms": Field(float, low=0.0, required=False, default=0.0),
         "phi_min_deg": Field(float, low=0.0, high=90.0, low_open=True),
     },
     "integration": {"substeps": Field(int, low=1)},
@@ -136,6 +137,9 @@ class RingParams:
     in cable order top, diagonal, bottom per section. design_capstan_mu and pulley_radii_m
     are ignored by the other gradings. capstan_mu is the real cable's mu_p (per ring:
     make_ring_model's capstan_mu).
+    hinge_damper_nms: a passive rotary damper at every V hinge (top, diagonal, bottom), viscous and
+    in parallel with the hinge's friction: each hinge is braked by (friction + damper) phi'. The
+    friction varies from ring to ring and hinge to hinge; the damper is the design's.
     """
 
     sections: int = 24
@@ -146,6 +150,7 @@ class RingParams:
     capstan_mu: float = 0.01
     tension_max_n: float = 5.0
     friction_nms: float = 0.001
+    hinge_damper_nms: float = 0.0  # a passive rotary damper at every V hinge, beside its friction
     phi_min_rad: float = math.radians(5.0)
     substeps: int = 2
     grading: str = "uniform"
@@ -168,7 +173,7 @@ class RingParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be finite and > 0, got {v!r}")
-        for name in ("wrap_angle_rad", "capstan_mu", "friction_nms"):
+        for name in ("wrap_angle_rad", "capstan_mu", "friction_nms", "hinge_damper_nms"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
@@ -230,6 +235,7 @@ def load_ring(path: str | Path = RING_FILE) -> RingParams:
             design_capstan_mu=c["design_capstan_mu"],
             pulley_radii_m=tuple(c["pulley_radii_m"]),
             friction_nms=h["friction_nms"],
+            hinge_damper_nms=h["damper_nms"],
             phi_min_rad=math.radians(h["phi_min_deg"]),
             substeps=v["integration"]["substeps"],
         )

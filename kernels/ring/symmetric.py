@@ -64,7 +64,9 @@ def symmetric_mode(geometry: SectionGeometry, params: RingParams, points: int = 
     if points < 16:
         raise ValueError(f"points must be >= 16, got {points!r}")
     n = params.sections
-    lossless = dataclasses.replace(params, capstan_mu=0.0, grading="uniform", design_capstan_mu=None)
+    lossless = dataclasses.replace(
+        params, capstan_mu=0.0, grading="uniform", design_capstan_mu=None, hinge_damper_nms=0.0
+    )
     # s in [0, 1] -> phi: uniform in s, crowded near straight by the square
     s = np.linspace(0.0, 1.0, points)
     lo, hi = params.phi_min_rad + GRID_END_GAP_RAD, geometry.phi_latch_rad

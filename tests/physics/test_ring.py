@@ -450,6 +450,11 @@ def test_ring_file_errors_name_the_key(tmp_path):
     bad.write_text(text.replace("sections = 24", "sections = 2"))
     with pytest.raises(ConfigError, match=r"ring.sections must be >= 3, got 2"):
         ring.load_ring(bad)
+    bad.write_text(text.replace("damper_nms = 0.0 ", "damper_nms = 0.0004 "))
+    assert ring.load_ring(bad).hinge_damper_nms == 0.0004
+    bad.write_text(text.replace("damper_nms = 0.0 ", "damper_nms = -1.0 "))
+    with pytest.raises(ConfigError, match=r"hinges.damper_nms must be >= 0, got -1"):
+        ring.load_ring(bad)
     bad.write_text(text + "\n[extra]\nx = 1\n")
     with pytest.raises(ConfigError, match=r"unknown section \[extra\]"):
         ring.load_ring(bad)
@@ -705,6 +710,24 @@ def test_energy_balance_with_graded_pulleys_and_two_motors():
     assert np.max(np.abs(balance)) < 1e-4 * hinge[-1]
     # graded for 0.02 on a cable of 0.01: the far hinges get more than r_p T, the motor pays for it
     assert np.all(motor_work[5:] > hinge[5:])
+
+
+def test_a_hinge_damper_brakes_each_hinge_beside_its_friction():
+    """hinge_damper_nms d: every V hinge is braked by (its friction + d) phi'. The ring with
+    scattered friction c and dampers d moves as the ring with friction c + d (float64), its
+    friction loss counting the dampers', and differently from the undamped ring."""
+    rng = np.random.default_rng(11)
+    friction = rng.uniform(0.0005, 0.0015, (1, 8, 3))
+    command = np.concatenate([varying(120, 0.04), 0.8 * varying(120, 0.04)], axis=1)
+    damped = rollout(params(sections=8, motors=2, hinge_damper_nms=0.0003), command, friction=friction)
+    shifted = rollout(params(sections=8, motors=2), command, friction=friction + 0.0003)
+    undamped = rollout(params(sections=8, motors=2), command, friction=friction)
+    for key in ("phi_rad", "phidot_rad_s"):
+        np.testing.assert_allclose(damped[key], shifted[key], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(damped["friction_loss_j"], shifted["friction_loss_j"], rtol=1e-9)
+    assert np.max(np.abs(damped["phi_rad"] - undamped["phi_rad"])) > 1e-3
+    with pytest.raises(ConfigError, match=r"^hinge_damper_nms must be finite and >= 0, got -0.001$"):
+        params(hinge_damper_nms=-0.001)
 
 
 def test_designs_that_do_not_fit_are_refused_in_one_line():
