@@ -51,6 +51,7 @@ SCHEMA = {
         "design_capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
         "pulley_radii_m": Field(list, **_OPT, default=None),
         "tension_max_n": Field(float, low=0.0, low_open=True, high=1000.0, **_OPT, default=None),
+        "hinge_damper_nms": Field(float, low=0.0, high=0.1, **_OPT, default=None),
     },
     "rings": {
         "friction_nms": Field(list),

@@ -7,7 +7,8 @@ capstan factor f_m; kernels.ring.section_factors):
   symmetric mode's equation over each step for the mean of the ring's free sections, solved by
   least squares over the deployment for c together with a scale s of the cable's drive (the real
   cable's capstan loss differs from the design's: taken for friction, a drive 1 % off moves the
-  early estimate by 10 to 20 %), from weak priors c = prior_nms and s = 1;
+  early estimate by 10 to 20 %), from weak priors c = prior_nms and s = 1; c includes the
+  design's hinge dampers (kernels.ring.RingParams.hinge_damper_nms), known and added to both;
 - the limit u(phi) of the friction c' = c (1 - friction_margin), for the ring's weaker hinges,
   built to latch at v_end; the time left riding it, R(phi_m); beta = R(phi_m) / (t_d - t) in
   [0, 1] (t_d less `lead_s`, for a cable whose latches spread about t_d); the target rate
@@ -94,8 +95,10 @@ class RingGovernor:
         self.g, self.params, self.s = geometry, params, settings
         self.device = torch.device(device)
         t = lambda a: torch.as_tensor(a, dtype=torch.float64, device=self.device)  # noqa: E731
-        # told each ring's friction (R,), or None: estimated
-        self.told = None if friction_nms is None else t(friction_nms).reshape(num_rings)
+        # what brakes a hinge is its friction and the design's damper (kernels.ring.RingParams):
+        # the friction told per ring (R,) plus the damper, or estimated from a prior plus the damper
+        damper = params.hinge_damper_nms
+        self.told = None if friction_nms is None else t(friction_nms).reshape(num_rings) + damper
         mode = symmetric_mode(geometry, params)
         limit = coast_limit(mode, FRICTION_GRID_NMS, settings.v_end_rad_s)  # (F, P)
         self.phi_grid, self.limit, self.time_left = t(mode.phi_rad), t(limit), t(time_to_latch(mode, limit))
@@ -120,7 +123,7 @@ class RingGovernor:
         # the priors' sums a reset ring starts from (made once: the env resets every step)
         w_s, w_c = settings.drive_prior_weight, settings.prior_weight
         self.prior_evidence = t([[w_s, 0.0], [0.0, w_c]])
-        self.prior_weighted = t([w_s, w_c * settings.prior_nms])
+        self.prior_weighted = t([w_s, w_c * (settings.prior_nms + damper)])
         self.reset()
 
     def reset(self, mask: torch.Tensor | None = None) -> None:

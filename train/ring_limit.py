@@ -8,7 +8,9 @@ can only pull cannot brake the whip of the opening ring, so every gentle deploym
 the coast limit. Per friction this prints the shortest deployment from rest at phi0 that latches
 at <= --v-end-rad-s (full tension until the limit, then coasting on it), and then the lowest
 friction whose shortest such deployment latches within --deploy-time-s + 0.5 s (the criterion's
-tolerance), and the shortest t_d that every listed friction can keep.
+tolerance), and the shortest t_d that every listed friction can keep. A design with hinge dampers
+(`[hinges] damper_nms` of --ring-file) brakes by the friction plus the damper; the frictions here
+are the hinges' own.
 
 Torch is not needed; Warp (the ring kernel's diagnostics, on the CPU) is imported when the
 numbers are checked.
@@ -96,20 +98,26 @@ def _body(argv):
     if sections is not None:
         params = dataclasses.replace(params, sections=sections)
     mode = symmetric_mode(geometry, params)
+    damper = params.hinge_damper_nms  # beside every hinge's friction: the mode is braked by both
     print(
         f"{params.sections}-section ring ({params.support}), T_max {params.tension_max_n:g} N, from rest at "
-        f"{math.degrees(geometry.phi0_rad):g} deg, latching at <= {v_end:g} rad/s:"
+        f"{math.degrees(geometry.phi0_rad):g} deg, latching at <= {v_end:g} rad/s"
+        + (f", a damper of {damper:g} N m s at every hinge:" if damper else ":")
     )
     print(f"{'friction N m s':>15} {'shortest s':>11} {'full pull to deg':>17} {'rate there rad/s':>17}")
     rows = []
     for c in frictions:
-        d = fastest_gentle_deployment(mode, c, v_end, geometry.phi0_rad)
-        rows.append(dataclasses.asdict(d))
+        d = fastest_gentle_deployment(mode, c + damper, v_end, geometry.phi0_rad)
+        rows.append({**dataclasses.asdict(d), "friction_nms": c})
         print(f"{c:>15.5g} {d.time_s:>11.2f} {math.degrees(d.phi_switch_rad):>17.2f} {d.rate_switch_rad_s:>17.3f}")
     late = deadline + SUCCESS_TIME_TOL_S
-    lowest = lowest_friction_on_time(mode, late, v_end, geometry.phi0_rad)
+    lowest = lowest_friction_on_time(mode, late, v_end, geometry.phi0_rad) - damper
     shortest_td = max(r["time_s"] for r in rows) - SUCCESS_TIME_TOL_S
-    print(f"lowest friction that can latch by t_d + {SUCCESS_TIME_TOL_S:g} s = {late:g} s: {lowest:.5g} N m s")
+    if lowest > 0 or math.isnan(lowest):
+        print(f"lowest friction that can latch by t_d + {SUCCESS_TIME_TOL_S:g} s = {late:g} s: {lowest:.5g} N m s")
+    else:
+        print(f"every friction can latch by t_d + {SUCCESS_TIME_TOL_S:g} s = {late:g} s: the dampers brake enough")
+        lowest = 0.0
     print(
         f"shortest t_d that every friction above can keep (last latch within t_d + {SUCCESS_TIME_TOL_S:g} s): "
         f"{shortest_td:.2f} s"
@@ -121,6 +129,7 @@ def _body(argv):
                     "sections": params.sections,
                     "support": params.support,
                     "tension_max_n": params.tension_max_n,
+                    "hinge_damper_nms": damper,
                     "phi0_rad": geometry.phi0_rad,
                     "v_end_rad_s": v_end,
                     "deploy_time_s": deadline,

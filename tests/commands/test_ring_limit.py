@@ -19,6 +19,28 @@ def test_limit_per_friction_and_the_lowest_friction_on_time(tmp_path, capsys):
     assert "lowest friction that can latch by" in capsys.readouterr().out
 
 
+def test_hinge_dampers_brake_beside_the_friction(tmp_path, capsys):
+    # a design with a damper d at every hinge: the limit at friction c is the undamped one at c + d
+    from kernels.ring import RING_FILE
+
+    design = tmp_path / "damped.toml"
+    design.write_text(RING_FILE.read_text().replace("damper_nms = 0.0 ", "damper_nms = 0.0003 "))
+    plain, damped = tmp_path / "plain.json", tmp_path / "damped.json"
+    assert main(["--friction-nms", "0.0005,0.0008", "--json", str(plain)]) == 0
+    assert main(["--friction-nms", "0.0005", "--ring-file", str(design), "--json", str(damped)]) == 0
+    plain, damped = json.loads(plain.read_text()), json.loads(damped.read_text())
+    assert damped["hinge_damper_nms"] == 0.0003 and damped["fastest"][0]["friction_nms"] == 0.0005
+    assert damped["fastest"][0]["time_s"] == pytest.approx(plain["fastest"][1]["time_s"], rel=1e-9)
+    assert damped["fastest"][0]["time_s"] < 10.5 < plain["fastest"][0]["time_s"]
+    assert damped["lowest_friction_on_time_nms"] == pytest.approx(plain["lowest_friction_on_time_nms"] - 0.0003)
+    # dampers that brake enough alone: every friction keeps the deadline
+    design.write_text(RING_FILE.read_text().replace("damper_nms = 0.0 ", "damper_nms = 0.001 "))
+    capsys.readouterr()
+    assert main(["--friction-nms", "0.0005", "--ring-file", str(design), "--json", str(tmp_path / "d.json")]) == 0
+    assert "every friction can latch by" in capsys.readouterr().out
+    assert json.loads((tmp_path / "d.json").read_text())["lowest_friction_on_time_nms"] == 0.0
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

@@ -69,6 +69,7 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
         ("[rings]\nfriction_nms = [0.002, 0.001]\n", "low <= high"),
         ("[rings]\nfriction_nms = [0.001, 1.0]\n", "<= 0.1 N m s"),
         (MINIMAL + "hinge_scatter = 0.95\n", "hinge_scatter must be <= 0.9"),
+        ("[design]\nhinge_damper_nms = -0.001\n" + MINIMAL, "design.hinge_damper_nms must be >= 0"),
         (
             MINIMAL + "[reward]\nlatch_velocity_cap_rad_s = 20.0\nunlatched_velocity_rad_s = 10.0\n",
             "must cost more than any latch",
@@ -448,27 +449,46 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, 
         assert len(done.stderr.strip().splitlines()) == 1
 
 
-# --- the shipped drive-per-section residual (assets/policies/ring-m24-residual) ----------------
+# --- the shipped drive-per-section residuals (assets/policies/ring-m24-*) ----------------------
 SHIPPED_M24 = ROOT / "assets" / "policies" / "ring-m24-residual" / "exported"
+SHIPPED_M24_DAMPED = ROOT / "assets" / "policies" / "ring-m24-damped" / "exported"
 
 
-def test_the_shipped_m24_residual_deploys_random_rings_on_time_and_gently(tmp_path):
-    """The best residual of m24-governor-feasible.toml (seed 0, docs/ring-results.md) on random rings
-    of the target (+-10 % per hinge, mu_p +-30 %) at 0.0007 N m s, where the governor alone is late
-    on half of its rings, and at 0.001: every section of every ring within 10 +- 0.5 s at <= 0.1 rad/s."""
-    meta = json.loads((SHIPPED_M24 / "policy.json").read_text())
+def shipped_on_random_rings(exported, frictions, tmp_path):
+    """truss-eval of a shipped ring policy on 2 random rings of the target per friction (+-10 % per
+    hinge, mu_p +-30 %): its metadata, the evaluation's results and the ring design it ran."""
+    meta = json.loads((exported / "policy.json").read_text())
     trained_by = load_ring_control(ROOT / meta["ring_control"])
     assert (meta["governor_residual_n"], meta["residual_outputs"], meta["motors"]) == (
         trained_by.governor_residual_n,
         trained_by.residual_outputs,
         24,
     )
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--policy", str(SHIPPED_M24 / "policy.pt")]
-    cmd += ["--friction-nms", "0.0007,0.001", "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
+    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--policy", str(exported / "policy.pt")]
+    cmd += ["--friction-nms", ",".join(frictions), "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
     cmd += ["--capstan-mu-scale", "0.7,1.3", "--json", str(tmp_path / "e.json")]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
-    results = json.loads((tmp_path / "e.json").read_text())["results"]["policy"]
+    doc = json.loads((tmp_path / "e.json").read_text())
+    return trained_by, doc["results"]["policy"], doc["ring_params"]
+
+
+def test_the_shipped_m24_residual_deploys_random_rings_on_time_and_gently(tmp_path):
+    """The best residual of m24-governor-feasible.toml (seed 0, docs/ring-results.md) on random rings
+    of the target at 0.0007 N m s, where the governor alone is late on half of its rings, and at
+    0.001: every section of every ring within 10 +- 0.5 s at <= 0.1 rad/s."""
+    _, results, _ = shipped_on_random_rings(SHIPPED_M24, ("0.0007", "0.001"), tmp_path)
     for friction in ("0.0007", "0.001"):
+        assert results[friction]["success_share"] == 1.0, (friction, results[friction])
+        assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
+
+
+def test_the_shipped_damped_residual_deploys_the_least_friction_on_time_and_gently(tmp_path):
+    """The best residual of m24-damped.toml (seed 0): the design's dampers (0.0003 N m s at every
+    hinge) brake what friction cannot, and at 0.0005 N m s, where no undamped pull-only design can
+    latch gently by 10.5 s, every section of every ring meets the criterion, as at 0.0015."""
+    trained_by, results, design = shipped_on_random_rings(SHIPPED_M24_DAMPED, ("0.0005", "0.0015"), tmp_path)
+    assert design["hinge_damper_nms"] == trained_by.design["hinge_damper_nms"] == 0.0003
+    for friction in ("0.0005", "0.0015"):
         assert results[friction]["success_share"] == 1.0, (friction, results[friction])
         assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1

@@ -67,6 +67,21 @@ def test_below_the_limit_friction_it_is_late_not_hard():
     assert f["latched"] and f["t_latch_s"] > 11.0 and f["latch_velocity_rad_s"] <= 0.1
 
 
+def test_hinge_dampers_let_the_least_friction_latch_gently_on_time():
+    # at 0.0005 N m s no pull-only deployment latches gently by 10.5 s (truss-limit: 13.05 s);
+    # a damper of 0.0003 N m s at every hinge brakes as 0.0008 would, and the governor, told the
+    # hinges' friction (the damper is the design's) or estimating what brakes them, latches on time
+    params = dataclasses.replace(ring.load_ring(), motors=24, capstan_mu=0.0, hinge_damper_nms=0.0003)
+    for told in (True, False):
+        (d,), governor = deploy(params, [0.0005], told)
+        f = d.figures()
+        assert f["success"], (told, f)
+        assert governor.friction_estimate().numpy() == pytest.approx([0.0008], rel=0.02)
+    undamped = dataclasses.replace(params, hinge_damper_nms=0.0)
+    (d,), _ = deploy(undamped, [0.0005], told=True)
+    assert d.figures()["latched"] and d.figures()["t_latch_s"] > 12.0
+
+
 def test_a_drive_per_section_holds_the_hinges_scatter_together():
     # +-10 % per hinge: under one tension the sections drift apart; the lag term keeps them within 0.1 s
     params = dataclasses.replace(ring.load_ring(), motors=24, capstan_mu=0.0)

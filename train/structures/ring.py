@@ -266,9 +266,9 @@ class RingControlTraining(RingTraining):
         except ConfigError as err:
             raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
         section.check_friction(
-            self.control.randomization.highest_friction_nms,
+            self.control.randomization.highest_friction_nms + params.hinge_damper_nms,
             self.geometry,
-            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
+            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter, plus design.hinge_damper_nms",
             substeps=params.substeps,
         )
         return params

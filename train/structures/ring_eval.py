@@ -188,9 +188,9 @@ def evaluation_ensemble(args, frictions, params):
     from kernels.geometry import load_section
 
     section.check_friction(
-        randomization.highest_friction_nms,
+        randomization.highest_friction_nms + params.hinge_damper_nms,
         load_section(),
-        "--friction-nms times 1 + --hinge-scatter",
+        "--friction-nms times 1 + --hinge-scatter, plus the design's hinge damper",
         substeps=params.substeps,
     )
     return ensemble_rings(randomization, frictions, k, params, args.seed)
