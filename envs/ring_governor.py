@@ -142,22 +142,32 @@ class RingGovernor:
             return self.told
         return self.estimates()[:, 1]
 
-    def _at(self, table: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-        """A (P,) table linearly interpolated at phi (any shape)."""
+    def _on_phi(self, phi: torch.Tensor):
+        """Where phi (any shape) lies on the angle grid: the index k above it and the weight w of
+        grid point k (what `_lerp` reads; found once for all the tables read at one phi)."""
         x = self.phi_grid
         k = torch.clamp(torch.searchsorted(x, phi.contiguous()), 1, len(x) - 1)
         w = torch.clamp((phi - x[k - 1]) / (x[k] - x[k - 1]), 0.0, 1.0)
-        return table[k - 1] * (1 - w) + table[k] * w
+        return k, w
 
-    def _at_friction(self, table: torch.Tensor, c: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-        """An (F, P) table at friction c and phi (same shape): linear in log c and in phi."""
+    def _on_friction(self, c: torch.Tensor):
+        """Where friction c lies on the friction grid, linear in log c: the index i and weight wc."""
         lc = torch.log(torch.clamp(c, FRICTION_GRID_NMS[0], FRICTION_GRID_NMS[-1]))
         grid = self.log_c_grid
         i = torch.clamp(torch.searchsorted(grid, lc.contiguous()), 1, len(grid) - 1)
         wc = (lc - grid[i - 1]) / (grid[i] - grid[i - 1])
-        x = self.phi_grid
-        k = torch.clamp(torch.searchsorted(x, phi.contiguous()), 1, len(x) - 1)
-        w = torch.clamp((phi - x[k - 1]) / (x[k] - x[k - 1]), 0.0, 1.0)
+        return i, wc
+
+    @staticmethod
+    def _lerp(table: torch.Tensor, at_phi) -> torch.Tensor:
+        """A (P,) table at the angles `_on_phi` placed."""
+        k, w = at_phi
+        return table[k - 1] * (1 - w) + table[k] * w
+
+    @staticmethod
+    def _lerp2(table: torch.Tensor, at_friction, at_phi) -> torch.Tensor:
+        """An (F, P) table at the frictions `_on_friction` and the angles `_on_phi` placed."""
+        (i, wc), (k, w) = at_friction, at_phi
 
         def row(ii):
             return table[ii, k - 1] * (1 - w) + table[ii, k] * w
@@ -179,7 +189,7 @@ class RingGovernor:
         """Per ring and motor (R, M): the least of its free sections' (`valid`) margins under their
         own limit at their own phi, u(phi_k) - phi'_k, for the ring's friction c_limit (R, 1) (inf
         where none is free)."""
-        margin = self._at_friction(self.limit, c_limit.expand_as(phi), phi) - rate  # (R, N)
+        margin = self._lerp2(self.limit, self._on_friction(c_limit.expand_as(phi)), self._on_phi(phi)) - rate  # (R, N)
         per_motor = margin.unsqueeze(1).expand_as(valid)
         return torch.where(valid, per_motor, torch.full_like(per_motor, math.inf)).min(dim=-1).values
 
@@ -192,10 +202,11 @@ class RingGovernor:
         if self.told is None:
             mid, v = 0.5 * (self.last_phi + phi_m), 0.5 * (self.last_rate + rate_m)
             # s tau T - c c_f v = I v' + 1/2 I' v^2 over the step, T the mean tension at the free sections
-            drive = self._at(self.torque_arm, mid) * self.last_drive
-            inertial = self._at(self.inertia, mid) * (rate_m - self.last_rate) / self.dt
-            inertial = inertial + 0.5 * self._at(self.dinertia, mid) * v * v
-            x = torch.stack([drive, -self._at(self.friction_factor, mid) * v], dim=-1)  # (R, 2)
+            at_mid = self._on_phi(mid)
+            drive = self._lerp(self.torque_arm, at_mid) * self.last_drive
+            inertial = self._lerp(self.inertia, at_mid) * (rate_m - self.last_rate) / self.dt
+            inertial = inertial + 0.5 * self._lerp(self.dinertia, at_mid) * v * v
+            x = torch.stack([drive, -self._lerp(self.friction_factor, at_mid) * v], dim=-1)  # (R, 2)
             ok = self.has_last & (free == self.last_free).all(dim=-1) & (v > 1e-3) & (count >= 3)
             x = torch.where(ok.unsqueeze(-1), x, torch.zeros_like(x))
             self.evidence += x.unsqueeze(-1) * x.unsqueeze(-2)
@@ -218,16 +229,17 @@ class RingGovernor:
         phi_m, rate_m, factor_m, active = self._observe(phi, rate, valid)
         c = torch.clamp(self.friction_estimate(), min=FRICTION_GRID_NMS[0]).unsqueeze(-1).expand_as(phi_m)
         c_limit = c * (1.0 - self.s.friction_margin)
-        u = self._at_friction(self.limit, c_limit, phi_m)
-        left = self._at_friction(self.time_left, c_limit, phi_m)
+        at_m, at_c = self._on_phi(phi_m), self._on_friction(c_limit)
+        u = self._lerp2(self.limit, at_c, at_m)
+        left = self._lerp2(self.time_left, at_c, at_m)
         remaining = self.g.deploy_time_s - self.s.lead_s - t
         beta = torch.where(remaining > 0, torch.clamp(left / torch.clamp(remaining, min=1e-9), 0.0, 1.0), 1.0)
         error = beta * u - rate_m
         if self.s.section_guard:
             error = torch.minimum(error, self._least_margin(phi, rate, valid, c_limit[:, :1]))
-        tau = self._at(self.torque_arm, phi_m) * factor_m
-        feed = beta * (1 - beta) * c_limit * self._at(self.friction_factor, phi_m) * u / tau
-        correct = self._at(self.inertia, phi_m) * error * self.s.gain / (self.dt * tau)
+        tau = self._lerp(self.torque_arm, at_m) * factor_m
+        feed = beta * (1 - beta) * c_limit * self._lerp(self.friction_factor, at_m) * u / tau
+        correct = self._lerp(self.inertia, at_m) * error * self.s.gain / (self.dt * tau)
         # the motors' mean drives the ring's common (symmetric) mode; the differences between
         # motors move modes far lighter than it, which the full correction would overshoot
         own = feed + correct
