@@ -64,3 +64,14 @@ def test_bad_combinations_are_one_line(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
+
+
+def test_a_damper_that_the_integrator_cannot_hold_is_one_line(tmp_path, capsys):
+    # the stiffest hinge is braked by its friction plus the damper: 0.005 + 0.001 N m s is past the
+    # ring's one-substep bound (about 0.0056), though each alone is within it
+    design = tmp_path / "damped.toml"
+    design.write_text("[design]\nmotors = 24\nhinge_damper_nms = 0.001\n[rings]\nfriction_nms = [0.0005, 0.0015]\n")
+    argv = ["--structure", "ring", "--governor", "--ring-control", str(design), "--friction-nms", "0.005"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "plus the design's hinge damper must be <=" in err and err.count("\n") == 1

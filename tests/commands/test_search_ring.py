@@ -250,6 +250,7 @@ BAD = {
     "deadline too short": (["--deadline-s", "0.2"], "t_d must be > 0.5"),
     "episode ends before the window": (["--episode-s", "10.2"], "--episode-s"),
     "scatter of 100 %": (["--hinge-scatter", "1.0"], "--hinge-scatter"),
+    "friction past the integrator's bound": (["--friction-nms", "0.006"], "(1 + --hinge-scatter), plus"),
     "reversed deadline range": (["--shortest-deadline", "12,10"], "--shortest-deadline"),
     "deadline range of one": (["--shortest-deadline", "12"], "--shortest-deadline"),
     "two sections": (["--sections", "2"], "sections"),

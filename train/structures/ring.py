@@ -602,7 +602,12 @@ class RingStructure(Structure):
         # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
         # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
         # the section's bound (0.0056) keeps the ring inside its stable range too
-        section.check_friction(friction, geometry, "--friction-nms", substeps=params.substeps)
+        section.check_friction(
+            friction + params.hinge_damper_nms,
+            geometry,
+            f"--friction-nms plus the hinge damper of {ring_file}",
+            substeps=params.substeps,
+        )
         times, tension = read_schedule(
             args.tension_csv,
             tension_headers(params.num_motors),

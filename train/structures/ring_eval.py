@@ -171,29 +171,29 @@ def evaluation_ensemble(args, frictions, params):
     """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
     RingEnsemble (None where they ask for one plain ring per friction)."""
     from envs.ring_control import RingRandomization, ensemble_rings
-
-    k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
-    if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
-        return None
-    try:
-        randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
-    except ConfigError as err:
-        raise UsageError(
-            str(err)
-            .replace("rings.hinge_scatter", "--hinge-scatter")
-            .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
-            .replace("rings.friction_nms", "--friction-nms")
-        ) from None
     from kernels import section
     from kernels.geometry import load_section
 
+    k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
+    plain = k == 1 and scatter == 0.0 and scale == (1.0, 1.0)
+    if not plain:
+        try:
+            randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
+        except ConfigError as err:
+            raise UsageError(
+                str(err)
+                .replace("rings.hinge_scatter", "--hinge-scatter")
+                .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
+                .replace("rings.friction_nms", "--friction-nms")
+            ) from None
+    # what brakes the stiffest hinge, which the integrator must hold (kernels.section.max_friction_nms)
     section.check_friction(
-        randomization.highest_friction_nms + params.hinge_damper_nms,
+        max(frictions) * (1.0 + scatter) + params.hinge_damper_nms,
         load_section(),
         "--friction-nms times 1 + --hinge-scatter, plus the design's hinge damper",
         substeps=params.substeps,
     )
-    return ensemble_rings(randomization, frictions, k, params, args.seed)
+    return None if plain else ensemble_rings(randomization, frictions, k, params, args.seed)
 
 
 def evaluation_rings(args, frictions, params):
