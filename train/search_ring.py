@@ -668,20 +668,12 @@ def _check(args, geometry, params) -> None:
         f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}",
     )
     if args.friction_nms is not None or params.hinge_damper_nms > 0:
-        from kernels import section
+        from kernels.ring import check_braking
 
-        # the stiffest hinge a draw can give, which the integrator must hold
+        # the stiffest hinge a draw can give
         nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
-        highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter) + params.hinge_damper_nms
-        try:
-            section.check_friction(
-                highest,
-                geometry,
-                "--friction-nms times (1 + --friction-spread) (1 + --hinge-scatter), plus the design's hinge damper",
-                substeps=params.substeps,
-            )
-        except ValueError as err:
-            raise UsageError(str(err)) from None
+        highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
+        check_braking(params, geometry, highest, "--friction-nms times (1 + --friction-spread) (1 + --hinge-scatter)")
     need(
         fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
         f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}",

@@ -214,6 +214,16 @@ def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
         )
 
 
+def check_braking(params: RingParams, geometry: SectionGeometry, friction_nms, name: str) -> None:
+    """ValueError naming the value where a hinge friction (`name`: what it is and where it came
+    from) plus the design's damper brakes a hinge more than the integrator holds with the ring's
+    substeps (kernels.section.check_friction): the kernel brakes each hinge by both (loads_of)."""
+    from kernels.section import check_friction
+
+    braking = np.asarray(friction_nms, dtype=np.float64) + params.hinge_damper_nms
+    check_friction(braking, geometry, f"{name}, plus the design's hinge damper", substeps=params.substeps)
+
+
 def _phi0_array(model: RingModel, phi0_rad) -> wp.array:
     """phi0 as a (R, 1) or (R, N) device array; the reset closes unequal angles."""
     r, n = model.num_rings, model.num_sections

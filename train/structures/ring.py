@@ -258,18 +258,18 @@ class RingControlTraining(RingTraining):
 
     def make_params(self, args):
         """The design of the ring-control file over assets/ring.toml (--sections still wins)."""
-        from kernels import section
+        from kernels.ring import check_braking
 
         design = {**self.control.design, **({"sections": args.sections} if args.sections is not None else {})}
         try:
             params = dataclasses.replace(ring_params(args), **design)
         except ConfigError as err:
             raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
-        section.check_friction(
-            self.control.randomization.highest_friction_nms + params.hinge_damper_nms,
+        check_braking(
+            params,
             self.geometry,
-            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter, plus design.hinge_damper_nms",
-            substeps=params.substeps,
+            self.control.randomization.highest_friction_nms,
+            f"{args.ring_control}: rings.friction_nms times 1 + hinge_scatter",
         )
         return params
 
@@ -584,9 +584,8 @@ class RingStructure(Structure):
         ring_eval.main_ring(args, frictions, mcap_envs)
 
     def rollout_command(self, args, out: Path) -> None:
-        from kernels import section
         from kernels.geometry import load_section
-        from kernels.ring import RING_FILE, load_ring
+        from kernels.ring import RING_FILE, check_braking, load_ring
 
         if not args.tension_csv:
             raise UsageError("--tension-csv is required for --structure ring")
@@ -602,12 +601,7 @@ class RingStructure(Structure):
         # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
         # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
         # the section's bound (0.0056) keeps the ring inside its stable range too
-        section.check_friction(
-            friction + params.hinge_damper_nms,
-            geometry,
-            f"--friction-nms plus the hinge damper of {ring_file}",
-            substeps=params.substeps,
-        )
+        check_braking(params, geometry, friction, "--friction-nms")
         times, tension = read_schedule(
             args.tension_csv,
             tension_headers(params.num_motors),

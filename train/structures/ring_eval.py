@@ -171,29 +171,25 @@ def evaluation_ensemble(args, frictions, params):
     """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
     RingEnsemble (None where they ask for one plain ring per friction)."""
     from envs.ring_control import RingRandomization, ensemble_rings
-    from kernels import section
     from kernels.geometry import load_section
+    from kernels.ring import check_braking
 
     k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
-    plain = k == 1 and scatter == 0.0 and scale == (1.0, 1.0)
-    if not plain:
-        try:
-            randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
-        except ConfigError as err:
-            raise UsageError(
-                str(err)
-                .replace("rings.hinge_scatter", "--hinge-scatter")
-                .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
-                .replace("rings.friction_nms", "--friction-nms")
-            ) from None
-    # what brakes the stiffest hinge, which the integrator must hold (kernels.section.max_friction_nms)
-    section.check_friction(
-        max(frictions) * (1.0 + scatter) + params.hinge_damper_nms,
-        load_section(),
-        "--friction-nms times 1 + --hinge-scatter, plus the design's hinge damper",
-        substeps=params.substeps,
+    try:
+        randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
+    except ConfigError as err:
+        raise UsageError(
+            str(err)
+            .replace("rings.hinge_scatter", "--hinge-scatter")
+            .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
+            .replace("rings.friction_nms", "--friction-nms")
+        ) from None
+    check_braking(
+        params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
     )
-    return None if plain else ensemble_rings(randomization, frictions, k, params, args.seed)
+    if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
+        return None  # one plain ring per friction
+    return ensemble_rings(randomization, frictions, k, params, args.seed)
 
 
 def evaluation_rings(args, frictions, params):
