@@ -10,7 +10,8 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   whole-ring controller, envs.ring_control) the action is the log of the tension over a nominal
   one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s. With
   `governor_residual_n` the action is a tension added to the model-based controller's (the env
-  runs an envs.ring_governor.RingGovernor per ring, reset with its ring),
+  runs an envs.ring_governor.RingGovernor per ring, reset with its ring and told the tensions
+  applied),
   T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max), the governor of `governor_settings`;
   the observation also ends with t_s. With `governor_residual_fraction` f instead the residual
   scales the governor's tension, T_m = clip(T_gov,m (1 + f clip(a_m, -1, 1)), 0, T_max): its reach
@@ -418,6 +419,8 @@ class RingDeployEnv(DeploymentEpisodes):
             else:  # T = T_gov + T_res a
                 a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
+        if self.governor is not None:  # its estimate reads the drive from what the motors apply
+            self.governor.applied(self.command)
         torch.mul(self.command, self._tension_max, out=self.motor_tension)
         was_latched = self.hinge_mode == ring.MODE_LATCHED
         ring.ring_step(self.model, self.state, self.control)

@@ -9,6 +9,8 @@ capstan factor f_m; kernels.ring.section_factors):
   cable's capstan loss differs from the design's: taken for friction, a drive 1 % off moves the
   early estimate by 10 to 20 %), from weak priors c = prior_nms and s = 1; c includes the
   design's hinge dampers (kernels.ring.RingParams.hinge_damper_nms), known and added to both;
+  the drive is the tension the motors applied (`applied`: a residual controller's is the
+  governor's plus its own);
 - the limit u(phi) of the friction c' = c (1 - friction_margin), for the ring's weaker hinges,
   built to latch at v_end; the time left riding it, R(phi_m); beta = R(phi_m) / (t_d - t) in
   [0, 1] (t_d less `lead_s`, for a cable whose latches spread about t_d); the target rate
@@ -247,7 +249,20 @@ class RingGovernor:
         sync = self.s.sync_n_per_rad * (masked_mean(phi, free, keepdim=True) - phi_m)
         tension = torch.clamp(common + self.s.differential * (own - common) + sync, 0.0, self.params.tension_max_n)
         tension = torch.where(active, tension, torch.zeros_like(tension))
-        at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
-        self.last_drive = masked_mean(at_sections, free)
+        self._tension, self._command = tension, (tension / self.params.tension_max_n).to(torch.float32)
+        self._drove(tension)
         self.has_last[:] = True
-        return (tension / self.params.tension_max_n).to(torch.float32)
+        return self._command
+
+    def applied(self, command: torch.Tensor) -> None:
+        """The motor commands T / T_max (R, M) the motors applied after the last `command`, which
+        a residual controller moves: the estimate's next update reads the drive from them, else it
+        takes the residual's tension for less friction, or more drive, than the ring has. Where a
+        command is the governor's own, its tension stays the unrounded one."""
+        command = command.to(self.device)
+        own = command.to(torch.float32) == self._command
+        self._drove(torch.where(own, self._tension, command.to(torch.float64) * self.params.tension_max_n))
+
+    def _drove(self, tension: torch.Tensor) -> None:
+        at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
+        self.last_drive = masked_mean(at_sections, self.last_free)

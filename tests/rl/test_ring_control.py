@@ -330,6 +330,26 @@ def test_a_zero_residual_is_the_governor():
     assert torch.all(env.motor_tension == 0)
 
 
+def test_the_governors_estimate_reads_the_tension_a_residual_applies():
+    # a residual's tension is the motors' too: taken for the ring's own drive, 0.01 N on every
+    # motor read as a fifth of the friction, and the governor then left the ring unlatched
+    from envs.evaluate import run_episodes
+    from kernels.geometry import load_section
+
+    g = load_section()
+    params = dataclasses.replace(ring.load_ring(), motors=24, capstan_mu=0.0)
+    frictions = [0.001, 0.0015]
+    env = RingDeployEnv(
+        load_case(3), 2, params=params, friction_nms=frictions, auto_reset=False, governor_residual_n=0.05
+    )
+    deployments = run_episodes(env, lambda obs, t_s: torch.full((2, 24), 0.2), frictions, 3, g.deploy_time_s)
+    drive_scale, friction = env.governor.estimates().numpy().T
+    assert friction == pytest.approx(frictions, rel=0.01) and drive_scale == pytest.approx([1.0, 1.0], abs=1e-3)
+    for d in deployments:  # the added pull latches the ring a little early and harder, not late
+        f = d.figures()
+        assert f["latched"] and 9.5 <= f["t_latch_s"] < 10.0 and f["latch_velocity_rad_s"] < 0.2, f
+
+
 def test_a_scaling_residual_moves_the_governors_tension_by_its_fraction_at_most():
     params = dataclasses.replace(ring.load_ring(), sections=6, motors=6)
     frictions = [0.001, 0.0015]
