@@ -252,9 +252,12 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
     assert meta["controller"] == "mlp" and meta["motors"] == 3 and meta["ring_params"]["grading"] == "capstan"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["test"]["ensemble"]["rings"] == 2 * 3
-    # fine-tuning starts from a ring-control checkpoint of the same ring, and refuses another kind
-    done = train(tmp_path / "ft", 1, "--init-from", str(run / "model_best.pt"))
+    assert json.loads((run / "run.json").read_text())["rsl_rl"]["algorithm"]["gamma"] == 0.998  # the file's [ppo]
+    # fine-tuning starts from a ring-control checkpoint of the same ring, and refuses another kind;
+    # a setting on the command line wins over the file's
+    done = train(tmp_path / "ft", 1, "--init-from", str(run / "model_best.pt"), "--set", "ppo.gamma=0.99")
     assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads((tmp_path / "ft" / "run.json").read_text())["rsl_rl"]["algorithm"]["gamma"] == 0.99
     done = train(tmp_path / "ft2", 1, "--init-from", str(run / "exported" / "policy.json"))
     assert done.returncode == 2 and done.stderr.strip().splitlines()[-1].startswith("error: --init-from")
     assert not (tmp_path / "ft2").exists()

@@ -51,7 +51,7 @@ import numpy as np
 from kernels.configfile import ConfigError
 from train.checkpoints import check_init_from, first_line, load_checkpoint
 from train.cli import UsageError, atomic_write, parse_env_ids, parse_float_list, removed_on_error
-from train.run_config import rsl_rl_config, validate_args
+from train.run_config import parse_overrides, rsl_rl_config, validate_args
 from train.schedule import MAX_SECTIONS, read_schedule, tension_headers
 from train.structures import ring_eval
 from train.structures.base import Structure, Training
@@ -198,11 +198,12 @@ class RingTraining(Training):
         return out_dir
 
 
-def ring_control_rsl_rl_config(case, settings: dict, control, steps_per_env=None) -> dict:
+def ring_control_rsl_rl_config(case, settings: dict, control, steps_per_env=None, given_ppo=()) -> dict:
     """rsl-rl's runner config for a ring-control file: the case's, with the file's PPO settings and
-    its actor and critic MLPs on the whole ring."""
+    its actor and critic MLPs on the whole ring. given_ppo: the PPO keys the command line set
+    (`--set ppo.KEY=...`, already in settings), which win over the file's."""
     cfg = rsl_rl_config(case, settings, steps_per_env)
-    cfg["algorithm"].update(control.ppo)
+    cfg["algorithm"].update({k: v for k, v in control.ppo.items() if k not in given_ppo})
     mlp = {
         "class_name": "MLPModel",
         "hidden_dims": control.hidden_dims,
@@ -301,7 +302,8 @@ class RingControlTraining(RingTraining):
         )
 
     def rsl_rl_config(self, t) -> dict:
-        return ring_control_rsl_rl_config(t.case, t.settings, self.control, t.args.steps_per_env)
+        given = parse_overrides(t.args.set).get("ppo", {})
+        return ring_control_rsl_rl_config(t.case, t.settings, self.control, t.args.steps_per_env, given)
 
     def initial_weights(self, t) -> None:
         """A residual over the governor starts as the governor: the actor's last layer at zero."""
