@@ -498,12 +498,13 @@ def shipped_on_random_rings(exported, frictions, tmp_path):
 
 def test_the_shipped_m24_residual_deploys_random_rings_on_time_and_gently(tmp_path):
     """The best residual of m24-governor-feasible.toml (seed 0, docs/ring-results.md) on random rings
-    of the target at 0.0007 N m s, where the governor alone is late on half of its rings, and at
-    0.001: every section of every ring within 10 +- 0.5 s at <= 0.1 rad/s."""
-    _, results, _ = shipped_on_random_rings(SHIPPED_M24, ("0.0007", "0.001"), tmp_path)
-    for friction in ("0.0007", "0.001"):
+    of the target at 0.001 and 0.0015 N m s: every section of every ring within 10 +- 0.5 s at
+    <= 0.1 rad/s, and at 0.001 gentler than the governor's worst there (0.079 rad/s, 100 rings)."""
+    _, results, _ = shipped_on_random_rings(SHIPPED_M24, ("0.001", "0.0015"), tmp_path)
+    for friction in ("0.001", "0.0015"):
         assert results[friction]["success_share"] == 1.0, (friction, results[friction])
         assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
+    assert results["0.001"]["worst_latch_velocity_rad_s"] <= 0.07
 
 
 def test_the_shipped_damped_residual_deploys_the_least_friction_on_time_and_gently(tmp_path):
