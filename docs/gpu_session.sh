@@ -14,10 +14,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 
 if [ "$part" = bench ]; then
   python3 -m pytest -q -p no:cacheprovider tests/physics/test_section_cuda.py 2>&1 | tail -3
-  python3 -m train.bench --device cuda --repeats 7 --json "$OUT/bench_section.json" > "$OUT/bench_section.txt" 2>&1
-  python3 -m train.bench --device cuda --structure training --sizes 4096,65536 --iterations 10 \
+  python3 -m train.commands.truss_bench --device cuda --repeats 7 --json "$OUT/bench_section.json" > "$OUT/bench_section.txt" 2>&1
+  python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 --iterations 10 \
       --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
-  python3 -m train.bench --device cuda --structure ring --sizes 4096,65536 --json "$OUT/bench_ring.json" \
+  python3 -m train.commands.truss_bench --device cuda --structure ring --sizes 4096,65536 --json "$OUT/bench_ring.json" \
       > "$OUT/bench_ring.txt" 2>&1
   tail -n 8 "$OUT"/bench_*.txt
 fi
@@ -26,12 +26,12 @@ if [ "$part" = train ]; then
   mkdir -p runs
   python3 -m pytest -q -p no:cacheprovider tests/physics/test_section_cuda.py 2>&1 | tail -3
   for n in 4096 65536; do
-    python3 -m train.train --case 3 --num-envs $n --device cuda --iterations 300 --until-success \
+    python3 -m train.commands.truss_train --case 3 --num-envs $n --device cuda --iterations 300 --until-success \
         --quiet --out runs/gpu-case3-$n > "$OUT/case3_until_success_$n.txt" 2>&1
   done
-  python3 -m train.train --case 3 --num-envs "${CURR_ENVS:-65536}" --device cuda --iterations "${CURR_ITERS:-600}" \
+  python3 -m train.commands.truss_train --case 3 --num-envs "${CURR_ENVS:-65536}" --device cuda --iterations "${CURR_ITERS:-600}" \
       --quiet --friction-curriculum 0.0005,0.0015,200 --out runs/gpu-curriculum > "$OUT/curriculum.txt" 2>&1
-  python3 -m train.evaluate --policy runs/gpu-curriculum/exported/policy.pt \
+  python3 -m train.commands.truss_eval --policy runs/gpu-curriculum/exported/policy.pt \
       --friction-nms 0.0005,0.00075,0.001,0.00125,0.0015 --json runs/gpu-curriculum/eval.json > "$OUT/curriculum_eval.txt" 2>&1
   tar -cf "$OUT/train.tar" runs/gpu-curriculum/eval.json runs/gpu-*/summary.json runs/gpu-*/history.csv runs/gpu-*/exported
   tail -n 6 "$OUT"/case3_until_success_*.txt "$OUT/curriculum.txt"
@@ -45,12 +45,12 @@ if [ "$part" = cases ]; then
   {
     for c in 1 2 3 6 7 8 9; do echo "case$c --case $c"; done
     for c in 3 6 7 8 9; do echo "case$c-paper --case $c --paper-form"; done
-  } | xargs -P "$JOBS" -L 1 sh -c 'n=$0; python3 -m train.train "$@" --num-envs '"$ENVS"' --device '"$DEVICE"' \
+  } | xargs -P "$JOBS" -L 1 sh -c 'n=$0; python3 -m train.commands.truss_train "$@" --num-envs '"$ENVS"' --device '"$DEVICE"' \
         --iterations '"$ITERS"' --quiet --out runs/$n > runs/$n.log 2>&1'
-  python3 -m train.train --case 3 --num-envs "${CURR_ENVS:-$((ENVS * 4))}" --device "$DEVICE" --iterations 800 --quiet \
+  python3 -m train.commands.truss_train --case 3 --num-envs "${CURR_ENVS:-$((ENVS * 4))}" --device "$DEVICE" --iterations 800 --quiet \
       --friction-curriculum 0.0005,0.0015,300 --out runs/curriculum > runs/curriculum.log 2>&1
   for f in 0.0005 0.0015; do
-    python3 -m train.train --case 3 --init-from runs/case3/model_best.pt --friction-nms $f --control-weight 0.5 \
+    python3 -m train.commands.truss_train --case 3 --init-from runs/case3/model_best.pt --friction-nms $f --control-weight 0.5 \
         --num-envs 16 --iterations 150 --until-success --device cpu --quiet --out runs/finetune-$f \
         > runs/finetune-$f.log 2>&1 &
   done

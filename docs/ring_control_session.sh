@@ -10,7 +10,7 @@ mkdir -p "$OUT" runs
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 for f in "$@"; do
   name=$(basename "$f" .toml)
-  python3 -m train.train --structure ring --case 3 --ring-control "$f" --num-envs "${ENVS:-4096}" --device cuda \
+  python3 -m train.commands.truss_train --structure ring --case 3 --ring-control "$f" --num-envs "${ENVS:-4096}" --device cuda \
       --iterations "${ITERS:-400}" --set runner.eval_interval="${EVAL:-25}" ${EXTRA:-} --out "runs/rc-$name" \
       > "$OUT/rc-$name.log" 2>&1 &
 done

@@ -11,7 +11,7 @@ TRAIN=${TRAIN:-"m1-capstan m4-capstan m24-uniform"}; SEARCH=${SEARCH:-"1 2 4 8 2
 mkdir -p "$OUT" runs/designs
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 for d in $TRAIN; do
-  python3 -m train.train --structure ring --case 3 --ring-control assets/ring-control/$d.toml --num-envs "$ENVS" \
+  python3 -m train.commands.truss_train --structure ring --case 3 --ring-control assets/ring-control/$d.toml --num-envs "$ENVS" \
       --device "$DEV" --iterations "$ITERS" --time-limit-s "${TRAIN_S:-360}" --set runner.eval_interval=20 --quiet --out runs/designs/rc-$d \
       > "$OUT/train-$d.log" 2>&1 &
 done
@@ -19,7 +19,7 @@ for m in $SEARCH; do  # the target's population: friction 0.0005-0.0015 per ring
   g=capstan; [ "$m" = 24 ] && g=uniform
   sed -e "s/^motors = 1 /motors = $m /" -e "s/^grading = \"uniform\"/grading = \"$g\"/" assets/ring.toml \
       > runs/designs/m$m-$g.toml
-  python3 -m train.search_ring --device "$DEV" --ring-file runs/designs/m$m-$g.toml --profiles shared --knots 16 \
+  python3 -m train.commands.truss_search --device "$DEV" --ring-file runs/designs/m$m-$g.toml --profiles shared --knots 16 \
       --generations "$GENS" --popsize 24 --ensemble 16 --friction-nms 0.001 --friction-spread 0.5 \
       --hinge-scatter 0.1 --mu-spread 0.3 --eval-rings 100 --print-every 20 \
       --csv runs/designs/limit-m$m.csv --json runs/designs/limit-m$m.json > "$OUT/search-m$m.log" 2>&1 &
@@ -27,7 +27,7 @@ done
 wait
 for d in $TRAIN; do  # 100 random rings at each friction, +-10 % per hinge, mu_p +-30 %
   [ -f runs/designs/rc-$d/exported/policy.pt ] || continue
-  python3 -m train.evaluate --structure ring --policy runs/designs/rc-$d/exported/policy.pt --device "$DEV" \
+  python3 -m train.commands.truss_eval --structure ring --policy runs/designs/rc-$d/exported/policy.pt --device "$DEV" \
       --friction-nms 0.0005,0.001,0.0015 --rings-per-friction 100 --hinge-scatter 0.1 --capstan-mu-scale 0.7,1.3 \
       --json runs/designs/eval-$d.json > "$OUT/eval-$d.log" 2>&1 &
 done

@@ -16,14 +16,14 @@ RINGS="--rings-per-friction 100 --hinge-scatter 0.1 --capstan-mu-scale 0.7,1.3"
 POP="--friction-nms 0.0005,0.0006,0.0007,0.0008,0.0009,0.001,0.0011,0.0012,0.0013,0.0014,0.0015"
 case $WHAT in
   train)
-    python3 -m train.train --structure ring --case 3 --ring-control "assets/ring-control/$DESIGN.toml" \
+    python3 -m train.commands.truss_train --structure ring --case 3 --ring-control "assets/ring-control/$DESIGN.toml" \
         --num-envs "$ENVS" --device "$DEV" --iterations 100000 --time-limit-s "$TRAIN_S" \
         --set runner.eval_interval=10 --out "runs/gov/$DESIGN" > "$OUT/train.log" 2>&1
     cp "runs/gov/$DESIGN/history.csv" "runs/gov/$DESIGN/summary.json" "$OUT/" 2>/dev/null
     cp -r "runs/gov/$DESIGN/exported" "$OUT/exported" 2>/dev/null
     P=runs/gov/$DESIGN/exported/policy.pt
-    python3 -m train.evaluate --structure ring --policy $P $RINGS --json "$OUT/eval-trained.json" > "$OUT/eval-trained.log" 2>&1 &
-    python3 -m train.evaluate --structure ring --policy $P $POP --rings-per-friction 10 --hinge-scatter 0.1 \
+    python3 -m train.commands.truss_eval --structure ring --policy $P $RINGS --json "$OUT/eval-trained.json" > "$OUT/eval-trained.log" 2>&1 &
+    python3 -m train.commands.truss_eval --structure ring --policy $P $POP --rings-per-friction 10 --hinge-scatter 0.1 \
         --capstan-mu-scale 0.7,1.3 --json "$OUT/pop-trained.json" > "$OUT/pop-trained.log" 2>&1 &
     wait
     grep -v "Warn\|torchvision\|cls.__new" "$OUT/train.log" | tail -n 12
@@ -34,7 +34,7 @@ case $WHAT in
       sed -e "s/^motors = 1 /motors = $m /" -e "s/^grading = \"uniform\"/grading = \"$g\"/" assets/ring.toml \
           > runs/gov/m$m-$g.toml
       for c in 0.0005 0.001 0.0015; do
-        echo "python3 -m train.search_ring --device $DEV --ring-file runs/gov/m$m-$g.toml --profiles shared --knots 16 \
+        echo "python3 -m train.commands.truss_search --device $DEV --ring-file runs/gov/m$m-$g.toml --profiles shared --knots 16 \
             --generations $GENS --popsize 24 --ensemble 16 --friction-nms $c --friction-spread 0 \
             --hinge-scatter 0.1 --eval-rings 100 --print-every 10 \
             --csv $OUT/limit-m$m-c$c.csv --json $OUT/limit-m$m-c$c.json > $OUT/limit-m$m-c$c.log 2>&1"

@@ -4,7 +4,7 @@ A case file states the case exactly as the paper prints it; its optional [varian
 the documented changes that make it train. `load_case(n)` applies them, `load_case(n,
 paper_form=True)` does not. An optional [mismatch] table randomizes what differs between the
 model and a real truss (envs/mismatch.py; none by default). An optional [tracking] table makes
-the actor's command a residual over the model-based tracking law (envs/tracking.py). An optional
+the actor's command a residual over the model-based tracking law (envs/controllers/tracking.py). An optional
 [selection] table chooses a section run's best policy over seeded mismatch draws. Optional
 [ppo] and [runner] tables set keys of assets/train.toml's tables for this case
 (`load_train_settings(case=...)`; --set still overrides them). Every key is validated
@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.actor import OUTPUTS
+from envs.controllers.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from envs.episodes import EPISODE_ENDS
 from envs.mismatch import MISMATCH_SCHEMA, SELECTION_SCHEMA, Mismatch, Selection, from_table, selection_from_table
-from envs.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
 from kernels.section import max_friction_nms
 
@@ -92,7 +92,7 @@ TRAIN_SCHEMA = {
         "schedule": Field(str, choices=("adaptive", "fixed")),
         "desired_kl": Field(float, low=0.0, high=1.0, low_open=True),
         "num_learning_epochs": Field(int, low=1, high=1000),
-        "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.run_config)
+        "num_mini_batches": Field(int, low=1, high=1_000_000),  # and at most the samples (train.ppo.run_config)
         "clip_param": Field(float, low=0.0, high=10.0, low_open=True),
         "gamma": Field(float, low=0.0, high=1.0),
         "lam": Field(float, low=0.0, high=1.0),

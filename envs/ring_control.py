@@ -17,7 +17,7 @@ zero and the ring stopped deploying for good: docs/ring-results.md).
 A `[ppo]` table replaces keys of assets/train.toml's for this controller (its horizon is the
 whole 300-step episode: the charges for a section left unlatched come at its end).
 A `[governor]` table sets the model-based controller's settings for this design
-(envs.ring_governor.GovernorSettings; its defaults where absent): what `truss-eval --governor`
+(envs.controllers.governor.GovernorSettings; its defaults where absent): what `truss-eval --governor`
 runs and what a residual adds to (`policy.governor_residual_n`, in newtons) or scales
 (`policy.governor_residual_fraction`: T = T_gov (1 + f clip(a, -1, 1)), a reach in proportion to the
 governor's own tension).
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from envs.cases import TRAIN_SCHEMA
-from envs.ring_governor import GovernorSettings
+from envs.controllers.governor import GovernorSettings
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
 
@@ -79,7 +79,7 @@ SCHEMA = {
         "activation": Field(str, choices=("tanh", "elu", "relu"), **_OPT, default="elu"),
         "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
-        # a residual over the model-based controller (envs.ring_governor): T = T_gov + this * a [N]
+        # a residual over the model-based controller (envs.controllers.governor): T = T_gov + this * a [N]
         "governor_residual_n": Field(float, low=1e-4, high=100.0, **_OPT, default=None),
         # or a residual that scales the governor's tension: T = T_gov (1 + this * clip(a, -1, 1))
         "governor_residual_fraction": Field(float, low=1e-4, high=1.0, **_OPT, default=None),

@@ -10,7 +10,7 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   whole-ring controller, envs.ring_control) the action is the log of the tension over a nominal
   one, T_m = min(T_nom exp(a_m), T_max), and the actor's observation always ends with t_s. With
   `governor_residual_n` the action is a tension added to the model-based controller's (the env
-  runs an envs.ring_governor.RingGovernor per ring, reset with its ring and told the tensions
+  runs an envs.controllers.governor.RingGovernor per ring, reset with its ring and told the tensions
   applied),
   T_m = clip(T_gov,m + governor_residual_n a_m, 0, T_max), the governor of `governor_settings`;
   the observation also ends with t_s. With `governor_residual_fraction` f instead the residual
@@ -77,10 +77,10 @@ from torch import nn
 import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
+from envs.controllers.governor import GovernorSettings, RingGovernor
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
 from envs.ring_control import RingRandomization, RingReward, check_governor_residual, design_capstan_mu
-from envs.ring_governor import GovernorSettings, RingGovernor
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
 from kernels import ring
@@ -101,7 +101,7 @@ UNLATCHED_VELOCITY_RAD_S = 10.0
 # (kernels.ring.LATCH_ZONE_RAD). The tolerance also covers phi_latch rounded to float32.
 LATCHED_TOL_RAD = 1e-6
 
-# what a residual controller's governor carries from step to step (envs.ring_governor)
+# what a residual controller's governor carries from step to step (envs.controllers.governor)
 GOVERNOR_STATE = ("evidence", "weighted", "last_phi", "last_rate", "last_drive", "last_free", "has_last")
 
 # features per motor: the observed (slowest free) section's pair, then the mean and fastest free

@@ -5,7 +5,7 @@ Observations (a TensorDict of groups):
 - "critic": [phi_rad, phidot_rad_s, t_s / episode_s]: the value of a fixed-deadline task depends
   on time, which the actor need not see.
 Action a (one per env): normalized torque command, u = u_max clip(a, 0, 1); with a case's
-`[tracking]` table a residual over the model-based tracking law instead (envs/tracking.py: the
+`[tracking]` table a residual over the model-based tracking law instead (envs/controllers/tracking.py: the
 law's command moved by residual (2 clip(a, 0, 1) - 1), the law fed the measured phi and phidot).
 Episodes last 15 s (300 control steps) and end only by time (`extras["time_outs"]`; with
 `episode_end="terminal"` only a cut first episode, envs.episodes); finished envs are reset inside
@@ -32,11 +32,11 @@ from tensordict import TensorDict
 
 import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
+from envs.controllers.tracking import TrackingLaw, residual_command
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame
 from envs.mismatch import Draws, Mismatch
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
-from envs.tracking import TrackingLaw, residual_command
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
 

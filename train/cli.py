@@ -129,7 +129,7 @@ def parse_env_ids(text: str, num_envs: int, name: str = "--mcap-envs", what: str
 
 # --- devices ---------------------------------------------------------------------------------
 # what Warp writes where CUDA is absent: no driver, or a driver and no device (CUDA_VISIBLE_DEVICES
-# empty, as for the evaluation worker of train.evaluation_worker)
+# empty, as for the evaluation worker of train.ppo.evaluation_worker)
 _NO_CUDA_LINES = ("Could not find or load the NVIDIA CUDA driver", "no CUDA-capable device is detected")
 
 

@@ -1,7 +1,7 @@
 """Exported policies: policy.json beside a policy file, the policy module (torch.export .pt2 or
 TorchScript), and the checks that refuse a file that does not fit before any simulation.
 
-torch (train.export) is imported when a policy is loaded, after the flags were checked.
+torch (train.ppo.export) is imported when a policy is loaded, after the flags were checked.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def policy_case(meta: dict, meta_path="policy.json", note=None):
     import dataclasses
 
     from envs.cases import load_case, load_case_file
-    from envs.tracking import TRACKING_SCHEMA, settings_from_table
+    from envs.controllers.tracking import TRACKING_SCHEMA, settings_from_table
     from kernels.configfile import ConfigError, validate
 
     paper_form = bool(meta.get("paper_form", False))
@@ -88,7 +88,7 @@ def load_module(path: str | Path, device: str = "cpu", flag: str = "--policy"):
     loaded without torch's deprecation warnings; UsageError naming the file if it is neither."""
     import torch  # deferred, as in probe_policy: the commands' --help and argument checks stay fast
 
-    from train.export import quiet_torch
+    from train.ppo.export import quiet_torch
 
     path = Path(path)
     if not path.is_file():

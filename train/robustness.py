@@ -123,8 +123,8 @@ def selection_verdict(policy, case, geometry) -> dict:
     criterion with the mean draw score (clipped at 10) / 11 as a fraction of one more failure to
     order equal counts, and the figures behind it."""
     from envs import mismatch as mm
+    from envs.controllers.section_baselines import PolicyController
     from envs.evaluate import evaluate_draws
-    from train.baselines import PolicyController
     from train.policy_io import SECTION_INPUTS
 
     sel = case.selection
@@ -297,9 +297,9 @@ def machine() -> str:
 
 
 def main_robustness(args) -> None:
-    """truss-eval with --mismatch or --baseline (train/evaluate.py hands over here)."""
+    """truss-eval with --mismatch or --baseline (train/commands/truss_eval.py hands over here)."""
+    from envs.controllers.section_baselines import BASELINES, PolicyController, make_controller
     from kernels.geometry import load_section
-    from train.baselines import BASELINES, PolicyController, make_controller
 
     if args.baseline is not None and args.policy is not None:
         raise UsageError("give --policy or --baseline, not both")

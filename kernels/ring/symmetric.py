@@ -14,8 +14,8 @@ I falls some 400-fold from folded to straight: folded, the verticals move radial
 hinges; straight, they hardly do. A ring left alone speeds up as it opens (the whip), and the
 cable cannot brake it, since it only pulls. `coast_limit` is the highest rate at each phi from
 which the ring, coasting, still latches no faster than v_end: every deployment in this mode that
-latches at <= v_end stays at or under it (a pull only adds to the coasting rate), and
-`fastest_gentle_deployment` rides it, the shortest such deployment from rest.
+latches at <= v_end stays at or under it (a pull only adds to the coasting rate); the shortest
+such deployment rides it (envs/controllers/symmetric_limit.py).
 """
 
 from __future__ import annotations
@@ -33,8 +33,6 @@ from kernels.ring.params import RingParams
 
 # the grid: dense near straight, where I and the coast limit change fastest
 GRID_POINTS = 1200
-# the longest pull fastest_gentle_deployment follows before it calls the tension too weak [s]
-MAX_PULL_S = 60.0
 # the grid stays this far inside [phi_min, phi_latch) [rad] (what make_ring_state takes)
 GRID_END_GAP_RAD = 1e-4
 
@@ -155,47 +153,3 @@ def time_to_latch(mode: SymmetricMode, rate_rad_s: np.ndarray) -> np.ndarray:
     out = np.zeros_like(rate_rad_s)
     out[..., :-1] = np.cumsum(pieces[..., ::-1], axis=-1)[..., ::-1]
     return out
-
-
-@dataclass(frozen=True)
-class GentleDeployment:
-    """The shortest deployment from rest in the symmetric mode latching at <= v_end: the full
-    tension up to phi_switch, then coasting on the limit."""
-
-    friction_nms: float
-    v_end_rad_s: float
-    time_s: float  # from rest at phi0 to the latch
-    phi_switch_rad: float
-    rate_switch_rad_s: float
-
-
-def fastest_gentle_deployment(
-    mode: SymmetricMode, friction_nms: float, v_end_rad_s: float, phi0_rad: float, tension_n: float | None = None
-) -> GentleDeployment:
-    """Pull with `tension_n` (default T_max) from rest at phi0 until the rate meets the coast
-    limit, then coast on it to the latch; the time of the two together."""
-    tension = mode.tension_max_n if tension_n is None else float(tension_n)
-    if not (phi0_rad >= mode.phi_rad[0] and phi0_rad < mode.phi_latch_rad):
-        raise ValueError(f"phi0_rad must lie in [{mode.phi_rad[0]:.4g}, {mode.phi_latch_rad:.4g}), got {phi0_rad!r}")
-    if not (math.isfinite(tension) and tension > 0):
-        raise ValueError(f"tension_n must be > 0 (a cable at rest does not open the ring), got {tension_n!r}")
-    limit = coast_limit(mode, friction_nms, v_end_rad_s)
-    # the pull, in time (it starts at rest, where phi' is no coordinate): semi-implicit steps
-    dt = 1e-4
-    phi, rate, t = float(phi0_rad), 0.0, 0.0
-    while rate < np.interp(phi, mode.phi_rad, limit):
-        inertia = mode.at("inertia_kg_m2", phi)
-        torque = tension * mode.at("torque_arm_m", phi) - friction_nms * mode.at("friction_factor", phi) * rate
-        rate += dt * (torque - 0.5 * mode.at("dinertia_kg_m2", phi) * rate * rate) / inertia
-        phi += dt * rate
-        t += dt
-        if phi >= mode.phi_rad[-1]:
-            break
-        if t > MAX_PULL_S:
-            raise ValueError(f"tension_n = {tension:g} N does not bring the ring to its limit in {MAX_PULL_S:g} s")
-    # the coast, on the limit: dt = dphi / phi'
-    keep = mode.phi_rad > phi
-    grid = np.concatenate([[phi], mode.phi_rad[keep]])
-    rates = np.concatenate([[np.interp(phi, mode.phi_rad, limit)], limit[keep]])
-    coast = float(np.sum(np.diff(grid) * 0.5 * (1.0 / rates[1:] + 1.0 / rates[:-1])))
-    return GentleDeployment(float(friction_nms), float(v_end_rad_s), t + coast, phi, float(rate))

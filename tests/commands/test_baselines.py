@@ -1,4 +1,5 @@
-"""The classical baselines (train/baselines.py) and the evaluation over draws (truss-eval --mismatch).
+"""The classical baselines (envs/controllers/section_baselines.py) and the evaluation over draws
+(truss-eval --mismatch).
 
 A controller maps the measured (phi, phidot, t) of a batch of envs to the torque it asks for;
 the open-loop schedule ignores the sensors, the tracking controllers follow the paper's
@@ -13,11 +14,11 @@ import torch
 
 from envs import mismatch as mm
 from envs.cases import load_case
+from envs.controllers import section_baselines as B
+from envs.controllers.tracking import crossing_profile
 from envs.evaluate import evaluate_draws
-from envs.tracking import crossing_profile
 from kernels.geometry import load_section
-from train import baselines as B
-from train import evaluate as truss_eval
+from train.commands import truss_eval
 from train.structures.section import rollout_section
 
 G = load_section()

@@ -1,6 +1,8 @@
-"""The commands' layout: each takes a structure from the registry, and none imports another."""
+"""The commands' layout: each is the module of its name in train/commands/, takes a structure from
+the registry, and imports no other command; data flows one way, kernels -> envs -> train."""
 
 import ast
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -9,8 +11,9 @@ from train.cli import UsageError
 from train.structures import STRUCTURES, get_structure
 from train.structures.base import Structure
 
-TRAIN = Path(__file__).resolve().parents[2] / "train"
-COMMANDS = ("train", "evaluate", "rollout", "bench", "search_ring", "mcap_tool", "baselines")
+ROOT = Path(__file__).resolve().parents[2]
+TRAIN = ROOT / "train"
+COMMANDS = tuple(sorted(p.stem for p in (TRAIN / "commands").glob("*.py") if p.stem != "__init__"))
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -27,13 +30,39 @@ def imported_modules(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("command", COMMANDS)
 def test_no_command_module_imports_another(command):
-    others = {f"train.{c}" for c in COMMANDS if c != command}
-    assert not imported_modules(TRAIN / f"{command}.py") & others
+    others = {f"train.commands.{c}" for c in COMMANDS if c != command}
+    assert not imported_modules(TRAIN / "commands" / f"{command}.py") & others
 
 
-def test_the_ring_modules_of_the_commands_are_gone():
-    for name in ("train_ring", "evaluate_ring", "rollout_ring", "bench_ring"):
-        assert not (TRAIN / f"{name}.py").exists()
+def test_every_installed_command_is_the_module_of_its_name():
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert len(scripts) == 7
+    for name, target in scripts.items():
+        assert target == f"train.commands.{name.replace('-', '_')}:main", name
+        assert name.replace("-", "_") in COMMANDS
+
+
+def modules_of(package: str) -> list[Path]:
+    return sorted((ROOT / package).rglob("*.py"))
+
+
+@pytest.mark.parametrize(
+    "package, upstream",
+    [("kernels", ("envs", "train")), ("envs", ("train",))],
+)
+def test_data_flows_one_way(package, upstream):
+    """kernels/ knows nothing of the envs and the commands, envs/ nothing of the commands."""
+    for path in modules_of(package):
+        bad = {m for m in imported_modules(path) if m.split(".")[0] in upstream}
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_the_commands_are_the_only_modules_that_import_train_commands():
+    for path in modules_of("train") + modules_of("envs") + modules_of("kernels"):
+        if path.parent.name == "commands":
+            continue
+        bad = {m for m in imported_modules(path) if m.startswith("train.commands")}
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
 
 
 def test_the_registry_gives_both_structures():

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from train.evaluate import main
+from train.commands.truss_eval import main
 
 DESIGN = "assets/ring-control/m24-uniform.toml"
 

@@ -1,4 +1,4 @@
-"""The evaluation after each iteration in a worker process (train/evaluation_worker.py): the same
+"""The evaluation after each iteration in a worker process (train/ppo/evaluation_worker.py): the same
 run as evaluating in the trainer, its errors raised in the trainer, and no process left behind."""
 
 import json
@@ -15,8 +15,8 @@ import torch
 from envs.cases import load_case
 from kernels.configfile import ASSETS_DIR
 from kernels.geometry import load_section
-from train import train as truss_train
-from train.evaluation_worker import EvaluationWorker
+from train.commands import truss_train
+from train.ppo.evaluation_worker import EvaluationWorker
 from train.structures.base import EvalContext
 from train.structures.section import SECTION, SectionTraining
 
@@ -174,7 +174,16 @@ def test_the_worker_answers_as_the_trainer_would_and_raises_its_errors():
 
 
 def run_with_worker(out: Path, iterations: int):
-    cmd = [sys.executable, "-m", "train.train", *BASE, "--iterations", str(iterations), "--out", str(out)] + WORKER
+    cmd = [
+        sys.executable,
+        "-m",
+        "train.commands.truss_train",
+        *BASE,
+        "--iterations",
+        str(iterations),
+        "--out",
+        str(out),
+    ] + WORKER
     return subprocess.Popen(  # a process group of its own, as a terminal's foreground job has
         cmd,
         stdout=subprocess.PIPE,
@@ -234,7 +243,9 @@ def test_a_ctrl_c_stops_at_a_safe_point_and_resume_ends_with_the_uninterrupted_r
     rows = history_rows(out)
     assert [int(r["iteration"]) for r in rows] == list(range(1, saved["iter"] + 1))  # nothing left pending
     resumed = subprocess.run(
-        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"], capture_output=True, text=True
+        [sys.executable, "-m", "train.commands.truss_train", "--resume", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
     )
     assert resumed.returncode == 0, resumed.stderr
     assert history_rows(out) == history_rows(reference)

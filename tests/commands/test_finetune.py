@@ -20,7 +20,7 @@ from envs.section_env import SectionDeployEnv
 from kernels import section
 from kernels.geometry import load_section
 from train import robustness
-from train import train as truss_train
+from train.commands import truss_train
 from train.policy_io import load_policy
 from train.structures.base import Training
 
@@ -153,7 +153,7 @@ def test_a_pinned_draw_keeps_whether_its_sensors_were_noisy():
 
 
 def test_truss_eval_lists_failing_draws_as_tables(tmp_path, capsys):
-    from train import evaluate as truss_eval
+    from train.commands import truss_eval
 
     path = tmp_path / "f.json"
     argv = ["--baseline", "open-loop", "--mismatch", "friction", "--draws", "20", "--failing", "2", "--json", str(path)]
@@ -223,7 +223,7 @@ def test_fine_tuning_trains_and_judges_on_the_pinned_structure_and_stops_at_the_
 
 
 def test_a_mismatch_friction_range_is_evaluated_at_its_ends_and_middle(tmp_path):
-    from train.trainer import Trainer
+    from train.ppo.trainer import Trainer
 
     path = write_case(tmp_path, "[mismatch]\nfriction_nms = [0.0004, 0.0016]\nrod_mass_frac = 0.05\n")
     args = truss_train.build_parser().parse_args(

@@ -17,13 +17,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from envs.cases import ConfigError, load_case, load_case_file
-from train import evaluate as truss_eval
-from train import mcap_tool
-from train import rollout as truss_rollout
-from train import train as truss_train
+from train.commands import truss_eval, truss_rollout, truss_train
+from train.commands import truss_mcap as mcap_tool
+from train.ppo.trainer import Trainer
 from train.structures import ring as ring_mod
 from train.structures import section as section_mod
-from train.trainer import Trainer
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -218,7 +216,7 @@ def test_the_fuzzers_can_fail():
     )
 )
 def test_bench_flags_are_validated(monkeypatch, pairs):
-    from train import bench
+    from train.commands import truss_bench as bench
 
     ran = []
     monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: ran.append(1) or (1.0, 0))
@@ -321,7 +319,7 @@ big_flags = st.sampled_from(["1e308", "-1e308", "1.5", "1_0", "99999999999999999
     structure=st.sampled_from(["section", "ring", "training"]),
 )
 def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, structure):
-    from train import bench
+    from train.commands import truss_bench as bench
 
     seen = []
     monkeypatch.setattr(

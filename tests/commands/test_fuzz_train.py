@@ -19,10 +19,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from train import train as truss_train
 from train.cli import UsageError
-from train.rundir import RunDir
-from train.trainer import Trainer
+from train.commands import truss_train
+from train.ppo.rundir import RunDir
+from train.ppo.trainer import Trainer
 
 FEW = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "1"]

@@ -28,9 +28,11 @@ import torch
 import warp as wp
 
 from kernels.geometry import load_section
-from train import bench, mcap_tool, rollout
-from train import evaluate as truss_eval
 from train.cli import atomic_write
+from train.commands import truss_bench as bench
+from train.commands import truss_eval
+from train.commands import truss_mcap as mcap_tool
+from train.commands import truss_rollout as rollout
 from train.schedule import read_schedule
 from train.structures import section as section_mod
 
@@ -74,13 +76,13 @@ def torque_csv(tmp_path):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """An exported (untrained) section policy: policy.pt2, policy.onnx, policy.pt, policy.json,
-    written by train.export.export_policy from an rsl-rl runner, with what it printed and warned."""
+    written by train.ppo.export.export_policy from an rsl-rl runner, with what it printed and warned."""
     from rsl_rl.runners import OnPolicyRunner
 
     from envs.cases import load_case, load_train_settings
     from envs.section_env import SectionDeployEnv
-    from train.export import export_policy
-    from train.run_config import rsl_rl_config
+    from train.ppo.export import export_policy
+    from train.ppo.run_config import rsl_rl_config
 
     torch.manual_seed(0)
     case = load_case(3)
@@ -192,7 +194,7 @@ def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
     done = run_quietly(
         [
             "-m",
-            "train.rollout",
+            "train.commands.truss_rollout",
             "--torque-csv",
             str(torque_csv),
             "--out",
@@ -210,7 +212,7 @@ def test_normal_cpu_runs_print_no_warnings(tmp_path, torque_csv, exported):
         done = run_quietly(
             [
                 "-m",
-                "train.evaluate",
+                "train.commands.truss_eval",
                 "--policy",
                 str(policy / name),
                 "--friction-nms",
@@ -554,14 +556,14 @@ def test_csv_with_a_byte_order_mark_reads_as_without(tmp_path):
 
 
 def test_a_ring_program_evaluates_on_the_ring_as_its_torchscript(tmp_path):
-    """A ring actor exported with train.export (ring_example_inputs) and as TorchScript: the ring
+    """A ring actor exported with train.ppo.export (ring_example_inputs) and as TorchScript: the ring
     evaluator reports the same deployment from either file."""
     import dataclasses
 
     from envs.cases import load_case
     from envs.ring_env import RingDeployEnv, RingPolicyExport, RingSectionActor, ring_actor_kwargs
     from kernels import ring
-    from train.export import export_program, ring_example_inputs
+    from train.ppo.export import export_program, ring_example_inputs
 
     torch.manual_seed(0)
     params, case = dataclasses.replace(ring.load_ring(), sections=4), load_case(3)

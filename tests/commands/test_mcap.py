@@ -25,8 +25,10 @@ from envs.evaluate import evaluate
 from envs.frames import ring_frame
 from kernels.geometry import load_section
 from kernels.section import ROD_NAMES, rod_endpoints
-from train import evaluate as truss_eval
-from train import mcap_tool, rollout
+from train.commands import truss_eval
+from train.commands import truss_mcap as mcap_tool
+from train.commands import truss_rollout as rollout
+from train.mcap import reader
 from train.mcap.logger import SECTION_SPACING_M, RingLogger, SectionLogger
 from train.policy_io import file_sha256
 from train.structures import section as section_mod
@@ -136,7 +138,7 @@ def test_latch_event_and_the_recomputed_latch_equal_the_rollouts(section_log):
     path, result, _ = section_log
     ((_, event),) = read_messages(path)["/latch"]
     assert event.t_latch_s == result["t_latch_s"] and event.latch_velocity_rad_s == result["phidot_latch_rad_s"]
-    (row,) = mcap_tool.recompute_latches(mcap_tool.read_log(path))  # from /env0/state alone
+    (row,) = reader.recompute_latches(reader.read_log(path))  # from /env0/state alone
     assert row["t_latch_s"] == result["t_latch_s"]
     assert row["latch_velocity_rad_s"] == result["phidot_latch_rad_s"]
 
@@ -166,7 +168,7 @@ def test_evaluation_log_recomputes_the_evaluators_latches(eval_log):
         np.testing.assert_array_equal([s.reward for s in states[1:]], d.reward)
         np.testing.assert_array_equal([s.torque_nm for s in states[1:]], d.command[:, 0])
         assert {s.friction_nms for s in states} == {FRICTIONS[env]}
-    rows = {r["env"]: r for r in mcap_tool.recompute_latches(mcap_tool.read_log(path))}
+    rows = {r["env"]: r for r in reader.recompute_latches(reader.read_log(path))}
     assert deployments[0].latched[0] and not deployments[2].latched[0]
     # the float32 state is stored exactly: re-running the latch step gives the evaluator's own figures
     assert rows[0]["t_latch_s"] == deployments[0].t_latch_s[0]
@@ -239,7 +241,7 @@ def test_truss_eval_streams_the_chosen_envs(tmp_path, capsys):
     ]
     assert truss_eval.main(argv) == 0
     reported = json.loads((tmp_path / "eval.json").read_text())["deployments"]
-    rows = {r["env"]: r for r in mcap_tool.recompute_latches(mcap_tool.read_log(out))}
+    rows = {r["env"]: r for r in reader.recompute_latches(reader.read_log(out))}
     assert set(rows) == {0, 1}
     for env in (0, 1):
         assert rows[env]["t_latch_s"] == reported[env]["t_latch_s"]
@@ -256,7 +258,7 @@ def test_truss_rollout_streams_env_0(tmp_path, capsys):
     out, log = tmp_path / "out.csv", tmp_path / "out.mcap"
     assert rollout.main(["--torque-csv", str(inp), "--out", str(out), "--mcap", str(log)]) == 0
     printed = capsys.readouterr().out
-    (row,) = mcap_tool.recompute_latches(mcap_tool.read_log(log))
+    (row,) = reader.recompute_latches(reader.read_log(log))
     assert f"latch time {row['t_latch_s']:.4f} s, latch velocity {row['latch_velocity_rad_s']:.5f} rad/s" in printed
     assert read_metadata(log)["config"]["torque_csv"] == str(inp)
 
@@ -326,7 +328,7 @@ def start_long_rollout(tmp_path):
         [
             sys.executable,
             "-m",
-            "train.rollout",
+            "train.commands.truss_rollout",
             "--torque-csv",
             str(inp),
             "--out",
@@ -485,7 +487,7 @@ def test_ring_latches_recomputed_from_the_state_series(ring_log):
     t_latch, v_latch, group = state.t_latch_s.numpy(), state.phidot_latch_rad_s.numpy(), state.latch_group.numpy()
     latched = state.hinge_mode.numpy() == ring.MODE_LATCHED
     assert latched.sum() > params.sections, "most sections latch in this run"
-    rows = mcap_tool.recompute_latches(mcap_tool.read_log(path))
+    rows = reader.recompute_latches(reader.read_log(path))
     assert len(rows) == 2 * params.sections
     for r in rows:
         e, s = r["env"], r["section"]

@@ -3,7 +3,7 @@
 tests/node/read_mcap.mjs reads a log with @mcap/core (the indexed reader and the streaming
 reader) and decodes every message with protobufjs from the FileDescriptorSet stored in the file;
 its JSON summary must agree with what the project wrote and what Python reads back (mcap,
-mcap-protobuf-support, train.mcap_tool). The packages are pinned in tests/node/package-lock.json
+mcap-protobuf-support, train.commands.truss_mcap). The packages are pinned in tests/node/package-lock.json
 and installed once per clone into tests/node/node_modules (`npm ci`, needs the network the first
 time); the tests skip, saying why, without node and npm or without the network.
 """
@@ -22,8 +22,9 @@ import torch
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from train import evaluate as truss_eval
-from train import mcap_tool, rollout
+from train.commands import truss_eval
+from train.commands import truss_rollout as rollout
+from train.mcap import reader
 
 NODE_DIR = Path(__file__).resolve().parents[1] / "node"
 SCRIPT = NODE_DIR / "read_mcap.mjs"
@@ -153,7 +154,7 @@ def summaries(node_reader, logs):
     for name, (path, _) in logs.items():
         rc, summary, err = node_reader(path)
         assert rc == 0, err
-        out[name] = (summary, mcap_tool.read_log(path), python_topics(path))
+        out[name] = (summary, reader.read_log(path), python_topics(path))
     return out
 
 
@@ -206,7 +207,7 @@ def test_latch_events_are_pythons(summaries, name):
     assert events == latch  # doubles through JSON: shortest round-trip digits, the same float
     expected = {"section": 1, "ring": SECTIONS, "eval": 1}[name]  # eval: env 2 does not latch
     assert len(events) == expected
-    recomputed = {(r["env"], r["section"]): r for r in mcap_tool.recompute_latches(log) if r["latched"]}
+    recomputed = {(r["env"], r["section"]): r for r in reader.recompute_latches(log) if r["latched"]}
     assert set(recomputed) == {(e["env"], e["section"]) for e in events}
     for e in events:  # the float64 and float32 states are stored exactly: the re-run gives the same latch
         r = recomputed[(e["env"], e["section"])]

@@ -10,15 +10,25 @@ import time
 import pytest
 import torch
 
-from train import train as truss_train
+from train.commands import truss_train
+from train.ppo.trainer import Trainer
 from train.structures.section import SECTION
-from train.trainer import Trainer
 
 BASE = ["--case", "3", "--num-envs", "64", "--steps-per-env", "8", "--seed", "5", "--checkpoint-interval", "2"]
 
 
 def train_cmd(out, iterations, *extra):
-    return [sys.executable, "-m", "train.train", *BASE, "--iterations", str(iterations), "--out", str(out), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "train.commands.truss_train",
+        *BASE,
+        "--iterations",
+        str(iterations),
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def actor_state(path):
@@ -81,7 +91,7 @@ def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tm
     events.Reload()
     assert len(events.Scalars("Loss/learning_rate")) == stopped
     resumed = subprocess.run(
-        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
+        [sys.executable, "-m", "train.commands.truss_train", "--resume", str(out), "--quiet"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -108,7 +118,7 @@ def test_kill_9_loses_at_most_the_iterations_since_the_last_checkpoint(tmp_path)
     saved = torch.load(out / "checkpoint_latest.pt", weights_only=False)  # never a torn file
     assert saved["iter"] >= 7 - 2  # --checkpoint-interval 2
     resumed = subprocess.run(
-        [sys.executable, "-m", "train.train", "--resume", str(out), "--quiet"],
+        [sys.executable, "-m", "train.commands.truss_train", "--resume", str(out), "--quiet"],
         capture_output=True,
         text=True,
         timeout=600,

@@ -1,10 +1,10 @@
-"""truss-limit: the shortest gentle deployment of the ring per friction (train/ring_limit.py)."""
+"""truss-limit: the shortest gentle deployment of the ring per friction (train/commands/truss_limit.py)."""
 
 import json
 
 import pytest
 
-from train.ring_limit import main
+from train.commands.truss_limit import main
 
 
 def test_limit_per_friction_and_the_lowest_friction_on_time(tmp_path, capsys):

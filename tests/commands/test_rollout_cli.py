@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kernels.geometry import sample_per_step
-from train import rollout
+from train.commands import truss_rollout as rollout
 from train.schedule import read_schedule
 from train.structures.section import rollout_section
 

@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train import rollout, search_ring
+from envs.controllers import ring_search
+from train.commands import truss_rollout as rollout
+from train.commands import truss_search as search_ring
 from train.schedule import read_schedule, tension_headers
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -132,18 +134,18 @@ def test_section_score_is_the_papers_criterion():
     t = np.array([[10.4, 9.6, 10.0, 10.0], [10.6, 10.0, 10.0, 10.0]])
     v = np.array([[0.1, 0.05, 0.0, 0.02], [0.05, 0.05, 0.05, 0.11]])
     latched = np.ones_like(t, dtype=bool)
-    sc = search_ring.section_scores(latched, t, v, np.full_like(t, np.pi), np.pi, 10.0)
+    sc = ring_search.section_scores(latched, t, v, np.full_like(t, np.pi), np.pi, 10.0)
     assert np.all(sc[0] <= 1.0) and sc[0, 0] == pytest.approx(1.0)
     assert sc[1, 0] == pytest.approx(1.2) and sc[1, 3] == pytest.approx(1.1)
     # an unlatched section scores worse than any latched one, the more so the farther from straight
     latched[1, 1] = False
-    sc = search_ring.section_scores(latched, t, v, np.array([[0, 0, 0, 0], [0, 3.0, 0, 0]]), np.pi, 10.0)
-    assert sc[1, 1] > search_ring.UNLATCHED_SCORE
-    assert sc[1, 1] > search_ring.section_scores(latched, t, v, np.full_like(t, 3.1), np.pi, 10.0)[1, 1]
+    sc = ring_search.section_scores(latched, t, v, np.array([[0, 0, 0, 0], [0, 3.0, 0, 0]]), np.pi, 10.0)
+    assert sc[1, 1] > ring_search.UNLATCHED_SCORE
+    assert sc[1, 1] > ring_search.section_scores(latched, t, v, np.full_like(t, 3.1), np.pi, 10.0)[1, 1]
 
 
 def test_profile_is_piecewise_linear_through_its_knots():
-    space = search_ring.ProfileSpace(
+    space = ring_search.ProfileSpace(
         knots=3, motors=2, shared=False, episode_s=2.0, control_dt_s=0.05, tension_max_n=5.0
     )
     x = np.array([0.0, 0.2, 0.1, 0.4, 0.4, 0.4])  # motor 0: 0 -> 1 N -> 0.5 N; motor 1: 2 N flat
@@ -152,7 +154,7 @@ def test_profile_is_piecewise_linear_through_its_knots():
     assert tension[0, 0] == 0.0 and tension[20, 0] == pytest.approx(1.0) and tension[10, 0] == pytest.approx(0.5)
     assert tension[30, 0] == pytest.approx(0.75)
     np.testing.assert_allclose(tension[:, 1], 2.0)
-    shared = search_ring.ProfileSpace(3, 2, True, 2.0, 0.05, 5.0)
+    shared = ring_search.ProfileSpace(3, 2, True, 2.0, 0.05, 5.0)
     assert shared.dim == 3 and np.array_equal(shared.tension_n(x[:3])[:, 0], shared.tension_n(x[:3])[:, 1])
 
 
@@ -166,10 +168,10 @@ def test_bisection_finds_the_shortest_deadline_that_succeeds():
         tried.append(td)
         return R(), td >= 13.3
 
-    best, _ = search_ring.bisect_deadline(attempt, 10.0, 20.0, 0.5)
+    best, _ = ring_search.bisect_deadline(attempt, 10.0, 20.0, 0.5)
     assert 13.3 <= best <= 13.3 + 0.5 and tried[0] == 20.0
     tried.clear()
-    assert search_ring.bisect_deadline(lambda td, w: (R(), False), 10.0, 20.0, 0.5)[0] is None
+    assert ring_search.bisect_deadline(lambda td, w: (R(), False), 10.0, 20.0, 0.5)[0] is None
 
 
 def two_motor_ring_file(tmp_path):
@@ -292,7 +294,7 @@ def test_ctrl_c_writes_the_best_profile_so_far(tmp_path):
         [
             sys.executable,
             "-m",
-            "train.search_ring",
+            "train.commands.truss_search",
             "--csv",
             str(csv),
             "--json",

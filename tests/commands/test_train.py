@@ -10,12 +10,11 @@ import torch
 
 from envs.cases import CASE_NUMBERS, ConfigError, check_train_settings, load_case, load_case_file, load_train_settings
 from kernels.configfile import ASSETS_DIR
-from train import evaluate as truss_eval
-from train import run_config
-from train import train as truss_train
+from train.commands import truss_eval, truss_train
 from train.policy_io import load_policy
+from train.ppo import run_config
+from train.ppo.trainer import Trainer
 from train.structures.section import SECTION
-from train.trainer import Trainer
 
 ROBUST = ASSETS_DIR / "curriculum" / "case3-robust.toml"
 

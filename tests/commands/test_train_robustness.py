@@ -16,10 +16,10 @@ import pytest
 import torch
 
 from envs.cases import friction_limit_nms, load_case
-from train import memory
-from train import train as truss_train
-from train.rundir import RunDir
-from train.trainer import Trainer
+from train.commands import truss_train
+from train.ppo import memory
+from train.ppo.rundir import RunDir
+from train.ppo.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--case", "3", "--num-envs", "4", "--steps-per-env", "4", "--seed", "3"]
@@ -33,7 +33,7 @@ def one_error_line(capsys):
 
 
 def train_cmd(*argv):
-    return [sys.executable, "-m", "train.train", *argv]
+    return [sys.executable, "-m", "train.commands.truss_train", *argv]
 
 
 def subprocess_env():

@@ -6,8 +6,7 @@ import json
 import pytest
 
 from kernels.configfile import ASSETS_DIR
-from train import evaluate as truss_eval
-from train import train as truss_train
+from train.commands import truss_eval, truss_train
 
 
 @pytest.mark.slow

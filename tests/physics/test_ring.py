@@ -461,7 +461,7 @@ def test_ring_file_errors_name_the_key(tmp_path):
 
 
 def test_rollout_csv_command(tmp_path):
-    from train import rollout as rollout_cli
+    from train.commands import truss_rollout as rollout_cli
     from train.structures.ring import ring_csv_columns
 
     schedule = tmp_path / "in.csv"
@@ -491,7 +491,7 @@ def test_rollout_csv_command(tmp_path):
 def test_rollout_cli_replays_a_design_file_with_a_tension_per_motor(tmp_path, capsys):
     """--ring-file: a design of its own (here three motors on a 6-section ring); the table gives
     one tension for every motor or a column per motor, and motor m's cable carries its own."""
-    from train import rollout as rollout_cli
+    from train.commands import truss_rollout as rollout_cli
 
     design = tmp_path / "m3.toml"
     design.write_text(re.sub(r"^motors = 1\b", "motors = 3", ring.RING_FILE.read_text(), flags=re.M))
@@ -544,7 +544,7 @@ def test_bench_ring_reports_a_rate():
 
 def test_bench_of_whole_deployments_times_rings_that_deploy(capsys):
     """--deployment times the episode the bench's light window leaves out: every ring latches."""
-    from train import bench
+    from train.commands import truss_bench as bench
     from train.structures.ring import bench_ring_deployment
 
     rate, last_latch_s = bench_ring_deployment(4, 6, "cpu", repeats=1)
@@ -559,7 +559,7 @@ def test_bench_of_whole_deployments_times_rings_that_deploy(capsys):
 def test_bench_times_both_step_kernels_side_by_side(capsys):
     """--ring-kernels: the thread per ring and the block per ring, on the same rings, one row each;
     both deploy them alike."""
-    from train import bench
+    from train.commands import truss_bench as bench
 
     argv = ["--structure", "ring", "--sizes", "2", "--sections", "6", "--steps", "2", "--repeats", "1"]
     assert bench.main([*argv, "--deployment", "--ring-kernels", "serial,lanes"]) == 0
@@ -847,7 +847,7 @@ def test_float32_whip_near_straight_is_recorded_within_the_rings_energy():
 def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys):
     """--structure training --ring-control: rsl-rl on the ring env of a design, and on a zero-cost env
     of the same shapes and networks."""
-    from train import bench
+    from train.commands import truss_bench as bench
 
     argv = ["--structure", "training", "--sizes", "8", "--iterations", "1", "--repeats", "2"]
     assert bench.main([*argv, "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 0

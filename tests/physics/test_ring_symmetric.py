@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import warp as wp
 
+from envs.controllers.symmetric_limit import fastest_gentle_deployment
 from kernels import ring
 from kernels.geometry import load_section
 from kernels.ring.symmetric import (
     coast_limit,
-    fastest_gentle_deployment,
     symmetric_mode,
     symmetric_state,
     time_to_latch,

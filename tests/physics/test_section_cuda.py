@@ -55,7 +55,7 @@ def test_training_runs_on_cuda_from_a_fresh_process(tmp_path):
         [
             sys.executable,
             "-m",
-            "train.train",
+            "train.commands.truss_train",
             "--case",
             "3",
             "--num-envs",

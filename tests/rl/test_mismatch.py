@@ -321,7 +321,7 @@ def test_success_is_the_projects_criterion():
     "path", ["assets/curriculum/case3-robust-mismatch.toml", "assets/curriculum/case3-tracking-mismatch.toml"]
 )
 def test_a_case_file_with_mismatches_trains(tmp_path, path):
-    from train import train as truss_train
+    from train.commands import truss_train
 
     out = tmp_path / "run"
     assert (

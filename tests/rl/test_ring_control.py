@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from envs.cases import load_case
+from envs.controllers.governor import GovernorSettings
 from envs.ring_control import (
     RING_CONTROL_DIR,
     RingRandomization,
@@ -22,7 +23,6 @@ from envs.ring_control import (
     load_ring_control,
 )
 from envs.ring_env import RingDeployEnv
-from envs.ring_governor import GovernorSettings
 from kernels import ring
 from kernels.configfile import ConfigError
 
@@ -225,7 +225,7 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
         cmd = [
             sys.executable,
             "-m",
-            "train.train",
+            "train.commands.truss_train",
             "--structure",
             "ring",
             "--sections",
@@ -265,7 +265,7 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
     cmd = [
         sys.executable,
         "-m",
-        "train.evaluate",
+        "train.commands.truss_eval",
         "--structure",
         "ring",
         "--sections",
@@ -293,7 +293,7 @@ def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "train.evaluate",
+        "train.commands.truss_eval",
         "--structure",
         "ring",
         "--sections",
@@ -310,8 +310,8 @@ def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):
 
 # --- a residual over the governor --------------------------------------------------------------
 def test_a_zero_residual_is_the_governor():
+    from envs.controllers.governor import RingGovernor
     from envs.evaluate import run_episodes
-    from envs.ring_governor import RingGovernor
     from kernels.geometry import load_section
 
     g = load_section()
@@ -417,7 +417,7 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, 
         text = text.replace("governor_residual_n = 0.05", "governor_residual_fraction = 0.25")
     design.write_text(text)
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "train.train", "--structure", "ring", "--sections", "6", "--case", "3"]
+    cmd = [sys.executable, "-m", "train.commands.truss_train", "--structure", "ring", "--sections", "6", "--case", "3"]
     cmd += ["--ring-control", str(design), "--num-envs", "8", "--iterations", "1", "--out", str(run), "--quiet"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -434,7 +434,7 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, 
     first = summary["initial_evaluation"]["ensemble"]
     # the start competes for the best policy: the result is never worse than the governor on its ensemble
     assert summary["best"]["score"] <= summary["initial_evaluation"]["score"]
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6", "--governor"]
+    cmd = [sys.executable, "-m", "train.commands.truss_eval", "--structure", "ring", "--sections", "6", "--governor"]
     cmd += ["--ring-control", str(design), "--friction-nms", "0.0005,0.00075,0.001,0.0015", "--seed", "1234"]
     cmd += ["--rings-per-friction", "1", "--hinge-scatter", "0.1", "--capstan-mu-scale", "0.7,1.3"]
     cmd += ["--json", str(tmp_path / "gov.json")]
@@ -442,7 +442,7 @@ def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, 
     assert done.returncode == 0, done.stderr[-2000:]
     governor = json.loads((tmp_path / "gov.json").read_text())["results"]["all"]
     assert first["worst_latch_velocity_rad_s"] == pytest.approx(governor["worst_latch_velocity_rad_s"], rel=1e-4)
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--sections", "6"]
+    cmd = [sys.executable, "-m", "train.commands.truss_eval", "--structure", "ring", "--sections", "6"]
     cmd += ["--policy", str(run / "exported" / "policy.pt2"), "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -487,7 +487,15 @@ def shipped_on_random_rings(exported, frictions, tmp_path):
         trained_by.residual_outputs,
         24,
     )
-    cmd = [sys.executable, "-m", "train.evaluate", "--structure", "ring", "--policy", str(exported / "policy.pt")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "train.commands.truss_eval",
+        "--structure",
+        "ring",
+        "--policy",
+        str(exported / "policy.pt"),
+    ]
     cmd += ["--friction-nms", ",".join(frictions), "--rings-per-friction", "2", "--hinge-scatter", "0.1"]
     cmd += ["--capstan-mu-scale", "0.7,1.3", "--json", str(tmp_path / "e.json")]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)

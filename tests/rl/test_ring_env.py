@@ -28,9 +28,8 @@ from kernels import ring
 from kernels.configfile import ConfigError
 from kernels.geometry import load_section
 from kernels.ring import motor_groups, section_factors
-from train import evaluate as truss_eval
-from train import rollout
-from train import train as truss_train
+from train.commands import truss_eval, truss_train
+from train.commands import truss_rollout as rollout
 from train.policy_io import load_policy
 from train.structures.ring_eval import evaluate_ring, section_controller
 

@@ -1,4 +1,4 @@
-"""The model-based ring controller (envs/ring_governor.py) on rings the symmetric mode describes."""
+"""The model-based ring controller (envs/controllers/governor.py) on rings the symmetric mode describes."""
 
 import dataclasses
 
@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from envs.cases import load_case
+from envs.controllers.governor import GovernorSettings, RingGovernor
 from envs.evaluate import run_episodes
 from envs.ring_env import RingDeployEnv
-from envs.ring_governor import GovernorSettings, RingGovernor
 from kernels import ring
 from kernels.geometry import load_section
 

@@ -18,10 +18,10 @@ import torch
 
 from envs import mismatch as mm
 from envs.cases import ConfigError, load_case, load_case_file
+from envs.controllers import section_baselines as baselines
 from envs.evaluate import evaluate_draws
 from kernels.geometry import load_section
-from train import baselines
-from train import train as truss_train
+from train.commands import truss_train
 from train.robustness import draw_scores, selection_verdict
 
 G = load_section()

@@ -1,6 +1,6 @@
-"""The section's tracking law (envs/tracking.py) and a learned residual over it.
+"""The section's tracking law (envs/controllers/tracking.py) and a learned residual over it.
 
-The law is the classical baseline (train.baselines.Tracking) in torch; a case's [tracking] table
+The law is the classical baseline (envs.controllers.section_baselines.Tracking) in torch; a case's [tracking] table
 makes the actor's command a residual over it: an actor at a = 0.5 applies the law exactly, a = 1
 and a = 0 move the torque by +-residual u_max. A policy trained so records the law in its
 policy.json, and every evaluation (truss-eval at frictions, over mismatch draws) deploys the law
@@ -16,14 +16,13 @@ import warp as wp
 
 from envs import mismatch as mm
 from envs.cases import ConfigError, load_case, load_case_file
+from envs.controllers import section_baselines as baselines
+from envs.controllers.tracking import TrackingLaw, TrackingSettings, residual_command
 from envs.evaluate import evaluate, evaluate_draws
 from envs.section_env import SectionDeployEnv
-from envs.tracking import TrackingLaw, TrackingSettings, residual_command
 from kernels import section
 from kernels.geometry import load_section
-from train import baselines
-from train import evaluate as truss_eval
-from train import train as truss_train
+from train.commands import truss_eval, truss_train
 from train.policy_io import load_policy, policy_case
 
 G = load_section()

@@ -240,7 +240,7 @@ class SectionLogger(LoggerBase):
 
     frictions: the friction of every env [N m s] (indexed by env). `on_step(frame)` (a section
     envs.frames.StepFrame) must be called at t = 0 and after every control step: it is the
-    callback of envs.evaluate.evaluate and train.rollout.rollout_section. sim_dtype / sim_device:
+    callback of envs.evaluate.evaluate and train.commands.truss_rollout.rollout_section. sim_dtype / sim_device:
     those of the simulation, for re-running the latch step (exact on the same device and dtype).
     """
 

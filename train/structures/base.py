@@ -46,7 +46,7 @@ class Structure:
 class EvalContext:
     """What the deterministic evaluation of a run needs besides the policy: the case, the section
     geometry and the run's evaluation frictions. Picklable, with the Training spec itself: the
-    trainer may run the evaluation in a worker process (train.evaluation_worker)."""
+    trainer may run the evaluation in a worker process (train.ppo.evaluation_worker)."""
 
     case: object  # envs.cases.Case
     geometry: object  # kernels.geometry.SectionGeometry
@@ -54,7 +54,7 @@ class EvalContext:
 
 
 class Training:
-    """The hooks through which train.trainer.Trainer (`t`) trains one structure: one contract
+    """The hooks through which train.ppo.trainer.Trainer (`t`) trains one structure: one contract
     for every structure. policy_module gives a CPU copy of the deterministic policy (observation
     group "policy" -> the env's action); evaluate runs it as a controller (obs, t_s) -> action
     (envs.evaluate.run_episodes) and returns envs.evaluate.Deployment records; judge gives the

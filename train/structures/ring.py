@@ -49,9 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from kernels.configfile import ConfigError
-from train.checkpoints import check_init_from, first_line, load_checkpoint
 from train.cli import UsageError, atomic_write, parse_env_ids, parse_float_list, removed_on_error
-from train.run_config import parse_overrides, rsl_rl_config, validate_args
+from train.ppo.checkpoints import check_init_from, first_line, load_checkpoint
+from train.ppo.run_config import parse_overrides, rsl_rl_config, validate_args
 from train.schedule import MAX_SECTIONS, read_schedule, tension_headers
 from train.structures import ring_eval
 from train.structures.base import Structure, Training
@@ -162,7 +162,7 @@ class RingTraining(Training):
     def export(self, t, out_dir: Path) -> Path:
         """A torch.export program, ONNX, TorchScript and policy.json of the current actor (input:
         the ring observation)."""
-        from train.export import export_runner, ring_example_inputs
+        from train.ppo.export import export_runner, ring_example_inputs
 
         n, g = self.params.sections, self.geometry
         export_runner(t.runner, out_dir, ring_example_inputs(n, t.env.actor_time))
@@ -384,7 +384,9 @@ class RingControlTraining(RingTraining):
         else:
             output = f"T_m = clip(T_governor,m + governor_residual_n * {a}, 0, tension_max_n)"
         if residual:
-            output = f"{'one a for every motor' if shared else 'a per motor'}: tension {output} (envs.ring_governor)"
+            output = (
+                f"{'one a for every motor' if shared else 'a per motor'}: tension {output} (envs.controllers.governor)"
+            )
         meta.update(
             controller="mlp",
             nominal_tension_n=c.nominal_tension_n,

@@ -114,7 +114,7 @@ def evaluate_ring(
     ring's hinge friction (frictions_nms then only labels the rings); nominal_tension_n: the
     controller's action a is a tension T = T_nom exp(a) (a whole-ring controller,
     envs.ring_control), not the command T / T_max; governor_residual_n (or _fraction): the action
-    is a residual tension over the governor's (envs.ring_governor, of `governor_settings`), added
+    is a residual tension over the governor's (envs.controllers.governor, of `governor_settings`), added
     in newtons (or scaling it), per motor or shared (`residual_outputs`);
     capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
@@ -359,7 +359,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
 def governor_settings_of(meta: dict, meta_path):
     """The governor a residual policy was trained over (policy.json "governor"; the defaults for
     a policy.json without one)."""
-    from envs.ring_governor import GovernorSettings
+    from envs.controllers.governor import GovernorSettings
 
     saved = meta.get("governor") or {}
     if not isinstance(saved, dict):
@@ -419,12 +419,12 @@ def ring_logger(args, geometry, params, mcap_envs, rings, case, controller: dict
 
 
 def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
-    """truss-eval --structure ring --governor: the model-based controller (envs/ring_governor.py)
+    """truss-eval --structure ring --governor: the model-based controller (envs/controllers/governor.py)
     on the design of --ring-control, over the rings the ensemble flags ask for (frictions
     checked by main_ring)."""
     from envs.cases import load_case
+    from envs.controllers.governor import RingGovernor
     from envs.ring_control import load_ring_control
-    from envs.ring_governor import RingGovernor
 
     if not Path(args.ring_control).is_file():
         raise UsageError(f"--ring-control file not found: {args.ring_control}")
@@ -493,7 +493,7 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
 
 
 def main_ring(args, frictions, mcap_envs) -> None:
-    """The ring branch of truss-eval (args as train.evaluate parses them)."""
+    """The ring branch of truss-eval (args as train.commands.truss_eval parses them)."""
     from envs.cases import load_case
     from kernels import section
     from kernels.geometry import load_section

@@ -24,10 +24,10 @@ import numpy as np
 
 from kernels.configfile import ConfigError
 from kernels.geometry import sample_per_step
-from train.checkpoints import check_init_from, first_line
 from train.cli import UsageError, atomic_write, removed_on_error
 from train.policy_io import check_section_inputs, file_sha256, load_policy, policy_case, probe_policy
-from train.run_config import rsl_rl_config, validate_args
+from train.ppo.checkpoints import check_init_from, first_line
+from train.ppo.run_config import rsl_rl_config, validate_args
 from train.schedule import read_schedule, write_csv
 from train.structures.base import Structure, Training
 
@@ -109,7 +109,7 @@ class SectionTraining(Training):
         return record(d)
 
     def export(self, t, out_dir: Path) -> Path:
-        from train.export import export_policy
+        from train.ppo.export import export_policy
 
         return export_policy(
             t.runner,

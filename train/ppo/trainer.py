@@ -21,13 +21,13 @@ import torch
 
 import kernels  # noqa: F401  (Warp's log level)
 from envs.cases import load_case, load_case_file, load_train_settings
-from train.checkpoints import first_line
 from train.cli import UsageError, atomic_write, init_warp, parse_float_list
-from train.evaluation_worker import EvaluationError, EvaluationWorker, pack_policy, unpack_policy
-from train.export import quiet_torch
-from train.run_config import parse_overrides
-from train.rundir import RunDir
-from train.runner import Interrupted, TrussRunner
+from train.ppo.checkpoints import first_line
+from train.ppo.evaluation_worker import EvaluationError, EvaluationWorker, pack_policy, unpack_policy
+from train.ppo.export import quiet_torch
+from train.ppo.run_config import parse_overrides
+from train.ppo.rundir import RunDir
+from train.ppo.runner import Interrupted, TrussRunner
 from train.structures.base import EvalContext
 
 T_START = time.time()
@@ -38,7 +38,7 @@ class TrainingHooks:
 
     After each iteration its outcome (the evaluation's verdict, the best policy, the first
     success, the history row, the progress line) is recorded in order. With an evaluation
-    worker (train.evaluation_worker) an iteration's evaluation runs while the next one trains,
+    worker (train.ppo.evaluation_worker) an iteration's evaluation runs while the next one trains,
     and its outcome is recorded one iteration later: the same verdicts, the same best policy
     (saved from a snapshot of the networks taken when it was submitted). A checkpoint, a stop
     and the run's end wait for the outstanding evaluation, so what they record is complete."""
@@ -470,7 +470,7 @@ class Trainer:
     # the run ---------------------------------------------------------------------------------
     def run(self, iterations_total: int) -> dict:
         """Train to iterations_total and export. A SIGINT or SIGTERM, from the first evaluation
-        to the export, stops at the next safe point (train.runner.Interrupted); a failure before
+        to the export, stops at the next safe point (train.ppo.runner.Interrupted); a failure before
         the first checkpoint removes the run directory; the lock is given back at the end."""
         try:
             with self.runner.deferred_signals():

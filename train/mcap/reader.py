@@ -1,27 +1,20 @@
-"""truss-mcap: look into a deployment log written by train.mcap (train/mcap/logger.py).
+"""Reading a deployment log back (truss-mcap summary): its channels, counts, times, metadata and
+states, and the latch of every env (and section) recomputed from the state time series alone: the
+control step in which `latched` turns true is re-run from the state logged at its start
+(train.mcap.replay, in the dtype the file records). A bad or damaged file is refused in one line
+(UsageError) naming it.
 
-    truss-mcap summary FILE.mcap
-
-prints the channels with their schemas and message counts, the logged duration, and per env
-(ring: per env and section) the latch time and latch velocity recomputed from the state time
-series alone: the control step in which `latched` turns true is re-run from the state logged at
-its start (kernels.section / kernels.ring, the dtype recorded in the file), which gives the
-simulator's own latch inside the step. The /latch event messages are not used. A run logged on
-CUDA is re-run on the CPU here: its figures agree to float32 rounding, not bit for bit.
-
-The mcap reader and the kernels are imported where used: --help and bad arguments answer
-without them.
+The mcap reader and the kernels are imported where used.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from train.cli import UsageError, run_main
+from train.cli import UsageError
 from train.mcap.wire import MCAP_MAGIC
 
 
@@ -59,7 +52,7 @@ def _readable_prefix(path: Path) -> tuple[int, float | None]:
     return count, None if last is None else last / 1e9
 
 
-def _short(err: BaseException) -> str:
+def short_error(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return text[0][:160] if text else ""
 
@@ -118,10 +111,10 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
                 for _, _, _, msg in reader.iter_decoded_messages(topics=topics, log_time_order=True):
                     log.states.setdefault(int(msg.env), []).append(msg)
     except (McapError, ValueError, EOFError, OSError) as err:
-        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {_short(err)})") from None
+        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {short_error(err)})") from None
     except Exception as err:  # noqa: BLE001  (a damaged chunk fails in zstd or protobuf, past mcap's checks)
         raise UsageError(
-            f"{path}: damaged MCAP file, a chunk or message does not decode ({type(err).__name__}: {_short(err)})"
+            f"{path}: damaged MCAP file, a chunk or message does not decode ({type(err).__name__}: {short_error(err)})"
         ) from None
     return log
 
@@ -132,7 +125,7 @@ def _geometry(config: dict, path: Path):
     try:
         return SectionGeometry(**json.loads(config["geometry"]))
     except (KeyError, TypeError, ValueError, RecursionError) as err:
-        raise UsageError(f"{path}: the log's config metadata has no usable geometry ({_short(err)})") from None
+        raise UsageError(f"{path}: the log's config metadata has no usable geometry ({short_error(err)})") from None
 
 
 def recompute_latches(log: LogContents) -> list[dict]:
@@ -260,35 +253,3 @@ def format_summary(log: LogContents, latches: list[dict]) -> str:
                 f"{r['latch_velocity_rad_s']:.6f} rad/s (step {r['step']}{group})"
             )
     return "\n".join(lines)
-
-
-def _parse(argv):
-    p = argparse.ArgumentParser(
-        prog="truss-mcap", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("summary", help="channels, message counts, duration, latch per env / section")
-    s.add_argument("file", help="an MCAP file written by truss-rollout / truss-eval --mcap")
-    return p.parse_args(argv)
-
-
-def _body(argv):
-    args = _parse(argv)
-    log = read_log(args.file)
-    try:
-        text = format_summary(log, recompute_latches(log))
-    except UsageError:
-        raise
-    except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
-        raise UsageError(
-            f"{log.path}: the logged state cannot be re-run ({type(err).__name__}: {_short(err)})"
-        ) from None
-    print(text)
-
-
-def main(argv=None) -> int:
-    return run_main(_body, argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

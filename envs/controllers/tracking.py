@@ -10,7 +10,7 @@ Kp = omega^2, Kd = 2 zeta omega, the reference terms at the middle of the coming
 (the torque holds over all of it), the errors at its start, the rod masses nominal and the
 friction the one the law assumes; clipped to [0, u_max].
 
-It serves twice: as the classical baseline (train.baselines.Tracking, told the friction or not)
+It serves twice: as the classical baseline (envs.controllers.section_baselines.Tracking, told the friction or not)
 and as the base of a learned controller (a case's `[tracking]` table): the actor's command
 a in [0, 1] moves the normalized torque by `residual` (2a - 1) around the law's,
 

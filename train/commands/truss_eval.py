@@ -4,7 +4,7 @@
                [--plots DIR] [--json FILE] [--mcap FILE [--mcap-envs 0,1]] [--device cpu]
     truss-eval --structure ring --sections 24 --policy P ...     (the full ring)
     truss-eval --structure ring --governor --ring-control FILE [--governor-told] ...
-                                                  (the model-based ring controller: envs/ring_governor.py)
+                                                  (the model-based ring controller: envs/controllers/governor.py)
     truss-eval --policy P|--baseline B --mismatch AXIS|RANGES.toml [--draws 1000] [--seed 0] [--json F]
                                                   (random model-to-real mismatches: train/robustness.py)
 
@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--governor",
         action="store_true",
-        help="ring: evaluate the model-based controller (envs/ring_governor.py) instead of a policy",
+        help="ring: evaluate the model-based controller (envs/controllers/governor.py) instead of a policy",
     )
     p.add_argument("--ring-control", default=None, help="ring, --governor: the design (a ring-control file)")
     p.add_argument(

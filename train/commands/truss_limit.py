@@ -46,24 +46,6 @@ def _parse(argv):
     return p.parse_args(argv)
 
 
-def lowest_friction_on_time(mode, deadline_s: float, v_end: float, phi0: float, low=1e-5, high=0.05) -> float:
-    """The friction at which the shortest gentle deployment takes deadline_s (bisection in log c);
-    nan if even `high` is slower."""
-    from kernels.ring.symmetric import fastest_gentle_deployment
-
-    def time_at(c):
-        return fastest_gentle_deployment(mode, c, v_end, phi0).time_s
-
-    if time_at(high) > deadline_s:
-        return math.nan
-    if time_at(low) <= deadline_s:
-        return low
-    for _ in range(20):  # a relative precision of 1e-4 over [low, high]
-        mid = math.sqrt(low * high)
-        low, high = (mid, high) if time_at(mid) > deadline_s else (low, mid)
-    return high
-
-
 def _body(argv):
     args = _parse(argv)
     frictions = parse_float_list(args.friction_nms, "--friction-nms")
@@ -89,9 +71,10 @@ def _body(argv):
     from train.cli import init_warp
 
     init_warp()
+    from envs.controllers.symmetric_limit import fastest_gentle_deployment, lowest_friction_on_time
     from kernels.geometry import load_section
     from kernels.ring import RING_FILE, load_ring
-    from kernels.ring.symmetric import fastest_gentle_deployment, symmetric_mode
+    from kernels.ring.symmetric import symmetric_mode
 
     geometry = load_section()
     params = load_ring(args.ring_file or RING_FILE)

@@ -122,7 +122,9 @@ def export_policy(runner, out_dir: Path, case, geometry, extra: dict | None = No
         "files": {"program": "policy.pt2", "onnx": "policy.onnx", "torchscript": "policy.pt"},
         **(extra or {}),
     }
-    if case.tracking.enabled:  # the deployed controller is the law plus this policy's residual (envs/tracking.py)
+    if (
+        case.tracking.enabled
+    ):  # the deployed controller is the law plus this policy's residual (envs/controllers/tracking.py)
         description["torque"] = (
             "u_nm = u_max_nm * clip(u_law_nm / u_max_nm + residual * (2 clip(a, 0, 1) - 1), 0, 1), "
             "u_law_nm the tracking law of `tracking`"

@@ -17,6 +17,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import torch
 from rsl_rl.runners import OnPolicyRunner
@@ -53,7 +54,7 @@ class TrussRunner(OnPolicyRunner):
         self._deferring = False
         # rsl-rl stores `git diff` of the repositories listed here in the run dir: this project's
         # own checkout, not the one that rsl-rl happens to be installed in
-        self.logger.git_status_repos = [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+        self.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
 
     def _on_signal(self, signum, _frame):
         if self.stop_signal is not None:  # a second signal: stop now

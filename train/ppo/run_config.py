@@ -10,10 +10,10 @@ import os
 import tomllib
 from pathlib import Path
 
-from train.checkpoints import load_checkpoint
 from train.cli import UsageError, check_device, parse_float_list
-from train.memory import check_memory
-from train.rundir import RunDir
+from train.ppo.checkpoints import load_checkpoint
+from train.ppo.memory import check_memory
+from train.ppo.rundir import RunDir
 
 DESCRIPTION = """truss-train: train the paper's actor-critic with rsl-rl's PPO on the batched section simulator.
 

@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 # the worker imports the trainer's packages from where the trainer has them
-_ROOT = Path(__file__).resolve().parent.parent
+_ROOT = Path(__file__).resolve().parents[2]
 
 # how often a wait for an answer checks that the worker is still alive [s]
 _POLL_S = 1.0
@@ -54,8 +54,8 @@ def _serve(conn) -> None:
     verdict) or ("error", exception) out; it ends at None or when the trainer is gone."""
     import torch
 
-    from train.checkpoints import first_line
     from train.cli import init_warp
+    from train.ppo.checkpoints import first_line
 
     torch.set_num_threads(1)  # the trainer's own threads keep the other cores
     try:
@@ -99,7 +99,7 @@ class EvaluationWorker:
             "CUDA_VISIBLE_DEVICES": "",  # the evaluation runs on the CPU: no CUDA context, no GPU memory
         }
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "train.evaluation_worker", str(theirs.fileno())],
+            [sys.executable, "-m", "train.ppo.evaluation_worker", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
             start_new_session=True,
             env=env,

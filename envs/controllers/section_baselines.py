@@ -10,39 +10,30 @@ before the episode (envs.evaluate.evaluate_draws). Three baselines and the learn
   latch time and velocity equality constraints). The lowest latch velocity has no minimum (any
   creep speed can be held against the friction with a positive torque):
   `lowest_latch_velocity()` walks the target down to show it.
-- `Tracking`: the paper's parabolic profile, tracked by computed torque (envs.tracking's law:
+- `Tracking`: the paper's parabolic profile, tracked by computed torque (envs.controllers.tracking's law:
   feedforward from the model's inverse dynamics, M(phi_r) phiddot_r + 1/2 M'(phi_r) phidot_r^2 +
   friction, over (2 + psi'), plus PD feedback scaled by the same inertia). `friction="true"` is
   told each draw's hinge frictions (tracking-true), a number is the friction it assumes
   (tracking-nominal: the case's 0.001 N m s). Its model's rod masses are the nominal ones.
 - `PolicyController`: an exported policy (u = u_max clip(a, 0, 1)).
 
-    python3 -m train.baselines optimize --v-latch 0.02 --out assets/baselines/open_loop_nominal.csv
-    python3 -m train.baselines optimize --v-latch V2 --start THAT.csv --out ...   (walking V down)
-    python3 -m train.baselines sweep [--json F]
+`python3 -m train.commands.open_loop optimize` writes the optimized schedule (`t_s,torque_nm`,
+the format of `truss-rollout --torque-csv`); `truss-eval --baseline open-loop` reads it.
 
-writes the optimized open-loop schedule (`t_s,torque_nm`, the format of `truss-rollout
---torque-csv`); `truss-eval --baseline open-loop` reads it.
-
-Warp, the kernels and the envs (torch) are imported where used, so that a bad flag is refused
-before they load.
+Warp and the kernels are imported where used.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from train.cli import UsageError, atomic_write, check_writable, run_main
+from kernels.configfile import ASSETS_DIR, ConfigError
 
-OPEN_LOOP_FILE = Path(__file__).resolve().parent.parent / "assets" / "baselines" / "open_loop_nominal.csv"
+OPEN_LOOP_FILE = ASSETS_DIR / "baselines" / "open_loop_nominal.csv"
 BASELINES = ("open-loop", "tracking-true", "tracking-nominal")
 NOMINAL_FRICTION_NMS = 0.001  # the case-3 friction the nominal tracking controller assumes
 
@@ -78,24 +69,24 @@ def read_schedule(path: str | Path) -> np.ndarray:
     """The torques of a `t_s,torque_nm` CSV (one row per control period, from t = 0)."""
     path = Path(path)
     if not path.is_file():
-        raise UsageError(f"open-loop schedule not found: {path}")
+        raise ConfigError(f"open-loop schedule not found: {path}")
     try:
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     except ValueError as err:
-        raise UsageError(f"{path}: not a t_s,torque_nm table ({err})") from None
+        raise ConfigError(f"{path}: not a t_s,torque_nm table ({err})") from None
     if data.shape[1] != 2 or not np.all(np.isfinite(data)) or np.any(data[:, 1] < 0):
-        raise UsageError(f"{path}: expected two finite columns t_s,torque_nm with torques >= 0")
+        raise ConfigError(f"{path}: expected two finite columns t_s,torque_nm with torques >= 0")
     return data[:, 1]
 
 
 class Tracking:
-    """The tracking law (envs.tracking) as a baseline: told each env's hinge frictions at
+    """The tracking law (envs.controllers.tracking) as a baseline: told each env's hinge frictions at
     `reset(env)` (friction="true") or assuming one friction for every hinge (a number)."""
 
     def __init__(
         self, geometry, friction="true", omega_rad_s: float = 12.0, zeta: float = 1.0, v_latch_rad_s: float = 0.02
     ):
-        from envs.tracking import TrackingSettings
+        from envs.controllers.tracking import TrackingSettings
 
         assumed = NOMINAL_FRICTION_NMS if friction == "true" else float(friction)
         self.g, self.friction = geometry, friction
@@ -114,7 +105,7 @@ class Tracking:
         self.told = env.hinge_friction_nms().double().cpu() if self.friction == "true" else None
 
     def __call__(self, obs):
-        from envs.tracking import TrackingLaw
+        from envs.controllers.tracking import TrackingLaw
 
         device, obs = obs.device, obs.double().cpu()
         if self.law is None:  # the first observation: at rest, the fold angle it starts from
@@ -272,69 +263,4 @@ def make_controller(name: str, geometry, open_loop_csv=None, tracking_gains=None
         return Tracking(geometry, friction="true", **gains)
     if name == "tracking-nominal":
         return Tracking(geometry, friction=NOMINAL_FRICTION_NMS, **gains)
-    raise UsageError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
-
-
-def write_schedule(path, torque_nm, control_dt_s: float) -> None:
-    with atomic_write(path) as f:
-        f.write("t_s,torque_nm\n")
-        for k, u in enumerate(torque_nm):
-            f.write(f"{k * control_dt_s:.2f},{u:.9g}\n")
-
-
-def _body(argv):
-    p = argparse.ArgumentParser(
-        prog="python3 -m train.baselines", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument(
-        "command",
-        choices=("optimize", "sweep"),
-        help="optimize: one schedule at --v-latch; sweep: ever lower latch velocities",
-    )
-    p.add_argument("--out", default=str(OPEN_LOOP_FILE), help="optimize: the schedule's CSV (t_s,torque_nm)")
-    p.add_argument("--v-latch", type=float, default=0.02, help="optimize: the latch velocity [rad/s] at t_d")
-    p.add_argument("--maxiter", type=int, default=100)
-    p.add_argument(
-        "--start",
-        default=None,
-        help="optimize: the first guess, a t_s,torque_nm CSV (default: the nominal tracking controller's torques)",
-    )
-    p.add_argument("--json", default=None, help="sweep: write the results (without the schedules) as JSON")
-    args = p.parse_args(argv)
-    if args.maxiter < 1:
-        raise UsageError(f"--maxiter must be >= 1, got {args.maxiter}")
-    if not (math.isfinite(args.v_latch) and args.v_latch > 0):
-        raise UsageError(f"--v-latch must be finite and > 0, got {args.v_latch!r}")
-    start = read_schedule(args.start) if args.start else None
-    if args.command == "optimize":
-        check_writable(args.out, "--out")
-    if args.json:
-        check_writable(args.json, "--json")
-    from kernels.geometry import load_section
-
-    g = load_section()
-    if args.command == "sweep":
-        results = lowest_latch_velocity(g, maxiter=args.maxiter)
-        if args.json:
-            with atomic_write(args.json) as f:
-                json.dump([{k: v for k, v in r.items() if k != "torque_nm"} for r in results], f, indent=1)
-        return
-    r = optimize_open_loop(g, args.v_latch, maxiter=args.maxiter, start_nm=start)
-    print(
-        f"latch {r['t_latch_s']:.5f} s at {r['latch_velocity_rad_s']:.6f} rad/s ({r['iterations']} SLSQP "
-        f"iterations, {r['seconds']:.0f} s; {r['message']})"
-    )
-    if abs(r["t_latch_s"] - g.deploy_time_s) > 1e-3 or abs(r["latch_velocity_rad_s"] / args.v_latch - 1) > 0.01:
-        raise UsageError(
-            f"the optimizer did not meet t_latch = {g.deploy_time_s} s at {args.v_latch} rad/s; nothing written"
-        )
-    write_schedule(args.out, r["torque_nm"], g.control_dt_s)
-    print(f"wrote {args.out}")
-
-
-def main(argv=None) -> int:
-    return run_main(_body, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    raise ConfigError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")

@@ -1,7 +1,7 @@
 """truss-train: PPO training of a structure's controller (the section or the ring).
 
-The command line and its checks are train/run_config.py's (truss-train --help), the run
-directory train/rundir.py's, the training loop train/trainer.py's, and what differs between the
+The command line and its checks are train/ppo/run_config.py's (truss-train --help), the run
+directory train/ppo/rundir.py's, the training loop train/ppo/trainer.py's, and what differs between the
 section and the ring each structure's training hooks (train/structures/).
 """
 
@@ -15,8 +15,8 @@ import threading
 from pathlib import Path
 
 from train.cli import UsageError, run_main
-from train.run_config import RESUME_FLAGS, build_parser, given_flags, read_run_record, resumed_run
-from train.rundir import RunDir
+from train.ppo.run_config import RESUME_FLAGS, build_parser, given_flags, read_run_record, resumed_run
+from train.ppo.rundir import RunDir
 from train.structures import get_structure
 
 
@@ -75,8 +75,8 @@ def start(structure, args, **resumed) -> dict:
     """Build the trainer (it claims the run directory) and train. A signal while it starts ends
     it with one line and no directory left; later ones stop it at the next safe point."""
     # deferred: the trainer loads torch and rsl-rl, after every flag was checked without them
-    from train.runner import Interrupted
-    from train.trainer import Trainer
+    from train.ppo.runner import Interrupted
+    from train.ppo.trainer import Trainer
 
     with stop_on_signals(Interrupted):
         try:

@@ -1,0 +1,53 @@
+"""truss-mcap: look into a deployment log written by train.mcap (train/mcap/logger.py).
+
+    truss-mcap summary FILE.mcap
+
+prints the channels with their schemas and message counts, the logged duration, and per env
+(ring: per env and section) the latch time and latch velocity recomputed from the state time
+series alone: the control step in which `latched` turns true is re-run from the state logged at
+its start (kernels.section / kernels.ring, the dtype recorded in the file), which gives the
+simulator's own latch inside the step. The /latch event messages are not used. A run logged on
+CUDA is re-run on the CPU here: its figures agree to float32 rounding, not bit for bit.
+
+The mcap reader and the kernels are imported where used: --help and bad arguments answer
+without them.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from train.cli import UsageError, run_main
+from train.mcap.reader import format_summary, read_log, recompute_latches, short_error
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser(
+        prog="truss-mcap", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("summary", help="channels, message counts, duration, latch per env / section")
+    s.add_argument("file", help="an MCAP file written by truss-rollout / truss-eval --mcap")
+    return p.parse_args(argv)
+
+
+def _body(argv):
+    args = _parse(argv)
+    log = read_log(args.file)
+    try:
+        text = format_summary(log, recompute_latches(log))
+    except UsageError:
+        raise
+    except Exception as err:  # noqa: BLE001  (damaged metadata or state the simulator refuses: the file is at fault)
+        raise UsageError(
+            f"{log.path}: the logged state cannot be re-run ({type(err).__name__}: {short_error(err)})"
+        ) from None
+    print(text)
+
+
+def main(argv=None) -> int:
+    return run_main(_body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
