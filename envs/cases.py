@@ -86,6 +86,11 @@ CASE_SCHEMA = {
     "selection": SELECTION_SCHEMA,
 }
 
+# How a PPO iteration runs (train/ppo/runner.py): "rsl-rl", rsl-rl's own; "device", the same
+# iteration with its numbers on the device and, on CUDA, in CUDA graphs (train/ppo/device_loop.py);
+# "auto", the device learner on CUDA and rsl-rl's on the CPU.
+LEARNERS = ("auto", "device", "rsl-rl")
+
 TRAIN_SCHEMA = {
     "ppo": {
         "learning_rate": Field(float, low=0.0, high=1.0, low_open=True),
@@ -107,6 +112,9 @@ TRAIN_SCHEMA = {
         "eval_worker_iterations": Field(int, low=0, high=ITERATIONS_MAX, required=False, default=0),
         # a run.json written before the key existed trained with every episode's end a time-out
         "episode_end": Field(str, choices=EPISODE_ENDS, required=False, default="time_out"),
+        # a run.json written before the key existed trained with rsl-rl's own iteration
+        "learner": Field(str, choices=LEARNERS, required=False, default="rsl-rl"),
+        "cuda_graphs": Field(bool, required=False, default=True),
         "save_interval": Field(int, low=1, high=ITERATIONS_MAX),
         "critic_hidden_dims": Field(list),
         "activation": Field(str, choices=("tanh", "elu", "relu")),

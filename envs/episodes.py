@@ -75,7 +75,35 @@ class DeploymentEpisodes:
         """Draw each env's friction uniformly from [low, high] at its next reset."""
         if not (0.0 <= low_nms <= high_nms) or not math.isfinite(high_nms):
             raise ValueError(f"friction range must satisfy 0 <= low <= high, got [{low_nms}, {high_nms}]")
-        self.friction_range_nms = (float(low_nms), float(high_nms))
+        self._set_friction_range((float(low_nms), float(high_nms)))
 
-    def _uniform(self, n, low, high):
-        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+    def _set_friction_range(self, low_high) -> None:
+        """The range as numbers, and (graph-safe) in a device tensor that a captured step reads."""
+        self.friction_range_nms = None if low_high is None else (float(low_high[0]), float(low_high[1]))
+        if getattr(self, "graph_safe", False) and low_high is not None:
+            if getattr(self, "_friction_range_t", None) is None:
+                self._friction_range_t = torch.zeros(2, dtype=self.friction.dtype, device=self.device)
+            self._friction_range_t[0].fill_(self.friction_range_nms[0])  # no host-to-device copy
+            self._friction_range_t[1].fill_(self.friction_range_nms[1])
+
+    def friction_range(self):
+        """(low, high) to draw from: numbers, or (graph-safe) the device tensor's two entries."""
+        if getattr(self, "graph_safe", False):
+            return self._friction_range_t[0], self._friction_range_t[1]
+        return self.friction_range_nms
+
+    def _uniform(self, draw, low, high):
+        """Uniform in [low, high] for the envs a reset draws for (envs.reset_draws)."""
+        return low + (high - low) * draw.rand(generator=self.generator)
+
+    def _episode_log(self, full: torch.Tensor) -> dict:
+        """The extras of a step for the episodes that end now in full (`full`): graph-safe, the
+        sums and counts of episode_log_terms ("log_terms", read by the device learner once per
+        iteration); else their means where there is something to average ("log")."""
+        terms = self.episode_log_terms(full)
+        if getattr(self, "graph_safe", False):
+            return {"log": {}, "log_terms": terms}
+        if not bool(full.any()):
+            return {"log": {}}
+        counts = torch.stack([c for _, c in terms.values()]).tolist()
+        return {"log": {k: total / c for (k, (total, c)), n in zip(terms.items(), counts) if n > 0}}

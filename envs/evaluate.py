@@ -118,9 +118,18 @@ def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float
         phi[k + 1], phidot[k + 1] = env.section_state()
         if on_step:
             on_step(env.step_frame(k + 1, reward[k]))
+    return deployments_of(env, frictions_nms, cost, deploy_time_s, phi, phidot, command, tension, reward)
+
+
+def deployments_of(
+    env, frictions_nms, cost: int, deploy_time_s: float, phi, phidot, command, tension, reward
+) -> list[Deployment]:
+    """The Deployment of every env of an episode that ended now, from its records (float64):
+    phi and phidot (steps + 1, envs, N), command (steps, envs, M), tension (steps, envs, N or 0),
+    the unscaled reward (steps, envs)."""
     _, t_latch, v_latch, group = env.latch_record()
     work = env.actuator_work_j(phi, command)
-    t = np.arange(steps + 1) * env.dt
+    t = np.arange(phi.shape[0]) * env.dt
     out = []
     for i, c in enumerate(frictions_nms):
         d = Deployment(
@@ -142,6 +151,27 @@ def run_episodes(env, controller, frictions_nms, cost: int, deploy_time_s: float
     return out
 
 
+def evaluation_env(
+    case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, graph_safe: bool = False
+) -> SectionDeployEnv:
+    """The env of `evaluate`: one section per friction, its case's [mismatch] drawn from the env's
+    fixed seed, except a friction range (each env runs at the friction it is labelled with)."""
+    mismatch = getattr(case, "mismatch", None)
+    if mismatch is not None and mismatch.friction_nms is not None:
+        mismatch = dataclasses.replace(mismatch, friction_nms=None)
+    return SectionDeployEnv(
+        case,
+        len(frictions_nms),
+        device=device,
+        geometry=geometry,
+        friction_nms=[float(c) for c in frictions_nms],
+        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
+        auto_reset=False,
+        mismatch=mismatch,
+        graph_safe=graph_safe,
+    )
+
+
 def evaluate(
     controller, case: Case, frictions_nms, device="cpu", geometry=None, phi0_rad=None, on_step=None
 ) -> list[Deployment]:
@@ -149,19 +179,7 @@ def evaluate(
     [mismatch] table applies (drawn from the env's fixed seed, noise included), except a friction
     range: each env runs at the friction it is labelled with."""
     frictions = [float(c) for c in frictions_nms]
-    mismatch = getattr(case, "mismatch", None)
-    if mismatch is not None and mismatch.friction_nms is not None:
-        mismatch = dataclasses.replace(mismatch, friction_nms=None)
-    env = SectionDeployEnv(
-        case,
-        len(frictions),
-        device=device,
-        geometry=geometry,
-        friction_nms=frictions,
-        phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
-        auto_reset=False,
-        mismatch=mismatch,
-    )
+    env = evaluation_env(case, frictions, device, geometry, phi0_rad)
     return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
 

@@ -224,6 +224,10 @@ def axis(name: str) -> Mismatch:
     return EVAL_AXES[name]
 
 
+def _pinned(values, like: torch.Tensor):
+    return None if values is None else torch.tensor(values, dtype=like.dtype, device=like.device)
+
+
 class Draws:
     """Per-env draws of the mismatches (masses, hinge factors, torque scale, delay, noisy sensors)."""
 
@@ -235,37 +239,42 @@ class Draws:
         self.torque_scale = torch.ones(num_envs, device=device)
         self.delayed = torch.zeros(num_envs, dtype=torch.bool, device=device)
         self.noisy = torch.ones(num_envs, dtype=torch.bool, device=device)  # this episode's sensors have the noise
+        # the pinned factors, made once (a captured step copies nothing from the host)
+        self.pinned_rod_masses = _pinned(mismatch.rod_mass_factors, self.rod_mass_factors)
+        self.pinned_hinges = _pinned(mismatch.hinge_friction_factors, self.hinge_factors)
 
-    def draw(self, done: torch.Tensor, generator: torch.Generator) -> None:
-        """New draws for the envs where `done`, in a fixed order (reproducible from the env's seed)."""
-        n = int(done.sum())
-        dev = done.device
+    def draw(self, draw, generator: torch.Generator) -> None:
+        """New draws for the envs a reset draws for (`draw`, envs.reset_draws), in a fixed order
+        (reproducible from the env's seed)."""
 
         def spread(frac, *shape):
-            u = torch.rand(*shape, generator=generator, device=dev, dtype=torch.float64)
+            u = draw.rand(*shape, generator=generator, dtype=torch.float64)
             return 1.0 + frac * (2.0 * u - 1.0)
 
-        def pinned(values, like):
-            return torch.tensor(values, dtype=like.dtype, device=dev)
-
         if self.m.rod_mass_frac:
-            self.rod_mass_factors[done] = spread(self.m.rod_mass_frac, n, len(ROD_NAMES))
+            draw.put(self.rod_mass_factors, spread(self.m.rod_mass_frac, len(ROD_NAMES)))
         elif self.m.rod_mass_factors is not None:
-            self.rod_mass_factors[done] = pinned(self.m.rod_mass_factors, self.rod_mass_factors)
+            draw.put(self.rod_mass_factors, self.pinned_rod_masses)
         if self.m.hinge_friction_frac:
-            self.hinge_factors[done] = spread(self.m.hinge_friction_frac, n, 3)
+            draw.put(self.hinge_factors, spread(self.m.hinge_friction_frac, 3))
         elif self.m.hinge_friction_factors is not None:
-            self.hinge_factors[done] = pinned(self.m.hinge_friction_factors, self.hinge_factors)
+            draw.put(self.hinge_factors, self.pinned_hinges)
         if self.m.torque_limit_frac:
-            self.torque_scale[done] = spread(self.m.torque_limit_frac, n).to(self.torque_scale.dtype)
+            draw.put(self.torque_scale, spread(self.m.torque_limit_frac).to(self.torque_scale.dtype))
         elif self.m.torque_limit_factor is not None:
-            self.torque_scale[done] = self.m.torque_limit_factor
+            self.torque_scale.masked_fill_(draw.done, self.m.torque_limit_factor)
         if self.m.delay_probability:
             p = self.m.delay_probability
-            self.delayed[done] = torch.rand(n, generator=generator, device=dev) < p if p < 1.0 else True
+            if p < 1.0:
+                draw.put(self.delayed, draw.rand(generator=generator) < p)
+            else:
+                self.delayed.masked_fill_(draw.done, True)
         if self.m.noisy and self.m.noise_probability < 1.0:
             p = self.m.noise_probability
-            self.noisy[done] = torch.rand(n, generator=generator, device=dev) < p if p > 0.0 else False
+            if p > 0.0:
+                draw.put(self.noisy, draw.rand(generator=generator) < p)
+            else:
+                self.noisy.masked_fill_(draw.done, False)
 
     def state_dict(self) -> dict:
         names = ("rod_mass_factors", "hinge_factors", "torque_scale", "delayed", "noisy")

@@ -221,6 +221,11 @@ class RingControlConfig:
     governor_residual_fraction: float | None = None  # or a residual scaling the governor's tension
 
     @property
+    def case(self) -> int:
+        """The case whose cost the file's [reward] adjusts (its `case`, default 3)."""
+        return int(self.raw["reward"]["case"])
+
+    @property
     def is_residual(self) -> bool:
         """Whether the policy's action is a residual over the governor (either form)."""
         return self.governor_residual_n is not None or self.governor_residual_fraction is not None

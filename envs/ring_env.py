@@ -41,6 +41,10 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   most often.
 
 The kernel's state and control arrays are viewed by torch with no copy (`wp.to_torch`).
+With `graph_safe=True` a step reads nothing back to the host (as the section env's: resets
+draw for every ring and keep the draws where a ring finished, the real cable's terms are
+recomputed on the device, the statistics come as sums and counts in `extras["log_terms"]`): the
+step can be captured in a CUDA graph.
 
 The observed section (`ring_features`): of each motor's sections still free (phi_k below
 straight: a latched hinge sits at phi_latch exactly), the slowest one, with the smallest phi_k.
@@ -80,6 +84,7 @@ from envs.cases import Case
 from envs.controllers.governor import GovernorSettings, RingGovernor
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
+from envs.reset_draws import reset_draws
 from envs.ring_control import RingRandomization, RingReward, check_governor_residual, design_capstan_mu
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
@@ -143,9 +148,10 @@ def ring_features(
     mean_phidot = torch.where(valid, phidot3, zero3).sum(dim=-1) / denom
     feats = torch.stack([slow_phi, slow_phidot, mean_phi, mean_phidot, fast_phi, fast_phidot], dim=-1)
     done = (count == 0).unsqueeze(-1)
-    rest = torch.tensor(
-        [phi_latch_rad, 0.0, phi_latch_rad, 0.0, phi_latch_rad, 0.0], dtype=phi.dtype, device=phi.device
-    )
+    # a motor whose sections have all latched reads straight and at rest: (phi_latch, 0) three times
+    # (made on the device, with no copy from the host: a captured step can run it)
+    at_rate = torch.arange(6, device=phi.device) % 2
+    rest = (1 - at_rate).to(phi.dtype) * phi_latch_rad
     feats = torch.where(done, rest.expand_as(feats), feats)
     return feats, factors[slow], slow
 
@@ -188,6 +194,7 @@ class RingDeployEnv(DeploymentEpisodes):
         residual_outputs: str = "per-motor",
         governor_settings: GovernorSettings | None = None,
         governor_residual_fraction: float | None = None,
+        graph_safe: bool = False,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -209,6 +216,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.max_episode_length = g.episode_steps
         self.dt = g.control_dt_s
         self.reduce = reduce
+        self.graph_safe = bool(graph_safe)
         self._set_episode_end(episode_end)
         self.cfg = {
             "case": case.raw,
@@ -228,7 +236,6 @@ class RingDeployEnv(DeploymentEpisodes):
         self.control = ring.make_ring_control(self.model)
         self.phi0_range_rad = phi0_range_rad or (g.phi0_rad, g.phi0_rad)
         ring.check_phi0(self.params, g, np.asarray(self.phi0_range_rad))
-        self.friction_range_nms = None
         # a whole-ring controller (envs.ring_control): rings drawn per reset, action about a nominal tension
         self.randomization = randomization
         self.ring_reward = ring_reward or RingReward()
@@ -264,12 +271,14 @@ class RingDeployEnv(DeploymentEpisodes):
         self.base_pos, self.base_vel = t(s.base_pos_m), t(s.base_vel_m_s)
         self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
         self.motor_tension, self.friction = t(self.control.tension_n), t(self.model.friction_nms)
+        self._set_friction_range(None)
         # the normalized command a of the last step, per motor (evaluation, logs, checkpoints)
         self.command = torch.zeros_like(self.motor_tension)
         # T_max in the kernel's scalar type: T = clip(a, 0, 1) T_max rounds as kernels.ring.tension_from_command
         self._tension_max = torch.tensor(self.params.tension_max_n, dtype=self.command.dtype, device=self.device)
         self.cable_terms = t(self.model.cable_terms)
         self.capstan_mu = torch.as_tensor(self.model.capstan_mu, dtype=torch.float64, device=self.device)
+        self.cable = CableTerms(self.params, self.device)  # a drawn cable's terms, on the device
         self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
@@ -293,35 +302,40 @@ class RingDeployEnv(DeploymentEpisodes):
 
     # --- resets ------------------------------------------------------------------------------
     def _reset(self, done: torch.Tensor) -> None:
-        n = int(done.sum())
-        if n == 0:
+        draw = reset_draws(done, self.graph_safe)
+        if draw.empty:
             return
         lo, hi = self.phi0_range_rad
-        self.phi0[done] = (
-            (self._uniform(n, lo, hi) if hi > lo else torch.full((n,), lo, device=self.device))
-            .to(self.phi0.dtype)
-            .unsqueeze(-1)
-        )
+        if hi > lo:
+            draw.put(self.phi0, self._uniform(draw, lo, hi).to(self.phi0.dtype).unsqueeze(-1))
+        else:
+            self.phi0.masked_fill_(done.unsqueeze(-1), lo)
         if self.randomization is not None:
-            rnd = self.randomization
-            per_ring = self._uniform(n, *self.friction_range_nms) if self.friction_range_nms is not None else None
-            self.friction[done] = rnd.draw_friction(self.generator, n, self.num_sections, self.device, per_ring).to(
-                self.friction.dtype
-            )
+            rnd, n = self.randomization, draw.count
+            per_ring = self._uniform(draw, *self.friction_range()) if self.friction_range_nms is not None else None
+            friction = rnd.draw_friction(self.generator, n, self.num_sections, self.device, per_ring)
+            draw.put(self.friction, friction.to(self.friction.dtype))
             if rnd.capstan_mu_scale != (1.0, 1.0):
                 mu = design_capstan_mu(self.params) * rnd.draw_capstan_scale(self.generator, n, self.device)
-                terms = torch.as_tensor(ring.cable_terms(self.params, mu.cpu().numpy()), device=self.device)
-                self.cable_terms[done] = terms.to(self.cable_terms.dtype)
-                self.capstan_mu[done] = mu
+                if self.graph_safe:
+                    terms = self.cable.terms(mu)
+                else:  # the kernel's own numpy terms, as the model was made with
+                    terms = torch.as_tensor(ring.cable_terms(self.params, mu.cpu().numpy()), device=self.device)
+                draw.put(self.cable_terms, terms.to(self.cable_terms.dtype))
+                draw.put(self.capstan_mu, mu)
         elif self.friction_range_nms is not None:
-            self.friction[done] = self._uniform(n, *self.friction_range_nms).to(self.friction.dtype)[:, None, None]
-        self.ring_done[done] = False
+            draw.put(self.friction, self._uniform(draw, *self.friction_range()).to(self.friction.dtype)[:, None, None])
+        self.ring_done.masked_fill_(done, False)
         self.reset_mask.copy_(done.to(torch.int32))
         ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
         if self.governor is not None:
             self.governor.reset(done)
-        self.episode_length_buf[done] = 0
-        self.episode_limit[done] = self.max_episode_length
+        self.episode_length_buf.masked_fill_(done, 0)
+        self.episode_limit.masked_fill_(done, self.max_episode_length)
+
+    def restart(self) -> None:
+        """Every ring back at its start (an evaluation's next episode; graph-safe where nothing is drawn)."""
+        self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
 
     _STATE_NAMES = (
         "phi",
@@ -359,7 +373,7 @@ class RingDeployEnv(DeploymentEpisodes):
             if name == "generator":
                 self.generator.set_state(value)
             elif name == "friction_range_nms":
-                self.friction_range_nms = value
+                self._set_friction_range(value)
             elif name == "governor":
                 for n, v in value.items():
                     mine = getattr(self.governor, n, None)
@@ -372,12 +386,18 @@ class RingDeployEnv(DeploymentEpisodes):
                 getattr(self, name).copy_(value)  # in place: the Warp arrays keep sharing the memory
 
     # --- what an evaluation reads (envs.evaluate.run_episodes): arrays (rings, sections) -------
+    def state_tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.phi, self.phidot
+
+    def applied_tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the last step applied: the motor commands (rings, motors) and the cable tension
+        arriving at each section's top pulley (rings, sections)."""
+        return self.command, self.tension
+
     def section_state(self) -> tuple[np.ndarray, np.ndarray]:
         return self.phi.cpu().numpy(), self.phidot.cpu().numpy()
 
     def applied(self) -> tuple[np.ndarray, np.ndarray]:
-        """What the last step applied: the motor commands (rings, motors) and the cable tension
-        arriving at each section's top pulley (rings, sections)."""
         return self.command.cpu().numpy(), self.tension.cpu().numpy()
 
     def latch_record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -449,9 +469,7 @@ class RingDeployEnv(DeploymentEpisodes):
         if self.ring_reward.active:
             reward = reward + self._ring_figure_terms(latched & ~was_latched, latched, full)
         reward = reward * self.reward_scale
-        extras = {"time_outs": self._time_outs(time_outs, full), "log": {}}
-        if bool(full.any()):
-            extras["log"] = self.episode_statistics(full)
+        extras = {"time_outs": self._time_outs(time_outs, full), **self._episode_log(full)}
         if self.auto_reset:
             self._reset(time_outs)
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
@@ -469,36 +487,75 @@ class RingDeployEnv(DeploymentEpisodes):
         self.ring_done |= all_latched
         return out - rr.spread_weight * finished.float() * spread**2
 
-    def episode_statistics(self, done: torch.Tensor) -> dict:
-        """Latch times and velocities of the rings that finish now: over all their sections (the
-        /deploy/* keys of the section env), their spread and the worst section (/ring/*)."""
-        latched = self.hinge_mode[done] == ring.MODE_LATCHED
-        t_latch, v_latch = self.t_latch[done].float(), self.v_latch[done].float()
+    EPISODE_LOG_KEYS = (
+        "/deploy/latched",
+        "/deploy/success",
+        "/ring/sections_latched",
+        "/deploy/latch_time_s",
+        "/deploy/latch_velocity_rad_s",
+        "/ring/latch_time_spread_s",
+        "/ring/latch_velocity_spread_rad_s",
+        "/ring/worst_latch_velocity_rad_s",
+        "/ring/worst_timing_error_s",
+        "/ring/worst_section",
+    )
+
+    def episode_log_terms(self, done: torch.Tensor) -> dict:
+        """Over the rings that finish now (`done`): per EPISODE_LOG_KEYS key, (sum, count) of what
+        its mean averages: the /deploy/* keys of the section env over all their sections (whole
+        rings latched and successful, latch times and velocities), and /ring/*: the share of
+        sections latched, the spread (max - min) of the latch times and velocities, the worst
+        section's latch velocity and timing error (over the rings with a latched section), and the
+        section that was worst in most of them (the lowest index of a tie)."""
+        ended = done.unsqueeze(-1)
+        latched = (self.hinge_mode == ring.MODE_LATCHED) & ended
+        t_latch, v_latch = self.t_latch.float(), self.v_latch.float()
         t_d = self.geometry.deploy_time_s
         timing_ok = latched & ((t_latch - t_d).abs() <= SUCCESS_TIME_TOL_S)
         ok = timing_ok & (v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
-        log = {
-            "/deploy/latched": latched.all(dim=-1).float().mean(),
-            "/deploy/success": ok.all(dim=-1).float().mean(),
-            "/ring/sections_latched": latched.float().mean(),
+        rings, count = done.sum(), latched.sum()
+        zero, inf = torch.zeros_like(t_latch), torch.full_like(t_latch, math.inf)
+        t_hi = torch.where(latched, t_latch, -inf).max(dim=-1).values
+        t_lo = torch.where(latched, t_latch, inf).min(dim=-1).values
+        v_hi, worst = torch.where(latched, v_latch, -inf).max(dim=-1)
+        v_lo = torch.where(latched, v_latch, inf).min(dim=-1).values
+        timing = torch.where(latched, (t_latch - t_d).abs(), -inf).max(dim=-1).values
+        some = latched.any(dim=-1)
+        with_some = some.sum()
+        per_ring = lambda x: torch.where(some, x, torch.zeros_like(x)).sum()  # noqa: E731
+        votes = torch.zeros(self.num_sections, device=self.device).scatter_add_(0, worst, some.float())
+        return {
+            "/deploy/latched": (((latched.sum(dim=-1) == self.num_sections) & done).sum(), rings),
+            "/deploy/success": (((ok.sum(dim=-1) == self.num_sections) & done).sum(), rings),
+            "/ring/sections_latched": (count, rings * self.num_sections),
+            "/deploy/latch_time_s": (torch.where(latched, t_latch, zero).sum(), count),
+            "/deploy/latch_velocity_rad_s": (torch.where(latched, v_latch, zero).sum(), count),
+            "/ring/latch_time_spread_s": (per_ring(t_hi - t_lo), with_some),
+            "/ring/latch_velocity_spread_rad_s": (per_ring(v_hi - v_lo), with_some),
+            "/ring/worst_latch_velocity_rad_s": (per_ring(v_hi), with_some),
+            "/ring/worst_timing_error_s": (per_ring(timing), with_some),
+            "/ring/worst_section": (torch.argmax(votes).float() * (with_some > 0), (with_some > 0).long()),
         }
-        if bool(latched.any()):
-            log["/deploy/latch_time_s"] = t_latch[latched].mean()
-            log["/deploy/latch_velocity_rad_s"] = v_latch[latched].mean()
-            inf = torch.full_like(t_latch, math.inf)
-            t_hi = torch.where(latched, t_latch, -inf).max(dim=-1).values
-            t_lo = torch.where(latched, t_latch, inf).min(dim=-1).values
-            v_hi, worst = torch.where(latched, v_latch, -inf).max(dim=-1)
-            v_lo = torch.where(latched, v_latch, inf).min(dim=-1).values
-            some = latched.any(dim=-1)
-            log["/ring/latch_time_spread_s"] = (t_hi - t_lo)[some].mean()
-            log["/ring/latch_velocity_spread_rad_s"] = (v_hi - v_lo)[some].mean()
-            log["/ring/worst_latch_velocity_rad_s"] = v_hi[some].mean()
-            log["/ring/worst_timing_error_s"] = (
-                torch.where(latched, (t_latch - t_d).abs(), -inf).max(dim=-1).values[some].mean()
-            )
-            log["/ring/worst_section"] = torch.mode(worst[some]).values.float()
-        return log
+
+
+class CableTerms:
+    """kernels.ring.cable_terms in torch on the env's device: a drawn cable's terms without a trip
+    through numpy (what a graph-safe reset writes; float64, as the kernel's own)."""
+
+    def __init__(self, params: ring.RingParams, device):
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=device)  # noqa: E731
+        radii = ring.pulley_radii(params)
+        self.exponent = t(params.wrap_angle_rad * ring.pulley_index(params))  # (N, 3): f = exp(-mu this)
+        self.radii = t(radii)
+        self.same_top_bottom = torch.as_tensor(radii[:, 0] == radii[:, 2], device=device)
+
+    def terms(self, capstan_mu: torch.Tensor) -> torch.Tensor:
+        """(R, N, 3) for the rings' mu_p (R,): kernels.ring.cable_terms_of's three columns."""
+        f = torch.exp(-capstan_mu.reshape(-1, 1, 1) * self.exponent)
+        r = self.radii
+        f_top, f_d, f_bot = f[..., 0], f[..., 1], f[..., 2]
+        hb = torch.where(self.same_top_bottom, r[:, 0] * (f_top + f_bot), r[:, 0] * f_top + r[:, 2] * f_bot)
+        return torch.stack([hb, r[:, 1] * f_d, f_top], dim=-1)
 
 
 # --- the ring actor-critic -------------------------------------------------------------------

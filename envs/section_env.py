@@ -20,6 +20,10 @@ reset, rod masses, the initial angle, the friction of each hinge, the torque's s
 actuation delay, and adds sensor noise to the policy's phi and phidot; with no table the env
 computes, and draws from its generator, exactly what it did before mismatches existed.
 
+With `graph_safe=True` a step reads nothing back to the host: resets draw for every env and keep
+the draws where an env finished (envs.reset_draws), and the finished episodes' statistics come as
+sums and counts (`extras["log_terms"]`) instead of means: the step can be captured in a CUDA graph.
+
 The kernel's state arrays are Warp arrays viewed by torch with no copy.
 """
 
@@ -36,6 +40,7 @@ from envs.controllers.tracking import TrackingLaw, residual_command
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame
 from envs.mismatch import Draws, Mismatch
+from envs.reset_draws import reset_draws
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from kernels import section
 from kernels.geometry import SectionGeometry, load_section
@@ -74,6 +79,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         critic_friction: bool = False,
         mismatch: Mismatch | None = None,
         episode_end: str = "time_out",
+        graph_safe: bool = False,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -107,13 +113,14 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.state = section.make_state(self.model)
         self.control = section.make_control(self.model)
         self.phi0_range_rad = phi0_range_rad or mm.phi0_range_rad() or (g.phi0_rad, g.phi0_rad)
-        self.friction_range_nms = mm.friction_nms  # (low, high) while a curriculum or a mismatch draws frictions
+        self.graph_safe = bool(graph_safe)
 
         t = wp.to_torch
         self.phi, self.phidot = t(self.state.phi_rad), t(self.state.phidot_rad_s)
         self.latched_i32, self.step_count = t(self.state.latched), t(self.state.step_count)
         self.t_latch, self.v_latch = t(self.state.t_latch_s), t(self.state.phidot_latch_rad_s)
         self.torque, self.friction = t(self.control.torque_nm), t(self.model.friction_nms)
+        self._set_friction_range(mm.friction_nms)  # (low, high) while a curriculum or a mismatch draws frictions
         self.draws = None
         if mm.enabled:
             self.draws = Draws(mm, num_envs, self.device)
@@ -126,6 +133,7 @@ class SectionDeployEnv(DeploymentEpisodes):
             self.rod_mass_weights = section.rod_mass_weights(g)
             self.command_prev = torch.zeros(num_envs, device=self.device)  # the delayed envs' last command [N m]
             self.noise = torch.zeros(num_envs, 2, device=self.device)  # the policy's sensor noise, this step
+            self.noise_scale = torch.tensor([mm.phi_noise_rad, mm.phidot_noise_rad_s], device=self.device)
         self.phi0 = torch.full((num_envs,), g.phi0_rad, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
@@ -146,39 +154,43 @@ class SectionDeployEnv(DeploymentEpisodes):
 
     # --- resets ------------------------------------------------------------------------------
     def _reset(self, done: torch.Tensor) -> None:
-        n = int(done.sum())
-        if n == 0:
+        draw = reset_draws(done, self.graph_safe)
+        if draw.empty:
             return
         lo, hi = self.phi0_range_rad
-        self.phi0[done] = self._uniform(n, lo, hi) if hi > lo else lo
+        if hi > lo:
+            draw.put(self.phi0, self._uniform(draw, lo, hi))
+        else:
+            self.phi0.masked_fill_(done, lo)
         if self.draws is None:
             if self.friction_range_nms is not None:
-                self.friction[done] = self._uniform(n, *self.friction_range_nms)
+                draw.put(self.friction, self._uniform(draw, *self.friction_range()))
         else:
-            self._draw_mismatch(done, n)
+            self._draw_mismatch(draw)
         self.reset_mask.copy_(done.to(torch.int32))
         section.reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
-        self.episode_length_buf[done] = 0
-        self.episode_limit[done] = self.max_episode_length
+        self.episode_length_buf.masked_fill_(done, 0)
+        self.episode_limit.masked_fill_(done, self.max_episode_length)
 
-    def _draw_mismatch(self, done: torch.Tensor, n: int) -> None:
+    def _draw_mismatch(self, draw) -> None:
         if self.friction_range_nms is not None:
-            self.friction_base[done] = self._uniform(n, *self.friction_range_nms)
+            draw.put(self.friction_base, self._uniform(draw, *self.friction_range()))
         d = self.draws
-        d.draw(done, self.generator)
+        d.draw(draw, self.generator)
         if self.mismatch.per_hinge:
-            c = self.friction_base[done].double()
-            top, diag, bottom = (c * d.hinge_factors[done, k] for k in range(3))
+            c = draw.take(self.friction_base).double()
+            factors = draw.take(d.hinge_factors)
+            top, diag, bottom = (c * factors[:, k] for k in range(3))
             mean = 0.5 * (top + bottom)
-            self.friction[done] = mean.to(self.friction.dtype)
-            self.diag_friction_delta[done] = (diag - mean).to(self.friction.dtype)
+            draw.put(self.friction, mean.to(self.friction.dtype))
+            draw.put(self.diag_friction_delta, (diag - mean).to(self.friction.dtype))
         else:
-            self.friction[done] = self.friction_base[done]
+            draw.put(self.friction, draw.take(self.friction_base))
         if self.mismatch.per_rod:
-            m = section.combine_rod_masses(self.rod_mass_weights, d.rod_mass_factors[done])
+            m = section.combine_rod_masses(self.rod_mass_weights, draw.take(d.rod_mass_factors))
             for view, v in zip(self.inertia_views, m):
-                view[done] = v.to(view.dtype)
-        self.command_prev[done] = 0.0
+                draw.put(view, v.to(view.dtype))
+        self.command_prev.masked_fill_(draw.done, 0.0)
 
     def hinge_friction_nms(self) -> torch.Tensor:
         """Each env's (top, diagonal, bottom) V hinge friction [N m s], as the kernel has it."""
@@ -219,7 +231,7 @@ class SectionDeployEnv(DeploymentEpisodes):
             if name == "generator":
                 self.generator.set_state(value)
             elif name == "friction_range_nms":
-                self.friction_range_nms = value
+                self._set_friction_range(value)
             elif name == "mismatch_draws":
                 self.draws.load_state_dict(value)
             elif name == "inertia":
@@ -245,7 +257,7 @@ class SectionDeployEnv(DeploymentEpisodes):
     def _draw_noise(self) -> None:
         mm = self.mismatch
         z = torch.randn(self.num_envs, 2, generator=self.generator, device=self.device)
-        self.noise.copy_(z * torch.tensor([mm.phi_noise_rad, mm.phidot_noise_rad_s], device=self.device))
+        self.noise.copy_(z * self.noise_scale)
         if mm.noise_probability < 1.0:  # the episodes drawn without noise see the true state
             self.noise.mul_(self.draws.noisy[:, None])
 
@@ -280,9 +292,7 @@ class SectionDeployEnv(DeploymentEpisodes):
         if self.latch_velocity_weight:
             reward = reward + self._latch_terms(latched & ~was_latched, self.v_latch, full & ~latched)
         reward = reward * self.reward_scale
-        extras = {"time_outs": self._time_outs(time_outs, full), "log": {}}
-        if bool(full.any()):
-            extras["log"] = self.episode_statistics(full)
+        extras = {"time_outs": self._time_outs(time_outs, full), **self._episode_log(full)}
         if self.auto_reset:
             self._reset(time_outs)
         if self.draws is not None and self.mismatch.noisy:
@@ -304,13 +314,23 @@ class SectionDeployEnv(DeploymentEpisodes):
         self.command_prev.copy_(command)
 
     # --- what an evaluation reads (envs.evaluate.run_episodes): arrays (envs, sections = 1) ------
+    def state_tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """phi and phidot per env, as (envs, 1) views."""
+        return self.phi.reshape(-1, 1), self.phidot.reshape(-1, 1)
+
+    def applied_tensors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the last step applied: the hinge torque [N m] (envs, 1), and no cable tension (envs, 0)."""
+        return self.torque.reshape(-1, 1), self.torque[:, None][:, :0]
+
     def section_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """phi and phidot per env, as (envs, 1)."""
-        return self.phi.cpu().numpy().reshape(-1, 1), self.phidot.cpu().numpy().reshape(-1, 1)
+        return tuple(x.cpu().numpy() for x in self.state_tensors())
 
     def applied(self) -> tuple[np.ndarray, np.ndarray]:
-        """What the last step applied: the hinge torque [N m] (envs, 1), and no cable tension (envs, 0)."""
         return self.torque.cpu().numpy().reshape(-1, 1), np.empty((self.num_envs, 0))
+
+    def restart(self) -> None:
+        """Every env back at its start (an evaluation's next episode; graph-safe where nothing is drawn)."""
+        self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
 
     def latch_record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(latched, t_latch_s, latch_velocity_rad_s, latch_group), each (envs, 1), NaN where unlatched."""
@@ -344,14 +364,20 @@ class SectionDeployEnv(DeploymentEpisodes):
             out[i] = float(np.sum(command[:, i, 0] * (2 * np.diff(phi) + np.diff(psi))))
         return out
 
-    def episode_statistics(self, done: torch.Tensor) -> dict:
-        """Latch time, latch velocity and success over the envs that finish now."""
-        latched = self.latched_i32[done] != 0
-        t_latch, v_latch = self.t_latch[done], self.v_latch[done]
-        timing_ok = latched & ((t_latch - self.geometry.deploy_time_s).abs() <= SUCCESS_TIME_TOL_S)
-        success = timing_ok & (v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
-        log = {"/deploy/latched": latched.float().mean(), "/deploy/success": success.float().mean()}
-        if bool(latched.any()):
-            log["/deploy/latch_time_s"] = t_latch[latched].mean()
-            log["/deploy/latch_velocity_rad_s"] = v_latch[latched].mean()
-        return log
+    EPISODE_LOG_KEYS = ("/deploy/latched", "/deploy/success", "/deploy/latch_time_s", "/deploy/latch_velocity_rad_s")
+
+    def episode_log_terms(self, done: torch.Tensor) -> dict:
+        """Over the envs that finish now (`done`): per EPISODE_LOG_KEYS key, (sum, count) of
+        what its mean averages: the latched and successful shares over those envs, the latch
+        time and velocity over those that latched."""
+        latched = (self.latched_i32 != 0) & done
+        timing_ok = latched & ((self.t_latch - self.geometry.deploy_time_s).abs() <= SUCCESS_TIME_TOL_S)
+        success = timing_ok & (self.v_latch <= SUCCESS_VELOCITY_RAD_S) if self.case.cost == 3 else timing_ok
+        ended, count = done.sum(), latched.sum()
+        zero = torch.zeros_like(self.t_latch)
+        return {
+            "/deploy/latched": (latched.sum(), ended),
+            "/deploy/success": (success.sum(), ended),
+            "/deploy/latch_time_s": (torch.where(latched, self.t_latch, zero).sum(), count),
+            "/deploy/latch_velocity_rad_s": (torch.where(latched, self.v_latch, zero).sum(), count),
+        }

@@ -131,13 +131,16 @@ class RingGovernor:
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Start the rings where `mask` (R,) is true afresh (all without one)."""
         m = torch.ones(self.num_rings, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
-        self.evidence[m] = self.prior_evidence
-        self.weighted[m] = self.prior_weighted
-        self.has_last[m] = False
+        # masked writes, not m-indexed ones: the same numbers, without reading m on the host
+        self.evidence.copy_(torch.where(m[:, None, None], self.prior_evidence, self.evidence))
+        self.weighted.copy_(torch.where(m[:, None], self.prior_weighted, self.weighted))
+        self.has_last.masked_fill_(m, False)
 
     def estimates(self) -> torch.Tensor:
         """(R, 2): each ring's drive scale s and friction c [N m s] from its motion so far."""
-        return torch.linalg.solve(self.evidence, self.weighted)
+        # solve_ex: linalg.solve's result without its singularity check, which reads the GPU on the host
+        # (the priors keep X'X positive definite)
+        return torch.linalg.solve_ex(self.evidence, self.weighted)[0]
 
     def friction_estimate(self) -> torch.Tensor:
         if self.told is not None:
@@ -213,7 +216,10 @@ class RingGovernor:
             x = torch.where(ok.unsqueeze(-1), x, torch.zeros_like(x))
             self.evidence += x.unsqueeze(-1) * x.unsqueeze(-2)
             self.weighted += x * inertial.unsqueeze(-1)
-        self.last_phi, self.last_rate, self.last_free = phi_m, rate_m, free
+        # in place: a captured step carries them to the next (as every state kept between steps)
+        self.last_phi.copy_(phi_m)
+        self.last_rate.copy_(rate_m)
+        self.last_free.copy_(free)
 
     def __call__(self, obs, t_s) -> torch.Tensor:
         """From an env's observation (every section's [phi, phidot] first), as run_episodes calls it."""
@@ -265,4 +271,4 @@ class RingGovernor:
 
     def _drove(self, tension: torch.Tensor) -> None:
         at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)
-        self.last_drive = masked_mean(at_sections, self.last_free)
+        self.last_drive.copy_(masked_mean(at_sections, self.last_free))

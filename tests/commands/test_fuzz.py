@@ -221,7 +221,7 @@ def test_bench_flags_are_validated(monkeypatch, pairs):
     ran = []
     monkeypatch.setattr(section_mod, "bench_warp_section", lambda *a, **k: ran.append(1) or (1.0, 0))
     monkeypatch.setattr(section_mod, "bench_torch_section", lambda *a, **k: (1.0, 0))
-    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: ran.append(1) or 1.0)
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: ran.append(1) or (1.0, 1.0))
     monkeypatch.setattr(ring_mod, "bench_ring", lambda *a, **k: ran.append(1) or 1.0)
     code, _, err = run_cli(bench.main, [x for p in pairs for x in p])
     assert_clean_refusal(code, err)
@@ -328,7 +328,7 @@ def test_bench_absurd_numbers_are_refused_or_used_as_given(monkeypatch, pairs, s
         lambda n, d, steps, repeats, g: seen.append((n, steps, repeats)) or (1.0, 0),
     )
     monkeypatch.setattr(section_mod, "bench_torch_section", lambda *a, **k: (1.0, 0))
-    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: 1.0)
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: (1.0, 1.0))
     monkeypatch.setattr(
         ring_mod, "bench_ring", lambda n, s, d, steps, repeats, **k: seen.append((n, steps, repeats)) or 1.0
     )

@@ -15,6 +15,7 @@ Tolerances are float64 unless a test says otherwise; float32 is checked against 
 
 import dataclasses
 import functools
+import json
 import math
 import re
 
@@ -844,17 +845,21 @@ def test_float32_whip_near_straight_is_recorded_within_the_rings_energy():
     assert v32.max() < 1.5 * v64.max()
 
 
-def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys):
-    """--structure training --ring-control: rsl-rl on the ring env of a design, and on a zero-cost env
-    of the same shapes and networks."""
+def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys, tmp_path):
+    """--structure training --ring-control: both learners (rsl-rl's loop, the device learner) on the
+    ring env of a design, and on a zero-cost env of the same shapes and networks."""
     from train.commands import truss_bench as bench
 
     argv = ["--structure", "training", "--sizes", "8", "--iterations", "1", "--repeats", "2"]
-    assert bench.main([*argv, "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 0
+    js = tmp_path / "b.json"
+    assert bench.main([*argv, "--ring-control", "assets/ring-control/m24-uniform.toml", "--json", str(js)]) == 0
     header, row = capsys.readouterr().out.strip().splitlines()[-2:]
-    assert "ring env steps/s" in header
-    envs, ring_rate, zero_rate, fraction = (float(x) for x in row.split())
-    assert envs == 8 and ring_rate > 0 and zero_rate > 0 and fraction == pytest.approx(ring_rate / zero_rate, rel=0.01)
+    assert "rsl_rl ring env steps/s" in header and "device ring env steps/s" in header
+    assert "rsl_rl zero-cost steps/s" in header and "device zero-cost steps/s" in header
+    envs, *rates = (float(x) for x in row.split())
+    assert envs == 8 and len(rates) == 4 and min(rates) > 0
+    (saved,) = json.loads(js.read_text())["rows"]
+    assert saved["device_env_steps_per_s"] == pytest.approx(rates[1], rel=1e-3)
     assert bench.main(["--structure", "ring", "--ring-control", "assets/ring-control/m24-uniform.toml"]) == 2
     assert (
         "--ring-control is not read with --structure ring (it goes with --structure training)"

@@ -230,9 +230,7 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
             "ring",
             "--sections",
             "6",
-            "--case",
-            "3",
-            "--ring-control",
+            "--ring-control",  # the file defines the controller: no --case
             str(design),
             "--num-envs",
             "16",
@@ -287,6 +285,19 @@ def test_a_ring_controller_trains_exports_and_is_judged_on_an_ensemble(tmp_path)
     doc = json.loads(out.read_text())
     assert doc["ring_params"]["motors"] == 3 and doc["results"]["policy"]["all"]["rings"] == 9
     assert all(math.isfinite(doc["results"]["policy"][c]["mean_motor_work_j"]) for c in ("0.0005", "all"))
+
+
+def test_a_ring_control_run_takes_its_case_from_the_file_and_refuses_another(tmp_path, capsys):
+    from train.commands import truss_train
+
+    base = ["--structure", "ring", "--ring-control", str(RING_CONTROL_DIR / "m4-capstan.toml"), "--num-envs", "4"]
+    assert truss_train.main([*base, "--case", "4", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --case 4 does not fit --ring-control") and "case 3's" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "a").exists()
+    out = tmp_path / "b"
+    assert truss_train.main([*base, "--case", "3", "--iterations", "1", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "run.json").read_text())["args"]["case"] == 3
 
 
 def test_truss_eval_refuses_a_bad_ensemble_in_one_line(tmp_path):

@@ -24,6 +24,7 @@ import datetime
 import json
 import os
 import platform
+import sys
 
 from train.cli import (
     UsageError,
@@ -34,7 +35,7 @@ from train.cli import (
     parse_int_list,
     run_main,
 )
-from train.ppo.bench import bench_training
+from train.ppo.bench import LEARNERS, SPREAD_WARNING, bench_training
 from train.structures import get_structure
 
 RING_KERNELS = ("serial", "lanes")  # kernels.ring.model.STEP_KERNELS
@@ -87,6 +88,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="training: the ring env of this ring-control file (assets/ring-control/) instead of the section env",
     )
+    p.add_argument(
+        "--learners",
+        default="rsl-rl,device",
+        help="training: the PPO iterations to time, side by side: rsl-rl (its own loop), device (train/ppo/"
+        "device_loop.py; CUDA graphs on cuda); default both",
+    )
     p.add_argument("--json", default=None, help="also write the results here")
     return p
 
@@ -95,7 +102,7 @@ def _parser() -> argparse.ArgumentParser:
 _READS = {
     "section": {"steps", "no_torch"},
     "ring": {"steps", "sections", "deployment", "ring_kernels"},
-    "training": {"iterations", "ring_control"},
+    "training": {"iterations", "ring_control", "learners"},
 }
 _MODE_NAMES = {s: f"--structure {s}" for s in _READS}
 
@@ -106,6 +113,17 @@ def _whole(text, name: str, low: int, high: int) -> int:
     if len(values) != 1:
         raise UsageError(f"{name} must be one whole number, got {text!r}")
     return values[0]
+
+
+def _names(text, known, flag: str) -> list[str]:
+    """A comma-separated list of distinct names of `known`."""
+    names = [t.strip() for t in str(text).split(",")]
+    for name in names:
+        if name not in known:
+            raise UsageError(f"{flag} takes {' and '.join(known)}, got {name!r}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"{flag} names one twice: {text!r}")
+    return names
 
 
 def _ring_kernels(text, kind: str) -> list[str]:
@@ -141,6 +159,7 @@ def _body(argv):
             f"(the state one GPU is asked to hold here)"
         )
     args.ring_kernels = _ring_kernels(args.ring_kernels, kind)
+    learners = _names(args.learners, LEARNERS, "--learners")
     if args.ring_control is not None:
         from envs.ring_control import load_ring_control
 
@@ -153,19 +172,32 @@ def _body(argv):
         f"median of {args.repeats}"
     )
     if args.structure == "training":
-        env_key = "section_env_steps_per_s" if args.ring_control is None else "ring_env_steps_per_s"
+        env_name = "section env" if args.ring_control is None else "ring env"
         for n in sizes or [4096, 65536]:
-            real = bench_training(n, device, args.iterations, "real", args.ring_control, args.repeats)
-            zero = bench_training(n, device, args.iterations, "zero", args.ring_control, args.repeats)
-            rows.append({"envs": n, env_key: real, "zero_cost_env_steps_per_s": zero, "fraction": real / zero})
+            row = {"envs": n}
+            for learner in learners:
+                for kind, label in (("real", "env"), ("zero", "zero_cost_env")):
+                    rate, spread = bench_training(
+                        n, device, args.iterations, kind, args.ring_control, args.repeats, learner
+                    )
+                    row[f"{learner.replace('-', '_')}_{label}_steps_per_s"] = rate
+                    if spread > SPREAD_WARNING:
+                        print(
+                            f"warning: {learner} on the {'zero-cost env' if kind == 'zero' else env_name} at {n} envs: "
+                            f"the {args.repeats} timings spread {spread:.1f}-fold (max/min); the median is noise "
+                            f"over so short a window: give more --iterations or --repeats",
+                            file=sys.stderr,
+                        )
+            rows.append(row)
             print(f"  {n} envs done", flush=True)
         print(header.replace(f"{steps} steps", f"{args.iterations} PPO iterations"))
-        env_name = "section env" if args.ring_control is None else "ring env"
         if args.ring_control is not None:
             print(f"ring env of {args.ring_control}")
-        print(f"{'envs':>10} {env_name + ' steps/s':>20} {'zero-cost env steps/s':>22} {'fraction':>9}")
+        cols = [(f"{k}_env_steps_per_s", f"{k} {env_name}") for k in (x.replace("-", "_") for x in learners)]
+        cols += [(f"{k}_zero_cost_env_steps_per_s", f"{k} zero-cost") for k in (x.replace("-", "_") for x in learners)]
+        print(f"{'envs':>10} " + " ".join(f"{title + ' steps/s':>27}" for _, title in cols))
         for r in rows:
-            print(f"{r['envs']:>10} {r[env_key]:>20.3e} {r['zero_cost_env_steps_per_s']:>22.3e} {r['fraction']:>9.2f}")
+            print(f"{r['envs']:>10} " + " ".join(f"{r[key]:>27.3e}" for key, _ in cols))
     else:
         rows, lines = get_structure(args.structure).bench(args, sizes, device, steps)
         print(header)

@@ -6,6 +6,10 @@ TensorBoard scalars) with three additions: every value from the env is checked t
 `hooks.after_iteration` run around each iteration (curriculum, deterministic evaluation,
 checkpoints, the progress line), and a SIGINT or SIGTERM ends the run cleanly after the
 iteration in progress.
+
+An iteration is rsl-rl's own (`stock_iteration`: its PPO, its logger's bookkeeping), or, with
+the device learner (`[runner] learner`, train/ppo/device_loop.py), the same iteration with its
+numbers on the device and, on CUDA, captured in CUDA graphs.
 """
 
 from __future__ import annotations
@@ -45,11 +49,32 @@ def check_finite(name: str, tensor: torch.Tensor, it: int, step: int) -> None:
         raise NonFiniteError(f"non-finite {name} {value} in env {env} at iteration {it}, step {step}")
 
 
+def check_rollout_finite(storage, last_obs, it: int) -> None:
+    """The first non-finite action, reward or observation of a stored rollout, in the order the
+    stock loop checks them (each step's action, reward, then the observation after it), named as
+    check_finite names it (the device learner's check, after the rollout: its rewards include
+    rsl-rl's time-out bootstrap, which keeps a NaN a NaN)."""
+    steps = storage.num_transitions_per_env
+    for step in range(steps):
+        check_finite("action", storage.actions[step], it, step)
+        check_finite("reward", storage.rewards[step], it, step)
+        after = storage.observations[step + 1] if step + 1 < steps else last_obs
+        for group in after.keys():
+            check_finite(f"observation '{group}'", after[group], it, step)
+    raise NonFiniteError(f"non-finite value in the rollout of iteration {it}")
+
+
 class TrussRunner(OnPolicyRunner):
-    def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, hooks):
+    def __init__(
+        self, env, train_cfg: dict, log_dir: str | None, device: str, hooks, device_learner: bool = False, stream=None
+    ):
+        """device_learner: iterate with train.ppo.device_loop.DeviceLearner (the config's algorithm
+        a DevicePPO), capturing its graphs on `stream` (a TrainingStream; None: eagerly)."""
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the run.json has them
             super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.hooks = hooks
+        self.use_device_learner, self.stream = device_learner, stream
+        self.device_learner = None  # made at the first iteration, after the weights are loaded
         self.stop_signal: int | None = None
         self._deferring = False
         # rsl-rl stores `git diff` of the repositories listed here in the run dir: this project's
@@ -127,29 +152,17 @@ class TrussRunner(OnPolicyRunner):
             self.logger.init_logging_writer()
         start_it = self.current_learning_iteration
         total_it = start_it + num_learning_iterations
-        steps = self.cfg["num_steps_per_env"]
+        iterate = self.stock_iteration
+        if self.use_device_learner:
+            if self.device_learner is None:
+                from train.ppo.device_loop import DeviceLearner
+
+                self.device_learner = DeviceLearner(self, self.stream)
+            iterate = self.device_learner.iterate
+        self._obs = obs
         for it in range(start_it, total_it):
             self.hooks.before_iteration(it)
-            start = time.time()
-            episode_logs = []
-            with torch.inference_mode():
-                for step in range(steps):
-                    actions = self.alg.act(obs)
-                    check_finite("action", actions, it, step)
-                    obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
-                    check_finite("reward", rewards, it, step)
-                    for group in obs.keys():
-                        check_finite(f"observation '{group}'", obs[group], it, step)
-                    obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
-                    self.alg.process_env_step(obs, rewards, dones, extras)
-                    self.logger.process_env_step(rewards, dones, extras, None)
-                    if extras.get("log"):
-                        episode_logs.append({k: float(v) for k, v in extras["log"].items()})
-                collect_time = time.time() - start
-                start = time.time()
-                self.alg.compute_returns(obs)
-            loss_dict = self.alg.update()
-            learn_time = time.time() - start
+            episode_logs, collect_time, learn_time, loss_dict = iterate(it)
             self.current_learning_iteration = it + 1  # a checkpoint saved now resumes at it + 1
             with contextlib.redirect_stdout(io.StringIO()):  # our progress line replaces its block
                 self.logger.log(
@@ -169,6 +182,32 @@ class TrussRunner(OnPolicyRunner):
                 raise Interrupted(self.stop_signal)
             if stop:
                 break
+
+    def stock_iteration(self, it: int):
+        """rsl-rl's iteration (OnPolicyRunner.learn's body), every env value checked to be
+        finite: (episode_logs, collect_time, learn_time, loss_dict)."""
+        obs, steps = self._obs, self.cfg["num_steps_per_env"]
+        start = time.time()
+        episode_logs = []
+        with torch.inference_mode():
+            for step in range(steps):
+                actions = self.alg.act(obs)
+                check_finite("action", actions, it, step)
+                obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
+                check_finite("reward", rewards, it, step)
+                for group in obs.keys():
+                    check_finite(f"observation '{group}'", obs[group], it, step)
+                obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+                self.alg.process_env_step(obs, rewards, dones, extras)
+                self.logger.process_env_step(rewards, dones, extras, None)
+                if extras.get("log"):
+                    episode_logs.append({k: float(v) for k, v in extras["log"].items()})
+            collect_time = time.time() - start
+            start = time.time()
+            self.alg.compute_returns(obs)
+        loss_dict = self.alg.update()
+        self._obs = obs
+        return episode_logs, collect_time, time.time() - start, loss_dict
 
     # --- whole-run state: model, optimizer, normalizers, env and RNGs -------------------------
     def snapshot(self) -> dict:

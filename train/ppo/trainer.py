@@ -252,8 +252,16 @@ class Trainer:
 
     def _build(self, args, run_settings, checkpoint) -> None:
         init_warp()  # without Warp's CUDA-driver line on a CPU machine
+        self.device_learner = self.uses_device_learner()
         self.env = self.make_env()
+        self.stream = None  # the device learner's CUDA stream, on which its graphs are captured
+        if self.device_learner and torch.device(args.device).type == "cuda" and self.settings["runner"]["cuda_graphs"]:
+            from train.ppo.device_loop import TrainingStream
+
+            self.stream = TrainingStream(args.device, self.env.wp_device)
         self.cfg = self.make_rsl_rl_config()
+        if self.device_learner:
+            self.cfg["algorithm"]["class_name"] = "train.ppo.device_ppo:DevicePPO"
         self.hooks = TrainingHooks(self)
         self.runner = TrussRunner(
             self.env,
@@ -261,6 +269,8 @@ class Trainer:
             log_dir=str(self.rundir) if self.is_main else None,
             device=args.device,
             hooks=self.hooks,
+            device_learner=self.device_learner,
+            stream=self.stream,
         )
         self.env_steps = 0
         self.run_time = 0.0
@@ -274,6 +284,13 @@ class Trainer:
             self.load_initial_weights(args.init_from)
         else:
             self.spec.initial_weights(self)
+        self.device_evaluation = None  # the per-iteration evaluation as a CUDA graph (train.ppo.device_eval)
+        if self.stream is not None and self.is_main:
+            env = self.spec.evaluation_env(self, args.device)
+            if env is not None:
+                from train.ppo.device_eval import DeviceEvaluation
+
+                self.device_evaluation = DeviceEvaluation(self, env, self.stream)
         if not self.is_main:
             return
         record = {k: v for k, v in (run_settings or self.run_record()).items() if not k.startswith("_")}
@@ -281,6 +298,15 @@ class Trainer:
             record["args"] = {**record["args"], "iterations": args.iterations}  # a resume may extend the run
         with atomic_write(self.rundir / "run.json") as f:
             json.dump(record, f, indent=1, default=str)
+
+    def uses_device_learner(self) -> bool:
+        """[runner] learner: "device" always, "auto" on one CUDA process, "rsl-rl" never."""
+        learner = self.settings["runner"]["learner"]
+        if learner == "device" and self.world > 1:
+            raise UsageError('[runner] learner = "device" trains in one process (torchrun: "rsl-rl" or "auto")')
+        if learner == "auto":
+            return torch.device(self.args.device).type == "cuda" and self.world == 1
+        return learner == "device"
 
     # what the structure (section, ring) defines: its training hooks, one contract for both ------
     def default_rundir(self) -> Path:
@@ -322,8 +348,11 @@ class Trainer:
     def evaluate_current(self, frictions=None) -> dict:
         """The deterministic evaluation of the current policy, here and now: {"score", "success",
         "deadline_met", "deployments"} (and what the structure adds), the lowest score the best
-        policy. It runs a CPU copy of the policy: the evaluation is a few envs stepped 300 times,
-        where a GPU would only add launch latency."""
+        policy. With the device learner on CUDA it is one replay of a CUDA graph of the episode
+        (train.ppo.device_eval), else it runs a CPU copy of the policy: a few envs stepped 300
+        times, where a GPU would add a launch latency to every small step."""
+        if self.device_evaluation is not None and frictions in (None, self.eval_frictions):
+            return self.device_evaluation.verdict()
         return self.evaluate_policy(self.spec.policy_module(self), frictions)
 
     def evaluate_policy(self, policy, frictions=None) -> dict:
@@ -334,7 +363,7 @@ class Trainer:
         """The per-iteration evaluations in a worker process, for a run of at least
         runner.eval_worker_iterations iterations (it costs a few seconds of CPU to start)."""
         threshold = self.settings["runner"]["eval_worker_iterations"]
-        if self.is_main and threshold and iterations >= threshold:
+        if self.is_main and threshold and iterations >= threshold and self.device_evaluation is None:
             self.hooks.worker = EvaluationWorker(self.spec, self.eval_context())
             self.hooks.late = 1
 

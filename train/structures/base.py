@@ -94,6 +94,12 @@ class Training:
         deployments = self.evaluate(ctx, lambda obs, t_s: policy(obs["policy"]), frictions)
         return self.judge(ctx, deployments)
 
+    def evaluation_env(self, t, device: str):
+        """The evaluation's env on `device`, graph-safe (auto_reset off, one env or ring per
+        evaluation friction: what run_evaluation deploys), for train.ppo.device_eval; None where
+        the evaluation draws anything (then it runs on the CPU). Default: None."""
+        return None
+
     def export(self, t, out_dir: Path) -> Path:
         raise NotImplementedError
 

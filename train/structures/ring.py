@@ -115,6 +115,7 @@ class RingTraining(Training):
             friction_nms=t.train_friction,
             desync=True,
             episode_end=t.settings["runner"]["episode_end"],
+            graph_safe=t.device_learner,
         )
 
     def rsl_rl_config(self, t) -> dict:
@@ -148,6 +149,12 @@ class RingTraining(Training):
 
     def evaluate(self, ctx, controller, frictions) -> list:
         return ring_eval.evaluate_ring(controller, ctx.case, frictions, self.geometry, self.params, device="cpu")
+
+    def evaluation_env(self, t, device: str):
+        ctx = t.eval_context()
+        return ring_eval.evaluation_env(
+            ctx.case, ctx.eval_frictions, self.geometry, self.params, device, graph_safe=True
+        )
 
     def summary_record(self, t, base: dict) -> dict:
         return {
@@ -215,7 +222,7 @@ def ring_control_rsl_rl_config(case, settings: dict, control, steps_per_env=None
     return cfg
 
 
-def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
+def ring_control_env(path, num_envs: int, device: str, seed: int = 0, graph_safe: bool = False):
     """The ring env of a ring-control file as its training draws it (friction, scatter, mu_p, reward),
     with the case and the file: for benches."""
     from envs.cases import load_case
@@ -236,6 +243,7 @@ def ring_control_env(path, num_envs: int, device: str, seed: int = 0):
         params=dataclasses.replace(load_ring(), **control.design),
         friction_nms=case.friction_nms,
         desync=True,
+        graph_safe=graph_safe,
         **control.env_kwargs(),
     )
     return env, case, control
@@ -298,6 +306,7 @@ class RingControlTraining(RingTraining):
             friction_nms=t.train_friction,
             desync=True,
             episode_end=t.settings["runner"]["episode_end"],
+            graph_safe=t.device_learner,
             **c.env_kwargs(),
         )
 
@@ -343,12 +352,32 @@ class RingControlTraining(RingTraining):
             self.params,
             device="cpu",
             hinge_friction_nms=self.ensemble.hinge_friction_nms,
-            nominal_tension_n=self.control.nominal_tension_n,
-            capstan_mu=self.ensemble.capstan_mu,
-            governor_residual_n=self.control.governor_residual_n,
-            governor_residual_fraction=self.control.governor_residual_fraction,
-            residual_outputs=self.control.residual_outputs,
-            governor_settings=self.control.governor,
+            **self.controller_kwargs(),
+        )
+
+    def controller_kwargs(self) -> dict:
+        """The RingDeployEnv keywords of the design's controller (its action's form, its rings' cables)."""
+        c = self.control
+        return {
+            "nominal_tension_n": c.nominal_tension_n,
+            "capstan_mu": self.ensemble.capstan_mu,
+            "governor_residual_n": c.governor_residual_n,
+            "governor_residual_fraction": c.governor_residual_fraction,
+            "residual_outputs": c.residual_outputs,
+            "governor_settings": c.governor,
+        }
+
+    def evaluation_env(self, t, device: str):
+        ctx = t.eval_context()
+        return ring_eval.evaluation_env(
+            ctx.case,
+            ctx.eval_frictions,
+            self.geometry,
+            self.params,
+            device,
+            hinge_friction_nms=self.ensemble.hinge_friction_nms,
+            graph_safe=True,
+            **self.controller_kwargs(),
         )
 
     def judge(self, ctx, deployments: list) -> dict:
@@ -559,7 +588,15 @@ class RingStructure(Structure):
         if args.ring_control is not None:
             from envs.ring_control import load_ring_control
 
-            load_ring_control(args.ring_control)  # every key, before any work
+            control = load_ring_control(args.ring_control)  # every key, before any work
+            # the file defines the controller: its reward's case unless --case names the same one
+            if args.case is None and args.case_file is None:
+                args.case = control.case
+            elif args.case is not None and args.case != control.case:
+                raise UsageError(
+                    f"--case {args.case} does not fit --ring-control {args.ring_control}: its reward is "
+                    f"case {control.case}'s ([reward] case; leave --case out)"
+                )
             sections = ring_params(args).sections
             refuse_selection(validate_args(args, sections)[0])
             if args.init_from is not None:

@@ -119,10 +119,44 @@ def evaluate_ring(
     capstan_mu: each ring's real mu_p (R,)
     (default the ring file's)."""
     from envs.evaluate import run_episodes
+
+    frictions = [float(c) for c in frictions_nms]
+    env = evaluation_env(
+        case,
+        frictions,
+        geometry,
+        params,
+        device,
+        phi0_rad=phi0_rad,
+        hinge_friction_nms=hinge_friction_nms,
+        nominal_tension_n=nominal_tension_n,
+        capstan_mu=capstan_mu,
+        governor_residual_n=governor_residual_n,
+        residual_outputs=residual_outputs,
+        governor_settings=governor_settings,
+        governor_residual_fraction=governor_residual_fraction,
+    )
+    return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
+
+
+def evaluation_env(
+    case,
+    frictions_nms,
+    geometry,
+    params,
+    device: str = "cpu",
+    phi0_rad=None,
+    hinge_friction_nms=None,
+    graph_safe: bool = False,
+    **controller,
+):
+    """evaluate_ring's env: one ring per friction (or per row of hinge_friction_nms), auto_reset
+    off; `controller`: the RingDeployEnv keywords of the action's form (nominal_tension_n,
+    capstan_mu, the governor residual's)."""
     from envs.ring_env import RingDeployEnv
 
     frictions = [float(c) for c in frictions_nms]
-    env = RingDeployEnv(
+    return RingDeployEnv(
         case,
         len(frictions),
         device=device,
@@ -131,14 +165,9 @@ def evaluate_ring(
         friction_nms=frictions if hinge_friction_nms is None else np.asarray(hinge_friction_nms),
         phi0_range_rad=None if phi0_rad is None else (phi0_rad, phi0_rad),
         auto_reset=False,
-        nominal_tension_n=nominal_tension_n,
-        capstan_mu=capstan_mu,
-        governor_residual_n=governor_residual_n,
-        governor_residual_fraction=governor_residual_fraction,
-        residual_outputs=residual_outputs,
-        governor_settings=governor_settings,
+        graph_safe=graph_safe,
+        **controller,
     )
-    return run_episodes(env, controller, frictions, case.cost, env.geometry.deploy_time_s, on_step)
 
 
 def ensemble_figures(deployments: list, cost: int, deploy_time_s: float) -> dict:

@@ -73,6 +73,7 @@ class SectionTraining(Training):
             desync=True,
             critic_friction=t.curriculum is not None and t.settings["curriculum"]["critic_friction"],
             episode_end=t.settings["runner"]["episode_end"],
+            graph_safe=t.device_learner,
         )
 
     def rsl_rl_config(self, t) -> dict:
@@ -94,6 +95,17 @@ class SectionTraining(Training):
         from envs.evaluate import evaluate
 
         return evaluate(controller, ctx.case, frictions, device="cpu", geometry=ctx.geometry)
+
+    def evaluation_env(self, t, device: str):
+        """envs.evaluate's env, where it draws nothing: no [selection], no mismatch but a
+        friction range (which the evaluation replaces by its frictions)."""
+        from envs.evaluate import evaluation_env
+
+        ctx = t.eval_context()
+        if ctx.case.selection.enabled:
+            return None
+        env = evaluation_env(ctx.case, ctx.eval_frictions, device, ctx.geometry, graph_safe=True)
+        return env if env.draws is None else None
 
     def run_evaluation(self, ctx, policy, frictions) -> dict:
         """The deployments at the evaluation's frictions; with the case's [selection] table the
