@@ -100,6 +100,8 @@ class DeploymentEpisodes:
         """The extras of a step for the episodes that end now in full (`full`): graph-safe, the
         sums and counts of episode_log_terms ("log_terms", read by the device learner once per
         iteration); else their means where there is something to average ("log")."""
+        if not self.auto_reset:  # an evaluation's env: its caller reads the deployment, not these
+            return {"log": {}, "log_terms": {}}
         terms = self.episode_log_terms(full)
         if getattr(self, "graph_safe", False):
             return {"log": {}, "log_terms": terms}

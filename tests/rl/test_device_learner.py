@@ -119,6 +119,16 @@ class HostRead(AssertionError):
 
 HOST_READS = ("item", "tolist", "numpy", "__bool__", "__int__", "__float__", "nonzero")
 ORIGINAL = {n: getattr(torch.Tensor, n) for n in (*HOST_READS, "__getitem__", "__setitem__")}
+MAKERS = {"tensor": torch.tensor, "as_tensor": torch.as_tensor}  # a tensor made of host data: a copy to the GPU
+
+
+def _from_tensors_only(name):
+    def f(data, *a, **k):
+        if not isinstance(data, torch.Tensor):
+            raise HostRead(f"torch.{name} of host data (a host-to-device copy)")
+        return MAKERS[name](data, *a, **k)
+
+    return f
 
 
 def _masked(index) -> bool:
@@ -147,21 +157,29 @@ def _checked_set(self, index, value):
 
 @contextlib.contextmanager
 def host_reads(allowed: bool):
-    """allowed False: every Python-level way of reading a tensor on the host, and boolean-mask
-    indexing (a nonzero on the host), raises HostRead: what would synchronize a GPU."""
+    """allowed False: every Python-level way of reading a tensor on the host, boolean-mask
+    indexing (a nonzero on the host) and a tensor made of host data (a copy to the device)
+    raise HostRead: what would synchronize a GPU or break a CUDA graph's capture."""
     before = {n: getattr(torch.Tensor, n) for n in ORIGINAL}
+    makers = {n: getattr(torch, n) for n in MAKERS}
     try:
         if allowed:
             for n, f in ORIGINAL.items():
                 setattr(torch.Tensor, n, f)
+            for n, f in MAKERS.items():
+                setattr(torch, n, f)
         else:
             for n in HOST_READS:
                 setattr(torch.Tensor, n, _refuse(n))
             torch.Tensor.__getitem__, torch.Tensor.__setitem__ = _checked_get, _checked_set
+            for n in MAKERS:
+                setattr(torch, n, _from_tensors_only(n))
         yield
     finally:
         for n, f in before.items():
             setattr(torch.Tensor, n, f)
+        for n, f in makers.items():
+            setattr(torch, n, f)
 
 
 def no_host_reads():
@@ -232,6 +250,8 @@ def test_the_device_evaluation_gives_the_cpu_evaluations_verdict(tmp_path):
         ours, theirs = evaluation.verdict(), t.evaluate_current()
         assert ours == theirs
         assert evaluation.verdict() == theirs  # a second episode from the start again
+        with no_host_reads():  # the episode a CUDA graph holds
+            evaluation.episode()
 
 
 def test_a_ring_controllers_device_evaluation_gives_the_cpu_evaluations_verdict(tmp_path):
@@ -242,8 +262,11 @@ def test_a_ring_controllers_device_evaluation_gives_the_cpu_evaluations_verdict(
         t.runner.learn(1)
         env = t.spec.evaluation_env(t, "cpu")
         assert env.num_envs == len(t.eval_frictions)
-        ours, theirs = DeviceEvaluation(t, env, stream=None).verdict(), t.evaluate_current()
+        evaluation = DeviceEvaluation(t, env, stream=None)
+        ours, theirs = evaluation.verdict(), t.evaluate_current()
         assert ours["score"] == theirs["score"] and ours["ensemble"] == theirs["ensemble"]
+        with no_host_reads():
+            evaluation.episode()
 
 
 # --- the graph-safe resets ------------------------------------------------------------------------

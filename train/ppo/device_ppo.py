@@ -11,8 +11,9 @@ nothing of the host:
   GPU value in Python;
 - the losses are summed on the device, where rsl-rl calls `.item()` on each minibatch's, and
   `update` returns them as tensors (the caller reads them once per iteration);
-- `compute_returns` and the normalizers' update leave their results in the tensors that held
-  them before: rsl-rl's rebind them to new ones, which a captured graph would not see.
+- `compute_returns` and the normalizers' update (InPlaceNormalization) leave their results in
+  the tensors that held them before: rsl-rl's rebind them to new ones, which a captured graph
+  would not see, and its normalizer makes a device tensor of a number (a copy from the host).
 
 On the CPU the optimizer is rsl-rl's own (torch's Adam) with a float64 learning rate: an update
 then computes the very numbers of rsl-rl's (tests/rl/test_device_ppo.py).
@@ -31,15 +32,26 @@ LEARNING_RATE_MIN, LEARNING_RATE_MAX, LEARNING_RATE_FACTOR = 1e-5, 1e-2, 1.5
 LOSS_NAMES = ("value", "surrogate", "entropy")
 
 
-def update_normalization_in_place(model: nn.Module, obs) -> None:
-    """rsl-rl's `model.update_normalization(obs)`, its normalizers' std left in the tensor that
-    held it (EmpiricalNormalization.update assigns a new one)."""
-    held = [(norm, norm._std) for norm in model.modules() if isinstance(norm, EmpiricalNormalization)]
-    model.update_normalization(obs)
-    for norm, std in held:
-        if norm._std is not std:
-            std.copy_(norm._std)
-            norm._std = std
+class InPlaceNormalization(EmpiricalNormalization):
+    """rsl-rl's EmpiricalNormalization, its update asking nothing of the host: the batch's size a
+    number, where rsl-rl makes a device tensor of it (a copy from the host, which a CUDA graph
+    cannot hold), and the std written into its tensor. The same statistics, bit for bit."""
+
+    @torch.jit.unused
+    def update(self, x: torch.Tensor) -> None:
+        if self.until is not None or torch.distributed.is_initialized():
+            return super().update(x)  # rsl-rl's own: its cut-off and all-reduce read the host
+        if not self.training:
+            return
+        count_x = x.shape[0]
+        var_x = torch.var(x, dim=0, unbiased=False, keepdim=True)
+        mean_x = torch.mean(x, dim=0, keepdim=True)
+        self.count += count_x
+        rate = count_x / self.count
+        delta_mean = mean_x - self._mean
+        self._mean += rate * delta_mean
+        self._var += rate * (var_x - self._var + delta_mean * (mean_x - self._mean))
+        self._std.copy_(torch.sqrt(self._var))
 
 
 class DevicePPO(PPO):
@@ -54,6 +66,10 @@ class DevicePPO(PPO):
             raise ValueError("the device learner runs plain PPO on one process (no RND, symmetry or multi-GPU)")
         if self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("the device learner runs feed-forward models")
+        for model in (self.actor, self.critic):  # the normalizers update in place (InPlaceNormalization)
+            for m in model.modules():
+                if type(m) is EmpiricalNormalization:
+                    m.__class__ = InPlaceNormalization
         device = torch.device(self.device)
         on_cuda = device.type == "cuda"
         # float64 on the CPU: the schedule's arithmetic is then Python's (rsl-rl's) exactly
@@ -117,8 +133,8 @@ class DevicePPO(PPO):
             terms = (value_loss.detach(), surrogate_loss.detach(), entropy.mean().detach())
             self.loss_sums += torch.stack(terms).to(torch.float64)
         obs = self.storage.observations.flatten(0, 1)
-        update_normalization_in_place(self.actor, obs)
-        update_normalization_in_place(self.critic, obs)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
         self.storage.clear()
         means = self.loss_sums / (self.num_learning_epochs * self.num_mini_batches)
         return dict(zip(LOSS_NAMES, means))

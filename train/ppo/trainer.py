@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 import kernels  # noqa: F401  (Warp's log level)
+import train
 from envs.cases import load_case, load_case_file, load_train_settings
 from train.cli import UsageError, atomic_write, init_warp, parse_float_list
 from train.ppo.checkpoints import first_line
@@ -30,7 +31,7 @@ from train.ppo.rundir import RunDir
 from train.ppo.runner import Interrupted, TrussRunner
 from train.structures.base import EvalContext
 
-T_START = time.time()
+T_START = train.STARTED_S  # a run's wall clock counts from the command's start, imports included
 
 
 class TrainingHooks:
