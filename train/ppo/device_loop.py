@@ -56,8 +56,9 @@ class TrainingStream:
         import warp as wp
 
         graph = torch.cuda.CUDAGraph()
-        for g in generators:  # a generator of the env's own, advanced by every replay
-            graph.register_generator_state(g)
+        register = getattr(graph, "register_generator_state", None)  # torch >= 2.4
+        for g in generators if register else ():  # a generator of the env's own, advanced by every replay
+            register(g)
         with torch.cuda.graph(graph, stream=self.stream):
             wp.capture_begin(stream=self.warp_stream, external=True, force_module_load=False)
             try:
