@@ -1,4 +1,5 @@
-"""The Foxglove layouts shipped with the logs (assets/foxglove/section.json, ring.json).
+"""The Foxglove layouts shipped with the logs (assets/foxglove/section.json, ring.json) and the logs
+that carry them (train/mcap/layout.py).
 
 A layout is a file Foxglove's "Import from file" takes: `configById` (panel id "Type!name" ->
 its settings), `layout` (the mosaic tree of those ids), `globalVariables`, `userNodes`,
@@ -11,6 +12,7 @@ as Foxglove's message-path syntax selects values: `.field`, `[i]` (nothing where
 end), `[a:b]` / `[:]` (a slice).
 """
 
+import hashlib
 import json
 import re
 import warnings
@@ -20,14 +22,16 @@ import pytest
 import torch
 from google.protobuf import descriptor_pb2, descriptor_pool
 from google.protobuf.descriptor import FieldDescriptor
-from mcap.reader import make_reader
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from train.commands import truss_eval
+from train.commands import truss_mcap as mcap_tool
 from train.commands import truss_rollout as rollout
+from train.mcap.layout import ATTACHMENT_NAME, LAYOUT_DIR, METADATA_NAME
 
 REPO = Path(__file__).resolve().parents[2]
-LAYOUT_DIR = REPO / "assets" / "foxglove"
 LAYOUTS = {"section": LAYOUT_DIR / "section.json", "ring": LAYOUT_DIR / "ring.json"}
 SECTIONS = 24  # assets/ring.toml: the default ring
 TOP_KEYS = {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"}
@@ -360,3 +364,74 @@ def test_3d_panel_renders_the_scene_in_a_frame_the_log_defines(contents, logs, n
             entity_frames = {e.frame_id for m in log.messages[topic] for e in m.entities}
             # every entity's frame hangs off the display frame through /tf
             assert settings["visible"] and {parents.get(f) for f in entity_frames} == {cfg["followTf"]}
+
+
+# --- the log names and carries its layout ---------------------------------------------------------
+@pytest.mark.parametrize("name", LOG_NAMES)
+def test_log_names_its_layout_and_carries_the_shipped_file(contents, logs, name):
+    structure, _ = logs[name]
+    log = contents[name]
+    shipped = LAYOUTS[structure].read_bytes()
+    assert log.metadata[METADATA_NAME] == {
+        "layout": f"assets/foxglove/{structure}.json",
+        "attachment": ATTACHMENT_NAME,
+        "sha256": hashlib.sha256(shipped).hexdigest(),
+    }
+    # the other records as before, the layout's last
+    assert list(log.metadata)[-1] == METADATA_NAME and {"config", "friction", "envs", "versions"} <= set(log.metadata)
+    assert log.metadata["config"]["structure"] == structure
+    assert log.attachments == [(ATTACHMENT_NAME, "application/json", shipped)]
+    assert json.loads(log.attachments[0][2]) == load(structure)
+
+
+def test_a_log_cut_short_still_carries_its_layout(logs, tmp_path):
+    """The attachment is written before the first message: a killed run's file keeps it."""
+    data = logs["ring eval"][1].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    found = []
+    with open(cut, "rb") as f:
+        try:
+            for record in NonSeekingReader(f).iter_attachments():
+                found.append(record)
+        except Exception:  # noqa: BLE001  (the cut)
+            pass
+    assert [(a.name, bytes(a.data)) for a in found] == [(ATTACHMENT_NAME, LAYOUTS["ring"].read_bytes())]
+
+
+def test_truss_mcap_layout_writes_the_attached_layout(logs, tmp_path, capsys):
+    ring, section = logs["ring eval"][1], logs["section rollout"][1]
+    out = tmp_path / "layout.json"
+    assert mcap_tool.main(["layout", str(ring), "--out", str(out)]) == 0
+    assert out.read_bytes() == LAYOUTS["ring"].read_bytes()
+    assert capsys.readouterr().out == f"wrote {out}\n"
+    assert mcap_tool.main(["layout", str(section)]) == 0  # to stdout
+    assert capsys.readouterr().out == LAYOUTS["section"].read_text()
+    assert mcap_tool.main(["summary", str(section)]) == 0
+    assert "foxglove layout: assets/foxglove/section.json (attached as foxglove-layout.json" in capsys.readouterr().out
+
+
+def test_truss_mcap_layout_refuses_in_one_line(logs, tmp_path, capsys):
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    log = logs["section rollout"][1]
+    damaged = tmp_path / "damaged.mcap"
+    data = bytearray(log.read_bytes())
+    at = data.index(b'"configById"')
+    data[at : at + 8] = bytes(b ^ 0x5A for b in data[at : at + 8])  # inside the attached layout
+    damaged.write_bytes(bytes(data))
+    cases = {
+        "no layout": (["layout", str(foreign)], "no Foxglove layout attached"),
+        "damaged layout": (["layout", str(damaged)], "the foxglove-layout.json attachment fails its checksum"),
+        "missing": (["layout", str(tmp_path / "missing.mcap")], "file not found"),
+        "--out is the log": (["layout", str(log), "--out", str(log)], "is the input FILE"),
+        "--out a directory": (["layout", str(log), "--out", str(tmp_path)], "--out path is a directory"),
+    }
+    for case, (argv, message) in cases.items():
+        assert mcap_tool.main(argv) == 2, case
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], (case, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["damaged.mcap", "foreign.mcap"], "nothing written"

@@ -2,8 +2,9 @@
 
 tests/node/read_mcap.mjs reads a log with @mcap/core (the indexed reader and the streaming
 reader) and decodes every message with protobufjs from the FileDescriptorSet stored in the file;
-its JSON summary must agree with what the project wrote and what Python reads back (mcap,
-mcap-protobuf-support, train.commands.truss_mcap). The packages are pinned in tests/node/package-lock.json
+its JSON summary (topics, messages, latch events, metadata, the attached Foxglove layout) must
+agree with what the project wrote and what Python reads back (mcap, mcap-protobuf-support,
+train.commands.truss_mcap). The packages are pinned in tests/node/package-lock.json
 and installed once per clone into tests/node/node_modules (`npm ci`, needs the network the first
 time); the tests skip, saying why, without node and npm or without the network.
 """
@@ -25,6 +26,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from train.commands import truss_eval
 from train.commands import truss_rollout as rollout
 from train.mcap import reader
+from train.mcap.layout import ATTACHMENT_NAME, MEDIA_TYPE, METADATA_NAME, layout_path
 
 NODE_DIR = Path(__file__).resolve().parents[1] / "node"
 SCRIPT = NODE_DIR / "read_mcap.mjs"
@@ -242,6 +244,33 @@ def test_metadata_records_are_pythons(summaries, name):
     assert meta["config"]["structure"] == ("ring" if name == "ring" else "section")
     if name == "eval":
         assert {"policy", "case"} <= set(meta) and meta["config"]["command"] == "truss-eval"
+
+
+@pytest.mark.parametrize("name", LOGS)
+def test_attached_layout_is_the_shipped_file(summaries, name):
+    """Both readers find the Foxglove layout the log names, byte for byte the shipped file."""
+    node, log, _ = summaries[name]
+    structure = "ring" if name == "ring" else "section"
+    shipped = layout_path(structure).read_bytes()
+    assert node["indexed"]["attachments"] == [
+        {
+            "name": ATTACHMENT_NAME,
+            "media_type": MEDIA_TYPE,
+            "log_time_ns": "0",
+            "create_time_ns": "0",
+            "size": len(shipped),
+            "sha256": hashlib.sha256(shipped).hexdigest(),
+            "json": json.loads(shipped),
+        }
+    ]
+    assert node["stream"]["attachments"] == node["indexed"]["attachments"]
+    assert node["statistics"]["attachment_count"] == 1
+    assert node["indexed"]["metadata"][METADATA_NAME] == {
+        "layout": f"assets/foxglove/{structure}.json",
+        "attachment": ATTACHMENT_NAME,
+        "sha256": hashlib.sha256(shipped).hexdigest(),
+    }
+    assert log.attachments == [(ATTACHMENT_NAME, MEDIA_TYPE, len(shipped))]
 
 
 def test_a_cut_file_fails_in_one_line(node_reader, logs, tmp_path):

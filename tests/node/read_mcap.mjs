@@ -8,9 +8,11 @@
 // prints one JSON object: {"indexed": SUMMARY, "stream": SUMMARY, "statistics": ...}, where a
 // SUMMARY is per topic the message count, schema name, encodings, first/last log time [ns, as a
 // decimal string], the last message decoded (state topics) or its shape (scene, transforms), the
-// /latch events, and the metadata records. Exit 1 (one line on stderr) when a file does not read
-// or a message does not decode; exit 2 on bad usage.
+// /latch events, the metadata records, and the attachments (name, media type, times, size,
+// sha256 and, for JSON, the parsed content: the Foxglove layout a log carries). Exit 1 (one line
+// on stderr) when a file does not read or a message does not decode; exit 2 on bad usage.
 
+import { createHash } from "node:crypto";
 import { open } from "node:fs/promises";
 import { McapIndexedReader, McapStreamReader } from "@mcap/core";
 import { decompress } from "fzstd";
@@ -55,6 +57,20 @@ class Summary {
     this.topics = {};
     this.latch = [];
     this.metadata = {};
+    this.attachments = [];
+  }
+
+  addAttachment(record) {
+    const entry = {
+      name: record.name,
+      media_type: record.mediaType,
+      log_time_ns: record.logTime,
+      create_time_ns: record.createTime,
+      size: record.data.byteLength,
+      sha256: createHash("sha256").update(record.data).digest("hex"),
+    };
+    if (record.mediaType === "application/json") entry.json = JSON.parse(new TextDecoder().decode(record.data));
+    this.attachments.push(entry);
   }
 
   addMetadata(record) {
@@ -131,7 +147,8 @@ class Summary {
     const latch = [...this.latch].sort((a, b) =>
       a.log_time_ns !== b.log_time_ns ? (a.log_time_ns < b.log_time_ns ? -1 : 1) : a.env - b.env || a.section - b.section,
     );
-    return { topics, latch, metadata: this.metadata };
+    const attachments = [...this.attachments].sort((a, b) => (a.name < b.name ? -1 : a.name > b.name ? 1 : 0));
+    return { topics, latch, metadata: this.metadata, attachments };
   }
 }
 
@@ -157,11 +174,13 @@ async function readIndexed(path) {
       summary.addMessage(reader.schemasById.get(channel.schemaId), channel, message);
     }
     for await (const record of reader.readMetadata()) summary.addMetadata(record);
+    for await (const record of reader.readAttachments({ validateCrcs: true })) summary.addAttachment(record);
     const st = reader.statistics;
     const statistics = st && {
       message_count: st.messageCount,
       chunk_count: st.chunkCount,
       metadata_count: st.metadataCount,
+      attachment_count: st.attachmentCount,
       message_start_time_ns: st.messageStartTime,
       message_end_time_ns: st.messageEndTime,
       channel_message_counts: Object.fromEntries(
@@ -187,6 +206,7 @@ async function readStream(path) {
         if (record.type === "Schema") schemas.set(record.id, record);
         else if (record.type === "Channel") channels.set(record.id, record);
         else if (record.type === "Metadata") summary.addMetadata(record);
+        else if (record.type === "Attachment") summary.addAttachment(record);
         else if (record.type === "Message") {
           const channel = channels.get(record.channelId);
           if (!channel) throw new Error(`message on channel ${record.channelId} before its channel record`);

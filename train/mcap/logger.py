@@ -23,11 +23,14 @@ Each logger has one method, `on_step(frame)` with an envs.frames.StepFrame, to b
 and after every control step: it fits every producer's `on_step` callback.
 
 In Foxglove: a 3D panel shows the scene (display frame "world"); a Plot panel takes paths such
-as `/env0/state.phi_rad` or, for the ring, `/env0/state.phi_rad[3]`.
+as `/env0/state.phi_rad` or, for the ring, `/env0/state.phi_rad[3]`. The shipped layouts
+(assets/foxglove/, docs/mcap-foxglove.md) show env 0.
 
 Metadata records: "config" (structure, geometry, ring parameters, sim dtype and device, the
 command's own items, seed), "friction" (per logged env [N m s]), "envs" (ids, frames, offsets),
-"versions" (packages), and any mapping the caller passes (e.g. "policy": path, sha256).
+"versions" (packages), any mapping the caller passes (e.g. "policy": path, sha256), and last
+"foxglove": the structure's Foxglove layout (assets/foxglove/section.json or ring.json), whose
+bytes the file also carries as the attachment foxglove-layout.json (train/mcap/layout.py).
 
 The file is chunked (zstd) and the chunk in progress is finished and flushed to disk at least
 every `flush_interval_s` of wall time: a run killed outright leaves a file whose complete chunks a
@@ -52,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from train.mcap.layout import ATTACHMENT_NAME, MEDIA_TYPE, METADATA_NAME, layout_record
 from train.mcap.replay import check_dtype, section_latch_in_step
 from train.mcap.wire import (
     PRIMITIVES,
@@ -160,8 +164,13 @@ class LoggerBase:
                 "offsets_x_m": _text(self.offsets_m),
             }
             meta["versions"] = package_versions()
+            layout, layout_bytes = layout_record(config["structure"])
+            meta[METADATA_NAME] = layout
             for name, data in meta.items():
                 self._writer.add_metadata(name, data)
+            self._writer.add_attachment(
+                create_time=0, log_time=0, name=ATTACHMENT_NAME, media_type=MEDIA_TYPE, data=layout_bytes
+            )
             self._schemas, self._channels = {}, {}
             self._register("/tf", foxglove_class("FrameTransforms"))
             self._register("/latch", LatchEvent)

@@ -1,20 +1,23 @@
-"""Reading a deployment log back (truss-mcap summary): its channels, counts, times, metadata and
-states, and the latch of every env (and section) recomputed from the state time series alone: the
-control step in which `latched` turns true is re-run from the state logged at its start
-(train.mcap.replay, in the dtype the file records). A bad or damaged file is refused in one line
-(UsageError) naming it.
+"""Reading a deployment log back (truss-mcap summary, truss-mcap layout): its channels, counts,
+times, metadata, attachments (the Foxglove layout) and states, and the latch of every env (and
+section) recomputed from the state time series alone: the control step in which `latched` turns
+true is re-run from the state logged at its start (train.mcap.replay, in the dtype the file
+records). A bad or damaged file is refused in one line (UsageError) naming it.
 
 The mcap reader and the kernels are imported where used.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from train.cli import UsageError
+from train.mcap.layout import ATTACHMENT_NAME, METADATA_NAME
 from train.mcap.wire import MCAP_MAGIC
 
 
@@ -27,6 +30,7 @@ class LogContents:
     chunks: int
     metadata: dict
     states: dict = field(default_factory=dict)  # env -> decoded state messages in log-time order
+    attachments: list = field(default_factory=list)  # (name, media type, size [bytes])
 
     @property
     def message_count(self) -> int:
@@ -104,6 +108,8 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
                 channels = [(t, names[t], c) for t, c in counts.items()]
                 start, end, chunks = start or 0, end or 0, 0
             log = LogContents(path, channels, start, end, chunks, metadata)
+            if summary is not None:
+                log.attachments = [(a.name, a.media_type, a.data_size) for a in summary.attachment_indexes]
             topics = [t for t, name, _ in channels if name in ("truss.SectionState", "truss.RingState")]
             if decode_states and topics:
                 f.seek(0)
@@ -117,6 +123,35 @@ def read_log(path: str | Path, decode_states: bool = True) -> LogContents:
             f"{path}: damaged MCAP file, a chunk or message does not decode ({type(err).__name__}: {short_error(err)})"
         ) from None
     return log
+
+
+def read_attached_layout(path: str | Path) -> bytes:
+    """The Foxglove layout a log carries (the attachment foxglove-layout.json), checked against its
+    record's CRC and the sha256 the "foxglove" metadata record gives; UsageError on a bad file, a
+    damaged attachment or a log without one."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    log = read_log(path, decode_states=False)  # a missing, foreign, cut or damaged file: its one-line error
+    path = log.path
+    if not any(name == ATTACHMENT_NAME for name, _, _ in log.attachments):
+        raise UsageError(f"{path}: no Foxglove layout attached (no {ATTACHMENT_NAME} attachment)")
+    try:
+        with path.open("rb") as f:
+            (index,) = [a for a in make_reader(f).get_summary().attachment_indexes if a.name == ATTACHMENT_NAME]
+            f.seek(index.offset)
+            record = f.read(index.length)
+    except (McapError, ValueError, EOFError, OSError) as err:
+        raise UsageError(f"{path}: unreadable MCAP file ({type(err).__name__}: {short_error(err)})") from None
+    # an attachment record: opcode (1 byte), length (8), then its fields, the data, and the CRC-32
+    # of all of them (mcap's Python reader skips it)
+    content = record[9:]
+    crc = int.from_bytes(content[-4:], "little")
+    data = content[-4 - index.data_size : -4]
+    expected = log.metadata.get(METADATA_NAME, {}).get("sha256")
+    if (crc and zlib.crc32(content[:-4]) != crc) or (expected and hashlib.sha256(data).hexdigest() != expected):
+        raise UsageError(f"{path}: damaged MCAP file, the {ATTACHMENT_NAME} attachment fails its checksum")
+    return bytes(data)
 
 
 def _geometry(config: dict, path: Path):
@@ -234,6 +269,13 @@ def format_summary(log: LogContents, latches: list[dict]) -> str:
         + (f", command {c['command']}" if "command" in c else "")
         + f"; metadata: {', '.join(log.metadata)}"
     )
+    layout = log.metadata.get(METADATA_NAME, {})
+    if "layout" in layout:
+        attached = [a for a in log.attachments if a[0] == layout.get("attachment")]
+        lines.append(
+            f"foxglove layout: {layout['layout']}"
+            + (f" (attached as {attached[0][0]}, {attached[0][2]} bytes)" if attached else " (not attached)")
+        )
     width = max([len(t) for t, _, _ in log.channels] + [7])
     swidth = max([len(s) for _, s, _ in log.channels] + [6])
     lines.append(f"  {'channel':<{width}}  {'schema':<{swidth}}  {'messages':>8}")
