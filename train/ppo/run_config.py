@@ -25,8 +25,9 @@ DESCRIPTION = """truss-train: train the paper's actor-critic with rsl-rl's PPO o
 
 RUNDIR gets TensorBoard logs, `checkpoint_latest.pt` (every --checkpoint-interval iterations and
 on SIGINT/SIGTERM), `model_best.pt` (the best policy by a deterministic evaluation after each
-iteration), `run.json` (the command's settings), `summary.json`, and `exported/policy.pt`
-(TorchScript), `exported/policy.onnx` and `exported/policy.json` for the best policy.
+iteration), `run.json` (the command's settings), `summary.json`, and `exported/policy.pt2`
+(torch.export), `exported/policy.pt` (TorchScript), `exported/policy.onnx` and `exported/policy.json` for the
+best policy.
 
 One run owns its directory: without --out each run gets a new one (runs/caseN-<time>, -2, -3 ...
 for runs started in the same second), and a run holds a lock on it (.truss-train.lock) for its
