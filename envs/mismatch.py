@@ -15,7 +15,7 @@ and evaluates exactly as before) sets the ranges that each env draws from at eve
 | `delay_probability` p | with probability p the torque lags the command by one control period |
 | `torque_limit_frac` f | u = u_max (1 + U(-f, f)) clip(a, 0, 1): the delivered torque's scale |
 
-One structure, not a range (a real truss to fine-tune on, docs/robustness.md "Fine-tuning"): a
+One structure, not a range (a real truss to fine-tune on, docs/robustness.md "Fine-tuning on one real structure"): a
 range [x, x] pins `phi0_deg` and `friction_nms`, `delay_probability` and `noise_probability`
 0 or 1 pin the delay and the noise, and three keys pin what the fractions above draw (each
 refused beside its fraction):

@@ -12,7 +12,7 @@ T_m = min(T_nom exp(a_m), T_max). The tensions a deployment in about 10 s needs 
 percent of T_max: a policy whose output starts near zero then starts from a ring that deploys,
 explores in proportion to the tension, and never reaches a zero tension where a clip would
 leave it no gradient (with T = T_nom (1 + a), PPO drove one motor's tension into the clip at
-zero and the ring stopped deploying for good: docs/ring-results.md).
+zero and the ring stopped deploying for good: docs/results/ring-2026-12.md).
 
 A `[ppo]` table replaces keys of assets/train.toml's for this controller (its horizon is the
 whole 300-step episode: the charges for a section left unlatched come at its end).

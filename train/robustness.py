@@ -12,7 +12,7 @@ than 0.1 rad/s, the project's criterion), the target rate (10 +- 0.3 s at 0.05 r
 robust recipe's target), the draws that never latch, the worst latch time (the
 farthest from 10 s) and the worst latch velocity, and what the worst draw drew. --failing K
 lists each axis's K worst failing draws, each as the [mismatch] table that pins that one
-structure (a case file to fine-tune on: docs/robustness.md, "Fine-tuning").
+structure (a case file to fine-tune on: docs/robustness.md, "Fine-tuning on one real structure").
 
 The envs (torch) and the baselines are imported where used, after the flags were checked.
 """

@@ -28,7 +28,7 @@ capstan factor f_m; kernels.ring.section_factors):
   sections (the hinges' friction scatter otherwise spreads the sections apart), clipped to
   [0, T_max].
 
-Measured per design in docs/ring-results.md.
+Measured per design in docs/ring-designs.md (the runs: docs/results/ring-2026-12.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Fine-tuning on one real structure (docs/robustness.md "Fine-tuning"): a [mismatch] table that
+"""Fine-tuning on one real structure (docs/robustness.md, the section of that name): a [mismatch] table that
 pins every parameter, trained on and judged on by truss-train's evaluation; --until-success stops
 at the first success; the pinned keys are read and bad values refused in one line."""
 
@@ -245,7 +245,8 @@ def test_a_mismatch_friction_range_is_evaluated_at_its_ends_and_middle(tmp_path)
 
 # --- the shipped robust policy (assets/policies/case3-robust) -------------------------------------
 ROBUST = "assets/policies/case3-robust"
-# the structures of assets/finetune/ that the shipped policy fails (docs/robustness.md, "Fine-tuning")
+# the structures of assets/finetune/ that the shipped policy fails (docs/robustness.md, "Fine-tuning on one real
+# structure")
 FAILED_BY_ROBUST = ["all-139", "all-214", "all-253", "all-424", "all-455", "all-883", "all-930", "friction-0.002"]
 
 

@@ -252,7 +252,7 @@ def test_the_memory_estimate_scales_with_envs_steps_and_sections(monkeypatch):
     memory.check_memory(1000, 24, 1, "cpu")
     with pytest.raises(truss_train.UsageError, match="need about"):
         memory.check_memory(10**8, 24, 24, "cpu")
-    # a 24-section ring at 24 steps: measured 38 kB (docs/training-memory.md); the estimate is above
+    # a 24-section ring at 24 steps: measured 38 kB (docs/training.md, "Memory"); the estimate is above
     per_ring = memory.BYTES_PER_ENV + 24 * (memory.BYTES_PER_ENV_STEP + 24 * memory.BYTES_PER_SECTION_STEP)
     assert 38e3 < per_ring < 80e3
     per_env = memory.BYTES_PER_ENV + 24 * (memory.BYTES_PER_ENV_STEP + memory.BYTES_PER_SECTION_STEP)

@@ -23,7 +23,7 @@ def test_case3_reaches_success_within_the_readme_run(tmp_path):
 # (recipe, seed, time tolerance s, velocity limit rad/s): the residual over the tracking law meets
 # the robust target (10 +- 0.3 s at 0.05 rad/s) at every seed, seed 3 among them, where the plain
 # recipe misses most. The plain recipe's seed 0 meets the target on some CPUs only (PPO's runs part
-# ways with the CPU's arithmetic, docs/curriculum.md), the success criterion on every CPU seen.
+# ways with the CPU's arithmetic, docs/results/curriculum-2026-12.md), the success criterion on every CPU seen.
 CURRICULUM_RUNS = [("case3-robust.toml", 0, 0.5, 0.1), ("case3-tracking.toml", 3, 0.3, 0.05)]
 
 

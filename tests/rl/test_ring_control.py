@@ -516,7 +516,7 @@ def shipped_on_random_rings(exported, frictions, tmp_path):
 
 
 def test_the_shipped_m24_residual_deploys_random_rings_on_time_and_gently(tmp_path):
-    """The best residual of m24-governor-feasible.toml (seed 0, docs/ring-results.md) on random rings
+    """The best residual of m24-governor-feasible.toml (seed 0, docs/results/ring-2026-12.md) on random rings
     of the target at 0.001 and 0.0015 N m s: every section of every ring within 10 +- 0.5 s at
     <= 0.1 rad/s, and at 0.001 gentler than the governor's worst there (0.079 rad/s, 100 rings)."""
     _, results, _ = shipped_on_random_rings(SHIPPED_M24, ("0.001", "0.0015"), tmp_path)

@@ -7,7 +7,7 @@ from train.cli import UsageError
 MEMORY_SHARE = 0.9  # of the memory available now that the envs and a rollout may take
 
 
-# Bytes per env, estimated from the peak RSS of short CPU runs (docs/training-memory.md): a fixed
+# Bytes per env, estimated from the peak RSS of short CPU runs (docs/training.md, "Memory"): a fixed
 # part (state arrays, torch views, the env's buffers) and, per rollout step, the PPO storage and
 # update, which grows with the ring's sections (a section env counts as one).
 BYTES_PER_ENV = 4096

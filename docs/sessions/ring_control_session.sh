@@ -2,7 +2,7 @@
 # Ring-controller training runs on one GPU, several designs at once (each its own process; the
 # ring kernel at a few thousand rings leaves most of the GPU idle). Run from the repository root
 # with the packages installed; logs and summaries land in $OUT (default ./out).
-#   ITERS=400 ENVS=4096 bash docs/ring_control_session.sh FILE [FILE ...]
+#   ITERS=400 ENVS=4096 bash docs/sessions/ring_control_session.sh FILE [FILE ...]
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 OUT=${OUT:-out}

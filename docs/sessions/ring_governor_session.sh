@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# One GPU session for the ring's trained controller (docs/ring-results.md, "A controller trained
+# One GPU session for the ring's trained controller (docs/results/ring-2026-12.md, "Residuals over the governor
 # over the governor"), run from the repository root with the packages installed; results in $OUT.
-#   WHAT=train  bash docs/ring_governor_session.sh   # the residual over the governor, M = 24, then
+#   WHAT=train  bash docs/sessions/ring_governor_session.sh   # the residual over the governor, M = 24, then
 #                                                    # it and the governor alone on 100 rings per friction
 #   DESIGN=m8-governor WHAT=train ...                # the same for assets/ring-control/m8-governor.toml
-#   WHAT=limits bash docs/ring_governor_session.sh   # each design's open-loop limit at 0.0005, 0.001 and
+#   WHAT=limits bash docs/sessions/ring_governor_session.sh   # each design's open-loop limit at 0.0005, 0.001 and
 #                                                    # 0.0015 N m s, +-10 % per hinge (truss-search)
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}

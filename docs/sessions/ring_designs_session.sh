@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One GPU session for the ring designs (docs/ring-results.md): ring controllers trained with
+# One GPU session for the ring designs (docs/results/ring-2026-12.md): ring controllers trained with
 # rsl-rl for some designs and the open-loop limits of every design on the target's population,
 # all sharing the card, then every trained policy judged on 100 random rings per friction.
 # Run from the repository root with the packages installed; results land in $OUT.
-#   ITERS=120 GENS=80 bash docs/ring_designs_session.sh
+#   ITERS=120 GENS=80 bash docs/sessions/ring_designs_session.sh
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 DEV=${DEV:-cuda}; OUT=${OUT:-out}; ITERS=${ITERS:-400}; GENS=${GENS:-80}; ENVS=${ENVS:-4096}

@@ -2,9 +2,9 @@
 # The GPU measurements recorded in docs/benchmarks.md, in two self-contained parts (each under
 # 10 minutes on one H100/H200). Run from the repository root with the packages installed;
 # results land in $OUT (default ./out).
-#   bash docs/gpu_session.sh bench   # CUDA tests; section, ring and training throughput
-#   bash docs/gpu_session.sh train   # case 3 time to first success (4096 and 65536 envs), curriculum
-#   bash docs/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
+#   bash docs/sessions/gpu_session.sh bench   # CUDA tests; section, ring and training throughput
+#   bash docs/sessions/gpu_session.sh train   # case 3 time to first success (4096 and 65536 envs), curriculum
+#   bash docs/sessions/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 OUT=${OUT:-out}
@@ -39,7 +39,7 @@ if [ "$part" = train ]; then
 fi
 
 if [ "$part" = cases ]; then
-  # DEVICE=cpu ENVS=1024 JOBS=2 bash docs/gpu_session.sh cases   reproduces the table on a 2-core CPU
+  # DEVICE=cpu ENVS=1024 JOBS=2 bash docs/sessions/gpu_session.sh cases   reproduces the table on a 2-core CPU
   DEVICE=${DEVICE:-cuda} ENVS=${ENVS:-4096} JOBS=${JOBS:-12} ITERS=${ITERS:-400}
   mkdir -p runs
   {
