@@ -59,7 +59,7 @@ def ring_frame(k: int, t_s: float, state, control, reward=None) -> StepFrame:
         phidot_rad_s=state.phidot_rad_s.numpy().copy(),
         latched=mode == MODE_LATCHED,
         reward=None if reward is None else np.asarray(reward),
-        motor_tension_n=control.tension_n.numpy().copy() if k > 0 else np.zeros(control.tension_n.shape),
+        motor_tension_n=state.motor_tension_n.numpy().copy() if k > 0 else np.zeros(control.tension_n.shape),
         hinge_mode=mode,
         tension_n=state.tension_n.numpy().copy(),
         base_pos_m=state.base_pos_m.numpy().copy(),

@@ -34,6 +34,7 @@ import torch
 
 from envs.cases import TRAIN_SCHEMA
 from envs.controllers.governor import GovernorSettings
+from envs.ring_mismatch import RING_MISMATCH_SCHEMA, RingMismatch, ring_mismatch_from_table
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
 
@@ -52,6 +53,7 @@ SCHEMA = {
         "pulley_radii_m": Field(list, **_OPT, default=None),
         "tension_max_n": Field(float, low=0.0, low_open=True, high=1000.0, **_OPT, default=None),
         "hinge_damper_nms": Field(float, low=0.0, high=0.1, **_OPT, default=None),
+        "tension_slew_n_per_s": Field(float, low=0.0, low_open=True, **_OPT, default=None),
     },
     "rings": {
         "friction_nms": Field(list),
@@ -92,6 +94,9 @@ SCHEMA = {
     "governor": {  # every GovernorSettings field, of its type (GovernorSettings checks the values)
         f.name: Field({"float": float, "bool": bool}[f.type], **_OPT) for f in fields(GovernorSettings)
     },
+    # what differs from the model in a real ring, and its faults, drawn per ring at every reset
+    # (envs/ring_mismatch.py; none by default)
+    "mismatch": RING_MISMATCH_SCHEMA,
     "evaluation": {
         "rings_per_friction": Field(int, low=1, high=4096, **_OPT, default=16),
         "friction_nms": Field(list, **_OPT, default=None),
@@ -219,6 +224,7 @@ class RingControlConfig:
     residual_outputs: str = "per-motor"  # that residual per motor, or one for every motor ("shared")
     governor: GovernorSettings = GovernorSettings()  # the model-based controller's settings for this design
     governor_residual_fraction: float | None = None  # or a residual scaling the governor's tension
+    mismatch: RingMismatch = RingMismatch()  # the real-world draws of every training ring
 
     @property
     def case(self) -> int:
@@ -242,6 +248,7 @@ class RingControlConfig:
             "governor_residual_fraction": self.governor_residual_fraction,
             "residual_outputs": self.residual_outputs,
             "governor_settings": self.governor,
+            "mismatch": self.mismatch,
         }
 
 
@@ -279,7 +286,8 @@ def _range(values, where: str) -> tuple[float, float]:
 def load_ring_control(path: str | Path) -> RingControlConfig:
     """Read and check a ring-control file (every key, before any work)."""
     path = Path(path)
-    v = validate(read_toml(path), SCHEMA, str(path))
+    raw = read_toml(path)
+    v = validate(raw, SCHEMA, str(path))
     rings, rew, pol, ev = v["rings"], v["reward"], v["policy"], v["evaluation"]
     randomization = RingRandomization(
         _range(rings["friction_nms"], f"{path}: rings.friction_nms"),
@@ -356,6 +364,7 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         pol["residual_outputs"],
         governor,
         pol["governor_residual_fraction"],
+        ring_mismatch_from_table(raw.get("mismatch"), str(path)),
     )
 
 

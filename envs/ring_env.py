@@ -22,7 +22,10 @@ The env (`RingDeployEnv`), many N-section rings in parallel:
   (the ring's common mode; per-motor actions also drive the modes in which the motors differ,
   far lighter than the common one, which the governor itself keeps to 1 % of its correction).
 - rings: with a `RingRandomization`, each ring's hinge frictions (and the real cable's mu_p, as
-  the model's per-ring cable terms) are drawn anew at its every reset.
+  the model's per-ring cable terms) are drawn anew at its every reset; with a `RingMismatch`
+  (envs/ring_mismatch.py) also what differs from the model in a real ring, and its faults: the
+  encoders' noise, an actuation delay, each motor's calibration, the tension limit, the rod
+  masses, each section's starting angle, each hinge's damper, a dead or a stuck motor.
 - reward: the case's cost function (envs.rewards) applied to every section, with its own phi_k,
   phidot_k, latch flag and u_n,k = r_p T_k / u_max (the torque of the tension T_k arriving at its
   top pulley, in units of the section's u_max), then averaged over the sections (`reduce="mean"`,
@@ -86,6 +89,7 @@ from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
 from envs.reset_draws import reset_draws
 from envs.ring_control import RingRandomization, RingReward, check_governor_residual, design_capstan_mu
+from envs.ring_mismatch import RingDraws, RingMismatch
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
 from kernels import ring
@@ -105,6 +109,9 @@ UNLATCHED_VELOCITY_RAD_S = 10.0
 # A latched hinge sits at phi_latch exactly; a free one stops at least ~1e-5 rad short of it
 # (kernels.ring.LATCH_ZONE_RAD). The tolerance also covers phi_latch rounded to float32.
 LATCHED_TOL_RAD = 1e-6
+
+# what a mismatched ring carries from step to step beside its draws (envs.ring_mismatch)
+MISMATCH_STATE = ("noise", "tension_prev", "stuck_tension", "stuck_held", "friction_true", "rod_masses")
 
 # what a residual controller's governor carries from step to step (envs.controllers.governor)
 GOVERNOR_STATE = ("evidence", "weighted", "last_phi", "last_rate", "last_drive", "last_free", "has_last")
@@ -195,6 +202,7 @@ class RingDeployEnv(DeploymentEpisodes):
         governor_settings: GovernorSettings | None = None,
         governor_residual_fraction: float | None = None,
         graph_safe: bool = False,
+        mismatch: RingMismatch | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -271,6 +279,7 @@ class RingDeployEnv(DeploymentEpisodes):
         self.base_pos, self.base_vel = t(s.base_pos_m), t(s.base_vel_m_s)
         self.accumulators = [t(a) for a in (s.motor_work_j, s.hinge_work_j, s.friction_loss_j, s.impact_loss_j)]
         self.motor_tension, self.friction = t(self.control.tension_n), t(self.model.friction_nms)
+        self.applied_tension = t(s.motor_tension_n)  # what the motors applied over the last step [N]
         self._set_friction_range(None)
         # the normalized command a of the last step, per motor (evaluation, logs, checkpoints)
         self.command = torch.zeros_like(self.motor_tension)
@@ -279,7 +288,13 @@ class RingDeployEnv(DeploymentEpisodes):
         self.cable_terms = t(self.model.cable_terms)
         self.capstan_mu = torch.as_tensor(self.model.capstan_mu, dtype=torch.float64, device=self.device)
         self.cable = CableTerms(self.params, self.device)  # a drawn cable's terms, on the device
-        self.phi0 = torch.full((num_envs, 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
+        self.mismatch = mismatch or RingMismatch()
+        self.mismatch.check_motors(self.params.num_motors)
+        self.draws = None
+        if self.mismatch.enabled:
+            self._setup_mismatch()
+        spread = self.mismatch.phi0_spread_deg > 0  # then each section's own start angle
+        self.phi0 = torch.full((num_envs, n if spread else 1), g.phi0_rad, dtype=self.phi.dtype, device=self.device)
         self.phi0_wp = wp.from_torch(self.phi0)
         self.reset_mask = torch.zeros(num_envs, dtype=torch.int32, device=self.device)
         self.reset_mask_wp = wp.from_torch(self.reset_mask)
@@ -300,6 +315,25 @@ class RingDeployEnv(DeploymentEpisodes):
         if desync:
             self._desynchronize()
 
+    def _setup_mismatch(self) -> None:
+        """The mismatch's per-ring draws and what the step needs to apply them."""
+        mm, r, m, n = self.mismatch, self.num_envs, self.params.num_motors, self.num_sections
+        self.draws = RingDraws(mm, r, m, n, self.device)
+        self.noise = torch.zeros(r, n, 2, dtype=self.phi.dtype, device=self.device)  # this step's, on (phi, phidot)
+        self.noise_scale = torch.tensor(
+            [mm.phi_noise_rad, mm.phidot_noise_rad_s], dtype=self.phi.dtype, device=self.device
+        )
+        self.tension_prev = torch.zeros(r, m, dtype=self.motor_tension.dtype, device=self.device)  # a delayed motor's
+        self.stuck_tension = torch.zeros(r, dtype=torch.float64, device=self.device)
+        self.stuck_held = torch.zeros(r, dtype=torch.bool, device=self.device)
+        self.motor_index = torch.arange(m, device=self.device)
+        # the hinges' own friction; the kernel's array holds it plus each damper's difference from the design's
+        self.friction_true = self.friction.clone()
+        self.rod_masses = wp.to_torch(self.model.rod_masses)
+        g = self.geometry
+        self.design_masses = (g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg)
+        self.closure_floor = ring.CLOSURE_CUT[self.model.dtype][1] * g.horizontal_half_m**2
+
     # --- resets ------------------------------------------------------------------------------
     def _reset(self, done: torch.Tensor) -> None:
         draw = reset_draws(done, self.graph_safe)
@@ -310,6 +344,8 @@ class RingDeployEnv(DeploymentEpisodes):
             draw.put(self.phi0, self._uniform(draw, lo, hi).to(self.phi0.dtype).unsqueeze(-1))
         else:
             self.phi0.masked_fill_(done.unsqueeze(-1), lo)
+        if self.draws is not None:
+            self._draw_mismatch(draw)
         if self.randomization is not None:
             rnd, n = self.randomization, draw.count
             per_ring = self._uniform(draw, *self.friction_range()) if self.friction_range_nms is not None else None
@@ -325,6 +361,8 @@ class RingDeployEnv(DeploymentEpisodes):
                 draw.put(self.capstan_mu, mu)
         elif self.friction_range_nms is not None:
             draw.put(self.friction, self._uniform(draw, *self.friction_range()).to(self.friction.dtype)[:, None, None])
+        if self.draws is not None:
+            self._apply_mismatch(draw)
         self.ring_done.masked_fill_(done, False)
         self.reset_mask.copy_(done.to(torch.int32))
         ring.ring_reset(self.model, self.state, self.reset_mask_wp, self.phi0_wp)
@@ -332,6 +370,31 @@ class RingDeployEnv(DeploymentEpisodes):
             self.governor.reset(done)
         self.episode_length_buf.masked_fill_(done, 0)
         self.episode_limit.masked_fill_(done, self.max_episode_length)
+
+    def _draw_mismatch(self, draw) -> None:
+        """The drawn rings' mismatch and faults (before the frictions of a RingRandomization)."""
+        d, mm = self.draws, self.mismatch
+        d.draw(draw, self.generator, self.geometry.deploy_time_s)
+        if mm.phi0_spread_deg:  # about the ring's start angle (drawn above)
+            draw.put(self.phi0, (draw.take(self.phi0) + draw.take(d.phi0_offset_rad)).to(self.phi0.dtype))
+        self.tension_prev.masked_fill_(draw.done.unsqueeze(-1), 0.0)
+        self.stuck_held.masked_fill_(draw.done, False)
+
+    def _apply_mismatch(self, draw) -> None:
+        """What the kernel reads of the drawn rings: their rod masses, and their hinges' friction
+        plus each damper's difference from the design's (a damper brakes as friction does)."""
+        d, mm = self.draws, self.mismatch
+        if mm.rod_mass_frac:  # kernels.ring.rod_mass_table, on the device
+            f = draw.take(d.mass)
+            m_h, m_d = self.design_masses[0] * f[:, 0], self.design_masses[1] * f[:, 1]
+            m_body = self.design_masses[2] * f[:, 2] + 4.0 * m_h + 2.0 * m_d
+            table = torch.stack([m_h, m_d, m_body, self.closure_floor / m_body], dim=-1)
+            draw.put(self.rod_masses, table.to(self.rod_masses.dtype))
+        if mm.damper_frac:
+            if self.randomization is not None or self.friction_range_nms is not None:
+                draw.put(self.friction_true, draw.take(self.friction))  # the frictions just drawn
+            delta = self.params.hinge_damper_nms * (d.damper - 1.0)
+            self.friction.copy_((self.friction_true.double() + delta).to(self.friction.dtype))
 
     def restart(self) -> None:
         """Every ring back at its start (an evaluation's next episode; graph-safe where nothing is drawn)."""
@@ -356,6 +419,7 @@ class RingDeployEnv(DeploymentEpisodes):
         "episode_length_buf",
         "episode_limit",
         "ring_done",
+        "applied_tension",
     )
 
     def state_dict(self) -> dict:
@@ -365,6 +429,10 @@ class RingDeployEnv(DeploymentEpisodes):
         out["generator"] = self.generator.get_state()
         if self.governor is not None:
             out["governor"] = {n: getattr(self.governor, n).clone() for n in GOVERNOR_STATE}
+        if self.draws is not None:
+            out["mismatch_draws"] = self.draws.state_dict()
+            for name in MISMATCH_STATE:
+                out[name] = getattr(self, name).clone()
         out["friction_range_nms"] = self.friction_range_nms
         return out
 
@@ -379,6 +447,8 @@ class RingDeployEnv(DeploymentEpisodes):
                     mine = getattr(self.governor, n, None)
                     if mine is not None and mine.shape == v.shape:  # a run of an older estimate starts afresh
                         mine.copy_(v)
+            elif name == "mismatch_draws":
+                self.draws.load_state_dict(value)
             elif name == "accumulators":
                 for a, v in zip(self.accumulators, value):
                     a.copy_(v)
@@ -420,10 +490,23 @@ class RingDeployEnv(DeploymentEpisodes):
     def t_s(self) -> torch.Tensor:
         return self.episode_length_buf.to(torch.float32) * self.dt
 
+    def measured(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """phi and phidot (R, N) as the encoders give them (with the mismatch's noise of this step)."""
+        if self.draws is None or not self.mismatch.noisy:
+            return self.phi, self.phidot
+        return self.phi + self.noise[..., 0], self.phidot + self.noise[..., 1]
+
+    def _draw_noise(self) -> None:
+        z = torch.randn(self.num_envs, self.num_sections, 2, generator=self.generator, device=self.device)
+        self.noise.copy_(z.to(self.noise.dtype) * self.noise_scale)
+
     def get_observations(self) -> TensorDict:
         pairs = torch.stack([self.phi, self.phidot], dim=-1).reshape(self.num_envs, -1).to(torch.float32)
+        seen = pairs
+        if self.draws is not None and self.mismatch.noisy:  # the controller sees the encoders, the critic the truth
+            seen = torch.stack(self.measured(), dim=-1).reshape(self.num_envs, -1).to(torch.float32)
         t = self.t_s.unsqueeze(-1)
-        policy = torch.cat([pairs, t], dim=-1) if self.actor_time else pairs
+        policy = torch.cat([seen, t], dim=-1) if self.actor_time else seen
         critic = torch.cat([pairs, t / self.geometry.episode_s], dim=-1)
         return TensorDict({"policy": policy, "critic": critic}, batch_size=[self.num_envs], device=self.device)
 
@@ -433,15 +516,17 @@ class RingDeployEnv(DeploymentEpisodes):
             top = math.log(self.params.tension_max_n / self.nominal_tension_n)
             a = self.nominal_tension_n / self.params.tension_max_n * torch.exp(torch.clamp(a, max=top))
         elif self.governor is not None:  # a residual over the governor's tension (a shared one broadcasts)
-            base = self.governor.command(self.phi, self.phidot, self.t_s)
+            base = self.governor.command(*self.measured(), self.t_s)
             if self.governor_residual_fraction is not None:  # T = T_gov (1 + f clip(a, -1, 1))
                 a = base * (1.0 + self.governor_residual_fraction * torch.clamp(a, -1.0, 1.0))
             else:  # T = T_gov + T_res a
                 a = base + self.governor_residual_n / self.params.tension_max_n * a
         self.command.copy_(torch.clamp(a, 0.0, 1.0).to(self.command.dtype))
-        if self.governor is not None:  # its estimate reads the drive from what the motors apply
+        if self.governor is not None:  # its estimate reads the drive from what the motors were commanded
             self.governor.applied(self.command)
         torch.mul(self.command, self._tension_max, out=self.motor_tension)
+        if self.draws is not None:
+            self._actuate()
         was_latched = self.hinge_mode == ring.MODE_LATCHED
         ring.ring_step(self.model, self.state, self.control)
         self.episode_length_buf += 1
@@ -472,7 +557,31 @@ class RingDeployEnv(DeploymentEpisodes):
         extras = {"time_outs": self._time_outs(time_outs, full), **self._episode_log(full)}
         if self.auto_reset:
             self._reset(time_outs)
+        if self.draws is not None and self.mismatch.noisy:
+            self._draw_noise()
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
+
+    def _actuate(self) -> None:
+        """What real motors pull for the commanded tensions (self.motor_tension, in place): a
+        period late where delayed, times each motor's gain, within the ring's limit; a dead motor
+        nothing, a stuck one, from its moment on, what it pulled then."""
+        d, mm, commanded = self.draws, self.mismatch, self.motor_tension
+        pulled = commanded.double()
+        if mm.delay_probability:
+            pulled = torch.where(d.delayed.unsqueeze(-1), self.tension_prev.double(), pulled)
+            self.tension_prev.copy_(commanded)
+        pulled = torch.minimum(pulled * d.gain, (self.params.tension_max_n * d.limit).unsqueeze(-1))
+        if mm.dead_motor is not None:
+            pulled = torch.where(self.motor_index == d.dead.unsqueeze(-1), 0.0, pulled)
+        if mm.stuck_motor is not None:
+            stuck = self.motor_index == d.stuck.unsqueeze(-1)  # (R, M)
+            now = self.episode_length_buf.double() * self.dt  # this step's start
+            sticking = (now >= d.stuck_at_s) & ~self.stuck_held
+            at_motor = torch.where(stuck, pulled, 0.0).sum(dim=-1)
+            self.stuck_tension.copy_(torch.where(sticking, at_motor, self.stuck_tension))
+            self.stuck_held |= sticking
+            pulled = torch.where(stuck & self.stuck_held.unsqueeze(-1), self.stuck_tension.unsqueeze(-1), pulled)
+        commanded.copy_(pulled.to(commanded.dtype))
 
     def _ring_figure_terms(self, just_latched, latched, full) -> torch.Tensor:
         """Per ring, the RingReward charges of this step (unscaled; see envs.ring_control)."""

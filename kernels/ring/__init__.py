@@ -94,6 +94,7 @@ from kernels.ring.layout import (
     section_factors,
 )
 from kernels.ring.model import (
+    ROD_MASS_KINDS,
     RingControl,
     RingModel,
     RingState,
@@ -106,6 +107,7 @@ from kernels.ring.model import (
     ring_diagnostics,
     ring_reset,
     ring_step,
+    rod_mass_table,
     tension_from_command,
 )
 from kernels.ring.params import (
@@ -180,6 +182,8 @@ __all__ = [
     "make_kernels",
     "make_ring_control",
     "make_ring_model",
+    "rod_mass_table",
+    "ROD_MASS_KINDS",
     "make_ring_state",
     "motor_groups",
     "motors_of_layout",

@@ -43,6 +43,7 @@ class RingKernels(NamedTuple):
     step_lanes: object
     reset: object
     diagnostics: object
+    apply_tension: object
 
 
 @functools.cache
@@ -173,9 +174,20 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
             rem = rem - first_tau
         return x, v, pb, vb, mode, work, impact
 
+    @wp.func
+    def ring_params(p_rings: Params, rod_masses: wp.array2d(dtype=dtype), i: int):
+        """The constants of ring i: the shared ones with the ring's own rod masses (RingModel.rod_masses)."""
+        p = p_rings
+        p.m_h = rod_masses[i, 0]
+        p.m_d = rod_masses[i, 1]
+        p.m_body = rod_masses[i, 2]
+        p.floor_w = rod_masses[i, 3]
+        return p
+
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def step_kernel(
-        p: Params,
+        p_rings: Params,
+        rod_masses: wp.array2d(dtype=dtype),
         friction_nms: wp.array3d(dtype=dtype),
         cable_terms: wp.array3d(dtype=dtype),
         motor_tension_n: wp.array2d(dtype=dtype),
@@ -195,6 +207,7 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         step_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
+        p = ring_params(p_rings, rod_masses, i)
         steps_done = step_count[i]
         step_count[i] = steps_done + 1
         # the loads of this step: the motor tensions are held over the control period
@@ -340,7 +353,8 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
 
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS, cuda_max_registers=lanes_max_registers)
     def step_lanes_kernel(
-        p: Params,
+        p_rings: Params,
+        rod_masses: wp.array2d(dtype=dtype),
         friction_nms: wp.array3d(dtype=dtype),
         cable_terms: wp.array3d(dtype=dtype),
         motor_tension_n: wp.array2d(dtype=dtype),
@@ -362,6 +376,7 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         """step_kernel with a block per ring and a lane per section (lanes.py): the smooth pieces
         lane by lane; a piece with events on the whole ring, as step_kernel has it, by lane 0."""
         i, k = wp.tid()
+        p = ring_params(p_rings, rod_masses, i)
         s = wp.tile_zeros(shape=block_dim, dtype=Packet, storage="shared")
         steps_done = step_count[i]
         ld = loads_of_lane(i, k, motor_tension_n, friction_nms, cable_terms, p)
@@ -482,7 +497,8 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
 
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def reset_kernel(
-        p: Params,
+        p_rings: Params,
+        rod_masses: wp.array2d(dtype=dtype),
         mask: wp.array(dtype=wp.int32),
         phi0_rad: wp.array2d(dtype=dtype),
         phi_rad: wp.array2d(dtype=dtype),
@@ -499,10 +515,12 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         friction_loss_j: wp.array(dtype=dtype),
         impact_loss_j: wp.array(dtype=dtype),
         step_count: wp.array(dtype=wp.int32),
+        motor_tension_n: wp.array2d(dtype=dtype),
     ):
         i = wp.tid()
         if mask[i] == 0:
             return
+        p = ring_params(p_rings, rod_masses, i)
         per_section = phi0_rad.shape[1] > 1
         x = vec()
         v = vec()
@@ -534,6 +552,8 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         friction_loss_j[i] = zero
         impact_loss_j[i] = zero
         step_count[i] = 0
+        for m in range(motor_tension_n.shape[1]):
+            motor_tension_n[i, m] = zero
 
     vec12 = wp.types.vector(length=len(DIAGNOSTIC_NAMES), dtype=dtype)
 
@@ -543,7 +563,8 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
 
     @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def diagnostics_kernel(
-        p: Params,
+        p_rings: Params,
+        rod_masses: wp.array2d(dtype=dtype),
         friction_nms: wp.array3d(dtype=dtype),
         cable_terms: wp.array3d(dtype=dtype),
         motor_tension_n: wp.array2d(dtype=dtype),
@@ -555,6 +576,7 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         scalars_out: wp.array2d(dtype=dtype),
     ):
         i = wp.tid()
+        p = ring_params(p_rings, rod_masses, i)
         ld = loads_of(i, motor_tension_n, friction_nms, cable_terms, p)
         x = vec()
         v = vec()
@@ -572,4 +594,21 @@ def make_kernels(dtype, n: int, lanes_max_registers: int | None = None) -> RingK
         for j in range(12):
             scalars_out[i, j] = vals[j]
 
-    return RingKernels(step_kernel, step_lanes_kernel, reset_kernel, diagnostics_kernel)
+    @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
+    def apply_tension_kernel(
+        command_n: wp.array2d(dtype=dtype),
+        tension_max: dtype,
+        max_change_n: dtype,
+        limited: int,
+        applied_n: wp.array2d(dtype=dtype),  # in: the last step's; out: this step's
+    ):
+        """What each motor applies over the step: its command within [0, T_max], and with a slew
+        limit (limited) at most max_change_n from what it applied over the last step."""
+        i, m = wp.tid()
+        t = wp.clamp(command_n[i, m], zero, tension_max)
+        if limited != 0:
+            last = applied_n[i, m]
+            t = wp.clamp(t, last - max_change_n, last + max_change_n)
+        applied_n[i, m] = t
+
+    return RingKernels(step_kernel, step_lanes_kernel, reset_kernel, diagnostics_kernel, apply_tension_kernel)

@@ -43,6 +43,9 @@ class RingModel:
     kernel_params: object
     cable_terms: wp.array = None  # (num_rings, N, 3), see layout.cable_terms_of
     capstan_mu: np.ndarray = None  # (num_rings,): each ring's real mu_p
+    # (num_rings, 4) per ring: the horizontal and diagonal half rod masses, the body mass (one
+    # vertical and a section's six half rods) [kg] and the closure solve's floor they set (rod_mass_table)
+    rod_masses: wp.array = None
     step_kernel: str = "serial"  # STEP_KERNELS: "serial", a thread per ring; "lanes", a block per ring
 
     @property
@@ -64,6 +67,8 @@ class RingState:
     tension_n: cable tension arriving at the section (its top pulley) during the last step.
     base_*: vertical 0's in-plane position and velocity. The work and loss accumulators count
     from the last reset: motor, hinge torques, viscous friction, plastic impacts.
+    motor_tension_n: what each motor applied over the last step [N], (num_rings, motors): its
+    command within [0, T_max], slew-limited where the design limits it (RingParams.tension_slew_n_per_s).
     """
 
     phi_rad: wp.array
@@ -80,6 +85,7 @@ class RingState:
     friction_loss_j: wp.array
     impact_loss_j: wp.array
     step_count: wp.array
+    motor_tension_n: wp.array = None
 
     def arrays(self):
         return [
@@ -147,13 +153,16 @@ def make_ring_model(
     dtype=wp.float32,
     device: str = "cpu",
     capstan_mu=None,
+    rod_mass_factors=None,
 ) -> RingModel:
     """A model of `num_rings` rings.
 
     friction_nms [N m s]: a scalar (default: the ring file's), one per ring (R,), one per section
     (R, N) or one per hinge (R, N, 3) in cable order top, diagonal, bottom (friction_scatter_nms
     draws it). capstan_mu: the real cable's mu_p, a scalar (default: the ring file's) or one per
-    ring (R,); the pulley radii (params.grading) stay those of the design.
+    ring (R,); the pulley radii (params.grading) stay those of the design. rod_mass_factors: each
+    ring's rod masses over the geometry's, (R, 3) for the horizontal, diagonal and vertical rods
+    (ROD_MASS_KINDS; default 1: every ring the geometry's).
     """
     if int(num_rings) < 1:
         raise ValueError(f"num_rings must be >= 1, got {num_rings}")
@@ -198,9 +207,12 @@ def make_ring_model(
     p.r_hb = funcs.vec(*(radii[:, 0] + radii[:, 2]))
     p.r_d = funcs.vec(*radii[:, 1])
     p.damper = params.hinge_damper_nms
+    factors = np.ones((int(num_rings), len(ROD_MASS_KINDS))) if rod_mass_factors is None else rod_mass_factors
     np_dtype = wp.dtype_to_numpy(dtype)
     as_array = lambda a: wp.array(np.ascontiguousarray(a, dtype=np_dtype), dtype=dtype, device=device)  # noqa: E731
-    return RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)
+    model = RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)
+    model.rod_masses = as_array(rod_mass_table(geometry, factors, dtype))
+    return model
 
 
 def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
@@ -260,6 +272,7 @@ def make_ring_state(model: RingModel, phi0_rad=None) -> RingState:
         z1(dtype),
         z1(dtype),
         z1(wp.int32),
+        wp.zeros((r, model.params.num_motors), dtype=dtype, device=device),
     )
     mask = wp.ones(r, dtype=wp.int32, device=device)
     ring_reset(model, state, mask, _phi0_array(model, phi0_rad))
@@ -283,12 +296,57 @@ def uses_lanes(model: RingModel) -> bool:
     return model.step_kernel == "lanes"
 
 
+ROD_MASS_KINDS = ("horizontal", "diagonal", "vertical")
+
+
+def rod_mass_table(geometry: SectionGeometry, factors, dtype) -> np.ndarray:
+    """RingModel.rod_masses for rings whose rods weigh `factors` (R, 3) times the geometry's
+    (ROD_MASS_KINDS; checked finite and > 0): the half rod masses, the body mass and the closure
+    solve's floor, in float64 as make_ring_model computes the shared ones (a factor of 1 gives
+    them to the bit)."""
+    f = np.asarray(factors, dtype=np.float64)
+    if f.ndim != 2 or f.shape[1] != len(ROD_MASS_KINDS):
+        raise ValueError(f"rod_mass_factors must be (rings, {len(ROD_MASS_KINDS)}), got shape {f.shape}")
+    if not np.all(np.isfinite(f) & (f > 0.0)):
+        raise ValueError(f"rod_mass_factors must be finite and > 0, got {f[~(np.isfinite(f) & (f > 0.0))][0]}")
+    g = geometry
+    m_h = g.horizontal_half_mass_kg * f[:, 0]
+    m_d = g.diagonal_half_mass_kg * f[:, 1]
+    m_body = g.vertical_mass_kg * f[:, 2] + 4.0 * m_h + 2.0 * m_d
+    # the floor from the body mass as the kernel holds it (make_ring_model reads it back from Params)
+    held = m_body.astype(wp.dtype_to_numpy(dtype)).astype(np.float64)
+    floor_w = CLOSURE_CUT[dtype][1] * g.horizontal_half_m**2 / held
+    return np.stack([m_h, m_d, m_body, floor_w], axis=1)
+
+
 def ring_step(model: RingModel, state: RingState, control: RingControl) -> None:
     """Advance every ring by one control period, in place (no allocation, no host sync), with
     model.step_kernel: a thread per ring (kernels.step) or a block of threads per ring, a lane per
     section (kernels.step_lanes; on the CPU as cooperative fibers, for tests)."""
     kernels = make_kernels(model.dtype, model.num_sections)
-    inputs = [model.kernel_params, model.friction_nms, model.cable_terms, control.tension_n, *state.arrays()]
+    # what the motors apply: the commands within [0, T_max], slew-limited where the design says
+    slew = model.params.tension_slew_n_per_s
+    limited = slew is not None
+    wp.launch(
+        kernels.apply_tension,
+        dim=(model.num_rings, model.params.num_motors),
+        inputs=[
+            control.tension_n,
+            model.params.tension_max_n,
+            slew * model.geometry.control_dt_s if limited else 0.0,
+            int(limited),
+            state.motor_tension_n,
+        ],
+        device=model.device,
+    )
+    inputs = [
+        model.kernel_params,
+        model.rod_masses,
+        model.friction_nms,
+        model.cable_terms,
+        state.motor_tension_n,
+        *state.arrays(),
+    ]
     if uses_lanes(model):
         device = wp.get_device(model.device)
         if device.is_cpu:
@@ -314,7 +372,10 @@ def ring_reset(model: RingModel, state: RingState, mask: wp.array, phi0_rad: wp.
     if phi0_rad.ndim == 1:
         phi0_rad = phi0_rad.reshape((phi0_rad.shape[0], 1))
     wp.launch(
-        kernel, dim=model.num_rings, inputs=[model.kernel_params, mask, phi0_rad, *state.arrays()], device=model.device
+        kernel,
+        dim=model.num_rings,
+        inputs=[model.kernel_params, model.rod_masses, mask, phi0_rad, *state.arrays(), state.motor_tension_n],
+        device=model.device,
     )
 
 
@@ -331,6 +392,7 @@ def ring_diagnostics(model: RingModel, state: RingState, control: RingControl) -
         dim=r,
         inputs=[
             model.kernel_params,
+            model.rod_masses,
             model.friction_nms,
             model.cable_terms,
             control.tension_n,

@@ -82,6 +82,8 @@ RING_SCHEMA = {
         "wrap_angle_deg": Field(float, low=0.0, high=360.0),
         "capstan_mu": Field(float, low=0.0),
         "tension_max_n": _POSITIVE,
+        # the fastest each motor's tension may change [N/s]; absent: no limit
+        "tension_slew_n_per_s": Field(float, low=0.0, low_open=True, required=False, default=None),
         "grading": Field(str, choices=GRADINGS, required=False, default="uniform"),
         "design_capstan_mu": Field(float, low=0.0, required=False),
         "pulley_radii_m": Field(list, required=False, default=[]),
@@ -151,6 +153,7 @@ class RingParams:
     tension_max_n: float = 5.0
     friction_nms: float = 0.001
     hinge_damper_nms: float = 0.0  # a passive rotary damper at every V hinge, beside its friction
+    tension_slew_n_per_s: float | None = None  # the fastest a motor's tension may change; None: no limit
     phi_min_rad: float = math.radians(5.0)
     substeps: int = 2
     grading: str = "uniform"
@@ -177,6 +180,11 @@ class RingParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
+        slew = self.tension_slew_n_per_s
+        if slew is not None and (
+            isinstance(slew, bool) or not isinstance(slew, (int, float)) or not (math.isfinite(slew) and slew > 0)
+        ):
+            raise ConfigError(f"tension_slew_n_per_s must be finite and > 0 (absent: no limit), got {slew!r}")
         if not (0.0 < self.phi_min_rad < math.pi / 2):
             raise ConfigError(f"phi_min must lie in (0, 90) deg, got {math.degrees(self.phi_min_rad):g} deg")
         s = self.substeps
@@ -231,6 +239,7 @@ def load_ring(path: str | Path = RING_FILE) -> RingParams:
             wrap_angle_rad=math.radians(c["wrap_angle_deg"]),
             capstan_mu=c["capstan_mu"],
             tension_max_n=c["tension_max_n"],
+            tension_slew_n_per_s=c["tension_slew_n_per_s"],
             grading=c["grading"],
             design_capstan_mu=c["design_capstan_mu"],
             pulley_radii_m=tuple(c["pulley_radii_m"]),

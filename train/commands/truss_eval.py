@@ -7,6 +7,8 @@
                                                   (the model-based ring controller: envs/controllers/governor.py)
     truss-eval --policy P|--baseline B --mismatch AXIS|RANGES.toml [--draws 1000] [--seed 0] [--json F]
                                                   (random model-to-real mismatches: train/robustness.py)
+    truss-eval --structure ring --governor --ring-control FILE | --policy P --mismatch AXES [--draws 1000]
+                                                  (the ring's real-world axes and faults: train/ring_robustness.py)
 
 For each friction: latch time, latch velocity, peak torque and control energy (the work of the
 three hinge torques). --plots writes what the paper plots: phi and phidot against time, the
@@ -118,8 +120,24 @@ _READS = {
         "seed",
     },
     "mismatch": {"mismatch", "draws", "failing", "baseline", "tracking_gains", "open_loop_csv", "seed"},
+    "ring-mismatch": {
+        "sections",
+        "friction_nms",
+        "mismatch",
+        "draws",
+        "seed",
+        "governor",
+        "ring_control",
+        "hinge_scatter",
+        "capstan_mu_scale",
+    },
 }
-_MODE_NAMES = {"section": "--structure section", "ring": "--structure ring", "mismatch": "--mismatch or --baseline"}
+_MODE_NAMES = {
+    "section": "--structure section",
+    "ring": "--structure ring",
+    "mismatch": "--mismatch or --baseline",
+    "ring-mismatch": "--structure ring --mismatch",
+}
 
 
 def check_outputs(args) -> None:
@@ -140,8 +158,10 @@ def check_outputs(args) -> None:
 def _body(argv):
     parser = _parser()
     args = parser.parse_args(argv)
-    check_flags_apply(parser, args, _READS, "mismatch" if robustness.wanted(args) else args.structure, _MODE_NAMES)
-    if robustness.wanted(args):
+    ring_mismatch = args.structure == "ring" and args.mismatch is not None
+    mode = "ring-mismatch" if ring_mismatch else "mismatch" if robustness.wanted(args) else args.structure
+    check_flags_apply(parser, args, _READS, mode, _MODE_NAMES)
+    if robustness.wanted(args) and not ring_mismatch:
         return robustness.main_robustness(args)
     if args.governor:  # with --structure ring only (check_flags_apply)
         if args.policy or args.ring_policy:
@@ -168,6 +188,11 @@ def _body(argv):
             "--mcap-envs",
             what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
         )
+    if ring_mismatch:
+        from train import ring_robustness
+
+        args.capstan_mu_scale = ring_robustness.parse_scale(args.capstan_mu_scale)
+        return ring_robustness.main(args, frictions)
     get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
 
 

@@ -318,7 +318,7 @@ def plot_ring(results: dict, out_dir: Path, deploy_time_s: float) -> list[Path]:
     return [phi_path, latch_path]
 
 
-def _ring_params(sections):
+def ring_params_of(sections):
     from kernels.ring import load_ring
 
     if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
@@ -527,7 +527,7 @@ def main_ring(args, frictions, mcap_envs) -> None:
     from kernels import section
     from kernels.geometry import load_section
 
-    base = _ring_params(args.sections)
+    base = ring_params_of(args.sections)
     geometry = load_section()
     # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
     # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
