@@ -120,6 +120,14 @@ class HostRead(AssertionError):
 HOST_READS = ("item", "tolist", "numpy", "__bool__", "__int__", "__float__", "nonzero")
 ORIGINAL = {n: getattr(torch.Tensor, n) for n in (*HOST_READS, "__getitem__", "__setitem__")}
 MAKERS = {"tensor": torch.tensor, "as_tensor": torch.as_tensor}  # a tensor made of host data: a copy to the GPU
+NORMAL = torch.normal
+
+
+def _normal_without_tensor_std(*a, **k):
+    std = k.get("std", a[1] if len(a) > 1 else None)
+    if isinstance(std, torch.Tensor):
+        raise HostRead("torch.normal with a tensor std (it checks std >= 0 on the host)")
+    return NORMAL(*a, **k)
 
 
 def _from_tensors_only(name):
@@ -158,8 +166,9 @@ def _checked_set(self, index, value):
 @contextlib.contextmanager
 def host_reads(allowed: bool):
     """allowed False: every Python-level way of reading a tensor on the host, boolean-mask
-    indexing (a nonzero on the host) and a tensor made of host data (a copy to the device)
-    raise HostRead: what would synchronize a GPU or break a CUDA graph's capture."""
+    indexing (a nonzero on the host), a tensor made of host data (a copy to the device) and
+    torch.normal's check of a tensor std raise HostRead: what would synchronize a GPU or break
+    a CUDA graph's capture."""
     before = {n: getattr(torch.Tensor, n) for n in ORIGINAL}
     makers = {n: getattr(torch, n) for n in MAKERS}
     try:
@@ -174,12 +183,14 @@ def host_reads(allowed: bool):
             torch.Tensor.__getitem__, torch.Tensor.__setitem__ = _checked_get, _checked_set
             for n in MAKERS:
                 setattr(torch, n, _from_tensors_only(n))
+            torch.normal = _normal_without_tensor_std
         yield
     finally:
         for n, f in before.items():
             setattr(torch.Tensor, n, f)
         for n, f in makers.items():
             setattr(torch, n, f)
+        torch.normal = NORMAL
 
 
 def no_host_reads():
@@ -307,8 +318,8 @@ def test_the_graphed_iteration_on_cuda_equals_rsl_rls_to_float32_rounding(tmp_pa
     with released(stock, device):
         stock_losses, device_losses = losses_of(stock), losses_of(device)
         learn_both(stock, device, 3)
-        assert device.runner.device_learner.rollout_graph is not None
-        assert device.runner.device_learner.update_graph is not None
+        assert isinstance(device.runner.device_learner.rollout_graph, torch.cuda.CUDAGraph)
+        assert isinstance(device.runner.device_learner.update_graph, torch.cuda.CUDAGraph)
         assert_same_state(stock, device, exact=False)
         for a, b in zip(stock_losses, device_losses):
             for k in a:

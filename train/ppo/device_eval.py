@@ -65,12 +65,16 @@ class DeviceEvaluation:
         """The current policy's evaluation: Training.judge's verdict on its deployments."""
         from envs.evaluate import deployments_of
 
-        if self.stream is None or self.runs == 0:  # the first runs eagerly (kernel loads, allocations)
+        if self.stream is None or self.runs == 0 or self.graph == "eager":  # the first eagerly (loads, allocations)
             self.episode()
         else:
             if self.graph is None:
-                self.graph = self.stream.capture(self.episode, generators=(self.env.generator,))
-            self.graph.replay()
+                graph = self.stream.capture_or_none(self.episode, "evaluation", generators=(self.env.generator,))
+                self.graph = "eager" if graph is None else graph
+                if graph is None:
+                    self.episode()
+            if self.graph != "eager":
+                self.graph.replay()
         self.runs += 1
         phi, phidot, command, tension = (x.cpu().numpy().astype(np.float64) for x in self.records[:4])
         reward = (self.reward.cpu().numpy() / self.env.reward_scale).astype(np.float64)  # as run_episodes rounds it

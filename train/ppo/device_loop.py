@@ -20,6 +20,7 @@ code runs eagerly: the learner's numbers are then rsl-rl's (tests/rl/test_device
 
 from __future__ import annotations
 
+import sys
 import time
 
 import torch
@@ -28,6 +29,7 @@ import torch
 EAGER_ITERATIONS = 1
 # rsl-rl's logger keeps the last 100 finished episodes' returns and lengths (rsl_rl.utils.logger)
 RETURN_WINDOW = 100
+EAGER = "eager"  # a phase that could not be captured runs eagerly
 
 
 class TrainingStream:
@@ -37,6 +39,7 @@ class TrainingStream:
     def __init__(self, device, warp_device: str):
         import warp as wp
 
+        wp.init()
         self.stream = torch.cuda.Stream(device=device)
         self.stream.wait_stream(torch.cuda.current_stream(device))
         torch.cuda.set_stream(self.stream)
@@ -50,6 +53,20 @@ class TrainingStream:
 
         torch.cuda.set_stream(torch.cuda.default_stream(self.stream.device))
         wp.set_stream(wp.stream_from_torch(torch.cuda.default_stream(self.stream.device)), device=self.warp_device)
+
+    def capture_or_none(self, work, what: str, generators=()) -> torch.cuda.CUDAGraph | None:
+        """capture(work), or None where torch or Warp cannot capture it (an operation that asks the
+        host, a library without graph support): the caller then runs `work` eagerly, as correct,
+        and this says so once on stderr."""
+        try:
+            return self.capture(work, generators)
+        except Exception as err:  # noqa: BLE001  (whatever broke the capture: the work itself runs eagerly)
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            print(
+                f"warning: the {what} could not be captured in a CUDA graph ({first}); it runs eagerly", file=sys.stderr
+            )
+            torch.cuda.synchronize()
+            return None
 
     def capture(self, work, generators=()) -> torch.cuda.CUDAGraph:
         """`work()`'s torch and Warp launches as a CUDA graph (not run: replay it)."""
@@ -195,12 +212,20 @@ class DeviceLearner:
         return episode_logs, collect_time, time.time() - start, loss_dict
 
     def _run(self, name: str, work) -> None:
-        """`work` eagerly, or (from the second iteration on) as its captured graph."""
-        if self.stream is None or self.iterations < EAGER_ITERATIONS:
+        """`work` eagerly, or (from the second iteration on) as its captured graph (eagerly where
+        it cannot be captured)."""
+        if self.stream is None or self.iterations < EAGER_ITERATIONS or getattr(self, name) is EAGER:
             work()
             return
         if getattr(self, name) is None:
-            setattr(self, name, self.stream.capture(work, generators=(self.env.generator,)))
+            what = name.replace("_graph", "")
+            self.alg.storage.step = 0  # a capture cut short leaves rsl-rl's write index where it stopped
+            graph = self.stream.capture_or_none(work, what, generators=(self.env.generator,))
+            setattr(self, name, EAGER if graph is None else graph)
+            if graph is None:
+                self.alg.storage.step = 0
+                work()
+                return
         getattr(self, name).replay()
 
     def _read_rollout(self, it: int) -> list[dict]:

@@ -11,6 +11,8 @@ nothing of the host:
   GPU value in Python;
 - the losses are summed on the device, where rsl-rl calls `.item()` on each minibatch's, and
   `update` returns them as tensors (the caller reads them once per iteration);
+- the actor samples its Gaussian as mean + std N(0, 1) (`sample_without_check`), where torch.normal
+  checks std >= 0 on the host: the same numbers;
 - `compute_returns` and the normalizers' update (InPlaceNormalization) leave their results in
   the tensors that held them before: rsl-rl's rebind them to new ones, which a captured graph
   would not see, and its normalizer makes a device tensor of a number (a copy from the host).
@@ -54,6 +56,27 @@ class InPlaceNormalization(EmpiricalNormalization):
         self._std.copy_(torch.sqrt(self._var))
 
 
+def sample_without_check(distribution) -> torch.Tensor:
+    """rsl-rl's sample of its Gaussian, torch.normal(mean, std), drawn as mean + std N(0, 1):
+    torch.normal checks std >= 0 on the host (a synchronization a CUDA graph cannot hold);
+    the same random numbers and the same sums, bit for bit."""
+    with torch.no_grad():
+        return distribution._distribution.rsample()
+
+
+def capturable_distribution(distribution) -> None:
+    """Give an rsl-rl distribution module (it keeps a torch Normal in `_distribution`) the
+    check-free sample, as a subclass of its own class: every other behaviour stays rsl-rl's."""
+    cls = type(distribution)
+    if getattr(cls, "_samples_without_check", False) or not hasattr(distribution, "_distribution"):
+        return
+    distribution.__class__ = type(
+        f"Capturable{cls.__name__}",
+        (cls,),
+        {"sample": sample_without_check, "_samples_without_check": True, "__module__": cls.__module__},
+    )
+
+
 class DevicePPO(PPO):
     """rsl-rl's PPO, sync-free (module docstring). Feed-forward models on one process; no RND,
     no symmetry augmentation, Adam (rsl-rl's default optimizer)."""
@@ -70,6 +93,8 @@ class DevicePPO(PPO):
             for m in model.modules():
                 if type(m) is EmpiricalNormalization:
                     m.__class__ = InPlaceNormalization
+        if getattr(self.actor, "distribution", None) is not None:  # sampling without torch.normal's host check
+            capturable_distribution(self.actor.distribution)
         device = torch.device(self.device)
         on_cuda = device.type == "cuda"
         # float64 on the CPU: the schedule's arithmetic is then Python's (rsl-rl's) exactly
