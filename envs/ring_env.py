@@ -114,7 +114,17 @@ LATCHED_TOL_RAD = 1e-6
 MISMATCH_STATE = ("noise", "tension_prev", "stuck_tension", "stuck_held", "friction_true", "rod_masses")
 
 # what a residual controller's governor carries from step to step (envs.controllers.governor)
-GOVERNOR_STATE = ("evidence", "weighted", "last_phi", "last_rate", "last_drive", "last_free", "has_last")
+GOVERNOR_STATE = (
+    "evidence",
+    "weighted",
+    "last_phi",
+    "last_rate",
+    "last_drive",
+    "last_free",
+    "has_last",
+    "applied_n",
+    "applied_before_n",
+)
 
 # features per motor: the observed (slowest free) section's pair, then the mean and fastest free
 # sections' pairs

@@ -15,9 +15,10 @@ its own draw of the axis, one episode each.
 
 Reported per axis: the share of rings in which every section meets the criterion (10 +- 0.5 s at
 <= 0.1 rad/s), the share that latch every section by the episode's end (t_d + 5 s) at <= 0.1
-rad/s, the worst latch velocity, the last latch, the peak tension at a section, the mean motor
-energy and the worst latch shock (the kinetic energy the plastic latches and stops took out of a
-ring, kernels.ring's impact_loss_j); for a fault the share of the worst motor too.
+rad/s, the worst latch velocity, the last latch, the peak tension at a section and its fastest
+change (the first step from rest included), the mean motor energy and the worst latch shock (the
+kinetic energy the plastic latches and stops took out of a ring, kernels.ring's impact_loss_j);
+for a fault the share of the worst motor too.
 
 The envs (torch) and the kernels are imported where used, after the flags were checked.
 """
@@ -84,6 +85,11 @@ def figures(deployments, impact_loss_j: np.ndarray, motors: int, mismatch, cost:
     gentle = [bool(d.latched.all()) and float(np.nanmax(d.latch_velocity_rad_s)) <= GENTLE_RAD_S for d in deployments]
     f["latched_gently_share"] = float(np.mean(gentle))
     f["worst_latch_shock_j"] = float(np.max(impact_loss_j))
+    # how fast the tension at a section rose or fell at worst, its first step from rest included
+    f["peak_tension_rate_n_s"] = max(
+        float(np.abs(np.diff(np.vstack([np.zeros((1, d.tension_n.shape[1])), d.tension_n]), axis=0)).max())
+        for d in deployments
+    ) / (deployments[0].t_s[1] - deployments[0].t_s[0])
     if mismatch.dead_motor == "each" or mismatch.stuck_motor == "each":  # ring j's faulty motor is j mod M
         ok = np.array([d.success for d in deployments])
         shares = [float(ok[m::motors].mean()) for m in range(min(motors, len(ok)))]
@@ -107,7 +113,8 @@ def format_row(name: str, f: dict) -> str:
     return (
         f"{name:>14} {f['rings']:>6} {100 * f['success_share']:>6.1f} {100 * f['latched_gently_share']:>9.1f} "
         f"{f['worst_latch_velocity_rad_s']:>9.3f} {f['last_latch_s']:>8.2f} {f['peak_tension_n']:>9.3f} "
-        f"{f['mean_motor_work_j']:>9.4f} {f['worst_latch_shock_j']:>10.2e} {worst_motor:>12}"
+        f"{f['peak_tension_rate_n_s']:>9.1f} {f['mean_motor_work_j']:>9.4f} {f['worst_latch_shock_j']:>10.2e} "
+        f"{worst_motor:>12}"
     )
 
 
@@ -201,7 +208,7 @@ def main(args, frictions) -> None:
     )
     print(
         f"{'axis':>14} {'rings':>6} {'ok %':>6} {'gentle %':>9} {'worst v':>9} {'last s':>8} {'peak T N':>9} "
-        f"{'energy J':>9} {'shock J':>10} {'worst motor':>12}",
+        f"{'dT/dt N/s':>9} {'energy J':>9} {'shock J':>10} {'worst motor':>12}",
         flush=True,
     )
     results = {}

@@ -122,6 +122,12 @@ class RingGovernor:
         self.last_drive = torch.zeros_like(self.last_phi)  # the mean tension at those sections [N]
         self.last_free = torch.zeros((r, self.n), dtype=torch.bool, device=self.device)
         self.has_last = torch.zeros(r, dtype=torch.bool, device=self.device)
+        # a drive whose tension is slew-limited (RingParams.tension_slew_n_per_s): the most it changes in
+        # a control period [N], and what it applied in the last one and before it (R, M)
+        slew = params.tension_slew_n_per_s
+        self.slew_step_n = None if slew is None else slew * self.dt
+        self.applied_n = torch.zeros((r, params.num_motors), dtype=torch.float64, device=self.device)
+        self.applied_before_n = torch.zeros_like(self.applied_n)
         # the priors' sums a reset ring starts from (made once: the env resets every step)
         w_s, w_c = settings.drive_prior_weight, settings.prior_weight
         self.prior_evidence = t([[w_s, 0.0], [0.0, w_c]])
@@ -135,6 +141,7 @@ class RingGovernor:
         self.evidence.copy_(torch.where(m[:, None, None], self.prior_evidence, self.evidence))
         self.weighted.copy_(torch.where(m[:, None], self.prior_weighted, self.weighted))
         self.has_last.masked_fill_(m, False)
+        self.applied_n.masked_fill_(m.unsqueeze(-1), 0.0)
 
     def estimates(self) -> torch.Tensor:
         """(R, 2): each ring's drive scale s and friction c [N m s] from its motion so far."""
@@ -255,6 +262,10 @@ class RingGovernor:
         sync = self.s.sync_n_per_rad * (masked_mean(phi, free, keepdim=True) - phi_m)
         tension = torch.clamp(common + self.s.differential * (own - common) + sync, 0.0, self.params.tension_max_n)
         tension = torch.where(active, tension, torch.zeros_like(tension))
+        if self.slew_step_n is not None:  # what the drive can apply this period, and commands no more
+            self.applied_before_n.copy_(self.applied_n)
+            tension = self._slew_limited(tension, self.applied_before_n)
+            self.applied_n.copy_(tension)
         self._tension, self._command = tension, (tension / self.params.tension_max_n).to(torch.float32)
         self._drove(tension)
         self.has_last[:] = True
@@ -267,7 +278,15 @@ class RingGovernor:
         command is the governor's own, its tension stays the unrounded one."""
         command = command.to(self.device)
         own = command.to(torch.float32) == self._command
-        self._drove(torch.where(own, self._tension, command.to(torch.float64) * self.params.tension_max_n))
+        tension = torch.where(own, self._tension, command.to(torch.float64) * self.params.tension_max_n)
+        if self.slew_step_n is not None:  # a residual's command, as the slew-limited drive applies it
+            tension = self._slew_limited(tension, self.applied_before_n)
+            self.applied_n.copy_(tension)
+        self._drove(tension)
+
+    def _slew_limited(self, tension: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+        """The tension a slew-limited drive applies after `before` (kernels.ring's apply_tension)."""
+        return torch.clamp(tension, before - self.slew_step_n, before + self.slew_step_n)
 
     def _drove(self, tension: torch.Tensor) -> None:
         at_sections = tension[:, self.motor_of_section] * self.factors  # (R, N)

@@ -209,6 +209,26 @@ def test_a_slew_limited_motor_ramps_to_its_command_and_restarts_from_zero():
     assert torch.allclose(free.applied_tension.double(), torch.full((2, 6), 0.5, dtype=torch.float64))
 
 
+def test_the_governor_commands_no_faster_than_a_slew_limited_drive():
+    """The governor knows its drive's limit: it commands what the drive can apply, so its estimate
+    reads the tension the ring got (told the raw command, it took the ramp for friction)."""
+    from envs.controllers.governor import RingGovernor
+
+    params = dataclasses.replace(ring.load_ring(), **DAMPED.design, tension_slew_n_per_s=20.0)  # 24 motors
+    governor = RingGovernor(GEOMETRY, params, 4, settings=DAMPED.governor)
+    e = RingDeployEnv(CASE, 4, params=params, auto_reset=False, seed=5)
+    before = torch.zeros(4, 24, dtype=torch.float64)
+    peak = 0.0
+    for _ in range(40):
+        command = governor(e.get_observations(), e.t_s)
+        tension = command.double() * params.tension_max_n
+        assert float((tension - before).abs().max()) <= 20.0 * GEOMETRY.control_dt_s + 1e-4
+        e.step(command)
+        assert torch.allclose(e.applied_tension.double(), tension, atol=1e-4)  # applied as commanded
+        before, peak = tension, max(peak, float(tension.max()))
+    assert peak >= 2.0  # it ramps up at the limit, 1 N a period, where unlimited it pulls 5 N at once
+
+
 def test_a_ring_file_and_a_ring_control_design_take_the_slew_limit(tmp_path):
     text = (ring.RING_FILE).read_text().replace("tension_max_n", "tension_slew_n_per_s = 10.0\ntension_max_n")
     path = tmp_path / "ring.toml"
