@@ -64,33 +64,22 @@ class DeviceEvaluation:
     def verdict(self) -> dict:
         """The current policy's evaluation: Training.judge's verdict on its deployments."""
         from envs.evaluate import deployments_of
+        from train.ppo.device_loop import EAGER
 
-        if self.stream is None or self.runs == 0 or self.graph == "eager":  # the first eagerly (loads, allocations)
+        if self.stream is not None and self.runs > 0 and self.graph is None:  # the first runs eagerly
+            graph = self.stream.capture_or_none(self.episode, "evaluation", generators=(self.env.generator,))
+            self.graph = EAGER if graph is None else graph
+        if self.graph is None or self.graph is EAGER:
             self.episode()
         else:
-            if self.graph is None:
-                graph = self.stream.capture_or_none(self.episode, "evaluation", generators=(self.env.generator,))
-                self.graph = "eager" if graph is None else graph
-                if graph is None:
-                    self.episode()
-            if self.graph != "eager":
-                self.graph.replay()
+            self.graph.replay()
         self.runs += 1
-        phi, phidot, command, tension = (x.cpu().numpy().astype(np.float64) for x in self.records[:4])
+        phi, phidot, command, tension = (
+            x.cpu().numpy().astype(np.float64) for x in (self.phi, self.phidot, self.command, self.tension)
+        )
         reward = (self.reward.cpu().numpy() / self.env.reward_scale).astype(np.float64)  # as run_episodes rounds it
+        t_d = self.env.geometry.deploy_time_s
         deployments = deployments_of(
-            self.env,
-            self.frictions,
-            self.ctx.case.cost,
-            self.env.geometry.deploy_time_s,
-            phi,
-            phidot,
-            command,
-            tension,
-            reward,
+            self.env, self.frictions, self.ctx.case.cost, t_d, phi, phidot, command, tension, reward
         )
         return self.t.spec.judge(self.ctx, deployments)
-
-    @property
-    def records(self):
-        return self.phi, self.phidot, self.command, self.tension
