@@ -21,6 +21,8 @@ class DeploymentEpisodes:
 
     friction_range_nms: tuple[float, float] | None = None  # (low, high) while a curriculum draws frictions
     episode_end: str = "time_out"  # EPISODE_ENDS
+    graph_safe: bool = False  # a step that reads nothing back to the host (envs.reset_draws)
+    _friction_range_t: torch.Tensor | None = None  # graph-safe: the range on the device
 
     def _set_episode_end(self, episode_end: str) -> None:
         if episode_end not in EPISODE_ENDS:
@@ -80,15 +82,15 @@ class DeploymentEpisodes:
     def _set_friction_range(self, low_high) -> None:
         """The range as numbers, and (graph-safe) in a device tensor that a captured step reads."""
         self.friction_range_nms = None if low_high is None else (float(low_high[0]), float(low_high[1]))
-        if getattr(self, "graph_safe", False) and low_high is not None:
-            if getattr(self, "_friction_range_t", None) is None:
+        if self.graph_safe and low_high is not None:
+            if self._friction_range_t is None:
                 self._friction_range_t = torch.zeros(2, dtype=self.friction.dtype, device=self.device)
             self._friction_range_t[0].fill_(self.friction_range_nms[0])  # no host-to-device copy
             self._friction_range_t[1].fill_(self.friction_range_nms[1])
 
     def friction_range(self):
         """(low, high) to draw from: numbers, or (graph-safe) the device tensor's two entries."""
-        if getattr(self, "graph_safe", False):
+        if self.graph_safe:
             return self._friction_range_t[0], self._friction_range_t[1]
         return self.friction_range_nms
 
@@ -103,7 +105,7 @@ class DeploymentEpisodes:
         if not self.auto_reset:  # an evaluation's env: its caller reads the deployment, not these
             return {"log": {}, "log_terms": {}}
         terms = self.episode_log_terms(full)
-        if getattr(self, "graph_safe", False):
+        if self.graph_safe:
             return {"log": {}, "log_terms": terms}
         if not bool(full.any()):
             return {"log": {}}
