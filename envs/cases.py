@@ -14,7 +14,6 @@ the actor's command a residual over the model-based tracking law (envs/controlle
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from envs.actor import OUTPUTS
 from envs.controllers.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from envs.episodes import EPISODE_ENDS
 from envs.mismatch import MISMATCH_SCHEMA, SELECTION_SCHEMA, Mismatch, Selection, from_table, selection_from_table
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
 from kernels.section import max_friction_nms
 
 CASES_DIR = ASSETS_DIR / "cases"
@@ -138,23 +137,8 @@ CASE_SCHEMA.update(
 
 
 def read_config(path: str | Path) -> dict:
-    """read_toml, and a file that is not UTF-8 text (binary, UTF-16) named in one line; a UTF-8
-    byte-order mark (what some editors write) is accepted."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start}: {err.reason})") from None
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot be read ({err.strerror})") from None
-    if "\x00" in text:
-        raise ConfigError(f"{path}: not a text file (it holds NUL bytes)")
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    """read_toml (kernels.configfile): a file that is not UTF-8 text (binary, UTF-16) named in one line."""
+    return read_toml(path)
 
 
 @dataclass

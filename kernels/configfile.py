@@ -61,14 +61,27 @@ def check_value(where: str, value, field: Field):
 
 
 def read_toml(path: str | Path) -> dict:
+    """A TOML file's tables; ConfigError naming the file where it is missing, unreadable, not
+    UTF-8 text (binary, UTF-16) or not TOML. A UTF-8 byte-order mark (what some editors write)
+    is accepted. Every config file of the project (section.toml, ring.toml, train.toml, cases,
+    ring-control files, [mismatch] ranges) is read here."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
+        text = path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start}: {err.reason})") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read ({err.strerror or type(err).__name__})") from None
+    if "\x00" in text:
+        raise ConfigError(f"{path}: not a text file (it holds NUL bytes)")
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML (nested too deeply)") from None
 
 
 def validate(data: dict, schema: dict, source: str) -> dict:

@@ -684,3 +684,13 @@ def test_shared_readers_name_the_file(tmp_path):
     with pytest.raises(ValueError, match="comma-separated numbers"):
         parse_float_list("0.001,1_0", "--x")
     assert parse_int_list("4096, 65536", "--sizes", 1, 10**6) == [4096, 65536]
+
+
+def test_a_config_file_that_is_not_utf8_is_named(tmp_path):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text(), encoding="utf-16")
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--ring-file", str(ring_file), "--tension-csv", str(tmp_path / "ten.csv")]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
+    assert_one_line_error(code, err, f"{ring_file}: not a UTF-8 text file")
+    assert "codec" not in err

@@ -488,6 +488,10 @@ def damage(run, kind):
         record.write_text("[]")
     elif kind == "binary run.json":
         record.write_bytes(b"\xff\xfe\x00{" + os.urandom(64))
+    elif kind == "UTF-16 history.csv":  # a log saved by an editor: named, not "'utf-8' codec can't decode"
+        history = run / "history.csv"
+        history.write_text(history.read_text(), encoding="utf-16")
+        return history
     return record
 
 
@@ -504,6 +508,7 @@ def damage(run, kind):
         "malformed run.json",
         "run.json a list",
         "binary run.json",
+        "UTF-16 history.csv",
     ],
 )
 def test_resume_names_the_damaged_file_in_one_line_and_changes_nothing(finished, tmp_path, capsys, kind):

@@ -865,3 +865,11 @@ def test_training_bench_times_the_ring_env_beside_a_zero_cost_env(capsys, tmp_pa
         "--ring-control is not read with --structure ring (it goes with --structure training)"
         in capsys.readouterr().err
     )
+
+
+def test_a_ring_file_that_is_not_utf8_text_is_named(tmp_path):
+    bad = tmp_path / "ring.toml"
+    bad.write_text(ring.RING_FILE.read_text(), encoding="utf-16")
+    with pytest.raises(ConfigError) as err:
+        ring.load_ring(bad)
+    assert str(err.value).startswith(f"{bad}: not a UTF-8 text file")

@@ -535,3 +535,11 @@ def test_the_shipped_damped_residual_deploys_the_least_friction_on_time_and_gent
     for friction in ("0.0005", "0.0015"):
         assert results[friction]["success_share"] == 1.0, (friction, results[friction])
         assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
+
+
+def test_a_ring_control_file_that_is_not_utf8_is_named(tmp_path):
+    path = tmp_path / "design.toml"
+    path.write_text(MINIMAL, encoding="utf-16")
+    with pytest.raises(ConfigError) as err:
+        load_ring_control(path)
+    assert str(err.value).startswith(f"{path}: not a UTF-8 text file") and "codec" not in str(err.value)

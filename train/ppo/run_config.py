@@ -307,6 +307,14 @@ def resumed_run(args, given, rundir: Path, record: dict):
     sections = ring.get("sections", 1) if isinstance(ring, dict) else 1
     if isinstance(sections, bool) or not isinstance(sections, int) or sections < 1:
         raise UsageError(f"--resume: {where}: ring.sections must be an integer >= 1, got {sections!r}")
+    history = rundir / "history.csv"  # rewritten up to the checkpoint's iteration (Trainer.restore)
+    if history.is_file():
+        try:
+            history.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise UsageError(
+                f"--resume: {history} is not UTF-8 text (byte {err.start}): not a truss-train log"
+            ) from None
     ckpt_path = rundir / "checkpoint_latest.pt"
     if not ckpt_path.is_file():
         raise UsageError(f"--resume: no checkpoint_latest.pt in {rundir}")
