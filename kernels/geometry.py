@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kernels.bounds import MAX_SUBSTEPS
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 
 SECTION_FILE = ASSETS_DIR / "section.toml"
@@ -33,7 +34,7 @@ SECTION_SCHEMA = {
         "deploy_time_s": _POSITIVE,
         "episode_s": _POSITIVE,
         "control_dt_s": _POSITIVE,
-        "substeps": Field(int, low=1),
+        "substeps": Field(int, low=1, high=MAX_SUBSTEPS),  # kernels/bounds.py says why
         "u_max_nm": _POSITIVE,
     },
 }

@@ -33,22 +33,20 @@ from typing import NamedTuple
 import numpy as np
 import warp as wp
 
+from kernels.bounds import (  # noqa: F401  (kernels.section's names of the bounds, as before)
+    MAX_TORQUE_U_MAX,
+    RK4_STABLE_FRACTION,
+    check_friction,
+    max_friction_nms,
+    max_torque_nm,
+)
 from kernels.geometry import SectionGeometry, load_section
 
 # Newton iterations that place the latch inside a substep; each halves the digits' error
 # of the previous (quadratic convergence from a linear-interpolation start).
 LATCH_NEWTON_ITERATIONS = 4
 
-# Where the integrator holds (inputs outside are refused, not integrated into nonsense):
-# - friction: RK4 on the friction term alone is stable for lambda h < 2.785, lambda = c (2 + psi'^2) / M;
-#   a slow fold is not split, so h is a whole substep, and lambda is largest near straight (M
-#   smallest): c <= 0.0056 N m s at one 0.05 s substep (3.7 times the paper's largest friction).
-#   Above it a hinge coasting near straight oscillates and grows (c = 0.01: 0.001 -> 0.06 rad/s).
-RK4_STABLE_FRACTION = 0.9  # of RK4's stability limit 2.785 on the negative real axis
-# - torque: the first RK4 step from rest is not split (the split follows the velocity), so the
-#   torque must be moderate: up to 100 u_max the latch time is within 1.1e-5 s and the latch
-#   velocity within 1e-4 of solve_ivp (float64, c = 0 and 0.001); at 1000 u_max it is 2 ms late.
-MAX_TORQUE_U_MAX = 100.0
+# Where the integrator holds (the friction and torque bounds): kernels/bounds.py.
 
 
 # fast_math (CUDA only) turns sin, cos, sqrt and division into the hardware approximations;
@@ -414,44 +412,6 @@ def _as_array(values, n, dtype, device, name):
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {arr[~np.isfinite(arr)][0]}")
     return wp.array(arr.astype(wp.dtype_to_numpy(dtype)), dtype=dtype, device=device)
-
-
-def max_friction_nms(geometry: SectionGeometry, substeps: int | None = None) -> float:
-    """The largest hinge friction [N m s] at which an unsplit RK4 substep stays stable (see
-    RK4_STABLE_FRACTION); `substeps` per control period, default the geometry's."""
-    g = geometry
-    n = g.substeps if substeps is None else int(substeps)
-    phi = np.linspace(0.0, math.pi, 2049)
-    a, h = g.horizontal_half_m, g.height_m
-    k_diag = g.diagonal_half_m**2 - h**2 / 4.0 - a**2
-    w, w1 = 2.0 * a * np.sin(0.5 * phi), a * np.cos(0.5 * phi)
-    g2 = k_diag + w1 * w1
-    m_h, m_d, m_v = g.horizontal_half_mass_kg, g.diagonal_half_mass_kg, g.vertical_mass_kg
-    m = m_h * a * a / 3.0 + (m_h + m_v + 2.0 * m_d / 3.0) * w1 * w1 + (m_d / 24.0) * w * w * w1 * w1 / g2
-    dpsi = w * w1 / np.sqrt((w * w + h * h) * g2)
-    rate_per_c = np.max((2.0 + dpsi * dpsi) / m)
-    return RK4_STABLE_FRACTION * 2.785 / (rate_per_c * g.control_dt_s / n)
-
-
-def max_torque_nm(geometry: SectionGeometry) -> float:
-    """The largest hinge torque [N m] the integrator is accurate for (MAX_TORQUE_U_MAX)."""
-    return MAX_TORQUE_U_MAX * geometry.u_max_nm
-
-
-def check_friction(
-    friction_nms, geometry: SectionGeometry, name: str = "friction_nms", substeps: int | None = None
-) -> None:
-    """ValueError naming the first friction that is not finite, negative or above max_friction_nms."""
-    friction = np.atleast_1d(np.asarray(friction_nms, dtype=np.float64))
-    bad = ~np.isfinite(friction) | (friction < 0.0)
-    if bad.any():
-        raise ValueError(f"{name} must be finite and >= 0, got {friction[bad][0]}")
-    limit = max_friction_nms(geometry, substeps)
-    if (friction > limit).any():
-        raise ValueError(
-            f"{name} must be <= {limit:.4g} N m s (above it an RK4 step of the hinge is "
-            f"unstable; more substeps allow more), got {friction[friction > limit][0]:g}"
-        )
 
 
 def _rows(values, n, k, name):

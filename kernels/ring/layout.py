@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from kernels.bounds import check_capstan_mu
 from kernels.geometry import SectionGeometry
 from kernels.ring.params import RingParams
 
@@ -160,6 +161,7 @@ def capstan_mu_array(capstan_mu, num_rings: int) -> np.ndarray:
     bad = ~np.isfinite(mu) | (mu < 0.0)
     if bad.any():
         raise ValueError(f"capstan_mu must be finite and >= 0, got {float(mu[bad].flat[0])!r}")
+    check_capstan_mu(mu)  # each ring's real cable, as the design's (kernels/bounds.py)
     return np.broadcast_to(mu, (num_rings,)).copy()
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from kernels.bounds import check_friction, check_hinge_torque
 from kernels.geometry import SectionGeometry
 from kernels.ring.funcs import make_funcs
 from kernels.ring.kernels import DIAGNOSTIC_NAMES, make_kernels
@@ -159,6 +160,7 @@ def make_ring_model(
         raise ValueError(f"num_rings must be >= 1, got {num_rings}")
     if dtype not in (wp.float32, wp.float64):
         raise ValueError(f"dtype must be wp.float32 or wp.float64, got {dtype!r}")
+    check_design(params, geometry, "the ring's design")  # the commands check it first, naming its file
     n = params.sections
     friction = friction_array(params.friction_nms if friction_nms is None else friction_nms, num_rings, n)
     funcs = make_funcs(dtype, n)
@@ -203,12 +205,14 @@ def make_ring_model(
     return RingModel(geometry, params, as_array(friction), dtype, device, p, as_array(terms), mu)
 
 
-def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
+def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad, name: str = "phi0") -> None:
+    """ValueError naming `name` (the flag or key phi0 came from) unless every phi0 lies in
+    [phi_min, phi_latch)."""
     phi0 = np.asarray(phi0_rad, dtype=np.float64)
     bad = ~np.isfinite(phi0) | (phi0 < params.phi_min_rad) | (phi0 >= geometry.phi_latch_rad)
     if bad.any():
         raise ValueError(
-            f"phi0 must lie in [phi_min, phi_latch) = [{math.degrees(params.phi_min_rad):g}, "
+            f"{name} must lie in [phi_min, phi_latch) = [{math.degrees(params.phi_min_rad):g}, "
             f"{math.degrees(geometry.phi_latch_rad):g}) deg, got "
             f"{math.degrees(phi0[bad].flat[0]):g} deg"
         )
@@ -217,11 +221,26 @@ def check_phi0(params: RingParams, geometry: SectionGeometry, phi0_rad) -> None:
 def check_braking(params: RingParams, geometry: SectionGeometry, friction_nms, name: str) -> None:
     """ValueError naming the value where a hinge friction (`name`: what it is and where it came
     from) plus the design's damper brakes a hinge more than the integrator holds with the ring's
-    substeps (kernels.section.check_friction): the kernel brakes each hinge by both (loads_of)."""
-    from kernels.section import check_friction
-
+    substeps (kernels.bounds.check_friction): the kernel brakes each hinge by both (loads_of)."""
     braking = np.asarray(friction_nms, dtype=np.float64) + params.hinge_damper_nms
     check_friction(braking, geometry, f"{name}, plus the design's hinge damper", substeps=params.substeps)
+
+
+def check_design(params: RingParams, geometry: SectionGeometry, source: str) -> None:
+    """ValueError naming `source` (the file or flag the design came from) where the ring and the
+    section cannot run together: its fold stop at or above the section's phi0 (the ring starts
+    folded at phi0), a hinge torque above the integrator's bound (the largest pulley at T_max,
+    kernels.bounds.check_hinge_torque), or its own friction with the damper above the friction
+    bound. Every design a command builds (ring.toml, --sections, a ring-control file's [design],
+    a policy.json's ring_params) passes here before any work."""
+    if not params.phi_min_rad < geometry.phi0_rad:
+        raise ValueError(
+            f"{source}: hinges.phi_min_deg = {math.degrees(params.phi_min_rad):g} deg must be below the section's "
+            f"phi0 = {math.degrees(geometry.phi0_rad):g} deg (section.toml motion.phi0_deg): the ring starts "
+            f"folded at phi0, and its fold stop cannot lie above"
+        )
+    check_hinge_torque(float(np.max(pulley_radii(params))), params.tension_max_n, geometry, f"{source}: cable")
+    check_braking(params, geometry, params.friction_nms, f"{source}: hinges.friction_nms")
 
 
 def _phi0_array(model: RingModel, phi0_rad) -> wp.array:

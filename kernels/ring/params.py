@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from kernels.bounds import MAX_CAPSTAN_MU, MAX_SUBSTEPS, MAX_TENSION_N, check_capstan_mu, check_substeps
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 
 RING_FILE = ASSETS_DIR / "ring.toml"
@@ -80,10 +81,10 @@ RING_SCHEMA = {
     "cable": {
         "pulley_radius_m": _POSITIVE,
         "wrap_angle_deg": Field(float, low=0.0, high=360.0),
-        "capstan_mu": Field(float, low=0.0),
-        "tension_max_n": _POSITIVE,
+        "capstan_mu": Field(float, low=0.0, high=MAX_CAPSTAN_MU),  # kernels/bounds.py says why
+        "tension_max_n": Field(float, low=0.0, low_open=True, high=MAX_TENSION_N),
         "grading": Field(str, choices=GRADINGS, required=False, default="uniform"),
-        "design_capstan_mu": Field(float, low=0.0, required=False),
+        "design_capstan_mu": Field(float, low=0.0, high=MAX_CAPSTAN_MU, required=False),
         "pulley_radii_m": Field(list, required=False, default=[]),
     },
     "hinges": {
@@ -91,7 +92,7 @@ RING_SCHEMA = {
         "damper_nms": Field(float, low=0.0, required=False, default=0.0),
         "phi_min_deg": Field(float, low=0.0, high=90.0, low_open=True),
     },
-    "integration": {"substeps": Field(int, low=1)},
+    "integration": {"substeps": Field(int, low=1, high=MAX_SUBSTEPS)},  # kernels/bounds.py says why
 }
 
 
@@ -173,20 +174,28 @@ class RingParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be finite and > 0, got {v!r}")
+        if self.tension_max_n > MAX_TENSION_N:
+            raise ConfigError(
+                f"tension_max_n must be <= {MAX_TENSION_N:g} N (kernels/bounds.py), got {self.tension_max_n!r}"
+            )
         for name in ("wrap_angle_rad", "capstan_mu", "friction_nms", "hinge_damper_nms"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 < self.phi_min_rad < math.pi / 2):
             raise ConfigError(f"phi_min must lie in (0, 90) deg, got {math.degrees(self.phi_min_rad):g} deg")
-        s = self.substeps
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1:
-            raise ConfigError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        try:
+            check_substeps(self.substeps)
+            check_capstan_mu(self.capstan_mu)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         if self.grading not in GRADINGS:
             raise ConfigError(f"grading must be one of {', '.join(GRADINGS)}, got {self.grading!r}")
         mu_d = self.design_capstan_mu
         if mu_d is not None and not (isinstance(mu_d, (int, float)) and math.isfinite(mu_d) and mu_d >= 0):
             raise ConfigError(f"design_capstan_mu must be finite and >= 0, got {mu_d!r}")
+        if mu_d is not None and mu_d > MAX_CAPSTAN_MU:
+            raise ConfigError(f"design_capstan_mu must be <= {MAX_CAPSTAN_MU:g} (kernels/bounds.py), got {mu_d!r}")
         radii = tuple(float(r) for r in np.ravel(np.asarray(self.pulley_radii_m, dtype=np.float64)))
         object.__setattr__(self, "pulley_radii_m", radii)  # a tuple: the params stay hashable
         bad = [r for r in radii if not (math.isfinite(r) and r > 0)]
@@ -216,7 +225,21 @@ class RingParams:
         return self.support == "clamped"
 
 
-def load_ring(path: str | Path = RING_FILE) -> RingParams:
+def load_ring(path: str | Path = RING_FILE, geometry=None) -> RingParams:
+    """A ring file, every key checked, and the design against the section it is built of
+    (`geometry`, default section.toml's: kernels.ring.model.check_design)."""
+    params = _read_ring(path)
+    from kernels.geometry import load_section
+    from kernels.ring.model import check_design
+
+    try:
+        check_design(params, geometry or load_section(), str(path))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return params
+
+
+def _read_ring(path) -> RingParams:
     v = validate(read_toml(path), RING_SCHEMA, str(path))
     r, c, h = v["ring"], v["cable"], v["hinges"]
     try:

@@ -694,3 +694,77 @@ def test_a_config_file_that_is_not_utf8_is_named(tmp_path):
     code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
     assert_one_line_error(code, err, f"{ring_file}: not a UTF-8 text file")
     assert "codec" not in err
+
+
+def ring_constant_policy(folder: Path, **meta) -> Path:
+    """A TorchScript policy of a 4-section ring commanding 0.5 at its one motor, with its
+    policy.json (and `meta` over it)."""
+
+    class Constant(torch.nn.Module):
+        def forward(self, obs):
+            return torch.full((obs.shape[0], 1), 0.5) + 0.0 * obs[:, :1]
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(Constant()).save(str(folder / "policy.pt"))
+    inputs = [name for k in range(4) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+    doc = {"structure": "ring", "sections": 4, "motor_layout": "one", "inputs": inputs, "case": 3}
+    (folder / "policy.json").write_text(json.dumps({**doc, **meta}))
+    return folder / "policy.pt"
+
+
+@pytest.mark.parametrize(
+    "meta, says",
+    [
+        ({"ring_params": {"tension_max_n": 1e308}}, "tension_max_n must be <= 1000"),
+        ({"ring_params": {"tension_max_n": 100.0}}, "hinge torque of 1 N m, above the 0.2 N m"),
+        ({"ring_params": {"capstan_mu": 5.0}}, "capstan_mu must lie in [0, 1]"),
+        ({"ring_params": {"substeps": 10**5}}, "substeps must lie in [1, 64]"),
+        ({"sections": None}, "policy.json sections must be the ring's number of sections"),
+    ],
+)
+def test_a_ring_policy_json_past_the_integrators_bounds_is_named_not_evaluated(tmp_path, meta, says):
+    """A ring policy's own design (policy.json ring_params) meets the bounds of a ring file: a
+    tension of 1e308 N gave a table of NaN with exit status 0."""
+    policy = ring_constant_policy(tmp_path / "p", **meta)
+    js = tmp_path / "e.json"
+    argv = ["--structure", "ring", "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001"]
+    code, out, err = run(truss_eval.main, [*argv, "--json", str(js)])
+    assert_one_line_error(code, err, str(policy.with_name("policy.json")), says)
+    assert not js.exists() and "nan" not in out
+
+
+def test_a_plain_ring_policy_json_evaluates(tmp_path):
+    policy = ring_constant_policy(tmp_path / "p", ring_params={"tension_max_n": 5.0})
+    js = tmp_path / "e.json"
+    argv = ["--structure", "ring", "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001"]
+    code, _, err = run(truss_eval.main, [*argv, "--json", str(js)])
+    assert code == 0, err
+    assert all(math.isfinite(d["t_latch_s"]) for d in json.loads(js.read_text())["deployments"])
+
+
+@pytest.mark.parametrize(
+    "edit, says",
+    [
+        (("substeps = 1 ", "substeps = 100000 "), "integration.substeps must be <= 64"),
+        (("capstan_mu = 0.01", "capstan_mu = 50.0"), "cable.capstan_mu must be <= 1"),
+        (("phi_min_deg = 5.0", "phi_min_deg = 60.0"), "hinges.phi_min_deg = 60 deg must be below the section's phi0"),
+        (("friction_nms = 0.001 ", "friction_nms = 0.05 "), "hinges.friction_nms"),
+    ],
+)
+def test_a_ring_file_past_the_bounds_is_named_by_the_rollout_before_any_output(tmp_path, edit, says):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text().replace(*edit))
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--ring-file", str(ring_file), "--tension-csv", str(tmp_path / "ten.csv")]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")])
+    assert_one_line_error(code, err, str(ring_file), says)
+    assert files_in(tmp_path) == ["ring.toml", "ten.csv"]
+
+
+def test_ring_rollout_names_the_phi0_flag_against_the_fold_stop(tmp_path):
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"), "--phi0-deg", "3"]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
+    assert_one_line_error(code, err, "--phi0-deg", "hinges.phi_min_deg", "got 3 deg")

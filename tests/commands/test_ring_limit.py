@@ -56,3 +56,17 @@ def test_bad_input_is_one_line(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
     assert not (tmp_path / "x.json").exists()
+
+
+def test_a_ring_file_whose_fold_stop_lies_above_phi0_is_named_before_any_output(tmp_path, capsys):
+    """The ring starts folded at section.toml's phi0 (10 deg): a fold stop above it is a design
+    error of the ring file, named with its key, before the table's first line."""
+    from kernels.ring import RING_FILE
+
+    design = tmp_path / "r.toml"
+    design.write_text(RING_FILE.read_text().replace("phi_min_deg = 5.0", "phi_min_deg = 60.0"))
+    assert main(["--ring-file", str(design), "--json", str(tmp_path / "x.json")]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.count("\n") == 1
+    assert captured.err.startswith(f"error: {design}: hinges.phi_min_deg = 60 deg must be below the section's phi0")
+    assert not (tmp_path / "x.json").exists()

@@ -873,3 +873,39 @@ def test_a_ring_file_that_is_not_utf8_text_is_named(tmp_path):
     with pytest.raises(ConfigError) as err:
         ring.load_ring(bad)
     assert str(err.value).startswith(f"{bad}: not a UTF-8 text file")
+
+
+@pytest.mark.parametrize(
+    "edit, says",
+    [
+        # each bound where the integrator stops holding (kernels/bounds.py says why), named with its key
+        (("substeps = 1 ", "substeps = 1000 "), "integration.substeps must be <= 64, got 1000"),
+        (("capstan_mu = 0.01", "capstan_mu = 1000.0"), "cable.capstan_mu must be <= 1, got 1000.0"),
+        (("tension_max_n = 5.0", "tension_max_n = 1e308"), "cable.tension_max_n must be <= 1000, got 1e+308"),
+        (("tension_max_n = 5.0", "tension_max_n = 100.0"), "hinge torque of 1 N m, above the 0.2 N m"),
+        (("phi_min_deg = 5.0", "phi_min_deg = 60.0"), "hinges.phi_min_deg = 60 deg must be below the section's phi0"),
+        (("friction_nms = 0.001 ", "friction_nms = 0.05 "), "hinges.friction_nms, plus the design's hinge damper"),
+        (("damper_nms = 0.0 ", "damper_nms = 0.006 "), "hinges.friction_nms, plus the design's hinge damper"),
+    ],
+)
+def test_ring_file_values_past_the_integrators_bounds_are_refused_naming_file_and_key(tmp_path, edit, says):
+    bad = tmp_path / "ring.toml"
+    bad.write_text(ring.RING_FILE.read_text().replace(*edit))
+    with pytest.raises(ConfigError) as err:
+        ring.load_ring(bad)
+    assert str(err.value).startswith(str(bad)) and says in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_design_bounds_hold_on_every_path_into_the_kernel():
+    """A RingParams built in code (a policy.json's, a ring-control file's) meets the same bounds:
+    the model refuses what load_ring refuses."""
+    with pytest.raises(ValueError, match="substeps must lie in \\[1, 64\\]"):
+        params(substeps=65)
+    with pytest.raises(ValueError, match="capstan_mu must lie in \\[0, 1\\]"):
+        params(capstan_mu=1.5)
+    with pytest.raises(ValueError, match="tension_max_n must be <= 1000"):
+        params(tension_max_n=1e308)
+    with pytest.raises(ValueError, match="hinge torque of 1 N m, above the 0.2 N m"):
+        ring.make_ring_model(G, params(sections=6, tension_max_n=100.0), 1)
+    with pytest.raises(ValueError, match="capstan_mu must lie in \\[0, 1\\]"):  # a ring's real cable
+        ring.make_ring_model(G, params(sections=6), 2, capstan_mu=[0.01, 5.0])

@@ -284,3 +284,18 @@ def test_the_friction_bound_is_where_the_hinge_rk4_step_is_stable():
     assert section.max_friction_nms(G, substeps=4) == pytest.approx(4 * limit)
     with pytest.raises(ValueError, match=r"friction_nms must be <= 0.0056"):
         section.make_model(G, 1, 1e308)
+
+
+def test_section_file_substeps_have_an_upper_bound(tmp_path):
+    """More substeps only cost time past 64 (kernels/bounds.py): 10^5 made one rollout run minutes,
+    silently. The file is named with its key."""
+    from kernels.configfile import ConfigError
+    from kernels.geometry import SECTION_FILE
+
+    bad = tmp_path / "section.toml"
+    bad.write_text(SECTION_FILE.read_text().replace("substeps = 1 ", "substeps = 100000 "))
+    with pytest.raises(ConfigError) as err:
+        load_section(bad)
+    assert str(err.value) == f"{bad}: motion.substeps must be <= 64, got 100000"
+    bad.write_text(SECTION_FILE.read_text().replace("substeps = 1 ", "substeps = 64 "))
+    assert load_section(bad).substeps == 64

@@ -79,7 +79,16 @@ def _body(argv):
     geometry = load_section()
     params = load_ring(args.ring_file or RING_FILE)
     if sections is not None:
-        params = dataclasses.replace(params, sections=sections)
+        from kernels.ring import check_design
+
+        ring_file = args.ring_file or RING_FILE
+        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
+            params = dataclasses.replace(params, sections=sections)
+            check_design(params, geometry, f"--sections {sections} with {ring_file}")
+        except ValueError as err:
+            raise UsageError(
+                f"--sections {sections} with {ring_file}: {err}" if "--sections" not in str(err) else str(err)
+            ) from None
     mode = symmetric_mode(geometry, params)
     damper = params.hinge_damper_nms  # beside every hinge's friction: the mode is braked by both
     print(

@@ -59,7 +59,8 @@ from train.structures.base import Structure, Training
 
 def ring_params(args):
     """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
-    from kernels.ring import MOTOR_LAYOUTS, load_ring
+    from kernels.geometry import load_section
+    from kernels.ring import MOTOR_LAYOUTS, check_design, load_ring
 
     params = load_ring()
     if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
@@ -68,9 +69,13 @@ def ring_params(args):
         raise UsageError(f"--motor-layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {args.motor_layout!r}")
     changes = {k: v for k, v in (("sections", args.sections), ("motor_layout", args.motor_layout)) if v is not None}
     try:
-        return dataclasses.replace(params, **changes)
+        params = dataclasses.replace(params, **changes)
+        check_design(params, load_section(), "--sections/--motor-layout with assets/ring.toml")
     except ConfigError as err:  # RingParams' own checks (e.g. two motors need an even ring)
         raise UsageError(f"--sections/--motor-layout: {err}") from None
+    except ValueError as err:  # the design on its section (check_design names the flags)
+        raise UsageError(str(err)) from None
+    return params
 
 
 def check_ring_control_init(path, sections: int) -> None:
@@ -626,7 +631,7 @@ class RingStructure(Structure):
 
     def rollout_command(self, args, out: Path) -> None:
         from kernels.geometry import load_section
-        from kernels.ring import RING_FILE, check_braking, load_ring
+        from kernels.ring import RING_FILE, check_braking, check_design, load_ring
 
         if not args.tension_csv:
             raise UsageError("--tension-csv is required for --structure ring")
@@ -638,6 +643,10 @@ class RingStructure(Structure):
                 params = dataclasses.replace(params, sections=args.sections)
             except ConfigError as err:  # RingParams' own checks (the motors must divide the sections)
                 raise UsageError(f"--sections {args.sections} with {ring_file}: {err}") from None
+            try:
+                check_design(params, geometry, f"--sections {args.sections} with {ring_file}")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
         friction = params.friction_nms if args.friction_nms is None else args.friction_nms
         # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
         # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
@@ -649,16 +658,21 @@ class RingStructure(Structure):
             (params.tension_max_n, f"tension_max_n in {ring_file}"),
         )
         phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+        if phi0 is not None:
+            from kernels.ring import check_phi0
+
+            try:
+                check_phi0(params, geometry, phi0, f"--phi0-deg (with {ring_file} hinges.phi_min_deg)")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-            from kernels.ring import check_phi0, tension_per_step
+            from kernels.ring import tension_per_step
             from train.mcap.logger import RingLogger
 
             mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
             # what ring_rollout would refuse is refused before the file exists: no partial log
             tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
-            if phi0 is not None:
-                check_phi0(params, geometry, phi0)
             logger = RingLogger(
                 args.mcap,
                 geometry,

@@ -323,14 +323,23 @@ def _ring_params(sections):
 
     if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
         raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {sections!r}")
-    return dataclasses.replace(load_ring(), sections=sections)
+    from kernels.geometry import load_section
+    from kernels.ring import check_design
+
+    try:
+        params = dataclasses.replace(load_ring(), sections=sections)
+        check_design(params, load_section(), f"--sections {sections} with assets/ring.toml")
+    except ValueError as err:  # RingParams' own checks (ConfigError), the design's on its section
+        raise UsageError(f"--sections {sections}: {err}" if "--sections" not in str(err) else str(err)) from None
+    return params
 
 
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
     from envs.ring_control import check_governor_residual
-    from kernels.ring import motors_of_layout
+    from kernels.geometry import load_section
+    from kernels.ring import check_design, motors_of_layout
 
     if not Path(path).is_file():
         raise UsageError(f"{flag} file not found: {path}")
@@ -344,10 +353,16 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             raise UsageError(
                 f"{flag}: unknown motor layout {layout!r} in policy.json (known: one, two or a number of motors)"
             ) from None
-        if meta.get("sections") != params.sections:
+        sections = meta.get("sections")
+        if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
             raise UsageError(
-                f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
-                f"sections ({path})"
+                f"{meta_path}: policy.json sections must be the ring's number of sections, a whole number in "
+                f"[3, {MAX_SECTIONS}], got {sections!r}"
+            )
+        if sections != params.sections:
+            raise UsageError(
+                f"--sections {params.sections} does not match {flag}'s ring of {sections} sections "
+                f"({meta_path}: sections)"
             )
         try:
             if isinstance(meta.get("ring_params"), dict):  # a whole-ring controller: its own design
@@ -358,6 +373,10 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 ring_params = dataclasses.replace(params, motors=motors)
         except (ConfigError, TypeError) as err:
             raise UsageError(f"{meta_path}: {err}") from None
+        try:  # the design it was trained on, against the integrator's bounds (a tension of 1e308: NaN)
+            check_design(ring_params, load_section(), f"{meta_path}: policy.json ring_params")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         expected = [name for k in range(params.sections) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         if meta["inputs"] not in (expected, expected + ["t_s"]):
             raise UsageError(
@@ -454,13 +473,15 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     from envs.cases import load_case
     from envs.controllers.governor import RingGovernor
     from envs.ring_control import load_ring_control
+    from kernels.ring import check_design
 
     if not Path(args.ring_control).is_file():
         raise UsageError(f"--ring-control file not found: {args.ring_control}")
     control = load_ring_control(args.ring_control)
     try:
         params = dataclasses.replace(base, **{**control.design, "sections": base.sections})
-    except (ConfigError, TypeError) as err:
+        check_design(params, geometry, f"--ring-control {args.ring_control} on --sections {base.sections}")
+    except (ConfigError, TypeError, ValueError) as err:
         raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
     if args.deploy_time_s is not None:
         t_d = parse_float(args.deploy_time_s, "--deploy-time-s")
