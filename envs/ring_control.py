@@ -25,6 +25,7 @@ governor's own tension).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -34,10 +35,16 @@ import torch
 
 from envs.cases import TRAIN_SCHEMA
 from envs.controllers.governor import GovernorSettings
+from kernels.bounds import MAX_CAPSTAN_MU, MAX_TENSION_N
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
 
 RING_CONTROL_DIR = ASSETS_DIR / "ring-control"
+# The action's tensions [N]: a whole-ring controller's nominal tension, a residual's reach over the
+# governor's (the same bounds for a ring-control file's [policy] and a policy.json's keys): a few
+# percent of T_max deploy a ring in 10 s, and a tension of 1e308 made the tables NaN
+NOMINAL_TENSION_N = (1e-3, 100.0)
+GOVERNOR_RESIDUAL_N_MAX = 100.0
 # a residual over the governor: an action per motor, or one added to every motor's tension
 RESIDUAL_OUTPUTS = ("per-motor", "shared")
 
@@ -47,10 +54,10 @@ SCHEMA = {
         "sections": Field(int, low=3, **_OPT, default=None),
         "motors": Field(int, low=1, **_OPT, default=None),
         "grading": Field(str, **_OPT, default=None),
-        "capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
-        "design_capstan_mu": Field(float, low=0.0, high=1.0, **_OPT, default=None),
+        "capstan_mu": Field(float, low=0.0, high=MAX_CAPSTAN_MU, **_OPT, default=None),
+        "design_capstan_mu": Field(float, low=0.0, high=MAX_CAPSTAN_MU, **_OPT, default=None),
         "pulley_radii_m": Field(list, **_OPT, default=None),
-        "tension_max_n": Field(float, low=0.0, low_open=True, high=1000.0, **_OPT, default=None),
+        "tension_max_n": Field(float, low=0.0, low_open=True, high=MAX_TENSION_N, **_OPT, default=None),
         "hinge_damper_nms": Field(float, low=0.0, high=0.1, **_OPT, default=None),
     },
     "rings": {
@@ -77,10 +84,10 @@ SCHEMA = {
     "policy": {
         "hidden_dims": Field(list, **_OPT, default=[128.0, 128.0]),
         "activation": Field(str, choices=("tanh", "elu", "relu"), **_OPT, default="elu"),
-        "nominal_tension_n": Field(float, low=1e-3, high=100.0, **_OPT, default=0.25),
+        "nominal_tension_n": Field(float, low=NOMINAL_TENSION_N[0], high=NOMINAL_TENSION_N[1], **_OPT, default=0.25),
         "init_std": Field(float, low=1e-4, high=10.0, **_OPT, default=0.1),
         # a residual over the model-based controller (envs.controllers.governor): T = T_gov + this * a [N]
-        "governor_residual_n": Field(float, low=1e-4, high=100.0, **_OPT, default=None),
+        "governor_residual_n": Field(float, low=1e-4, high=GOVERNOR_RESIDUAL_N_MAX, **_OPT, default=None),
         # or a residual that scales the governor's tension: T = T_gov (1 + this * clip(a, -1, 1))
         "governor_residual_fraction": Field(float, low=1e-4, high=1.0, **_OPT, default=None),
         # that residual per motor, or one added to every motor's tension (envs.ring_env)
@@ -245,6 +252,14 @@ class RingControlConfig:
         }
 
 
+def check_nominal_tension(nominal_tension_n) -> None:
+    """ValueError unless the nominal tension [N] (None: none) lies in NOMINAL_TENSION_N."""
+    lo, hi = NOMINAL_TENSION_N
+    n = nominal_tension_n
+    if n is not None and not (isinstance(n, (int, float)) and not isinstance(n, bool) and lo <= n <= hi):
+        raise ValueError(f"nominal_tension_n must lie in [{lo:g}, {hi:g}] N, got {n!r}")
+
+
 def check_governor_residual(residual_n, fraction, outputs: str) -> bool:
     """Whether the action is a residual over the governor: added (`residual_n` [N]) or scaling
     its tension (`fraction`), per motor or shared (`outputs`). ValueError names a bad value (the
@@ -253,8 +268,8 @@ def check_governor_residual(residual_n, fraction, outputs: str) -> bool:
     def number(x):
         return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
-    if residual_n is not None and not (number(residual_n) and residual_n > 0):
-        raise ValueError(f"governor_residual_n must be finite and > 0, got {residual_n!r}")
+    if residual_n is not None and not (number(residual_n) and 0 < residual_n <= GOVERNOR_RESIDUAL_N_MAX):
+        raise ValueError(f"governor_residual_n must lie in (0, {GOVERNOR_RESIDUAL_N_MAX:g}] N, got {residual_n!r}")
     if fraction is not None and not (number(fraction) and 0 < fraction <= 1):
         raise ValueError(f"governor_residual_fraction must lie in (0, 1], got {fraction!r}")
     if residual_n is not None and fraction is not None:
@@ -279,21 +294,25 @@ def _range(values, where: str) -> tuple[float, float]:
 def load_ring_control(path: str | Path) -> RingControlConfig:
     """Read and check a ring-control file (every key, before any work)."""
     path = Path(path)
-    v = validate(read_toml(path), SCHEMA, str(path))
+    source = str(path)
+    v = validate(read_toml(path), SCHEMA, source)
     rings, rew, pol, ev = v["rings"], v["reward"], v["policy"], v["evaluation"]
-    randomization = RingRandomization(
-        _range(rings["friction_nms"], f"{path}: rings.friction_nms"),
-        rings["hinge_scatter"],
-        _range(rings["capstan_mu_scale"], f"{path}: rings.capstan_mu_scale"),
-    )
+    try:
+        randomization = RingRandomization(
+            _range(rings["friction_nms"], f"{source}: rings.friction_nms"),
+            rings["hinge_scatter"],
+            _range(rings["capstan_mu_scale"], f"{source}: rings.capstan_mu_scale"),
+        )
+    except ConfigError as err:
+        raise ConfigError(str(err) if str(err).startswith(source) else f"{source}: {err}") from None
     dims = pol["hidden_dims"]
     if not dims or any(d != int(d) or not 1 <= d <= 4096 for d in dims):
-        raise ConfigError(f"{path}: policy.hidden_dims must be integers in [1, 4096], got {dims}")
+        raise ConfigError(f"{source}: policy.hidden_dims must be integers in [1, 4096], got {dims}")
     eval_f = ev["friction_nms"] or sorted(
         {randomization.friction_nms[0], sum(randomization.friction_nms) / 2, randomization.friction_nms[1]}
     )
     if any(not 0.0 <= c <= 0.1 for c in eval_f):
-        raise ConfigError(f"{path}: evaluation.friction_nms must lie in [0, 0.1] N m s, got {eval_f}")
+        raise ConfigError(f"{source}: evaluation.friction_nms must lie in [0, 0.1] N m s, got {eval_f}")
     design = {k: val for k, val in v["design"].items() if val is not None}
     if "pulley_radii_m" in design:
         design["pulley_radii_m"] = tuple(design["pulley_radii_m"])
@@ -305,31 +324,32 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
     if rew["tracking_weights"] is not None:
         q = rew["tracking_weights"]
         if len(q) != 2 or min(q) < 0 or max(q) > 1e6:
-            raise ConfigError(f"{path}: reward.tracking_weights must be [q_phi, q_phidot] in [0, 1e6], got {q}")
+            raise ConfigError(f"{source}: reward.tracking_weights must be [q_phi, q_phidot] in [0, 1e6], got {q}")
         case_reward["q1"] = case_reward["q2"] = q
     if rew["control_weight"] is not None:
         case_reward["r1"] = case_reward["r2"] = rew["control_weight"]
     if rew["latch_velocity_cap_rad_s"] >= rew["unlatched_velocity_rad_s"]:
         raise ConfigError(
-            f"{path}: reward.latch_velocity_cap_rad_s ({rew['latch_velocity_cap_rad_s']:g}) must be "
+            f"{source}: reward.latch_velocity_cap_rad_s ({rew['latch_velocity_cap_rad_s']:g}) must be "
             f"below unlatched_velocity_rad_s ({rew['unlatched_velocity_rad_s']:g}): a section left "
             f"unlatched must cost more than any latch"
         )
     residual = pol["governor_residual_n"] is not None or pol["governor_residual_fraction"] is not None
     if pol["governor_residual_n"] is not None and pol["governor_residual_fraction"] is not None:
         raise ConfigError(
-            f"{path}: policy.governor_residual_n and policy.governor_residual_fraction are two forms of "
+            f"{source}: policy.governor_residual_n and policy.governor_residual_fraction are two forms of "
             f"the residual over the governor: set one"
         )
     if pol["residual_outputs"] != "per-motor" and not residual:
         raise ConfigError(
-            f"{path}: policy.residual_outputs = {pol['residual_outputs']!r} is a residual over the "
+            f"{source}: policy.residual_outputs = {pol['residual_outputs']!r} is a residual over the "
             f"governor: set policy.governor_residual_n or policy.governor_residual_fraction too"
         )
     try:
         governor = GovernorSettings(**{k: val for k, val in v["governor"].items() if val is not None})
     except ValueError as err:
-        raise ConfigError(f"{path}: governor: {err}") from None
+        raise ConfigError(f"{source}: governor: {err}") from None
+    check_design_of(source, design, randomization, [float(c) for c in eval_f])
     ring_reward = RingReward(
         rew["latch_time_weight"],
         rew["spread_weight"],
@@ -357,6 +377,40 @@ def load_ring_control(path: str | Path) -> RingControlConfig:
         governor,
         pol["governor_residual_fraction"],
     )
+
+
+def check_design_of(path, design: dict, randomization: RingRandomization, eval_frictions: list[float]) -> None:
+    """The file's [design] over assets/ring.toml, its rings and its evaluation ensemble, against
+    the integrator's bounds (kernels.bounds), naming the file and the keys: the design itself
+    (kernels.ring.check_design), every hinge's friction a draw can give (friction times 1 +
+    hinge_scatter, with the design's damper) and every cable's mu_p (the design's times
+    capstan_mu_scale). What every command that reads the file (truss-train, truss-eval
+    --governor, truss-bench) runs on, checked here once."""
+    from kernels.bounds import check_capstan_mu
+    from kernels.geometry import load_section
+    from kernels.ring import check_braking, check_design, load_ring
+
+    geometry = load_section()
+    try:
+        params = dataclasses.replace(load_ring(), **design)
+        check_design(params, geometry, f"{path}: [design] over assets/ring.toml")
+    except (ConfigError, ValueError) as err:
+        raise ConfigError(f"{path}: design: {err}" if str(path) not in str(err) else str(err)) from None
+    scatter = 1.0 + randomization.hinge_scatter
+    try:
+        check_braking(
+            params, geometry, randomization.highest_friction_nms, f"{path}: rings.friction_nms times 1 + hinge_scatter"
+        )
+        check_braking(
+            params,
+            geometry,
+            max(eval_frictions) * scatter,
+            f"{path}: evaluation.friction_nms times 1 + rings.hinge_scatter",
+        )
+        mu = design_capstan_mu(params) * randomization.capstan_mu_scale[1]
+        check_capstan_mu(mu, f"{path}: the real cable's mu_p, the design's times rings.capstan_mu_scale's high end")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 def design_capstan_mu(params) -> float:

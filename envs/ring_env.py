@@ -85,7 +85,13 @@ from envs.controllers.governor import GovernorSettings, RingGovernor
 from envs.episodes import DeploymentEpisodes
 from envs.frames import StepFrame, ring_frame
 from envs.reset_draws import reset_draws
-from envs.ring_control import RingRandomization, RingReward, check_governor_residual, design_capstan_mu
+from envs.ring_control import (
+    RingRandomization,
+    RingReward,
+    check_governor_residual,
+    check_nominal_tension,
+    design_capstan_mu,
+)
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
 from envs.section_env import warp_device
 from kernels import ring
@@ -239,8 +245,7 @@ class RingDeployEnv(DeploymentEpisodes):
         # a whole-ring controller (envs.ring_control): rings drawn per reset, action about a nominal tension
         self.randomization = randomization
         self.ring_reward = ring_reward or RingReward()
-        if nominal_tension_n is not None and not (math.isfinite(nominal_tension_n) and nominal_tension_n > 0):
-            raise ValueError(f"nominal_tension_n must be finite and > 0, got {nominal_tension_n!r}")
+        check_nominal_tension(nominal_tension_n)
         self.nominal_tension_n = nominal_tension_n
         residual = check_governor_residual(governor_residual_n, governor_residual_fraction, residual_outputs)
         if residual and nominal_tension_n is not None:

@@ -75,3 +75,13 @@ def test_a_damper_that_the_integrator_cannot_hold_is_one_line(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "plus the design's hinge damper must be <=" in err and err.count("\n") == 1
+
+
+def test_a_real_cable_past_the_capstan_bound_is_one_line(tmp_path, capsys):
+    # every ring's mu_p is the design's times --capstan-mu-scale: 0.5 x 10 is past mu_p <= 1
+    design = tmp_path / "rough.toml"
+    design.write_text("[design]\nmotors = 24\ncapstan_mu = 0.5\n[rings]\nfriction_nms = [0.0005, 0.0015]\n")
+    argv = ["--structure", "ring", "--governor", "--ring-control", str(design), "--capstan-mu-scale", "1,10"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "--capstan-mu-scale's HIGH" in err and err.count("\n") == 1

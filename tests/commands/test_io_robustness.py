@@ -722,6 +722,9 @@ def ring_constant_policy(folder: Path, **meta) -> Path:
         ({"ring_params": {"capstan_mu": 5.0}}, "capstan_mu must lie in [0, 1]"),
         ({"ring_params": {"substeps": 10**5}}, "substeps must lie in [1, 64]"),
         ({"sections": None}, "policy.json sections must be the ring's number of sections"),
+        # the action's tensions: a ring-control file's [policy] bounds, for a policy.json's keys too
+        ({"nominal_tension_n": 1e308}, "nominal_tension_n must lie in [0.001, 100] N"),
+        ({"governor_residual_n": 1e308}, "governor_residual_n must lie in (0, 100] N"),
     ],
 )
 def test_a_ring_policy_json_past_the_integrators_bounds_is_named_not_evaluated(tmp_path, meta, says):

@@ -91,12 +91,31 @@ def test_a_minimal_file_takes_the_defaults(tmp_path):
         (MINIMAL + "[governor]\nfriction_margin = 1.5\n", "governor: friction_margin must lie in [0, 1)"),
         (MINIMAL + "[governor]\nsection_guard = 1\n", "governor.section_guard must be of type bool"),
         (MINIMAL + "[governor]\nmargin = 0.1\n", "unknown key governor.margin"),
+        # every friction the file's rings and its evaluation ensemble can give a hinge, against the
+        # integrator's bound (0.0056 N m s): 0.09 N m s "latched" at 182 rad/s
+        (MINIMAL + "[evaluation]\nfriction_nms = [0.09]\n", "evaluation.friction_nms times 1 + rings.hinge_scatter"),
+        ("[rings]\nfriction_nms = [0.001, 0.006]\n", "rings.friction_nms times 1 + hinge_scatter"),
+        ("[rings]\nfriction_nms = [0.001, 0.005]\nhinge_scatter = 0.5\n", "got 0.0075"),
+        ("[design]\nhinge_damper_nms = 0.01\n" + MINIMAL, "plus the design's hinge damper"),
+        # the design over assets/ring.toml, and every ring's real cable
+        ("[design]\ntension_max_n = 500.0\n" + MINIMAL, "hinge torque of 5 N m, above the 0.2 N m"),
+        ('[design]\ngrading = "capstan"\ncapstan_mu = 0.5\n' + MINIMAL, "largest pulley radius"),
+        ("[design]\ncapstan_mu = 0.5\n" + MINIMAL + "capstan_mu_scale = [1.0, 3.0]\n", "capstan_mu_scale's high end"),
     ],
 )
 def test_bad_files_are_refused_with_the_key_named(tmp_path, text, says):
     with pytest.raises(ConfigError, match=None) as err:
         load_ring_control(write(tmp_path, text))
     assert says in str(err.value)
+    assert str(err.value).startswith(str(tmp_path / "design.toml")), "the file is named"
+
+
+def test_a_ring_control_file_that_is_not_utf8_is_named(tmp_path):
+    path = tmp_path / "design.toml"
+    path.write_text(MINIMAL, encoding="utf-16")
+    with pytest.raises(ConfigError) as err:
+        load_ring_control(path)
+    assert str(err.value).startswith(f"{path}: not a UTF-8 text file") and "codec" not in str(err.value)
 
 
 # --- the rings ---------------------------------------------------------------------------------
@@ -535,11 +554,3 @@ def test_the_shipped_damped_residual_deploys_the_least_friction_on_time_and_gent
     for friction in ("0.0005", "0.0015"):
         assert results[friction]["success_share"] == 1.0, (friction, results[friction])
         assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
-
-
-def test_a_ring_control_file_that_is_not_utf8_is_named(tmp_path):
-    path = tmp_path / "design.toml"
-    path.write_text(MINIMAL, encoding="utf-16")
-    with pytest.raises(ConfigError) as err:
-        load_ring_control(path)
-    assert str(err.value).startswith(f"{path}: not a UTF-8 text file") and "codec" not in str(err.value)

@@ -199,7 +199,8 @@ def ensemble_figures(deployments: list, cost: int, deploy_time_s: float) -> dict
 def evaluation_ensemble(args, frictions, params):
     """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
     RingEnsemble (None where they ask for one plain ring per friction)."""
-    from envs.ring_control import RingRandomization, ensemble_rings
+    from envs.ring_control import RingRandomization, design_capstan_mu, ensemble_rings
+    from kernels.bounds import check_capstan_mu
     from kernels.geometry import load_section
     from kernels.ring import check_braking
 
@@ -213,9 +214,13 @@ def evaluation_ensemble(args, frictions, params):
             .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
             .replace("rings.friction_nms", "--friction-nms")
         ) from None
-    check_braking(
-        params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
-    )
+    try:
+        check_braking(
+            params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
+        )
+        check_capstan_mu(design_capstan_mu(params) * scale[1], "the design's mu_p times --capstan-mu-scale's HIGH")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
         return None  # one plain ring per friction
     return ensemble_rings(randomization, frictions, k, params, args.seed)
@@ -337,7 +342,7 @@ def _ring_params(sections):
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
-    from envs.ring_control import check_governor_residual
+    from envs.ring_control import check_governor_residual, check_nominal_tension
     from kernels.geometry import load_section
     from kernels.ring import check_design, motors_of_layout
 
@@ -385,6 +390,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             )
         outputs = meta.get("residual_outputs") or "per-motor"
         try:  # the checks the ring env makes of these, before any work
+            check_nominal_tension(meta.get("nominal_tension_n"))
             check_governor_residual(meta.get("governor_residual_n"), meta.get("governor_residual_fraction"), outputs)
         except ValueError as err:
             raise UsageError(f"{meta_path}: policy.json {err}") from None
