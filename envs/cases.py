@@ -14,13 +14,22 @@ the actor's command a residual over the model-based tracking law (envs/controlle
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.actor import OUTPUTS
 from envs.controllers.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from envs.episodes import EPISODE_ENDS
-from envs.mismatch import MISMATCH_SCHEMA, SELECTION_SCHEMA, Mismatch, Selection, from_table, selection_from_table
+from envs.mismatch import (
+    MISMATCH_SCHEMA,
+    SELECTION_SCHEMA,
+    Mismatch,
+    Selection,
+    check_friction_draws,
+    from_table,
+    selection_from_table,
+)
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
 from kernels.section import max_friction_nms
 
@@ -214,6 +223,13 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
     if not tests or min(tests) < 0:
         raise ConfigError(f"{source}: case.test_friction_nms must be frictions >= 0, got {tests!r}")
     check_frictions(source, ("case.friction_nms", [v["case"]["friction_nms"]]), ("case.test_friction_nms", tests))
+    mismatch = from_table(merged.get("mismatch"), source)
+    # the case's frictions with the [mismatch] table's hinge factors (a range's own end: from_table)
+    check_friction_draws(
+        dataclasses.replace(mismatch, friction_nms=None),
+        [v["case"]["friction_nms"], *tests],
+        f"{source}: case.friction_nms and case.test_friction_nms",
+    )
     if v["case"]["cost"] == 3 and "q1" not in merged.get("reward", {}):
         raise ConfigError(f"{source}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
     actor = v["actor"]
@@ -239,7 +255,7 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
         variant_note=variant_note,
         source=source,
         raw=copy.deepcopy(merged),
-        mismatch=from_table(merged.get("mismatch"), source),
+        mismatch=mismatch,
         train_settings={t: dict(merged[t]) for t in TRAIN_TABLES_IN_CASE if merged.get(t)},
         tracking=settings_from_table(merged.get("tracking"), v["tracking"], source),
         selection=selection_from_table(merged.get("selection"), v["selection"], source),

@@ -103,6 +103,19 @@ class Mismatch:
     def noisy(self) -> bool:
         return self.phi_noise_rad > 0.0 or self.phidot_noise_rad_s > 0.0
 
+    @property
+    def hinge_factor_max(self) -> float:
+        """The largest factor a V hinge's friction is multiplied by (drawn or pinned; 1 for none)."""
+        if self.hinge_friction_factors is not None:
+            return float(max(self.hinge_friction_factors))
+        return 1.0 + self.hinge_friction_frac
+
+    def highest_friction_nms(self, frictions_nms=()) -> float:
+        """The largest hinge friction a draw can give: the friction range's high end (else the
+        largest of `frictions_nms`, what the env runs at without a range) times hinge_factor_max."""
+        base = self.friction_nms[1] if self.friction_nms is not None else max(frictions_nms, default=0.0)
+        return float(base) * self.hinge_factor_max
+
     def phi0_range_rad(self):
         return None if self.phi0_deg is None else tuple(math.radians(v) for v in self.phi0_deg)
 
@@ -160,7 +173,31 @@ def from_table(table: dict | None, source: str = "[mismatch]") -> Mismatch:
         raise ConfigError(
             f"{source}: mismatch.torque_limit_factor pins what mismatch.torque_limit_frac draws: give one of them"
         )
-    return Mismatch(**{k: v for k, v in values.items() if v is not None})
+    mismatch = Mismatch(**{k: v for k, v in values.items() if v is not None})
+    if mismatch.friction_nms is not None:
+        check_friction_draws(mismatch, (), f"{source}: mismatch.friction_nms")
+    return mismatch
+
+
+def check_friction_draws(mismatch: Mismatch, frictions_nms, what: str) -> None:
+    """ConfigError where a draw of `mismatch` can give a hinge more friction than the integrator
+    holds (kernels.bounds.check_friction with section.toml's substeps): the friction range's high
+    end, or each of `frictions_nms` (the frictions it runs at without one), times the largest
+    hinge factor. `what` names where the frictions come from (file and key, or flag)."""
+    from kernels.bounds import check_friction
+    from kernels.geometry import load_section
+
+    factor = mismatch.hinge_factor_max
+    if factor != 1.0:
+        what += (
+            f" times {factor:g} (1 + mismatch.hinge_friction_frac)"
+            if mismatch.hinge_friction_factors is None
+            else f" times {factor:g} (the largest of mismatch.hinge_friction_factors)"
+        )
+    try:
+        check_friction(mismatch.highest_friction_nms(frictions_nms), load_section(), what)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 # The evaluation's axes: the ranges of issue 15 (friction per hinge and sensor noise: choices,

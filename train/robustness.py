@@ -336,6 +336,14 @@ def main_robustness(args) -> None:
         case = policy_case(meta, Path(args.policy).with_name("policy.json"))
         factory = lambda: PolicyController(module, meta["inputs"], g.u_max_nm)  # noqa: E731
         label = f"policy {args.policy}"
+    from envs.mismatch import check_friction_draws
+    from kernels.configfile import ConfigError
+
+    for name, m in axes.items():  # the case's friction where the axis draws none, times its hinge factors
+        try:
+            check_friction_draws(m, [case.friction_nms], f"--mismatch {name}: the friction")
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     print(f"{label}: {args.draws} draws per axis, seed {args.seed}; {machine()}, {date}")
     print(HEADER)

@@ -190,3 +190,27 @@ def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and message in err and "\n" not in err
     assert not out.exists()
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_a_friction_range_past_the_integrators_bound_is_refused_as_truss_train_refuses_it(tmp_path, capsys):
+    """The ranges of --mismatch FILE meet the bound a case file's [mismatch] meets in truss-train
+    (kernels.bounds: 0.0056 N m s at one substep), naming the file and the key: a draw at 0.02
+    N m s would integrate an unstable hinge."""
+    ranges = tmp_path / "wide.toml"
+    ranges.write_text("[mismatch]\nfriction_nms = [0.001, 0.02]\n")
+    out = tmp_path / "r.json"
+    argv = ["--baseline", "tracking-true", "--mismatch", str(ranges), "--draws", "4", "--json", str(out)]
+    assert truss_eval.main(argv) == 2
+    err = one_line_error(capsys)
+    assert f"{ranges}: mismatch.friction_nms" in err and "must be <= 0.0056" in err and "got 0.02" in err
+    assert not out.exists()
+    # the hinge factors multiply the range's end: 0.004 x 1.5 = 0.006 is past it too
+    ranges.write_text("[mismatch]\nfriction_nms = [0.001, 0.004]\nhinge_friction_frac = 0.5\n")
+    assert truss_eval.main(argv) == 2
+    assert "times 1.5 (1 + mismatch.hinge_friction_frac)" in one_line_error(capsys)

@@ -200,6 +200,18 @@ def test_values_that_would_fail_later_are_refused_before_any_work(tmp_path, caps
         ("test_friction_nms = [0.001]", "test_friction_nms = [0.001, 1e308]", "case.test_friction_nms must be"),
         ("r1 = 1.0", "r1 = 1e308", "reward.r1 must be <= 1e+06, got 1e+308"),
         ("q2 = [1.0, 8.0]", "q2 = [1.0, 1e308]", "reward.q2 must be two weights in [0, 1e+06]"),
+        # a [mismatch] table meets the integrator's friction bound: its range, and the hinge factors
+        # times it or times the case's own frictions (the env would draw unstable hinges)
+        (
+            "test_friction_nms = [0.001]",
+            "test_friction_nms = [0.001]\n[mismatch]\nfriction_nms = [0.001, 0.02]",
+            "mismatch.friction_nms must be <= 0.005604",
+        ),
+        (
+            "test_friction_nms = [0.001]",
+            "test_friction_nms = [0.001, 0.004]\n[mismatch]\nhinge_friction_frac = 0.9",
+            "case.friction_nms and case.test_friction_nms times 1.9 (1 + mismatch.hinge_friction_frac)",
+        ),
     ],
 )
 def test_case_files_with_absurd_values_are_refused_naming_the_key(tmp_path, capsys, old, new, message):
@@ -208,6 +220,19 @@ def test_case_files_with_absurd_values_are_refused_naming_the_key(tmp_path, caps
     assert truss_train.main(argv) == 2
     line = one_error_line(capsys)
     assert message in line and path in line
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_friction_flag_times_the_cases_hinge_factors_is_held_to_the_bound(tmp_path, capsys):
+    """--friction-nms and --friction-curriculum's HIGH are each hinge's friction times the case's
+    [mismatch] hinge factors: within the bound alone (0.005), past it times 1.5."""
+    old = "test_friction_nms = [0.001]"
+    path = case_file(tmp_path, "mine.toml", old, old + "\n[mismatch]\nhinge_friction_frac = 0.5")
+    base = ["--case-file", path, "--num-envs", "4", "--iterations", "1", "--out", str(tmp_path / "run")]
+    for extra in (["--friction-nms", "0.005"], ["--friction-curriculum", "0.001,0.005"]):
+        assert truss_train.main(base + extra) == 2
+        line = one_error_line(capsys)
+        assert "times 1.5 (1 + mismatch.hinge_friction_frac)" in line and "got 0.0075" in line
     assert not (tmp_path / "run").exists()
 
 

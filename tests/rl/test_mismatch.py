@@ -185,11 +185,30 @@ def test_mismatch_table_is_read(tmp_path):
         ("phi_noise_rad = -1e-3", "phi_noise_rad must be >= 0"),
         ("phi_noise_rad = 1e-3\nnoise_probability = 1.5", "noise_probability must be <= 1"),
         ("noise_probability = 0.5", "noise_probability = 0.5 needs mismatch.phi_noise_rad"),
+        # every hinge friction a draw can give, against the integrator's bound (0.0056 N m s): the
+        # range's end, or the case's frictions, times the largest hinge factor
+        ("friction_nms = [0.001, 0.02]", r"mismatch.friction_nms must be <= 0.0056.* got 0.02"),
+        (
+            "friction_nms = [0.001, 0.004]\nhinge_friction_frac = 0.5",
+            r"times 1.5 \(1 \+ mismatch.hinge_friction_frac\)",
+        ),
+        ("hinge_friction_factors = [1.0, 1.0, 1.9]\nfriction_nms = [0.001, 0.003]", "the largest of"),
     ],
 )
 def test_bad_mismatch_table_is_one_clear_error(tmp_path, table, message):
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ConfigError, match=message) as err:
         load_case_file(write_case(tmp_path, table))
+    assert str(err.value).startswith(str(tmp_path / "case.toml")) and "\n" not in str(err.value)
+
+
+def test_the_hinge_factors_multiply_the_cases_own_frictions_too(tmp_path):
+    """Without a range the env runs at the case's frictions (case.friction_nms, the evaluation's
+    case.test_friction_nms), each hinge's times its factor: 0.004 x 1.9 is past the bound."""
+    text = write_case(tmp_path, "hinge_friction_frac = 0.9").read_text()
+    path = tmp_path / "high.toml"
+    path.write_text(text.replace("test_friction_nms = [", "test_friction_nms = [0.004, "))
+    with pytest.raises(ConfigError, match=r"case.test_friction_nms times 1.9 .* got 0.0076"):
+        load_case_file(path)
 
 
 def test_unknown_axis_is_refused():

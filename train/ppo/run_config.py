@@ -174,6 +174,23 @@ def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
             raise UsageError(
                 f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], got {values[2]!r}"
             )
+    if case.mismatch.per_hinge:  # the frictions trained on, each times the case's largest hinge factor
+        import dataclasses
+
+        from envs.mismatch import check_friction_draws
+        from kernels.configfile import ConfigError
+
+        given = [v for v in (args.friction_nms,) if v is not None]
+        if args.friction_curriculum is not None:
+            given.append(parse_float_list(args.friction_curriculum, "--friction-curriculum")[1])
+        try:
+            check_friction_draws(
+                dataclasses.replace(case.mismatch, friction_nms=None),
+                given,
+                f"--friction-nms or --friction-curriculum's HIGH with {case.source}'s [mismatch]",
+            )
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
     check_device(args.device)
     steps = args.steps_per_env or settings["runner"]["num_steps_per_env"]
     batches = settings["ppo"]["num_mini_batches"]

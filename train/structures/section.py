@@ -12,6 +12,7 @@ The envs, torch and the kernels are imported where used (train/structures/base.p
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import math
@@ -324,6 +325,7 @@ class SectionStructure(Structure):
 
     def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
         from envs.evaluate import evaluate
+        from envs.mismatch import check_friction_draws
         from kernels import section
         from kernels.geometry import load_section
 
@@ -332,6 +334,11 @@ class SectionStructure(Structure):
         check_section_inputs(meta, str(Path(args.policy).with_name("policy.json")))
         probe_policy(policy, len(meta["inputs"]), 1, args.policy)
         case = policy_case(meta, Path(args.policy).with_name("policy.json"), note=lambda m: print(m, file=sys.stderr))
+        check_friction_draws(  # the evaluation runs at the frictions given, with the case's hinge factors
+            dataclasses.replace(case.mismatch, friction_nms=None),
+            frictions,
+            f"--friction-nms with {case.source}'s [mismatch]",
+        )
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
             from envs.section_env import warp_device
