@@ -263,12 +263,28 @@ BAD = {
         "--deadline-s is not read with --shortest-deadline",
     ),
     "a bisection tolerance without one": (["--deadline-tol-s", "0.2"], "--deadline-tol-s is not read"),
+    "a negative seed": (["--seed", "-5"], "--seed must lie in [0,"),
+    # the rings of one generation and CMA-ES's state are checked against the memory there is,
+    # before numpy is asked for 77 GB of first guesses
+    "a population that cannot fit": (["--popsize", "100000000"], "--popsize 100000000 x --ensemble 2 rings"),
+    "the ring file's friction past the bound": (["--ring-file", "FRICTION"], "hinges.friction_nms times"),
+    "the ring file's cable past the capstan bound": (["--ring-file", "MU", "--mu-spread", "0.5"], "--mu-spread"),
+}
+RING_EDITS = {
+    # 0.0055 N m s is within the bound (0.0056), times the 5 % friction spread it is not
+    "FRICTION": ("friction_nms = 0.001 ", "friction_nms = 0.0055 "),
+    "MU": ("capstan_mu = 0.01", "capstan_mu = 0.9"),
 }
 
 
 @pytest.mark.parametrize("case", list(BAD))
 def test_bad_input_is_one_line_error_and_no_output(tmp_path, capsys, case):
     extra, message = BAD[case]
+    for i, a in enumerate(extra):
+        if a in RING_EDITS:  # a ring file of its own, edited
+            design = tmp_path / "ring.toml"
+            design.write_text((ROOT / "assets" / "ring.toml").read_text().replace(*RING_EDITS[a]))
+            extra = [*extra[:i], str(design), *extra[i + 1 :]]
     capsys.readouterr()
     rc, csv, js = run_search(tmp_path, *extra)
     err = capsys.readouterr().err.strip().splitlines()

@@ -77,6 +77,8 @@ from envs.score import UNLATCHED_SCORE
 from train.cli import UsageError, atomic_write, check_flags_apply, check_writable, parse_float_list, run_main
 from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS, tension_columns
 
+SEED_MAX = 2**32 - 1 - 10**6  # numpy's seeds, less the fresh rings' offset (--eval-rings: seed + 10^6)
+
 
 def write_profile_csv(path: Path, res: SearchResult) -> None:
     times, tension = csv_rows(res)
@@ -214,6 +216,7 @@ def _check(args, geometry, params) -> None:
     need(args.ensemble >= 1, f"--ensemble must be >= 1, got {args.ensemble}")
     need(args.eval_rings >= 0, f"--eval-rings must be >= 0, got {args.eval_rings}")
     need(args.print_every >= 0, f"--print-every must be >= 0, got {args.print_every}")
+    need(0 <= args.seed <= SEED_MAX, f"--seed must lie in [0, {SEED_MAX}], got {args.seed}")
     need(fin(args.sigma0) and 0 < args.sigma0 <= 1, f"--sigma0 must lie in (0, 1], got {args.sigma0!r}")
     for name in ("friction_spread", "hinge_scatter", "mu_spread"):
         v = getattr(args, name)
@@ -222,13 +225,21 @@ def _check(args, geometry, params) -> None:
         args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
         f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}",
     )
-    if args.friction_nms is not None or params.hinge_damper_nms > 0:
-        from kernels.ring import check_braking
+    from kernels.bounds import check_capstan_mu
+    from kernels.ring import RING_FILE, check_braking
 
-        # the stiffest hinge a draw can give
-        nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
-        highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
-        check_braking(params, geometry, highest, "--friction-nms times (1 + --friction-spread) (1 + --hinge-scatter)")
+    # the stiffest hinge a draw can give, whether the friction is the flag's or the ring file's
+    ring_file = args.ring_file or RING_FILE
+    nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
+    where = "--friction-nms" if args.friction_nms is not None else f"{ring_file} hinges.friction_nms"
+    highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
+    try:
+        check_braking(params, geometry, highest, f"{where} times (1 + --friction-spread) (1 + --hinge-scatter)")
+        check_capstan_mu(
+            params.capstan_mu * (1 + args.mu_spread), f"{ring_file} cable.capstan_mu times (1 + --mu-spread)"
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     need(
         fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
         f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}",
@@ -241,6 +252,34 @@ def _check(args, geometry, params) -> None:
             f"--episode-s must lie in [t_d + {TIME_TOL_S:g}, {MAX_ROLLOUT_S:g}] s, got {ep!r} (t_d {td:g} s)",
         )
         need(ep >= 2 * geometry.control_dt_s, f"--episode-s must hold two control steps, got {ep!r}")
+
+
+# Host bytes per ring of a generation's batch (peak RSS of 24-section searches, popsize 1024 to 4096:
+# 9.1 kB a ring at 300 steps and one motor): its tension table and the copies made of it per
+# step and motor (kernels.ring, RingBatch.run), and its per-section state.
+BYTES_PER_RING_STEP_MOTOR = 32
+BYTES_PER_RING_SECTION = 64
+
+
+def check_search_memory(args, params, geometry) -> None:
+    """Refuse, before allocating, a search whose rings (popsize x ensemble per generation, the
+    fresh --eval-rings) and CMA-ES state (its covariance: dim^2, the population: popsize x dim)
+    cannot fit in the memory available (train.ppo.memory.check_fits)."""
+    from train.ppo.memory import check_fits
+
+    dim = (1 if args.profiles == "shared" else params.num_motors) * args.knots
+    popsize = args.popsize or 4 + int(3 * math.log(dim))
+    episode = max(args.deadlines) + TAIL_S if args.episode_s is None else args.episode_s
+    steps = int(episode / geometry.control_dt_s) + 1
+    per_ring = BYTES_PER_RING_STEP_MOTOR * steps * params.num_motors + BYTES_PER_RING_SECTION * params.sections
+    rings = popsize * args.ensemble + args.eval_rings + 1
+    need = rings * per_ring + 8 * (4 * dim * dim + 4 * popsize * dim)
+    check_fits(
+        need,
+        "cpu",  # the batch's tables are built on the host whatever --device is
+        f"--popsize {popsize} x --ensemble {args.ensemble} rings of {params.sections} sections"
+        f"{f' and --eval-rings {args.eval_rings}' if args.eval_rings else ''}, {dim} knot values (--knots x motors)",
+    )
 
 
 def _settings(args, deadline_s: float, dim: int) -> SearchSettings:
@@ -272,16 +311,24 @@ def _body(argv):
             raise UsageError(f"--plots is not a directory: {plots}")
         check_writable(plots / "x.png" if plots.is_dir() else plots, "--plots")
     from kernels.geometry import load_section
-    from kernels.ring import RING_FILE, load_ring
+    from kernels.ring import RING_FILE, check_design, load_ring
 
     if args.ring_file is not None and not Path(args.ring_file).is_file():
         raise UsageError(f"--ring-file not found: {args.ring_file}")
     geometry = load_section()
     params = load_ring(args.ring_file or RING_FILE)
     if args.sections is not None:
-        if not 3 <= args.sections:
-            raise UsageError(f"--sections must be >= 3, got {args.sections}")
-        params = dataclasses.replace(params, sections=args.sections)
+        if not 3 <= args.sections <= MAX_SECTIONS:
+            raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
+            params = dataclasses.replace(params, sections=args.sections)
+            check_design(params, geometry, f"--sections {args.sections} with {args.ring_file or RING_FILE}")
+        except ValueError as err:
+            raise UsageError(
+                f"--sections {args.sections} with {args.ring_file or RING_FILE}: {err}"
+                if "--sections" not in str(err)
+                else str(err)
+            ) from None
     if args.shortest_deadline is not None:
         lohi = parse_float_list(args.shortest_deadline, "--shortest-deadline")
         if len(lohi) != 2 or not lohi[0] < lohi[1]:
@@ -290,6 +337,7 @@ def _body(argv):
     else:
         args.deadlines = [geometry.deploy_time_s if args.deadline_s is None else args.deadline_s]
     _check(args, geometry, params)
+    check_search_memory(args, params, geometry)
     import warp as wp
 
     wp.config.quiet = True

@@ -40,10 +40,15 @@ def check_memory(num_envs: int, steps: int, sections: int, device: str, processe
     need = num_envs * (BYTES_PER_ENV + steps * (BYTES_PER_ENV_STEP + BYTES_PER_SECTION_STEP * sections))
     if device == "cpu":
         need *= processes  # torchrun's CPU processes share the machine's memory
+    what = f"{num_envs} rings of {sections} sections" if sections > 1 else f"{num_envs} envs"
+    check_fits(need, device, f"--num-envs {num_envs}: {what} with {steps} steps per iteration")
+
+
+def check_fits(need_bytes: float, device: str, what: str) -> None:
+    """UsageError `what` need about N GB, more than the memory available on `device` (MEMORY_SHARE
+    of it); nothing where the free memory is unknown. The one memory check of every command."""
     free = available_memory_bytes(device)
-    if free is not None and need > MEMORY_SHARE * free:
-        what = f"{num_envs} rings of {sections} sections" if sections > 1 else f"{num_envs} envs"
+    if free is not None and need_bytes > MEMORY_SHARE * free:
         raise UsageError(
-            f"--num-envs {num_envs}: {what} with {steps} steps per iteration need about "
-            f"{need / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}"
+            f"{what} need about {need_bytes / 1e9:.3g} GB, more than the {free / 1e9:.3g} GB available on {device}"
         )
