@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
@@ -290,6 +291,59 @@ def check_distinct(outputs: dict, inputs: dict | None = None) -> None:
         for other_flag, other in outs[:i]:
             if _same(path, other):
                 raise UsageError(f"{flag} {path} is the same file as {other_flag}")
+
+
+def default_input(flag: str, given, default) -> dict:
+    """{label: path} of an input flag: the path given, else the default file it reads (labelled
+    so), for check_distinct: an output naming the default file would overwrite it too."""
+    return {flag: given} if given else {f"{flag} (default {default})": default}
+
+
+@contextlib.contextmanager
+def claim_outputs(outputs: dict, command: str):
+    """{flag: path or None} of output files, held for the command's work: a second command that
+    would write one of them meanwhile refuses in one line (its results and this one's would mix:
+    one's JSON replaying the other's table). The claim is an flock on a lock file beside each output
+    (`.NAME.lock`, removed at the end; a killed holder's lock is free again), taken after every
+    check passed (a refused command leaves no lock file)."""
+    held = []
+    try:
+        for flag, path in outputs.items():
+            if path:
+                held.append(_lock_output(Path(path), flag, command))
+        yield
+    finally:
+        for lock, fd in reversed(held):
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            os.close(fd)
+
+
+def _lock_output(path: Path, flag: str, command: str) -> tuple[Path, int]:
+    lock = path.with_name(f".{path.name}.lock")
+    for _ in range(10):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise UsageError(f"{flag}: cannot write in {path.parent} ({err.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(
+                f"{flag} {path} is being written by another {command} (process {holder}): give another path"
+            ) from None
+        try:  # the holder before us may have removed the file: lock the one at the path
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            return lock, fd
+        os.close(fd)
+    raise UsageError(f"{flag} {path}: could not lock the output")
 
 
 # --- reading -----------------------------------------------------------------------------------

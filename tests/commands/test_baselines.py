@@ -214,3 +214,15 @@ def test_a_friction_range_past_the_integrators_bound_is_refused_as_truss_train_r
     ranges.write_text("[mismatch]\nfriction_nms = [0.001, 0.004]\nhinge_friction_frac = 0.5\n")
     assert truss_eval.main(argv) == 2
     assert "times 1.5 (1 + mismatch.hinge_friction_frac)" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("which", ["--open-loop-csv", "--mismatch"])
+def test_the_json_never_overwrites_an_input(tmp_path, capsys, which):
+    inp = tmp_path / ("schedule.csv" if which == "--open-loop-csv" else "ranges.toml")
+    inp.write_text(B.OPEN_LOOP_FILE.read_text() if which == "--open-loop-csv" else "[mismatch]\nphi0_deg = [5, 15]\n")
+    before = inp.read_text()
+    argv = ["--baseline", "open-loop", "--open-loop-csv" if which == "--open-loop-csv" else "--mismatch", str(inp)]
+    argv += [] if which == "--mismatch" else ["--mismatch", "nominal"]
+    assert truss_eval.main([*argv, "--draws", "2", "--json", str(inp)]) == 2
+    assert f"--json {inp} is the input {which}" in one_line_error(capsys)
+    assert inp.read_text() == before

@@ -85,3 +85,14 @@ def test_a_real_cable_past_the_capstan_bound_is_one_line(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "--capstan-mu-scale's HIGH" in err and err.count("\n") == 1
+
+
+def test_the_json_never_overwrites_the_ring_control_file(tmp_path, capsys):
+    design = tmp_path / "design.toml"
+    design.write_text(open(DESIGN).read())
+    before = design.read_text()
+    argv = ["--structure", "ring", "--governor", "--ring-control", str(design), "--json", str(design)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --json {design} is the input --ring-control") and err.count("\n") == 1
+    assert design.read_text() == before

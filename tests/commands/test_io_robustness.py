@@ -771,3 +771,26 @@ def test_ring_rollout_names_the_phi0_flag_against_the_fold_stop(tmp_path):
     argv = ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"), "--phi0-deg", "3"]
     code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
     assert_one_line_error(code, err, "--phi0-deg", "hinges.phi_min_deg", "got 3 deg")
+
+
+def test_ring_rollout_out_never_overwrites_its_ring_file(tmp_path):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text())
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    before = ring_file.read_text()
+    base = ["--structure", "ring", "--sections", "4", "--ring-file", str(ring_file), "--tension-csv"]
+    for flag in ("--out", "--mcap"):
+        argv = [*base, str(tmp_path / "ten.csv"), "--out", str(tmp_path / "o.csv"), flag, str(ring_file)]
+        code, _, err = run(rollout.main, argv)
+        assert_one_line_error(code, err, flag, "is the input --ring-file")
+    assert ring_file.read_text() == before and not (tmp_path / "o.csv").exists()
+
+
+def test_bench_json_never_overwrites_its_ring_control_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite a bad --json"))
+    design = tmp_path / "design.toml"
+    design.write_text((REPO / "assets" / "ring-control" / "m4-capstan.toml").read_text())
+    before = design.read_text()
+    code, _, err = run(bench.main, ["--structure", "training", "--ring-control", str(design), "--json", str(design)])
+    assert_one_line_error(code, err, "--json", "is the input --ring-control")
+    assert design.read_text() == before

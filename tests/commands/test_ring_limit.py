@@ -70,3 +70,14 @@ def test_a_ring_file_whose_fold_stop_lies_above_phi0_is_named_before_any_output(
     assert captured.out == "" and captured.err.count("\n") == 1
     assert captured.err.startswith(f"error: {design}: hinges.phi_min_deg = 60 deg must be below the section's phi0")
     assert not (tmp_path / "x.json").exists()
+
+
+def test_the_json_never_overwrites_the_ring_file_it_reads(tmp_path, capsys):
+    from kernels.ring import RING_FILE
+
+    design = tmp_path / "r.toml"
+    design.write_text(RING_FILE.read_text())
+    assert main(["--ring-file", str(design), "--json", str(design)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --json {design} is the input --ring-file") and err.count("\n") == 1
+    assert design.read_text() == RING_FILE.read_text()

@@ -374,3 +374,72 @@ def test_shortest_deadline_mode_bisects_on_a_ring_that_can_succeed(tmp_path):
     nominal = summary["nominal_float64"]
     assert abs(nominal["last_latch_s"] - shortest) <= 0.5 and abs(nominal["first_latch_s"] - shortest) <= 0.5
     assert nominal["worst_latch_velocity_rad_s"] <= 0.1
+
+
+def test_outputs_never_overwrite_the_ring_file_or_each_other(tmp_path, capsys):
+    design = tmp_path / "ring.toml"
+    design.write_text((ROOT / "assets" / "ring.toml").read_text())
+    before = design.read_text()
+    for argv, says in (
+        (["--csv", str(design), "--json", str(tmp_path / "s.json"), "--ring-file", str(design)], "--csv"),
+        (["--csv", str(tmp_path / "s.csv"), "--json", str(design), "--ring-file", str(design)], "--json"),
+    ):
+        assert search_ring.main([*argv, *SMALL]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {says} {design} is the input --ring-file") and "\n" not in err
+    same = tmp_path / "s.json"
+    assert search_ring.main(["--csv", str(same), "--json", str(same), *SMALL]) == 2
+    assert capsys.readouterr().err.strip() == f"error: --json {same} is the same file as --csv"
+    assert design.read_text() == before and sorted(p.name for p in tmp_path.iterdir()) == ["ring.toml"]
+
+
+def search_process(csv, js, *extra):
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(ROOT / ".warp_cache")),
+    }
+    argv = ["--csv", str(csv), "--json", str(js), *SMALL, "--generations", "100000", *extra]
+    return subprocess.Popen(
+        [sys.executable, "-m", "train.commands.truss_search", *argv],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_for_generation(proc, n: int = 2) -> None:
+    for line in proc.stdout:
+        if line.startswith(f"gen {n:>5}/"):
+            return
+    pytest.fail(f"the search ended before generation {n}: {proc.stderr.read()[-2000:]}")
+
+
+def test_a_second_search_writing_the_same_csv_refuses_while_the_first_runs(tmp_path, capsys):
+    """Two searches with one --csv would leave one's table beside the other's JSON (its replay
+    command replaying the wrong profile): the second refuses in one line, before any work."""
+    csv = tmp_path / "best.csv"
+    first = search_process(csv, tmp_path / "first.json")
+    try:
+        wait_for_generation(first)
+        capsys.readouterr()
+        assert search_ring.main(["--csv", str(csv), "--json", str(tmp_path / "second.json"), *SMALL]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: --csv {csv} is being written by another truss-search (process {first.pid})")
+        assert "\n" not in err and not (tmp_path / "second.json").exists()
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 130
+    summary = json.loads((tmp_path / "first.json").read_text())
+    assert summary["replay"].endswith(f"--tension-csv {csv} --out ROLLOUT.csv")
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".lock")], "the claims are given back"
+    # once the first is done the path is free again
+    assert (
+        search_ring.main(["--csv", str(csv), "--json", str(tmp_path / "second.json"), *SMALL, "--generations", "1"])
+        == 0
+    )

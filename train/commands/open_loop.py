@@ -16,7 +16,8 @@ import math
 import sys
 
 from envs.controllers.section_baselines import OPEN_LOOP_FILE, lowest_latch_velocity, optimize_open_loop, read_schedule
-from train.cli import UsageError, atomic_write, check_writable, run_main
+from kernels.geometry import SECTION_FILE
+from train.cli import UsageError, atomic_write, check_distinct, check_writable, run_main
 
 
 def write_schedule(path, torque_nm, control_dt_s: float) -> None:
@@ -56,6 +57,8 @@ def _body(argv):
         check_writable(args.out, "--out")
     if args.json:
         check_writable(args.json, "--json")
+    outputs = {"--out": args.out if args.command == "optimize" else None, "--json": args.json}
+    check_distinct(outputs, {"--start": args.start, "the section file": SECTION_FILE})
     from kernels.geometry import load_section
 
     g = load_section()

@@ -26,12 +26,15 @@ import os
 import platform
 import sys
 
+from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
     atomic_write,
     check_device,
+    check_distinct,
     check_flags_apply,
     check_writable,
+    claim_outputs,
     parse_int_list,
     run_main,
 )
@@ -166,6 +169,12 @@ def _body(argv):
         load_ring_control(args.ring_control)  # every key, before any work
     if args.json:
         check_writable(args.json, "--json")
+    check_distinct({"--json": args.json}, {"--ring-control": args.ring_control, "the section file": SECTION_FILE})
+    with claim_outputs({"--json": args.json}, "truss-bench"):
+        _bench(args, device, steps, sizes, learners)
+
+
+def _bench(args, device, steps, sizes, learners) -> None:
     rows = []
     header = (
         f"truss-bench {args.structure} on {_device_name(device)}, {datetime.date.today()}, {steps} steps, "

@@ -27,6 +27,8 @@ from train.cli import (
     check_flags_apply,
     check_output_dir,
     check_writable,
+    claim_outputs,
+    default_input,
     parse_env_ids,
     parse_float_list,
     run_main,
@@ -122,19 +124,41 @@ _READS = {
 _MODE_NAMES = {"section": "--structure section", "ring": "--structure ring", "mismatch": "--mismatch or --baseline"}
 
 
+def inputs_of(args) -> dict:
+    """{label: path} of every file the evaluation reads: the policies and their policy.json, the
+    ring-control file, the open-loop schedule, the mismatch ranges, the section and ring files."""
+    from kernels.configfile import ASSETS_DIR
+
+    inputs = {"--policy": args.policy, "--ring-policy": args.ring_policy, "--ring-control": args.ring_control}
+    for flag in ("--policy", "--ring-policy"):
+        if inputs[flag]:
+            inputs[f"{flag}'s policy.json"] = Path(inputs[flag]).with_name("policy.json")
+    if args.baseline == "open-loop" or args.open_loop_csv:
+        schedule = ASSETS_DIR / "baselines" / "open_loop_nominal.csv"
+        inputs.update(default_input("--open-loop-csv", args.open_loop_csv, schedule))
+    for name in str(args.mismatch or "").split(","):
+        if name.strip().endswith(".toml"):
+            inputs[f"--mismatch {name.strip()}"] = name.strip()
+    inputs["the section file"] = ASSETS_DIR / "section.toml"
+    if args.structure == "ring":
+        inputs["the ring file"] = ASSETS_DIR / "ring.toml"
+    return inputs
+
+
+def outputs_of(args) -> dict:
+    return {"--json": args.json, "--mcap": args.mcap}
+
+
 def check_outputs(args) -> None:
-    """--json, --mcap and --plots, checked before any work (nothing is created)."""
+    """--json, --mcap and --plots, checked before any work (nothing is created): writable, and
+    none of them an input or another output."""
     if args.json:
         check_writable(args.json, "--json")
     if args.mcap:
         check_writable(args.mcap, "--mcap")
     if args.plots:
         check_output_dir(args.plots, "--plots")
-    inputs = {"--policy": args.policy, "--ring-policy": args.ring_policy}
-    for flag, p in list(inputs.items()):
-        if p:
-            inputs[f"{flag}'s policy.json"] = Path(p).with_name("policy.json")
-    check_distinct({"--json": args.json, "--mcap": args.mcap, "--plots": args.plots}, inputs)
+    check_distinct({**outputs_of(args), "--plots": args.plots}, inputs_of(args))
 
 
 def _body(argv):
@@ -142,7 +166,9 @@ def _body(argv):
     args = parser.parse_args(argv)
     check_flags_apply(parser, args, _READS, "mismatch" if robustness.wanted(args) else args.structure, _MODE_NAMES)
     if robustness.wanted(args):
-        return robustness.main_robustness(args)
+        check_outputs(args)
+        with claim_outputs(outputs_of(args), "truss-eval"):
+            return robustness.main_robustness(args)
     if args.governor:  # with --structure ring only (check_flags_apply)
         if args.policy or args.ring_policy:
             raise UsageError("--governor replaces --policy and --ring-policy: give one or the other")
@@ -168,7 +194,8 @@ def _body(argv):
             "--mcap-envs",
             what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
         )
-    get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
+    with claim_outputs(outputs_of(args), "truss-eval"):
+        get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
 
 
 def main(argv=None) -> int:

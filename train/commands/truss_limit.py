@@ -25,7 +25,18 @@ import math
 from pathlib import Path
 
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
-from train.cli import UsageError, atomic_write, check_writable, parse_float, parse_float_list, run_main
+from kernels.configfile import ASSETS_DIR
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_distinct,
+    check_writable,
+    claim_outputs,
+    default_input,
+    parse_float,
+    parse_float_list,
+    run_main,
+)
 from train.schedule import MAX_SECTIONS
 
 
@@ -67,7 +78,13 @@ def _body(argv):
         sections = int(args.sections)
     if args.json:
         check_writable(args.json, "--json")
+    inputs = default_input("--ring-file", args.ring_file, ASSETS_DIR / "ring.toml")
+    check_distinct({"--json": args.json}, {**inputs, "the section file": ASSETS_DIR / "section.toml"})
+    with claim_outputs({"--json": args.json}, "truss-limit"):
+        _limit(args, frictions, v_end, deadline, sections)
 
+
+def _limit(args, frictions, v_end, deadline, sections) -> None:
     from train.cli import init_warp
 
     init_warp()

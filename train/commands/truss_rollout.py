@@ -17,12 +17,16 @@ import argparse
 import math
 from pathlib import Path
 
+from kernels.configfile import ASSETS_DIR
+from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
     check_device,
     check_distinct,
     check_flags_apply,
     check_writable,
+    claim_outputs,
+    default_input,
     parse_env_ids,
     parse_float,
     run_main,
@@ -69,7 +73,10 @@ def check_args(args) -> None:
     if args.ring_file is not None:
         if not Path(args.ring_file).is_file():
             raise UsageError(f"--ring-file not found: {args.ring_file}")
-    check_distinct({"--out": args.out, "--mcap": args.mcap}, {table[0]: table[1]})
+    inputs = {table[0]: table[1], "the section file": SECTION_FILE}
+    if args.structure == "ring":
+        inputs.update(default_input("--ring-file", args.ring_file, ASSETS_DIR / "ring.toml"))
+    check_distinct({"--out": args.out, "--mcap": args.mcap}, inputs)
     if args.friction_nms is not None:
         args.friction_nms = parse_float(args.friction_nms, "--friction-nms")
         if not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
@@ -92,7 +99,8 @@ def _body(argv):
     args = parser.parse_args(argv)
     check_flags_apply(parser, args, _READS, args.structure, _MODE_NAMES)
     check_args(args)
-    get_structure(args.structure).rollout_command(args, Path(args.out))
+    with claim_outputs({"--out": args.out, "--mcap": args.mcap}, "truss-rollout"):
+        get_structure(args.structure).rollout_command(args, Path(args.out))
 
 
 def main(argv=None) -> int:

@@ -74,7 +74,17 @@ from envs.controllers.ring_search import (
 )
 from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
 from envs.score import UNLATCHED_SCORE
-from train.cli import UsageError, atomic_write, check_flags_apply, check_writable, parse_float_list, run_main
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_distinct,
+    check_flags_apply,
+    check_writable,
+    claim_outputs,
+    default_input,
+    parse_float_list,
+    run_main,
+)
 from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS, tension_columns
 
 SEED_MAX = 2**32 - 1 - 10**6  # numpy's seeds, less the fresh rings' offset (--eval-rings: seed + 10^6)
@@ -310,7 +320,7 @@ def _body(argv):
         if plots.exists() and not plots.is_dir():
             raise UsageError(f"--plots is not a directory: {plots}")
         check_writable(plots / "x.png" if plots.is_dir() else plots, "--plots")
-    from kernels.geometry import load_section
+    from kernels.geometry import SECTION_FILE, load_section
     from kernels.ring import RING_FILE, check_design, load_ring
 
     if args.ring_file is not None and not Path(args.ring_file).is_file():
@@ -338,6 +348,10 @@ def _body(argv):
         args.deadlines = [geometry.deploy_time_s if args.deadline_s is None else args.deadline_s]
     _check(args, geometry, params)
     check_search_memory(args, params, geometry)
+    check_distinct(
+        {"--csv": csv_path, "--json": json_path, "--plots": args.plots},
+        {**default_input("--ring-file", args.ring_file, RING_FILE), "the section file": SECTION_FILE},
+    )
     import warp as wp
 
     wp.config.quiet = True
@@ -347,6 +361,15 @@ def _body(argv):
         raise UsageError(f"--device {args.device!r} is not available ({err})") from None
     if not wp.get_device(args.device).is_cpu and not args.device.startswith("cuda"):
         raise UsageError(f"--device must be cpu or cuda[:N], got {args.device!r}")
+    with claim_outputs({"--csv": csv_path, "--json": json_path}, "truss-search"):
+        return _search(args, geometry, params, csv_path, json_path)
+
+
+def _search(args, geometry, params, csv_path, json_path):
+    import warp as wp
+
+    from kernels.ring import RING_FILE
+
     dtype = wp.float32 if args.dtype == "float32" else wp.float64
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms
     rng = np.random.default_rng(args.seed)
