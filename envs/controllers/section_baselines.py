@@ -65,18 +65,63 @@ class OpenLoop:
         return u.to(obs.device)
 
 
-def read_schedule(path: str | Path) -> np.ndarray:
-    """The torques of a `t_s,torque_nm` CSV (one row per control period, from t = 0)."""
+SCHEDULE_HEADER = ("t_s", "torque_nm")
+
+
+def read_schedule(path: str | Path, geometry=None) -> np.ndarray:
+    """The torques of a `t_s,torque_nm` CSV, one row per control period of `geometry` (default
+    section.toml's) from t = 0, as train.commands.open_loop writes it. ConfigError naming the file
+    (and the line) for anything else: another header, a row off the control grid, a value that
+    is not a plain finite number, a torque below 0 or above the integrator's bound
+    (kernels.bounds.max_torque_nm). A UTF-8 byte-order mark is accepted."""
+    import csv
+    import math
+
+    from kernels.bounds import MAX_TORQUE_U_MAX, max_torque_nm
+    from kernels.geometry import load_section
+
     path = Path(path)
+    geometry = geometry or load_section()
     if not path.is_file():
         raise ConfigError(f"open-loop schedule not found: {path}")
     try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as err:
-        raise ConfigError(f"{path}: not a t_s,torque_nm table ({err})") from None
-    if data.shape[1] != 2 or not np.all(np.isfinite(data)) or np.any(data[:, 1] < 0):
-        raise ConfigError(f"{path}: expected two finite columns t_s,torque_nm with torques >= 0")
-    return data[:, 1]
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            rows = [r for r in csv.reader(f) if any(c.strip() for c in r)]
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a readable CSV (not UTF-8 text: byte {err.start})") from None
+    except (csv.Error, OSError) as err:
+        raise ConfigError(f"{path}: not a readable CSV ({err})") from None
+    if not rows or tuple(c.strip() for c in rows[0]) != SCHEDULE_HEADER:
+        got = ",".join(rows[0]) if rows else "an empty file"
+        raise ConfigError(f"{path}: header must be {','.join(SCHEDULE_HEADER)}, got {got!r}")
+    if len(rows) < 2:
+        raise ConfigError(f"{path}: no data rows after the header")
+    dt, limit = geometry.control_dt_s, max_torque_nm(geometry)
+    torque = []
+    for line, row in enumerate(rows[1:], start=2):
+        cells = [c.strip() for c in row]
+        try:  # float() alone takes "0_002" (digit grouping) as 2.0: a plain decimal only
+            if len(cells) != 2 or any("_" in c for c in cells):
+                raise ValueError
+            t, u = float(cells[0]), float(cells[1])
+        except ValueError:
+            raise ConfigError(
+                f"{path}: line {line}: expected two numbers t_s,torque_nm, got {','.join(row)!r}"
+            ) from None
+        if not (math.isfinite(t) and math.isfinite(u)):
+            raise ConfigError(f"{path}: line {line}: values must be finite, got {','.join(row)!r}")
+        k = line - 2
+        if abs(t - k * dt) > 1e-6:
+            raise ConfigError(
+                f"{path}: line {line}: t_s must be {k * dt:.6g} (one row per {dt:g} s control period from 0), got {t!r}"
+            )
+        if not 0.0 <= u <= limit:
+            raise ConfigError(
+                f"{path}: line {line}: torque_nm must lie in [0, {limit:g}] N m ({MAX_TORQUE_U_MAX:g} u_max, where "
+                f"the integrator is accurate), got {u!r}"
+            )
+        torque.append(u)
+    return np.asarray(torque)
 
 
 class Tracking:

@@ -226,3 +226,33 @@ def test_the_json_never_overwrites_an_input(tmp_path, capsys, which):
     assert truss_eval.main([*argv, "--draws", "2", "--json", str(inp)]) == 2
     assert f"--json {inp} is the input {which}" in one_line_error(capsys)
     assert inp.read_text() == before
+
+
+def test_an_open_loop_schedule_of_another_shape_is_refused_naming_the_file(tmp_path, capsys):
+    """--open-loop-csv takes the t_s,torque_nm table that `open_loop optimize` writes: one row per
+    control period from 0; another header, a row off the grid or a torque past the integrator's
+    bound is named, not replayed."""
+    good = B.OPEN_LOOP_FILE.read_text().splitlines()
+    cases = {
+        "t_s,tension_n": "header must be t_s,torque_nm, got 't_s,tension_n'",
+        "time,torque_nm": "header must be t_s,torque_nm",
+        "t_s,torque_nm,extra": "header must be t_s,torque_nm",
+    }
+    for header, says in cases.items():
+        bad = tmp_path / "schedule.csv"
+        bad.write_text("\n".join([header, *good[1:]]) + "\n")
+        with pytest.raises(Exception) as err:
+            B.read_schedule(bad)
+        assert str(bad) in str(err.value) and says in str(err.value)
+    bad.write_text("t_s,torque_nm\n0.00,0.001\n0.10,0.001\n")
+    with pytest.raises(Exception, match=r"line 3: t_s must be 0.05"):
+        B.read_schedule(bad)
+    bad.write_text("t_s,torque_nm\n0.00,0.001\n0.05,10\n")
+    with pytest.raises(Exception, match=r"line 3: torque_nm must lie in \[0, 0.2\]"):
+        B.read_schedule(bad)
+    bad.write_text("t_s,tension_n\n0,0.5\n1,0\n")
+    out = tmp_path / "r.json"
+    argv = ["--baseline", "open-loop", "--open-loop-csv", str(bad), "--mismatch", "nominal", "--json", str(out)]
+    assert truss_eval.main(argv) == 2
+    assert str(bad) in one_line_error(capsys) and not out.exists()
+    np.testing.assert_array_equal(B.read_schedule(B.OPEN_LOOP_FILE)[:3], [float(r.split(",")[1]) for r in good[1:4]])
