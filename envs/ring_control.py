@@ -293,9 +293,24 @@ def _range(values, where: str) -> tuple[float, float]:
 
 def load_ring_control(path: str | Path) -> RingControlConfig:
     """Read and check a ring-control file (every key, before any work)."""
+    return ring_control_from_table(read_toml(path), str(path), path)
+
+
+def ring_control_from_record(raw, source: str, path) -> RingControlConfig:
+    """The ring-control file a run recorded (run.json "ring_control": the file's tables as
+    validated, defaults filled in), checked again as a file's: what --resume continues with,
+    whatever the file at `path` holds now. ConfigError naming `source` where it is damaged."""
+    if not isinstance(raw, dict) or not all(isinstance(t, dict) for t in raw.values()):
+        raise ConfigError(f"{source}: must be the ring-control file's tables, got {raw!r}"[:300])
+    # the defaults validate filled in as None are the keys the file left out
+    tables = {name: {k: v for k, v in table.items() if v is not None} for name, table in raw.items()}
+    return ring_control_from_table(tables, source, path)
+
+
+def ring_control_from_table(data: dict, source: str, path) -> RingControlConfig:
+    """A ring-control file's tables (`source` names them in every error), checked."""
     path = Path(path)
-    source = str(path)
-    v = validate(read_toml(path), SCHEMA, source)
+    v = validate(data, SCHEMA, source)
     rings, rew, pol, ev = v["rings"], v["reward"], v["policy"], v["evaluation"]
     try:
         randomization = RingRandomization(

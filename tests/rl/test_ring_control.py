@@ -554,3 +554,43 @@ def test_the_shipped_damped_residual_deploys_the_least_friction_on_time_and_gent
     for friction in ("0.0005", "0.0015"):
         assert results[friction]["success_share"] == 1.0, (friction, results[friction])
         assert results[friction]["worst_latch_velocity_rad_s"] <= 0.1
+
+
+def test_a_resumed_run_continues_with_the_ring_control_file_it_recorded(tmp_path, capsys):
+    """--resume continues with the settings of run.json, the ring-control file's included: an edit
+    of the file after the start (another network, another reward) is not taken silently while
+    run.json records the old one, nor blamed on the checkpoint. One note says it was not taken."""
+    from train.commands import truss_train
+
+    design = write(tmp_path, MINIMAL + "[reward]\nlatch_time_weight = 1.0\n")
+    run = tmp_path / "run"
+    argv = ["--structure", "ring", "--sections", "6", "--ring-control", str(design), "--num-envs", "4"]
+    assert truss_train.main([*argv, "--steps-per-env", "8", "--iterations", "1", "--out", str(run), "--quiet"]) == 0
+    recorded = json.loads((run / "run.json").read_text())["ring_control"]
+    design.write_text(MINIMAL + "[reward]\nlatch_time_weight = 500.0\n[policy]\nhidden_dims = [16]\n")
+    capsys.readouterr()
+    assert truss_train.main(["--resume", str(run), "--iterations", "2", "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"note: {design} differs from the run's"), err
+    record = json.loads((run / "run.json").read_text())
+    assert record["ring_control"] == recorded and record["ring_control"]["reward"]["latch_time_weight"] == 1.0
+    assert record["args"]["iterations"] == 2
+
+
+def test_a_damaged_ring_control_record_is_named_on_resume(tmp_path, capsys):
+    from train.commands import truss_train
+
+    design = write(tmp_path, MINIMAL)
+    run = tmp_path / "run"
+    argv = ["--structure", "ring", "--sections", "6", "--ring-control", str(design), "--num-envs", "4"]
+    assert truss_train.main([*argv, "--steps-per-env", "8", "--iterations", "1", "--out", str(run), "--quiet"]) == 0
+    record = json.loads((run / "run.json").read_text())
+    record["ring_control"]["evaluation"]["friction_nms"] = [0.09]
+    (run / "run.json").write_text(json.dumps(record))
+    capsys.readouterr()
+    assert truss_train.main(["--resume", str(run), "--iterations", "2", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert (
+        err.startswith(f"error: --resume: {run / 'run.json'} [ring_control]: evaluation.friction_nms")
+        and "\n" not in err
+    )

@@ -304,6 +304,47 @@ def _is_kind(value, kind) -> bool:
     return isinstance(value, kind)
 
 
+def resumed_ring(record: dict, resumed, where: Path) -> None:
+    """A ring run continues with the ring and the ring-control file its run.json recorded
+    ("ring": the design it trained, "ring_control": the file's tables), not with what
+    assets/ring.toml or the file at --ring-control's path hold now: record["_ring_params"] and
+    record["_ring_control"], checked (UsageError naming run.json). A run recorded without them
+    (an earlier version) reads the files as a new run does."""
+    from kernels.configfile import ConfigError
+
+    ring = record.get("ring")
+    if isinstance(ring, dict):
+        from kernels.geometry import load_section
+        from kernels.ring import RingParams, check_design
+
+        try:
+            params = RingParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in ring.items()})
+            check_design(params, load_section(), f"{where} [ring]")
+        except (ConfigError, TypeError, ValueError) as err:
+            raise UsageError(f"--resume: {where}: ring: {err}" if str(where) not in str(err) else str(err)) from None
+        record["_ring_params"] = params
+    if resumed.ring_control and "ring_control" in record:
+        import sys
+
+        from envs.ring_control import load_ring_control, ring_control_from_record
+
+        try:
+            control = ring_control_from_record(record["ring_control"], f"{where} [ring_control]", resumed.ring_control)
+        except ConfigError as err:
+            raise UsageError(f"--resume: {err}") from None
+        record["_ring_control"] = control
+        try:  # the file as it is now: an edit since the run started is not taken, and is told
+            changed = load_ring_control(resumed.ring_control).raw != control.raw
+        except ConfigError:
+            changed = True
+        if changed:
+            print(
+                f"note: {resumed.ring_control} differs from the run's (or is gone); the run continues with the "
+                f"ring-control file its run.json recorded",
+                file=sys.stderr,
+            )
+
+
 def resumed_run(args, given, rundir: Path, record: dict):
     """The resumed run's arguments, case, settings and checkpoint, every part checked."""
     from envs.cases import case_from_table, case_path, check_train_settings
@@ -324,6 +365,8 @@ def resumed_run(args, given, rundir: Path, record: dict):
     sections = ring.get("sections", 1) if isinstance(ring, dict) else 1
     if isinstance(sections, bool) or not isinstance(sections, int) or sections < 1:
         raise UsageError(f"--resume: {where}: ring.sections must be an integer >= 1, got {sections!r}")
+    if resumed.structure == "ring":
+        resumed_ring(record, resumed, where)
     history = rundir / "history.csv"  # rewritten up to the checkpoint's iteration (Trainer.restore)
     if history.is_file():
         try:

@@ -98,7 +98,8 @@ class RingTraining(Training):
         from kernels.geometry import load_section
 
         self.geometry = load_section()
-        self.params = self.make_params(args)
+        recorded = (run_settings or {}).get("_ring_params")  # a resumed run's own ring (run.json)
+        self.params = recorded if recorded is not None else self.make_params(args)
         self.init_kind = run_settings.get("init_kind") if run_settings else None
 
     def make_params(self, args):
@@ -263,7 +264,8 @@ class RingControlTraining(RingTraining):
     def __init__(self, args, run_settings: dict | None = None):
         from envs.ring_control import ensemble_rings, load_ring_control
 
-        self.control = load_ring_control(args.ring_control)
+        recorded = (run_settings or {}).get("_ring_control")  # a resumed run's own file (run.json)
+        self.control = recorded if recorded is not None else load_ring_control(args.ring_control)
         super().__init__(args, run_settings)
         c = self.control
         self.ensemble = ensemble_rings(
