@@ -30,19 +30,36 @@ class UsageError(ConfigError):
     """A bad command-line value."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what a scheduler or `kill` sends), raised where Ctrl-C raises KeyboardInterrupt:
+    a command stops as on SIGINT (what it keeps or writes when interrupted, it keeps or writes:
+    truss-search its best profile so far, a logging command its MCAP so far) and exits 143."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def run_main(body, argv=None) -> int:
-    """Run a command's body; bad input ends it with 'error: ...' on stderr and exit status 2."""
+    """Run a command's body; bad input ends it with 'error: ...' on stderr and exit status 2;
+    SIGINT ends it with 130 and SIGTERM with 143, each as KeyboardInterrupt through the body."""
+    old_term = None
     if threading.current_thread() is threading.main_thread():
         # a process started in the background inherits SIGINT ignored; Ctrl-C must still stop it
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         body(argv)
     except (ConfigError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        terminated = isinstance(stop, Terminated)
+        print("interrupted by SIGTERM" if terminated else "interrupted", file=sys.stderr)
+        return 143 if terminated else 130
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     return 0
 
 

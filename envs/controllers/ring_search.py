@@ -268,6 +268,7 @@ class SearchResult:
     stop: str = ""
     initial_guess: str = ""  # "constant T N" or "the warm start"
     history: list = field(default_factory=list)  # [generation, best so far, generation's best, median, sigma]
+    interruption: BaseException | None = None  # what stopped it (stop "interrupted"): SIGINT's or SIGTERM's
 
 
 def run_search(
@@ -280,8 +281,9 @@ def run_search(
     warm_start=None,
     log=functools.partial(print, flush=True),
 ) -> SearchResult:
-    """CMA-ES over the knot values; returns the best profile seen. KeyboardInterrupt is caught:
-    the result is then the best so far, with stop = "interrupted"."""
+    """CMA-ES over the knot values; returns the best profile seen. KeyboardInterrupt (and its
+    kinds: a SIGTERM's) is caught: the result is then the best so far, with stop = "interrupted"
+    and the exception in `interruption`."""
     import cma
 
     space = ProfileSpace(
@@ -369,8 +371,8 @@ def run_search(
                 break
         else:
             res.stop = "generations"
-    except KeyboardInterrupt:
-        res.stop = "interrupted"
+    except KeyboardInterrupt as stop:  # SIGINT, or SIGTERM as the command raises it (train.cli.run_main)
+        res.stop, res.interruption = "interrupted", stop
     res.wall_s = time.perf_counter() - t0
     res.generations_s = time.perf_counter() - t_gen
     return res

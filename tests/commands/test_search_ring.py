@@ -443,3 +443,21 @@ def test_a_second_search_writing_the_same_csv_refuses_while_the_first_runs(tmp_p
         search_ring.main(["--csv", str(csv), "--json", str(tmp_path / "second.json"), *SMALL, "--generations", "1"])
         == 0
     )
+
+
+def test_sigterm_stops_the_search_as_ctrl_c_does_with_the_best_profile_so_far(tmp_path):
+    """SIGTERM (a scheduler's stop, `kill`) is not a silent death with nothing written: the best
+    profile so far is written as on Ctrl-C, and the exit status is 143."""
+    csv, js = tmp_path / "best.csv", tmp_path / "best.json"
+    proc = search_process(csv, js)
+    try:
+        wait_for_generation(proc)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "interrupted by SIGTERM"
+    summary = json.loads(js.read_text())
+    assert summary["stop"] == "interrupted" and 2 <= summary["generations"] < 100000
+    assert csv.read_text().splitlines()[0] == "t_s,tension_n" and "wrote" in out

@@ -484,8 +484,8 @@ def _search(args, geometry, params, csv_path, json_path):
         if args.plots:
             written = plot_search(res, nominal, friction, Path(args.plots))
             print("plots: " + ", ".join(str(p) for p in written))
-        if res.stop == "interrupted":
-            raise KeyboardInterrupt
+        if res.stop == "interrupted":  # the outputs written, the command ends as the signal says (130, 143)
+            raise res.interruption or KeyboardInterrupt()
 
     if args.shortest_deadline is None:
         res = run_search(geometry, params, draws, _settings(args, args.deadlines[0], dim), dtype, args.device)
@@ -525,7 +525,7 @@ def _search(args, geometry, params, csv_path, json_path):
     interrupted = r.stop == "interrupted"
     chosen = results.get(best_ok) or results.get(args.deadlines[1]) or r
     if interrupted:
-        chosen.stop = "interrupted"
+        chosen.stop, chosen.interruption = "interrupted", r.interruption
     return finish(
         chosen,
         {
