@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write, check_writable
+from train.cli import UsageError, atomic_write, check_device, check_writable
 
 AXES = ("mass", "phi0", "friction", "hinge-friction", "noise", "delay", "torque-limit", "all")
 EXTRA_AXES = ("nominal",)  # no mismatch: the nominal model (one draw tells all)
@@ -317,6 +317,7 @@ def main_robustness(args) -> None:
     gains = parse_tracking_gains(args.tracking_gains, args.baseline)
     if args.json:
         check_writable(args.json, "--json")
+    check_device(args.device)  # and Warp initialized without its CUDA-driver line
     g = load_section()
     if args.baseline is not None:
         from envs.cases import load_case

@@ -794,3 +794,35 @@ def test_bench_json_never_overwrites_its_ring_control_file(tmp_path, monkeypatch
     code, _, err = run(bench.main, ["--structure", "training", "--ring-control", str(design), "--json", str(design)])
     assert_one_line_error(code, err, "--json", "is the input --ring-control")
     assert design.read_text() == before
+
+
+def test_cpu_runs_of_search_mcap_and_the_mismatch_evaluation_print_no_cuda_line(tmp_path, torque_csv):
+    """Warp's 'Could not find or load the NVIDIA CUDA driver' (no GPU) is hidden on every command
+    that runs the kernels (train.cli.init_warp), not on some: a fresh process each."""
+    done = run_quietly(
+        ["-m", "train.commands.truss_rollout", "--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv")]
+        + ["--mcap", str(tmp_path / "o.mcap")],
+        tmp_path,
+    )
+    assert done.returncode == 0, done.stderr
+    runs = {
+        "truss-search": [
+            "-m",
+            "train.commands.truss_search",
+            "--csv",
+            str(tmp_path / "s.csv"),
+            "--json",
+            str(tmp_path / "s.json"),
+            *("--sections", "6", "--knots", "4", "--popsize", "4", "--ensemble", "1", "--generations", "1"),
+        ],
+        "truss-mcap": ["-m", "train.commands.truss_mcap", "summary", str(tmp_path / "o.mcap")],
+        "truss-eval --baseline": [
+            "-m",
+            "train.commands.truss_eval",
+            *("--baseline", "open-loop", "--mismatch", "nominal", "--draws", "1"),
+        ],
+    }
+    for name, argv in runs.items():
+        done = run_quietly(argv, tmp_path)
+        assert done.returncode == 0, (name, done.stderr)
+        assert done.stderr == "", (name, done.stderr)

@@ -17,7 +17,7 @@ import sys
 
 from envs.controllers.section_baselines import OPEN_LOOP_FILE, lowest_latch_velocity, optimize_open_loop, read_schedule
 from kernels.geometry import SECTION_FILE
-from train.cli import UsageError, atomic_write, check_distinct, check_writable, run_main
+from train.cli import UsageError, atomic_write, check_distinct, check_writable, init_warp, run_main
 
 
 def write_schedule(path, torque_nm, control_dt_s: float) -> None:
@@ -61,6 +61,7 @@ def _body(argv):
     check_distinct(outputs, {"--start": args.start, "the section file": SECTION_FILE})
     from kernels.geometry import load_section
 
+    init_warp()  # the optimizer's rollouts run the kernels: without Warp's CUDA-driver line on a CPU machine
     g = load_section()
     if args.command == "sweep":
         results = lowest_latch_velocity(g, maxiter=args.maxiter)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 
-from train.cli import UsageError, run_main
+from train.cli import UsageError, init_warp, run_main
 from train.mcap.reader import format_summary, read_log, recompute_latches, short_error
 
 
@@ -34,6 +34,7 @@ def _parse(argv):
 def _body(argv):
     args = _parse(argv)
     log = read_log(args.file)
+    init_warp()  # the latches are re-run by the kernels: Warp without its CUDA-driver line on a CPU machine
     try:
         text = format_summary(log, recompute_latches(log))
     except UsageError:

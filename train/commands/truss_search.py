@@ -77,6 +77,7 @@ from envs.score import UNLATCHED_SCORE
 from train.cli import (
     UsageError,
     atomic_write,
+    check_device,
     check_distinct,
     check_flags_apply,
     check_writable,
@@ -352,15 +353,7 @@ def _body(argv):
         {"--csv": csv_path, "--json": json_path, "--plots": args.plots},
         {**default_input("--ring-file", args.ring_file, RING_FILE), "the section file": SECTION_FILE},
     )
-    import warp as wp
-
-    wp.config.quiet = True
-    try:
-        wp.get_device(args.device)
-    except (RuntimeError, ValueError) as err:
-        raise UsageError(f"--device {args.device!r} is not available ({err})") from None
-    if not wp.get_device(args.device).is_cpu and not args.device.startswith("cuda"):
-        raise UsageError(f"--device must be cpu or cuda[:N], got {args.device!r}")
+    args.device = check_device(args.device, need_torch=False)  # Warp initialized without its CUDA-driver line
     with claim_outputs({"--csv": csv_path, "--json": json_path}, "truss-search"):
         return _search(args, geometry, params, csv_path, json_path)
 
