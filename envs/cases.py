@@ -21,6 +21,17 @@ from pathlib import Path
 from envs.actor import OUTPUTS
 from envs.controllers.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from envs.episodes import EPISODE_ENDS
+from envs.limits import (  # noqa: F401  (envs.cases' names of them, as before)
+    ACTOR_SCALE_MAX,
+    CASE_NUMBERS,
+    HIDDEN_DIM_MAX,
+    HIDDEN_LAYERS_MAX,
+    ITERATIONS_MAX,
+    SCALE_RANGE,
+    STEPS_PER_ENV_MAX,
+    WEIGHT_MAX,
+    friction_limit_nms,
+)
 from envs.mismatch import (
     MISMATCH_SCHEMA,
     SELECTION_SCHEMA,
@@ -31,26 +42,12 @@ from envs.mismatch import (
     selection_from_table,
 )
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
-from kernels.section import max_friction_nms
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
-CASE_NUMBERS = tuple(range(1, 10))
 
-# Bounds on what a case, train.toml or a flag may ask for: where the model holds and float32
-# training stays finite (a typo such as 1e308 is refused naming the key, not trained on as NaN).
-# Friction: at most kernels.section.max_friction_nms (where one RK4 substep of the hinge is stable,
-# 0.0056 N m s at section.toml's one substep per control period; docs/integrator-bounds.md),
-# checked in case_from_table and check_train_settings (it depends on section.toml).
-# Reward weights: the cases use up to 8 (Q, R) and 1000 (latch velocity); 1e6 x the largest
-# squared error (pi^2, a few (rad/s)^2) x scale 1e3 x 300 steps keeps returns near 1e13, finite in float32.
-WEIGHT_MAX = 1e6
-SCALE_RANGE = (1e-6, 1e3)
-# The command a is clipped to [0, 1]: a mean or std head spanning more than (0, 20) only saturates.
-ACTOR_SCALE_MAX = 10.0
-STEPS_PER_ENV_MAX = 10_000  # an episode is 300 control steps
-HIDDEN_DIM_MAX, HIDDEN_LAYERS_MAX = 4096, 16
-ITERATIONS_MAX = 10_000_000
+# The bounds on what a case, train.toml or a flag may ask for: envs/limits.py (no torch there: the
+# commands check their flags against them before torch loads).
 
 _NONNEG = Field(float, low=0.0)
 _POS = Field(float, low=0.0, low_open=True)
@@ -260,13 +257,6 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
         tracking=settings_from_table(merged.get("tracking"), v["tracking"], source),
         selection=selection_from_table(merged.get("selection"), v["selection"], source),
     )
-
-
-def friction_limit_nms() -> float:
-    """The largest hinge friction [N m s] the section integrator holds for (assets/section.toml's substeps)."""
-    from kernels.geometry import load_section
-
-    return float(max_friction_nms(load_section()))
 
 
 def check_frictions(source: str, *named) -> None:

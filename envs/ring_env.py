@@ -78,7 +78,6 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 from torch import nn
 
-import kernels  # noqa: F401  (quiet Warp)
 from envs.actor import PaperActor, expected_clipped
 from envs.cases import Case
 from envs.controllers.governor import GovernorSettings, RingGovernor

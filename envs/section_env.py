@@ -34,7 +34,6 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
-import kernels  # noqa: F401  (quiet Warp)
 from envs.cases import Case
 from envs.controllers.tracking import TrackingLaw, residual_command
 from envs.episodes import DeploymentEpisodes

@@ -1,9 +1,18 @@
-"""The physics: Warp kernels of the truss (one section, the full ring) and their data; no RL here."""
+"""The physics: Warp kernels of the truss (one section, the full ring) and their data; no RL here.
+
+Warp is imported by the modules that launch kernels (section, ring, newton_*), not by the package:
+the data files (configfile, geometry) and the bounds (bounds) read without it, so a command refuses
+bad input before Warp loads. Each of those modules calls `quiet_warp()` when it imports Warp.
+"""
 
 import os
 
-import warp as wp
 
-# Warp's per-module load messages drown a command's own progress lines; TRUSS_WARP_VERBOSE=1 restores them.
-if os.environ.get("TRUSS_WARP_VERBOSE", "0") != "1":
-    wp.config.log_level = wp.LOG_WARNING
+def quiet_warp():
+    """Warp, with its per-module load messages off (they drown a command's own progress lines);
+    TRUSS_WARP_VERBOSE=1 restores them."""
+    import warp as wp
+
+    if os.environ.get("TRUSS_WARP_VERBOSE", "0") != "1":
+        wp.config.log_level = wp.LOG_WARNING
+    return wp

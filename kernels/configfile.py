@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+RING_FILE = ASSETS_DIR / "ring.toml"  # kernels.ring.load_ring's default: named here, where no Warp loads
 
 
 class ConfigError(ValueError):

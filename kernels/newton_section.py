@@ -36,7 +36,10 @@ import newton
 import numpy as np
 import warp as wp
 
+from kernels import quiet_warp
 from kernels.geometry import SectionGeometry
+
+quiet_warp()
 
 # Spin inertia of every rod about its own axis [kg m^2]: the thin-rod model has none, but Newton's
 # finalize raises inertias below about 1e-10 to 1e-6 on all axes; 1e-8 changes M by < 1e-5 of it.

@@ -33,6 +33,7 @@ from typing import NamedTuple
 import numpy as np
 import warp as wp
 
+from kernels import quiet_warp
 from kernels.bounds import (  # noqa: F401  (kernels.section's names of the bounds, as before)
     MAX_TORQUE_U_MAX,
     RK4_STABLE_FRACTION,
@@ -41,6 +42,8 @@ from kernels.bounds import (  # noqa: F401  (kernels.section's names of the boun
     max_torque_nm,
 )
 from kernels.geometry import SectionGeometry, load_section
+
+quiet_warp()
 
 # Newton iterations that place the latch inside a substep; each halves the digits' error
 # of the previous (quadratic convergence from a linear-interpolation start).

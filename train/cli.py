@@ -171,7 +171,9 @@ def init_warp() -> None:
     the call); anything else it writes there is passed on."""
     import warp as wp
 
-    import kernels  # noqa: F401  (Warp's log level)
+    from kernels import quiet_warp
+
+    quiet_warp()
 
     global _warp_cleanup_registered
     if not _warp_cleanup_registered:
@@ -201,14 +203,21 @@ def init_warp() -> None:
         sys.stderr.write("".join(rest))
 
 
+def check_device_name(value: str, flag: str = "--device") -> str:
+    """`cpu`, `cuda` or `cuda:N` (the name alone: no Warp, no torch); UsageError otherwise."""
+    text = str(value).strip()
+    if not re.fullmatch(r"cpu|cuda(?::(\d+))?", text):
+        raise UsageError(f"{flag} must be cpu, cuda or cuda:N, got {value!r}")
+    return text
+
+
 def check_device(value: str, flag: str = "--device", *, need_warp: bool = True, need_torch: bool = True) -> str:
     """`cpu`, `cuda` or `cuda:N`, checked against what this machine has (Warp's CUDA devices, and
     torch's where the command runs torch there); UsageError in one line otherwise. Call it before
-    any output exists. Returns the value (stripped)."""
-    text = str(value).strip()
+    any output exists, after the checks that need neither (the device is probed by loading
+    them). Returns the value (stripped)."""
+    text = check_device_name(value, flag)
     m = re.fullmatch(r"cpu|cuda(?::(\d+))?", text)
-    if not m:
-        raise UsageError(f"{flag} must be cpu, cuda or cuda:N, got {value!r}")
     if need_warp:
         init_warp()
     if text == "cpu":

@@ -298,8 +298,7 @@ def machine() -> str:
 
 def main_robustness(args) -> None:
     """truss-eval with --mismatch or --baseline (train/commands/truss_eval.py hands over here)."""
-    from envs.controllers.section_baselines import BASELINES, PolicyController, make_controller
-    from kernels.geometry import load_section
+    from envs.controllers.section_baselines import BASELINES  # no torch: the flags are checked first
 
     if args.baseline is not None and args.policy is not None:
         raise UsageError("give --policy or --baseline, not both")
@@ -309,7 +308,7 @@ def main_robustness(args) -> None:
         raise UsageError(f"--baseline: unknown baseline {args.baseline!r} (known: {', '.join(BASELINES)})")
     if args.structure != "section":
         raise UsageError("--mismatch and --baseline evaluate the section only (--structure section)")
-    axes = {name: axis_mismatch(name) for name in parse_axes(args.mismatch or "axes")}  # before the policy loads
+    names = parse_axes(args.mismatch or "axes")
     if isinstance(args.draws, bool) or args.draws < 1:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:
@@ -317,7 +316,16 @@ def main_robustness(args) -> None:
     gains = parse_tracking_gains(args.tracking_gains, args.baseline)
     if args.json:
         check_writable(args.json, "--json")
+    for name in names:
+        if name.endswith(".toml") and not Path(name).is_file():
+            raise UsageError(f"--mismatch: config file not found: {name}")
+    if args.policy is not None and not Path(args.policy).is_file():
+        raise UsageError(f"--policy file not found: {args.policy}")
     check_device(args.device)  # and Warp initialized without its CUDA-driver line
+    from envs.controllers.section_baselines import PolicyController, make_controller
+    from kernels.geometry import load_section
+
+    axes = {name: axis_mismatch(name) for name in names}  # before the policy loads
     g = load_section()
     if args.baseline is not None:
         from envs.cases import load_case

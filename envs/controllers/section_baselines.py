@@ -20,7 +20,7 @@ before the episode (envs.evaluate.evaluate_draws). Three baselines and the learn
 `python3 -m train.commands.open_loop optimize` writes the optimized schedule (`t_s,torque_nm`,
 the format of `truss-rollout --torque-csv`); `truss-eval --baseline open-loop` reads it.
 
-Warp and the kernels are imported where used.
+Warp, torch and the kernels are imported where used (truss-eval refuses a bad --baseline before they load).
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from kernels.configfile import ASSETS_DIR, ConfigError
 
@@ -47,6 +46,8 @@ class PolicyController:
         self.module, self.u_max_nm = module, u_max_nm
 
     def __call__(self, obs):
+        import torch
+
         a = self.module(obs[:, self.columns]).reshape(-1)
         return self.u_max_nm * torch.clamp(a, 0.0, 1.0)
 
@@ -55,10 +56,14 @@ class OpenLoop:
     """torque_nm[k] during control period k (from t = k dt), zero after the schedule ends."""
 
     def __init__(self, torque_nm, control_dt_s: float):
+        import torch
+
         self.torque = torch.as_tensor(np.asarray(torque_nm, dtype=np.float64), dtype=torch.float32)
         self.dt = control_dt_s
 
     def __call__(self, obs):
+        import torch
+
         k = torch.round(obs[:, 2] / self.dt).long().cpu()
         inside = k < self.torque.shape[0]
         u = torch.where(inside, self.torque[k.clamp(max=self.torque.shape[0] - 1)], torch.zeros(()))
@@ -168,7 +173,9 @@ class BatchRollout:
     def __init__(self, geometry, friction_nms: float, steps: int):
         import warp as wp
 
-        import kernels  # noqa: F401
+        from kernels import quiet_warp
+
+        quiet_warp()
         from kernels import section
 
         self.S, self.wp, self.g, self.c, self.steps = section, wp, geometry, friction_nms, steps

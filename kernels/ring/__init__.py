@@ -72,6 +72,7 @@ The modules, each one job:
 
 import warp as wp  # noqa: F401  (ring.wp: callers name the scalar types through it)
 
+from kernels import quiet_warp
 from kernels.ring.events import RingEventFuncs, make_event_funcs
 from kernels.ring.funcs import RingFuncs, make_funcs
 from kernels.ring.kernels import DIAGNOSTIC_NAMES, RingKernels, make_kernels
@@ -135,6 +136,8 @@ from kernels.ring.params import (
     motors_of_layout,
 )
 from kernels.ring.rollout import ring_rollout, tension_per_step
+
+quiet_warp()
 
 __all__ = [
     "CLOSURE_CUT",

@@ -14,9 +14,7 @@ import numpy as np
 import warp as wp
 
 from kernels.bounds import MAX_CAPSTAN_MU, MAX_SUBSTEPS, MAX_TENSION_N, check_capstan_mu, check_substeps
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
-
-RING_FILE = ASSETS_DIR / "ring.toml"
+from kernels.configfile import RING_FILE, ConfigError, Field, read_toml, validate
 
 SUPPORTS = ("floating", "clamped")
 MOTOR_LAYOUTS = ("one", "two")  # the ring file's old names of motors = 1 and 2

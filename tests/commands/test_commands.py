@@ -77,3 +77,58 @@ def test_the_registry_refuses_an_unknown_name_in_one_line():
         get_structure("torus")
     assert str(err.value) == "--structure must be section or ring, got 'torus'"
     assert "\n" not in str(err.value)
+
+
+# --- a bad flag is answered at once ---------------------------------------------------------------
+# Each command checks its flags (argparse, numbers, paths) before torch and Warp load: those take
+# seconds to import (5 to 18 s on a loaded 2-core machine), and a typo must not wait for them.
+BAD_FLAGS = [
+    ("truss_train", ["--case", "3", "--num-envs", "0"], "--num-envs must be >= 1"),
+    ("truss_train", ["--case", "3", "--num-envs", "8", "--seed", "-5"], "--seed must lie in"),
+    ("truss_train", ["--case", "3", "--num-envs", "8", "--friction-nms", "0.05"], "--friction-nms must be"),
+    ("truss_train", ["--case", "99", "--num-envs", "8"], "unknown case 99"),
+    ("truss_train", ["--structure", "ring", "--ring-control", "missing.toml", "--num-envs", "8"], "not found"),
+    ("truss_eval", ["--policy", "p.pt2", "--friction-nms", "-1"], "--friction-nms must be >= 0"),
+    ("truss_eval", ["--policy", "p.pt2", "--friction-nms", "0.05"], "--friction-nms must be <= 0.0056"),
+    ("truss_eval", ["--structure", "ring", "--policy", "p.pt2", "--seed", "-5"], "--seed must lie in"),
+    ("truss_eval", ["--baseline", "open-loop", "--mismatch", "friction", "--draws", "0"], "--draws must be >= 1"),
+    ("truss_eval", ["--policy", "missing.pt2"], "--policy file not found"),
+    ("truss_search", ["--csv", "a.csv", "--json", "a.json", "--seed", "-5"], "--seed must lie in"),
+    ("truss_search", ["--csv", "a.csv", "--json", "a.json", "--knots", "1"], "--knots must lie in"),
+    ("truss_search", ["--csv", "/proc/a.csv", "--json", "a.json"], "--csv: cannot write in /proc"),
+    ("truss_rollout", ["--torque-csv", "in.csv", "--out", "o.csv", "--friction-nms", "0.05"], "must be <= 0.0056"),
+    ("truss_rollout", ["--torque-csv", "in.csv", "--out", "/proc/o.csv"], "--out: cannot write in /proc"),
+    ("truss_bench", ["--repeats", "0"], "--repeats must lie in"),
+    ("truss_bench", ["--structure", "training", "--ring-control", "missing.toml"], "not found"),
+    ("truss_limit", ["--friction-nms", "-1"], "--friction-nms must lie in"),
+    ("truss_mcap", ["summary", "missing.mcap"], "not found"),
+]
+PROBE = """
+import contextlib, io, json, sys
+from train.commands import {command} as command
+err = io.StringIO()
+with contextlib.redirect_stderr(err):
+    code = command.main({argv!r})
+print(json.dumps([code, err.getvalue(), sorted(m for m in ("torch", "warp") if m in sys.modules)]))
+"""
+
+
+@pytest.mark.parametrize("command, argv, message", BAD_FLAGS, ids=[f"{c} {' '.join(a)}"[:60] for c, a, _ in BAD_FLAGS])
+def test_a_bad_flag_is_refused_before_torch_and_warp_load(tmp_path, command, argv, message):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", PROBE.format(command=command, argv=argv)],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    code, err, loaded = json.loads(done.stdout.strip().splitlines()[-1])
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
+    assert loaded == [], f"{command} loaded {loaded} before refusing {argv}"

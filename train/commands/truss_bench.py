@@ -25,12 +25,14 @@ import json
 import os
 import platform
 import sys
+from pathlib import Path
 
 from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
     atomic_write,
     check_device,
+    check_device_name,
     check_distinct,
     check_flags_apply,
     check_writable,
@@ -147,7 +149,7 @@ def _body(argv):
     parser = _parser()
     args = parser.parse_args(argv)
     check_flags_apply(parser, args, _READS, args.structure, _MODE_NAMES)
-    device = check_device(args.device)
+    device = check_device_name(args.device)  # whether the machine has it: below, after the flags
     kind = "cuda" if device.startswith("cuda") else "cpu"
     steps = 50 if kind == "cuda" else 10
     if args.steps is not None:
@@ -163,13 +165,16 @@ def _body(argv):
         )
     args.ring_kernels = _ring_kernels(args.ring_kernels, kind)
     learners = _names(args.learners, LEARNERS, "--learners")
+    if args.json:
+        check_writable(args.json, "--json")
+    check_distinct({"--json": args.json}, {"--ring-control": args.ring_control, "the section file": SECTION_FILE})
+    if args.ring_control is not None and not Path(args.ring_control).is_file():
+        raise UsageError(f"--ring-control file not found: {args.ring_control}")
+    device = check_device(args.device)  # loads Warp (and torch for cuda): after every flag
     if args.ring_control is not None:
         from envs.ring_control import load_ring_control
 
         load_ring_control(args.ring_control)  # every key, before any work
-    if args.json:
-        check_writable(args.json, "--json")
-    check_distinct({"--json": args.json}, {"--ring-control": args.ring_control, "the section file": SECTION_FILE})
     with claim_outputs({"--json": args.json}, "truss-bench"):
         _bench(args, device, steps, sizes, learners)
 

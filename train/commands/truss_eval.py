@@ -127,21 +127,23 @@ _MODE_NAMES = {"section": "--structure section", "ring": "--structure ring", "mi
 def inputs_of(args) -> dict:
     """{label: path} of every file the evaluation reads: the policies and their policy.json, the
     ring-control file, the open-loop schedule, the mismatch ranges, the section and ring files."""
-    from kernels.configfile import ASSETS_DIR
+    from kernels.configfile import ASSETS_DIR, RING_FILE
+    from kernels.geometry import SECTION_FILE
 
     inputs = {"--policy": args.policy, "--ring-policy": args.ring_policy, "--ring-control": args.ring_control}
     for flag in ("--policy", "--ring-policy"):
         if inputs[flag]:
             inputs[f"{flag}'s policy.json"] = Path(inputs[flag]).with_name("policy.json")
     if args.baseline == "open-loop" or args.open_loop_csv:
-        schedule = ASSETS_DIR / "baselines" / "open_loop_nominal.csv"
-        inputs.update(default_input("--open-loop-csv", args.open_loop_csv, schedule))
+        inputs.update(
+            default_input("--open-loop-csv", args.open_loop_csv, ASSETS_DIR / "baselines" / "open_loop_nominal.csv")
+        )
     for name in str(args.mismatch or "").split(","):
         if name.strip().endswith(".toml"):
             inputs[f"--mismatch {name.strip()}"] = name.strip()
-    inputs["the section file"] = ASSETS_DIR / "section.toml"
+    inputs["the section file"] = SECTION_FILE
     if args.structure == "ring":
-        inputs["the ring file"] = ASSETS_DIR / "ring.toml"
+        inputs["the ring file"] = RING_FILE
     return inputs
 
 
@@ -161,10 +163,15 @@ def check_outputs(args) -> None:
     check_distinct({**outputs_of(args), "--plots": args.plots}, inputs_of(args))
 
 
+SEED_MAX = 2**63 - 1  # torch's and numpy's generators take it; the ring ensemble's and the draws' seed
+
+
 def _body(argv):
     parser = _parser()
     args = parser.parse_args(argv)
     check_flags_apply(parser, args, _READS, "mismatch" if robustness.wanted(args) else args.structure, _MODE_NAMES)
+    if not 0 <= args.seed <= SEED_MAX:
+        raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
     if robustness.wanted(args):
         check_outputs(args)
         with claim_outputs(outputs_of(args), "truss-eval"):
@@ -178,13 +185,14 @@ def _body(argv):
         raise UsageError("--policy is required")
     elif args.ring_control or args.governor_told or args.deploy_time_s is not None:
         raise UsageError("--ring-control, --governor-told and --deploy-time-s go with --governor")
-    check_device(args.device)
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")
     args.sections = int(args.sections)
     frictions = parse_float_list(args.friction_nms, "--friction-nms")
     if min(frictions) < 0:
         raise UsageError(f"--friction-nms must be >= 0, got {min(frictions)!r}")
+    structure = get_structure(args.structure)
+    structure.check_eval_args(args, frictions)  # the structure's own flags, before torch and Warp load
     check_outputs(args)
     mcap_envs = [0]
     if args.mcap:
@@ -194,8 +202,13 @@ def _body(argv):
             "--mcap-envs",
             what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
         )
+    for flag in ("policy", "ring_policy", "ring_control"):
+        path = getattr(args, flag)
+        if path is not None and not Path(path).is_file():
+            raise UsageError(f"--{flag.replace('_', '-')} file not found: {path}")
+    check_device(args.device)  # the last check: it loads Warp and, for cuda, torch
     with claim_outputs(outputs_of(args), "truss-eval"):
-        get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
+        structure.evaluate_command(args, frictions, mcap_envs)
 
 
 def main(argv=None) -> int:

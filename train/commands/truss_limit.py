@@ -25,7 +25,8 @@ import math
 from pathlib import Path
 
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
-from kernels.configfile import ASSETS_DIR
+from kernels.configfile import RING_FILE
+from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
     atomic_write,
@@ -78,8 +79,8 @@ def _body(argv):
         sections = int(args.sections)
     if args.json:
         check_writable(args.json, "--json")
-    inputs = default_input("--ring-file", args.ring_file, ASSETS_DIR / "ring.toml")
-    check_distinct({"--json": args.json}, {**inputs, "the section file": ASSETS_DIR / "section.toml"})
+    inputs = default_input("--ring-file", args.ring_file, RING_FILE)
+    check_distinct({"--json": args.json}, {**inputs, "the section file": SECTION_FILE})
     with claim_outputs({"--json": args.json}, "truss-limit"):
         _limit(args, frictions, v_end, deadline, sections)
 
@@ -90,7 +91,7 @@ def _limit(args, frictions, v_end, deadline, sections) -> None:
     init_warp()
     from envs.controllers.symmetric_limit import fastest_gentle_deployment, lowest_friction_on_time
     from kernels.geometry import load_section
-    from kernels.ring import RING_FILE, load_ring
+    from kernels.ring import load_ring
     from kernels.ring.symmetric import symmetric_mode
 
     geometry = load_section()

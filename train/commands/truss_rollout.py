@@ -17,7 +17,7 @@ import argparse
 import math
 from pathlib import Path
 
-from kernels.configfile import ASSETS_DIR
+from kernels.configfile import RING_FILE
 from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
@@ -63,8 +63,8 @@ _MODE_NAMES = {s: f"--structure {s}" for s in _READS}
 
 
 def check_args(args) -> None:
-    """Every check that needs no simulation, before any output exists; numbers parsed in place."""
-    check_device(args.device, need_torch=False)
+    """Every check that needs no simulation, before any output exists; numbers parsed in place.
+    The device last: probing it loads Warp (a bad flag is refused without it)."""
     check_writable(args.out, "--out")
     if args.mcap:
         check_writable(args.mcap, "--mcap")
@@ -75,12 +75,20 @@ def check_args(args) -> None:
             raise UsageError(f"--ring-file not found: {args.ring_file}")
     inputs = {table[0]: table[1], "the section file": SECTION_FILE}
     if args.structure == "ring":
-        inputs.update(default_input("--ring-file", args.ring_file, ASSETS_DIR / "ring.toml"))
+        inputs.update(default_input("--ring-file", args.ring_file, RING_FILE))
     check_distinct({"--out": args.out, "--mcap": args.mcap}, inputs)
     if args.friction_nms is not None:
         args.friction_nms = parse_float(args.friction_nms, "--friction-nms")
         if not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
             raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
+        if args.structure == "section":  # the ring's bound takes its ring file's substeps and damper
+            from kernels.bounds import check_friction
+            from kernels.geometry import load_section
+
+            try:
+                check_friction(args.friction_nms, load_section(), "--friction-nms")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
     if args.phi0_deg is not None:
         args.phi0_deg = parse_float(args.phi0_deg, "--phi0-deg")
         if not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
@@ -92,6 +100,7 @@ def check_args(args) -> None:
         args.sections = int(text)
         if not 3 <= args.sections <= MAX_SECTIONS:
             raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+    check_device(args.device, need_torch=False)
 
 
 def _body(argv):

@@ -74,10 +74,13 @@ from envs.controllers.ring_search import (
 )
 from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
 from envs.score import UNLATCHED_SCORE
+from kernels.configfile import RING_FILE
+from kernels.geometry import SECTION_FILE, load_section
 from train.cli import (
     UsageError,
     atomic_write,
     check_device,
+    check_device_name,
     check_distinct,
     check_flags_apply,
     check_writable,
@@ -214,13 +217,18 @@ _READS = {"search": {"deadline_s"}, "bisection": {"shortest_deadline", "deadline
 _MODE_NAMES = {"search": "a search at one deadline", "bisection": "--shortest-deadline"}
 
 
-def _check(args, geometry, params) -> None:
+def _check(args, geometry) -> None:
+    """The flags on their own and with the section file (no ring file, no Warp yet)."""
+
     def need(ok, msg):
         if not ok:
             raise UsageError(msg)
 
     fin = lambda v: v is not None and math.isfinite(v)  # noqa: E731
-    need(params.sections <= MAX_SECTIONS, f"--sections must lie in [3, {MAX_SECTIONS}], got {params.sections}")
+    need(
+        args.sections is None or 3 <= args.sections <= MAX_SECTIONS,
+        f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}",
+    )
     need(2 <= args.knots <= MAX_KNOTS, f"--knots must lie in [2, {MAX_KNOTS}], got {args.knots}")
     need(args.generations >= 1, f"--generations must be >= 1, got {args.generations}")
     need(args.popsize is None or args.popsize >= 2, f"--popsize must be >= 2, got {args.popsize}")
@@ -236,21 +244,6 @@ def _check(args, geometry, params) -> None:
         args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
         f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}",
     )
-    from kernels.bounds import check_capstan_mu
-    from kernels.ring import RING_FILE, check_braking
-
-    # the stiffest hinge a draw can give, whether the friction is the flag's or the ring file's
-    ring_file = args.ring_file or RING_FILE
-    nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
-    where = "--friction-nms" if args.friction_nms is not None else f"{ring_file} hinges.friction_nms"
-    highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
-    try:
-        check_braking(params, geometry, highest, f"{where} times (1 + --friction-spread) (1 + --hinge-scatter)")
-        check_capstan_mu(
-            params.capstan_mu * (1 + args.mu_spread), f"{ring_file} cable.capstan_mu times (1 + --mu-spread)"
-        )
-    except ValueError as err:
-        raise UsageError(str(err)) from None
     need(
         fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
         f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}",
@@ -263,6 +256,35 @@ def _check(args, geometry, params) -> None:
             f"--episode-s must lie in [t_d + {TIME_TOL_S:g}, {MAX_ROLLOUT_S:g}] s, got {ep!r} (t_d {td:g} s)",
         )
         need(ep >= 2 * geometry.control_dt_s, f"--episode-s must hold two control steps, got {ep!r}")
+
+
+def _check_design(args, geometry, params) -> None:
+    """The ring the search runs on (--ring-file with --sections) and every ring it draws, against
+    the integrator's bounds (kernels.bounds): the stiffest hinge a draw can give, whether the
+    friction is the flag's or the ring file's, and the real cable's mu_p."""
+    from kernels.bounds import check_capstan_mu
+    from kernels.ring import check_braking, check_design
+
+    ring_file = args.ring_file or RING_FILE
+    if args.sections is not None:
+        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
+            params = dataclasses.replace(params, sections=args.sections)
+            check_design(params, geometry, f"--sections {args.sections} with {ring_file}")
+        except ValueError as err:
+            raise UsageError(
+                f"--sections {args.sections} with {ring_file}: {err}" if "--sections" not in str(err) else str(err)
+            ) from None
+    nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
+    where = "--friction-nms" if args.friction_nms is not None else f"{ring_file} hinges.friction_nms"
+    highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
+    try:
+        check_braking(params, geometry, highest, f"{where} times (1 + --friction-spread) (1 + --hinge-scatter)")
+        check_capstan_mu(
+            params.capstan_mu * (1 + args.mu_spread), f"{ring_file} cable.capstan_mu times (1 + --mu-spread)"
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return params
 
 
 # Host bytes per ring of a generation's batch (peak RSS of 24-section searches, popsize 1024 to 4096:
@@ -321,25 +343,13 @@ def _body(argv):
         if plots.exists() and not plots.is_dir():
             raise UsageError(f"--plots is not a directory: {plots}")
         check_writable(plots / "x.png" if plots.is_dir() else plots, "--plots")
-    from kernels.geometry import SECTION_FILE, load_section
-    from kernels.ring import RING_FILE, check_design, load_ring
-
+    check_distinct(
+        {"--csv": csv_path, "--json": json_path, "--plots": args.plots},
+        {**default_input("--ring-file", args.ring_file, RING_FILE), "the section file": SECTION_FILE},
+    )
     if args.ring_file is not None and not Path(args.ring_file).is_file():
         raise UsageError(f"--ring-file not found: {args.ring_file}")
     geometry = load_section()
-    params = load_ring(args.ring_file or RING_FILE)
-    if args.sections is not None:
-        if not 3 <= args.sections <= MAX_SECTIONS:
-            raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
-        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
-            params = dataclasses.replace(params, sections=args.sections)
-            check_design(params, geometry, f"--sections {args.sections} with {args.ring_file or RING_FILE}")
-        except ValueError as err:
-            raise UsageError(
-                f"--sections {args.sections} with {args.ring_file or RING_FILE}: {err}"
-                if "--sections" not in str(err)
-                else str(err)
-            ) from None
     if args.shortest_deadline is not None:
         lohi = parse_float_list(args.shortest_deadline, "--shortest-deadline")
         if len(lohi) != 2 or not lohi[0] < lohi[1]:
@@ -347,12 +357,12 @@ def _body(argv):
         args.deadlines = lohi
     else:
         args.deadlines = [geometry.deploy_time_s if args.deadline_s is None else args.deadline_s]
-    _check(args, geometry, params)
+    _check(args, geometry)
+    check_device_name(args.device)
+    from kernels.ring import load_ring  # Warp: after every flag was checked
+
+    params = _check_design(args, geometry, load_ring(args.ring_file or RING_FILE))
     check_search_memory(args, params, geometry)
-    check_distinct(
-        {"--csv": csv_path, "--json": json_path, "--plots": args.plots},
-        {**default_input("--ring-file", args.ring_file, RING_FILE), "the section file": SECTION_FILE},
-    )
     args.device = check_device(args.device, need_torch=False)  # Warp initialized without its CUDA-driver line
     with claim_outputs({"--csv": csv_path, "--json": json_path}, "truss-search"):
         return _search(args, geometry, params, csv_path, json_path)
@@ -360,8 +370,6 @@ def _body(argv):
 
 def _search(args, geometry, params, csv_path, json_path):
     import warp as wp
-
-    from kernels.ring import RING_FILE
 
     dtype = wp.float32 if args.dtype == "float32" else wp.float64
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms

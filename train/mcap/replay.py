@@ -35,7 +35,9 @@ def section_latch_in_step(
     """(latch time [s], latch velocity [rad/s]) of sections that latch in control step k_end (from
     t = (k_end - 1) dt to k_end dt), re-run from the state at its start under the step's torque
     with kernels.section; NaN where it does not latch. Arguments are arrays over the envs."""
-    import kernels  # noqa: F401  (quiet Warp)
+    from kernels import quiet_warp
+
+    quiet_warp()
     from kernels import section
 
     phi = np.atleast_1d(np.asarray(phi_rad, dtype=np.float64))
@@ -76,7 +78,9 @@ def ring_latch_in_step(
     control step k_end, re-run from the ring state at its start (phi, phidot, hinge_mode, vertical
     0's position and velocity) under the step's motor tensions [N] with kernels.ring; NaN / -1 where
     a section does not latch in that step. friction_nms: (N, 3) per hinge."""
-    import kernels  # noqa: F401  (quiet Warp)
+    from kernels import quiet_warp
+
+    quiet_warp()
     from kernels import ring
 
     n = params.sections

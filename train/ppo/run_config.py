@@ -10,7 +10,7 @@ import os
 import tomllib
 from pathlib import Path
 
-from train.cli import UsageError, check_device, parse_float_list
+from train.cli import UsageError, check_device, check_device_name, parse_float_list
 from train.ppo.checkpoints import load_checkpoint
 from train.ppo.memory import check_memory
 from train.ppo.rundir import RunDir
@@ -111,26 +111,39 @@ SEED_MAX = 2**32 - 1  # numpy's and most tools' seeds; torch takes 64 bits but s
 def validate_args(args, sections: int = 1):
     """Every flag of a new run checked before any work: one-line errors naming the flag and the
     value. Returns the case and the training settings (sections: of each ring env, for memory)."""
-    # deferred here and below: envs.cases loads torch and Warp, and a bad flag is refused without them
-    from envs.cases import CASE_NUMBERS, load_case, load_case_file, load_train_settings
+    from envs.limits import CASE_NUMBERS
 
     if args.case is not None and args.case_file is not None:
         raise UsageError(
             f"give --case or --case-file, not both (got --case {args.case} and --case-file {args.case_file})"
         )
-    if args.case_file is not None:
-        case = load_case_file(args.case_file, paper_form=args.paper_form)  # any bad key or value fails here
-        args.case = case.number
-    else:
+    if args.case_file is None:
         if args.case is None:
             raise UsageError("--case is required (1-9)")
         if args.case not in CASE_NUMBERS:
             raise UsageError(f"unknown case {args.case} (known: 1-9)")
-        case = load_case(args.case, paper_form=args.paper_form)
-    settings = load_train_settings(overrides=parse_overrides(args.set), case=case)  # unknown keys, bad values fail here
-    check_run_values(args, case, settings, sections)
+    check_run_numbers(args)  # the flags alone, before torch and Warp load
+    overrides = parse_overrides(args.set)
+    if args.case_file is not None and not Path(args.case_file).is_file():
+        raise UsageError(f"--case-file not found: {args.case_file}")
     if args.init_from is not None and not Path(args.init_from).is_file():
         raise UsageError(f"--init-from checkpoint not found: {args.init_from}")
+    check_out(args)
+    # deferred: envs.cases loads torch and Warp, and a bad flag is refused without them
+    from envs.cases import load_case, load_case_file, load_train_settings
+
+    if args.case_file is not None:
+        case = load_case_file(args.case_file, paper_form=args.paper_form)  # any bad key or value fails here
+        args.case = case.number
+    else:
+        case = load_case(args.case, paper_form=args.paper_form)
+    settings = load_train_settings(overrides=overrides, case=case)  # unknown keys, bad values fail here
+    check_run_values(args, case, settings, sections)
+    return case, settings
+
+
+def check_out(args) -> None:
+    """--out: a directory that is new, or empty, and not in use by another run."""
     if args.out is not None and int(os.environ.get("RANK", "0")) == 0:  # rank 0 alone writes there
         out = Path(args.out)
         if out.exists() and not out.is_dir():
@@ -140,13 +153,13 @@ def validate_args(args, sections: int = 1):
             raise UsageError(f"--out {args.out}: the run directory is in use by another truss-train (process {holder})")
         if out.is_dir() and any(p.name != RunDir.LOCK for p in out.iterdir()):
             raise UsageError(f"--out directory is not empty: {args.out} (use --resume to continue a run)")
-    return case, settings
 
 
-def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
-    """The numbers of a run (new or resumed), against the bounds where the model holds and
-    training stays finite, and what the run's memory will need."""
-    from envs.cases import ITERATIONS_MAX, STEPS_PER_ENV_MAX, WEIGHT_MAX, friction_limit_nms
+def check_run_numbers(args) -> None:
+    """The run's numbers on their own (no case, no settings), against the bounds where the model
+    holds and training stays finite (envs/limits.py, torch-free): what a bad flag is refused by
+    before torch and Warp load. The device's name too (whether the machine has it: check_run_values)."""
+    from envs.limits import ITERATIONS_MAX, STEPS_PER_ENV_MAX, WEIGHT_MAX, friction_limit_nms
 
     if args.num_envs is None or args.num_envs < 1:
         raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
@@ -174,6 +187,13 @@ def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
             raise UsageError(
                 f"--friction-curriculum ITERS must be an integer in [1, {ITERATIONS_MAX}], got {values[2]!r}"
             )
+    check_device_name(args.device)
+
+
+def check_run_values(args, case, settings: dict, sections: int = 1) -> None:
+    """The numbers of a run (new or resumed), against the bounds where the model holds and
+    training stays finite, with the case's and the settings', and what the run's memory will need."""
+    check_run_numbers(args)
     if case.mismatch.per_hinge:  # the frictions trained on, each times the case's largest hinge factor
         import dataclasses
 

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import torch
 
-import kernels  # noqa: F401  (Warp's log level)
 from envs.cases import load_case, load_case_file, load_train_settings
 from train.cli import UsageError, atomic_write, init_warp, parse_float_list
 from train.ppo.checkpoints import first_line

@@ -29,6 +29,9 @@ class Structure:
         """truss-train: the training hooks of a new run or a resumed one (run_settings: its run.json)."""
         raise NotImplementedError
 
+    def check_eval_args(self, args, frictions: list[float]) -> None:
+        """truss-eval: the structure's own flags, checked before torch and Warp load (UsageError)."""
+
     def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
         """truss-eval: load the exported policy, evaluate it deterministically, report."""
         raise NotImplementedError

@@ -51,22 +51,27 @@ import numpy as np
 from kernels.configfile import ConfigError
 from train.cli import UsageError, atomic_write, parse_env_ids, parse_float_list, removed_on_error
 from train.ppo.checkpoints import check_init_from, first_line, load_checkpoint
-from train.ppo.run_config import parse_overrides, rsl_rl_config, validate_args
+from train.ppo.run_config import check_run_numbers, parse_overrides, rsl_rl_config, validate_args
 from train.schedule import MAX_SECTIONS, read_schedule, tension_headers
 from train.structures import ring_eval
 from train.structures.base import Structure, Training
 
 
+def check_ring_flags(args) -> None:
+    """--sections on its own (before the kernels load)."""
+    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
+        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+
+
 def ring_params(args):
     """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
+    check_ring_flags(args)
     from kernels.geometry import load_section
     from kernels.ring import MOTOR_LAYOUTS, check_design, load_ring
 
-    params = load_ring()
-    if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
-        raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
     if args.motor_layout is not None and args.motor_layout not in MOTOR_LAYOUTS:
         raise UsageError(f"--motor-layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {args.motor_layout!r}")
+    params = load_ring()
     changes = {k: v for k, v in (("sections", args.sections), ("motor_layout", args.motor_layout)) if v is not None}
     try:
         params = dataclasses.replace(params, **changes)
@@ -592,6 +597,10 @@ class RingStructure(Structure):
     name = "ring"
 
     def check_training_args(self, args) -> None:
+        check_run_numbers(args)  # the flags alone, before the ring-control file and the kernels load
+        check_ring_flags(args)
+        if args.ring_control is not None and not Path(args.ring_control).is_file():
+            raise UsageError(f"--ring-control file not found: {args.ring_control}")
         if args.ring_control is not None:
             from envs.ring_control import load_ring_control
 
@@ -620,15 +629,19 @@ class RingStructure(Structure):
             return RingControlTraining(args, run_settings)
         return RingTraining(args, run_settings)
 
-    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
+    def check_eval_args(self, args, frictions: list[float]) -> None:
+        if not 3 <= args.sections <= MAX_SECTIONS:
+            raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections!r}")
         if not 1 <= args.rings_per_friction <= 4096:
             raise UsageError(f"--rings-per-friction must lie in [1, 4096], got {args.rings_per_friction}")
         scale = parse_float_list(args.capstan_mu_scale, "--capstan-mu-scale")
         if len(scale) != 2:
             raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
         args.capstan_mu_scale = scale
-        if not 0 <= args.seed < 2**63:
-            raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
+        if args.deploy_time_s is not None:
+            ring_eval.check_deploy_time(args.deploy_time_s)
+
+    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
         ring_eval.main_ring(args, frictions, mcap_envs)
 
     def rollout_command(self, args, out: Path) -> None:

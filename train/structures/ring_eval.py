@@ -472,6 +472,14 @@ def ring_logger(args, geometry, params, mcap_envs, rings, case, controller: dict
     )
 
 
+def check_deploy_time(text) -> float:
+    """--deploy-time-s: the governor's deadline [s], in [1, 60]."""
+    t_d = parse_float(text, "--deploy-time-s")
+    if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
+        raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {text!r}")
+    return t_d
+
+
 def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     """truss-eval --structure ring --governor: the model-based controller (envs/controllers/governor.py)
     on the design of --ring-control, over the rings the ensemble flags ask for (frictions
@@ -489,10 +497,8 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
         check_design(params, geometry, f"--ring-control {args.ring_control} on --sections {base.sections}")
     except (ConfigError, TypeError, ValueError) as err:
         raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
-    if args.deploy_time_s is not None:
-        t_d = parse_float(args.deploy_time_s, "--deploy-time-s")
-        if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
-            raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {args.deploy_time_s!r}")
+    if args.deploy_time_s is not None:  # checked by check_deploy_time
+        t_d = check_deploy_time(args.deploy_time_s)
         geometry = dataclasses.replace(geometry, deploy_time_s=t_d, episode_s=max(geometry.episode_s, t_d + 5.0))
     _, rings, ring_kw = evaluation_rings(args, frictions, params)
     told = rings if args.governor_told else None

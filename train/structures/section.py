@@ -323,13 +323,20 @@ class SectionStructure(Structure):
     def training(self, args, run_settings: dict | None) -> Training:
         return SectionTraining()
 
+    def check_eval_args(self, args, frictions: list[float]) -> None:
+        from kernels.bounds import check_friction
+        from kernels.geometry import load_section
+
+        try:
+            check_friction(frictions, load_section(), "--friction-nms")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+
     def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
         from envs.evaluate import evaluate
         from envs.mismatch import check_friction_draws
-        from kernels import section
         from kernels.geometry import load_section
 
-        section.check_friction(frictions, load_section(), "--friction-nms")
         policy, meta = load_policy(args.policy, args.device)
         check_section_inputs(meta, str(Path(args.policy).with_name("policy.json")))
         probe_policy(policy, len(meta["inputs"]), 1, args.policy)
