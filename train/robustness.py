@@ -313,6 +313,9 @@ def main_robustness(args) -> None:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:
         raise UsageError(f"--failing must be >= 0, got {args.failing}")
+    from train.ppo.memory import check_evaluation_memory
+
+    check_evaluation_memory(args.draws, 1, 1, f"--draws {args.draws} (one env each, per axis)")
     gains = parse_tracking_gains(args.tracking_gains, args.baseline)
     if args.json:
         check_writable(args.json, "--json")

@@ -161,6 +161,8 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
         (["--baseline", "pid", "--mismatch", "all"], "unknown baseline 'pid'"),
         (["--baseline", "open-loop", "--mismatch", "gravity"], "unknown axis 'gravity'"),
         (["--baseline", "open-loop", "--mismatch", "all", "--draws", "0"], "--draws must be >= 1"),
+        # the memory the draws need is checked before allocating (not a MemoryError mid-run)
+        (["--baseline", "open-loop", "--mismatch", "nominal", "--draws", "1000000000"], "--draws 1000000000 (one"),
         (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
         (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
         (["--mismatch", "all"], "--policy or --baseline is required"),

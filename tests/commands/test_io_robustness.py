@@ -826,3 +826,11 @@ def test_cpu_runs_of_search_mcap_and_the_mismatch_evaluation_print_no_cuda_line(
         done = run_quietly(argv, tmp_path)
         assert done.returncode == 0, (name, done.stderr)
         assert done.stderr == "", (name, done.stderr)
+
+
+def test_an_evaluation_that_cannot_fit_in_memory_is_refused_before_allocating(tmp_path):
+    frictions = ",".join(["0.001"] * 2000)
+    argv = ["--structure", "ring", "--policy", str(tmp_path / "p.pt"), "--friction-nms", frictions]
+    code, _, err = run(truss_eval.main, [*argv, "--rings-per-friction", "4096", "--json", str(tmp_path / "e.json")])
+    assert_one_line_error(code, err, "--friction-nms: 2000 friction(s) x --rings-per-friction 4096 rings", "need about")
+    assert files_in(tmp_path) == []

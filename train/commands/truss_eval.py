@@ -193,6 +193,17 @@ def _body(argv):
         raise UsageError(f"--friction-nms must be >= 0, got {min(frictions)!r}")
     structure = get_structure(args.structure)
     structure.check_eval_args(args, frictions)  # the structure's own flags, before torch and Warp load
+    from kernels.geometry import load_section
+    from train.ppo.memory import check_evaluation_memory
+
+    rings = len(frictions) * (args.rings_per_friction if args.structure == "ring" else 1)
+    sections = args.sections if args.structure == "ring" else 1
+    what = f"--friction-nms: {len(frictions)} friction(s)" + (
+        f" x --rings-per-friction {args.rings_per_friction} rings of {sections} sections"
+        if args.structure == "ring"
+        else ""
+    )
+    check_evaluation_memory(rings, load_section().episode_steps, sections, what)
     check_outputs(args)
     mcap_envs = [0]
     if args.mcap:

@@ -35,6 +35,18 @@ def available_memory_bytes(device: str) -> int | None:
     return None  # not Linux: no check
 
 
+# What an evaluation keeps per deployed env (section, or ring of N sections) and control step on the
+# host: phi, phidot, the tension arriving, the command, each float64, and the copies of them each
+# envs.evaluate.Deployment holds (8 numbers).
+BYTES_PER_EVAL_SECTION_STEP = 64
+
+
+def check_evaluation_memory(envs: int, steps: int, sections: int, what: str) -> None:
+    """Refuse, before allocating, an evaluation whose envs (draws, rings) and their recorded
+    episodes cannot fit in the host's memory."""
+    check_fits(envs * (BYTES_PER_ENV + steps * sections * BYTES_PER_EVAL_SECTION_STEP), "cpu", what)
+
+
 def check_memory(num_envs: int, steps: int, sections: int, device: str, processes: int = 1) -> None:
     """Refuse, before allocating, a run whose envs and rollout cannot fit in memory."""
     need = num_envs * (BYTES_PER_ENV + steps * (BYTES_PER_ENV_STEP + BYTES_PER_SECTION_STEP * sections))
