@@ -27,3 +27,39 @@ def friction_limit_nms() -> float:
     from kernels.geometry import load_section
 
     return float(max_friction_nms(load_section()))
+
+
+# What differs from ring to ring (envs.ring_control.RingRandomization, truss-eval's ensemble flags):
+# a friction per ring up to 0.1 N m s (the integrator's bound, with the ring's substeps and damper,
+# is checked beside it), a factor per hinge 1 +- s with s < 1 (the factor stays > 0), the real
+# cable's mu_p up to 10 times the design's (and at most kernels.bounds.MAX_CAPSTAN_MU).
+RING_FRICTION_MAX_NMS = 0.1
+CAPSTAN_MU_SCALE_MAX = 10.0
+
+
+def check_ring_draws(
+    friction_nms,
+    hinge_scatter,
+    capstan_mu_scale,
+    names=("rings.friction_nms", "rings.hinge_scatter", "rings.capstan_mu_scale"),
+) -> None:
+    """ConfigError naming the first of `names` (the keys or flags the values came from) whose
+    range is out of bounds: friction_nms and capstan_mu_scale [low, high], hinge_scatter s."""
+    import math
+
+    from kernels.configfile import ConfigError
+
+    lo, hi = friction_nms
+    if not (0.0 <= lo <= hi <= RING_FRICTION_MAX_NMS):
+        raise ConfigError(
+            f"{names[0]} must be [low, high] with 0 <= low <= high <= {RING_FRICTION_MAX_NMS:g} N m s, "
+            f"got {list(friction_nms)}"
+        )
+    if not (isinstance(hinge_scatter, (int, float)) and math.isfinite(hinge_scatter) and 0.0 <= hinge_scatter < 1.0):
+        raise ConfigError(f"{names[1]} must lie in [0, 1), got {hinge_scatter!r}")
+    lo, hi = capstan_mu_scale
+    if not (0.0 <= lo <= hi <= CAPSTAN_MU_SCALE_MAX):
+        raise ConfigError(
+            f"{names[2]} must be [low, high] with 0 <= low <= high <= {CAPSTAN_MU_SCALE_MAX:g}, "
+            f"got {list(capstan_mu_scale)}"
+        )

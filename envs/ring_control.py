@@ -35,6 +35,7 @@ import torch
 
 from envs.cases import TRAIN_SCHEMA
 from envs.controllers.governor import GovernorSettings
+from envs.limits import check_ring_draws
 from kernels.bounds import MAX_CAPSTAN_MU, MAX_TENSION_N
 from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
 from kernels.ring import friction_scatter_nms
@@ -116,20 +117,7 @@ class RingRandomization:
     capstan_mu_scale: tuple[float, float] = (1.0, 1.0)  # the real cable's mu_p over the design's
 
     def __post_init__(self):
-        lo, hi = self.friction_nms
-        if not (0.0 <= lo <= hi <= 0.1):
-            raise ConfigError(
-                f"rings.friction_nms must be [low, high] with 0 <= low <= high <= 0.1 N m s, "
-                f"got {list(self.friction_nms)}"
-            )
-        if not (math.isfinite(self.hinge_scatter) and 0.0 <= self.hinge_scatter < 1.0):
-            raise ConfigError(f"rings.hinge_scatter must lie in [0, 1), got {self.hinge_scatter!r}")
-        lo, hi = self.capstan_mu_scale
-        if not (0.0 <= lo <= hi <= 10.0):
-            raise ConfigError(
-                f"rings.capstan_mu_scale must be [low, high] with 0 <= low <= high <= 10, "
-                f"got {list(self.capstan_mu_scale)}"
-            )
+        check_ring_draws(self.friction_nms, self.hinge_scatter, self.capstan_mu_scale)
 
     @property
     def highest_friction_nms(self) -> float:

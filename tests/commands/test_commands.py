@@ -93,6 +93,8 @@ BAD_FLAGS = [
     ("truss_eval", ["--structure", "ring", "--policy", "p.pt2", "--seed", "-5"], "--seed must lie in"),
     ("truss_eval", ["--baseline", "open-loop", "--mismatch", "friction", "--draws", "0"], "--draws must be >= 1"),
     ("truss_eval", ["--policy", "missing.pt2"], "--policy file not found"),
+    ("truss_eval", ["--structure", "ring", "--policy", "p.pt2", "--hinge-scatter", "1.5"], "--hinge-scatter must lie"),
+    ("truss_eval", ["--structure", "ring", "--policy", "p.pt2", "--capstan-mu-scale", "1,20"], "--capstan-mu-scale"),
     ("truss_search", ["--csv", "a.csv", "--json", "a.json", "--seed", "-5"], "--seed must lie in"),
     ("truss_search", ["--csv", "a.csv", "--json", "a.json", "--knots", "1"], "--knots must lie in"),
     ("truss_search", ["--csv", "/proc/a.csv", "--json", "a.json"], "--csv: cannot write in /proc"),

@@ -638,6 +638,17 @@ class RingStructure(Structure):
         if len(scale) != 2:
             raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
         args.capstan_mu_scale = scale
+        from envs.limits import check_ring_draws  # torch-free: the ensemble's bounds before the envs load
+
+        try:
+            check_ring_draws(
+                (min(frictions), max(frictions)),
+                args.hinge_scatter,
+                scale,
+                ("--friction-nms", "--hinge-scatter", "--capstan-mu-scale"),
+            )
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
         if args.deploy_time_s is not None:
             ring_eval.check_deploy_time(args.deploy_time_s)
 

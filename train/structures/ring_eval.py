@@ -205,15 +205,7 @@ def evaluation_ensemble(args, frictions, params):
     from kernels.ring import check_braking
 
     k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
-    try:
-        randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
-    except ConfigError as err:
-        raise UsageError(
-            str(err)
-            .replace("rings.hinge_scatter", "--hinge-scatter")
-            .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
-            .replace("rings.friction_nms", "--friction-nms")
-        ) from None
+    randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)  # checked: check_eval_args
     try:
         check_braking(
             params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
