@@ -14,35 +14,40 @@ the actor's command a residual over the model-based tracking law (envs/controlle
 from __future__ import annotations
 
 import copy
-import tomllib
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.actor import OUTPUTS
 from envs.controllers.tracking import TRACKING_SCHEMA, TrackingSettings, settings_from_table
 from envs.episodes import EPISODE_ENDS
-from envs.mismatch import MISMATCH_SCHEMA, SELECTION_SCHEMA, Mismatch, Selection, from_table, selection_from_table
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, validate
-from kernels.section import max_friction_nms
+from envs.limits import (  # noqa: F401  (envs.cases' names of them, as before)
+    ACTOR_SCALE_MAX,
+    CASE_NUMBERS,
+    HIDDEN_DIM_MAX,
+    HIDDEN_LAYERS_MAX,
+    ITERATIONS_MAX,
+    SCALE_RANGE,
+    STEPS_PER_ENV_MAX,
+    WEIGHT_MAX,
+    friction_limit_nms,
+)
+from envs.mismatch import (
+    MISMATCH_SCHEMA,
+    SELECTION_SCHEMA,
+    Mismatch,
+    Selection,
+    check_friction_draws,
+    from_table,
+    selection_from_table,
+)
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, check_value, read_toml, validate
 
 CASES_DIR = ASSETS_DIR / "cases"
 TRAIN_FILE = ASSETS_DIR / "train.toml"
-CASE_NUMBERS = tuple(range(1, 10))
 
-# Bounds on what a case, train.toml or a flag may ask for: where the model holds and float32
-# training stays finite (a typo such as 1e308 is refused naming the key, not trained on as NaN).
-# Friction: at most kernels.section.max_friction_nms (where one RK4 substep of the hinge is stable,
-# 0.0056 N m s at section.toml's one substep per control period; docs/integrator-bounds.md),
-# checked in case_from_table and check_train_settings (it depends on section.toml).
-# Reward weights: the cases use up to 8 (Q, R) and 1000 (latch velocity); 1e6 x the largest
-# squared error (pi^2, a few (rad/s)^2) x scale 1e3 x 300 steps keeps returns near 1e13, finite in float32.
-WEIGHT_MAX = 1e6
-SCALE_RANGE = (1e-6, 1e3)
-# The command a is clipped to [0, 1]: a mean or std head spanning more than (0, 20) only saturates.
-ACTOR_SCALE_MAX = 10.0
-STEPS_PER_ENV_MAX = 10_000  # an episode is 300 control steps
-HIDDEN_DIM_MAX, HIDDEN_LAYERS_MAX = 4096, 16
-ITERATIONS_MAX = 10_000_000
+# The bounds on what a case, train.toml or a flag may ask for: envs/limits.py (no torch there: the
+# commands check their flags against them before torch loads).
 
 _NONNEG = Field(float, low=0.0)
 _POS = Field(float, low=0.0, low_open=True)
@@ -138,23 +143,8 @@ CASE_SCHEMA.update(
 
 
 def read_config(path: str | Path) -> dict:
-    """read_toml, and a file that is not UTF-8 text (binary, UTF-16) named in one line; a UTF-8
-    byte-order mark (what some editors write) is accepted."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.start}: {err.reason})") from None
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot be read ({err.strerror})") from None
-    if "\x00" in text:
-        raise ConfigError(f"{path}: not a text file (it holds NUL bytes)")
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    """read_toml (kernels.configfile): a file that is not UTF-8 text (binary, UTF-16) named in one line."""
+    return read_toml(path)
 
 
 @dataclass
@@ -230,6 +220,13 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
     if not tests or min(tests) < 0:
         raise ConfigError(f"{source}: case.test_friction_nms must be frictions >= 0, got {tests!r}")
     check_frictions(source, ("case.friction_nms", [v["case"]["friction_nms"]]), ("case.test_friction_nms", tests))
+    mismatch = from_table(merged.get("mismatch"), source)
+    # the case's frictions with the [mismatch] table's hinge factors (a range's own end: from_table)
+    check_friction_draws(
+        dataclasses.replace(mismatch, friction_nms=None),
+        [v["case"]["friction_nms"], *tests],
+        f"{source}: case.friction_nms and case.test_friction_nms",
+    )
     if v["case"]["cost"] == 3 and "q1" not in merged.get("reward", {}):
         raise ConfigError(f"{source}: cost 3 needs reward.q1, reward.q2, reward.r1, reward.r2, reward.t_switch_s")
     actor = v["actor"]
@@ -255,18 +252,11 @@ def case_from_table(merged: dict, source: str, paper_form: bool, variant_note: s
         variant_note=variant_note,
         source=source,
         raw=copy.deepcopy(merged),
-        mismatch=from_table(merged.get("mismatch"), source),
+        mismatch=mismatch,
         train_settings={t: dict(merged[t]) for t in TRAIN_TABLES_IN_CASE if merged.get(t)},
         tracking=settings_from_table(merged.get("tracking"), v["tracking"], source),
         selection=selection_from_table(merged.get("selection"), v["selection"], source),
     )
-
-
-def friction_limit_nms() -> float:
-    """The largest hinge friction [N m s] the section integrator holds for (assets/section.toml's substeps)."""
-    from kernels.geometry import load_section
-
-    return float(max_friction_nms(load_section()))
 
 
 def check_frictions(source: str, *named) -> None:

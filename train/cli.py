@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
@@ -29,19 +30,36 @@ class UsageError(ConfigError):
     """A bad command-line value."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what a scheduler or `kill` sends), raised where Ctrl-C raises KeyboardInterrupt:
+    a command stops as on SIGINT (what it keeps or writes when interrupted, it keeps or writes:
+    truss-search its best profile so far, a logging command its MCAP so far) and exits 143."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def run_main(body, argv=None) -> int:
-    """Run a command's body; bad input ends it with 'error: ...' on stderr and exit status 2."""
+    """Run a command's body; bad input ends it with 'error: ...' on stderr and exit status 2;
+    SIGINT ends it with 130 and SIGTERM with 143, each as KeyboardInterrupt through the body."""
+    old_term = None
     if threading.current_thread() is threading.main_thread():
         # a process started in the background inherits SIGINT ignored; Ctrl-C must still stop it
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         body(argv)
     except (ConfigError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        terminated = isinstance(stop, Terminated)
+        print("interrupted by SIGTERM" if terminated else "interrupted", file=sys.stderr)
+        return 143 if terminated else 130
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     return 0
 
 
@@ -153,7 +171,9 @@ def init_warp() -> None:
     the call); anything else it writes there is passed on."""
     import warp as wp
 
-    import kernels  # noqa: F401  (Warp's log level)
+    from kernels import quiet_warp
+
+    quiet_warp()
 
     global _warp_cleanup_registered
     if not _warp_cleanup_registered:
@@ -183,14 +203,21 @@ def init_warp() -> None:
         sys.stderr.write("".join(rest))
 
 
+def check_device_name(value: str, flag: str = "--device") -> str:
+    """`cpu`, `cuda` or `cuda:N` (the name alone: no Warp, no torch); UsageError otherwise."""
+    text = str(value).strip()
+    if not re.fullmatch(r"cpu|cuda(?::(\d+))?", text):
+        raise UsageError(f"{flag} must be cpu, cuda or cuda:N, got {value!r}")
+    return text
+
+
 def check_device(value: str, flag: str = "--device", *, need_warp: bool = True, need_torch: bool = True) -> str:
     """`cpu`, `cuda` or `cuda:N`, checked against what this machine has (Warp's CUDA devices, and
     torch's where the command runs torch there); UsageError in one line otherwise. Call it before
-    any output exists. Returns the value (stripped)."""
-    text = str(value).strip()
+    any output exists, after the checks that need neither (the device is probed by loading
+    them). Returns the value (stripped)."""
+    text = check_device_name(value, flag)
     m = re.fullmatch(r"cpu|cuda(?::(\d+))?", text)
-    if not m:
-        raise UsageError(f"{flag} must be cpu, cuda or cuda:N, got {value!r}")
     if need_warp:
         init_warp()
     if text == "cpu":
@@ -290,6 +317,59 @@ def check_distinct(outputs: dict, inputs: dict | None = None) -> None:
         for other_flag, other in outs[:i]:
             if _same(path, other):
                 raise UsageError(f"{flag} {path} is the same file as {other_flag}")
+
+
+def default_input(flag: str, given, default) -> dict:
+    """{label: path} of an input flag: the path given, else the default file it reads (labelled
+    so), for check_distinct: an output naming the default file would overwrite it too."""
+    return {flag: given} if given else {f"{flag} (default {default})": default}
+
+
+@contextlib.contextmanager
+def claim_outputs(outputs: dict, command: str):
+    """{flag: path or None} of output files, held for the command's work: a second command that
+    would write one of them meanwhile refuses in one line (its results and this one's would mix:
+    one's JSON replaying the other's table). The claim is an flock on a lock file beside each output
+    (`.NAME.lock`, removed at the end; a killed holder's lock is free again), taken after every
+    check passed (a refused command leaves no lock file)."""
+    held = []
+    try:
+        for flag, path in outputs.items():
+            if path:
+                held.append(_lock_output(Path(path), flag, command))
+        yield
+    finally:
+        for lock, fd in reversed(held):
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            os.close(fd)
+
+
+def _lock_output(path: Path, flag: str, command: str) -> tuple[Path, int]:
+    lock = path.with_name(f".{path.name}.lock")
+    for _ in range(10):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise UsageError(f"{flag}: cannot write in {path.parent} ({err.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UsageError(
+                f"{flag} {path} is being written by another {command} (process {holder}): give another path"
+            ) from None
+        try:  # the holder before us may have removed the file: lock the one at the path
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            return lock, fd
+        os.close(fd)
+    raise UsageError(f"{flag} {path}: could not lock the output")
 
 
 # --- reading -----------------------------------------------------------------------------------

@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write, parse_float_list
+from train.cli import UsageError, atomic_write
 
 AXIS_GROUPS = {"faults": ("dead-motor", "stuck-motor")}
 EXTRA_AXES = ("nominal",)
@@ -128,13 +127,10 @@ def main(args, frictions) -> None:
     from kernels.configfile import ConfigError
     from kernels.geometry import load_section
     from kernels.ring import check_braking
-    from train.ppo.memory import check_memory
     from train.structures import ring_eval
 
     base, geometry = ring_eval.ring_params_of(args.sections), load_section()
     section.check_friction(frictions, geometry, "--friction-nms", substeps=base.substeps)
-    if not 1 <= args.draws <= 100_000:
-        raise UsageError(f"--draws must lie in [1, 100000] for the ring, got {args.draws}")
     axes = load_ring_mismatch(RING_MISMATCH_FILE)
     names = axes_of(args.mismatch, list(axes))
     chosen = {name: axis_mismatch(name, axes) for name in names}
@@ -185,7 +181,6 @@ def main(args, frictions) -> None:
     except ConfigError as err:
         raise UsageError(str(err).replace("rings.hinge_scatter", "--hinge-scatter")) from None
     check_braking(params, geometry, randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter")
-    check_memory(args.draws, 1, params.sections, args.device)  # one episode's state, no rollout storage
 
     def env_of(mismatch):
         return ring_eval.evaluation_env(
@@ -237,10 +232,3 @@ def main(args, frictions) -> None:
                 indent=1,
                 default=float,
             )
-
-
-def parse_scale(text: str) -> list[float]:
-    scale = parse_float_list(text, "--capstan-mu-scale")
-    if len(scale) != 2 or not all(math.isfinite(x) for x in scale):
-        raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {text!r}")
-    return scale

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.cli import UsageError, atomic_write, check_writable
+from train.cli import UsageError, atomic_write, check_device, check_writable
 
 AXES = ("mass", "phi0", "friction", "hinge-friction", "noise", "delay", "torque-limit", "all")
 EXTRA_AXES = ("nominal",)  # no mismatch: the nominal model (one draw tells all)
@@ -298,8 +298,7 @@ def machine() -> str:
 
 def main_robustness(args) -> None:
     """truss-eval with --mismatch or --baseline (train/commands/truss_eval.py hands over here)."""
-    from envs.controllers.section_baselines import BASELINES, PolicyController, make_controller
-    from kernels.geometry import load_section
+    from envs.controllers.section_baselines import BASELINES  # no torch: the flags are checked first
 
     if args.baseline is not None and args.policy is not None:
         raise UsageError("give --policy or --baseline, not both")
@@ -309,14 +308,27 @@ def main_robustness(args) -> None:
         raise UsageError(f"--baseline: unknown baseline {args.baseline!r} (known: {', '.join(BASELINES)})")
     if args.structure != "section":
         raise UsageError("--mismatch and --baseline evaluate the section only (--structure section)")
-    axes = {name: axis_mismatch(name) for name in parse_axes(args.mismatch or "axes")}  # before the policy loads
+    names = parse_axes(args.mismatch or "axes")
     if isinstance(args.draws, bool) or args.draws < 1:
         raise UsageError(f"--draws must be >= 1, got {args.draws}")
     if isinstance(args.failing, bool) or args.failing < 0:
         raise UsageError(f"--failing must be >= 0, got {args.failing}")
+    from train.ppo.memory import check_evaluation_memory
+
+    check_evaluation_memory(args.draws, 1, 1, f"--draws {args.draws} (one env each, per axis)")
     gains = parse_tracking_gains(args.tracking_gains, args.baseline)
     if args.json:
         check_writable(args.json, "--json")
+    for name in names:
+        if name.endswith(".toml") and not Path(name).is_file():
+            raise UsageError(f"--mismatch: config file not found: {name}")
+    if args.policy is not None and not Path(args.policy).is_file():
+        raise UsageError(f"--policy file not found: {args.policy}")
+    check_device(args.device)  # and Warp initialized without its CUDA-driver line
+    from envs.controllers.section_baselines import PolicyController, make_controller
+    from kernels.geometry import load_section
+
+    axes = {name: axis_mismatch(name) for name in names}  # before the policy loads
     g = load_section()
     if args.baseline is not None:
         from envs.cases import load_case
@@ -336,6 +348,14 @@ def main_robustness(args) -> None:
         case = policy_case(meta, Path(args.policy).with_name("policy.json"))
         factory = lambda: PolicyController(module, meta["inputs"], g.u_max_nm)  # noqa: E731
         label = f"policy {args.policy}"
+    from envs.mismatch import check_friction_draws
+    from kernels.configfile import ConfigError
+
+    for name, m in axes.items():  # the case's friction where the axis draws none, times its hinge factors
+        try:
+            check_friction_draws(m, [case.friction_nms], f"--mismatch {name}: the friction")
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     print(f"{label}: {args.draws} draws per axis, seed {args.seed}; {machine()}, {date}")
     print(HEADER)

@@ -72,6 +72,7 @@ The modules, each one job:
 
 import warp as wp  # noqa: F401  (ring.wp: callers name the scalar types through it)
 
+from kernels import quiet_warp
 from kernels.ring.events import RingEventFuncs, make_event_funcs
 from kernels.ring.funcs import RingFuncs, make_funcs
 from kernels.ring.kernels import DIAGNOSTIC_NAMES, RingKernels, make_kernels
@@ -99,6 +100,7 @@ from kernels.ring.model import (
     RingModel,
     RingState,
     check_braking,
+    check_design,
     check_phi0,
     friction_array,
     make_ring_control,
@@ -137,6 +139,8 @@ from kernels.ring.params import (
 )
 from kernels.ring.rollout import ring_rollout, tension_per_step
 
+quiet_warp()
+
 __all__ = [
     "CLOSURE_CUT",
     "CUDA_BLOCK_DIM",
@@ -173,6 +177,7 @@ __all__ = [
     "cable_terms_of",
     "capstan_mu_array",
     "check_braking",
+    "check_design",
     "check_phi0",
     "friction_array",
     "friction_scatter_nms",

@@ -161,6 +161,8 @@ def test_tracking_gains_reach_the_baseline(tmp_path):
         (["--baseline", "pid", "--mismatch", "all"], "unknown baseline 'pid'"),
         (["--baseline", "open-loop", "--mismatch", "gravity"], "unknown axis 'gravity'"),
         (["--baseline", "open-loop", "--mismatch", "all", "--draws", "0"], "--draws must be >= 1"),
+        # the memory the draws need is checked before allocating (not a MemoryError mid-run)
+        (["--baseline", "open-loop", "--mismatch", "nominal", "--draws", "1000000000"], "--draws 1000000000 (one"),
         (["--baseline", "open-loop", "--open-loop-csv", "nope.csv"], "open-loop schedule not found"),
         (["--baseline", "open-loop", "--policy", "p.pt"], "not both"),
         (["--mismatch", "all"], "--policy or --baseline is required"),
@@ -190,3 +192,69 @@ def test_bad_flags_are_one_line_errors(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and message in err and "\n" not in err
     assert not out.exists()
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_a_friction_range_past_the_integrators_bound_is_refused_as_truss_train_refuses_it(tmp_path, capsys):
+    """The ranges of --mismatch FILE meet the bound a case file's [mismatch] meets in truss-train
+    (kernels.bounds: 0.0056 N m s at one substep), naming the file and the key: a draw at 0.02
+    N m s would integrate an unstable hinge."""
+    ranges = tmp_path / "wide.toml"
+    ranges.write_text("[mismatch]\nfriction_nms = [0.001, 0.02]\n")
+    out = tmp_path / "r.json"
+    argv = ["--baseline", "tracking-true", "--mismatch", str(ranges), "--draws", "4", "--json", str(out)]
+    assert truss_eval.main(argv) == 2
+    err = one_line_error(capsys)
+    assert f"{ranges}: mismatch.friction_nms" in err and "must be <= 0.0056" in err and "got 0.02" in err
+    assert not out.exists()
+    # the hinge factors multiply the range's end: 0.004 x 1.5 = 0.006 is past it too
+    ranges.write_text("[mismatch]\nfriction_nms = [0.001, 0.004]\nhinge_friction_frac = 0.5\n")
+    assert truss_eval.main(argv) == 2
+    assert "times 1.5 (1 + mismatch.hinge_friction_frac)" in one_line_error(capsys)
+
+
+@pytest.mark.parametrize("which", ["--open-loop-csv", "--mismatch"])
+def test_the_json_never_overwrites_an_input(tmp_path, capsys, which):
+    inp = tmp_path / ("schedule.csv" if which == "--open-loop-csv" else "ranges.toml")
+    inp.write_text(B.OPEN_LOOP_FILE.read_text() if which == "--open-loop-csv" else "[mismatch]\nphi0_deg = [5, 15]\n")
+    before = inp.read_text()
+    argv = ["--baseline", "open-loop", "--open-loop-csv" if which == "--open-loop-csv" else "--mismatch", str(inp)]
+    argv += [] if which == "--mismatch" else ["--mismatch", "nominal"]
+    assert truss_eval.main([*argv, "--draws", "2", "--json", str(inp)]) == 2
+    assert f"--json {inp} is the input {which}" in one_line_error(capsys)
+    assert inp.read_text() == before
+
+
+def test_an_open_loop_schedule_of_another_shape_is_refused_naming_the_file(tmp_path, capsys):
+    """--open-loop-csv takes the t_s,torque_nm table that `open_loop optimize` writes: one row per
+    control period from 0; another header, a row off the grid or a torque past the integrator's
+    bound is named, not replayed."""
+    good = B.OPEN_LOOP_FILE.read_text().splitlines()
+    cases = {
+        "t_s,tension_n": "header must be t_s,torque_nm, got 't_s,tension_n'",
+        "time,torque_nm": "header must be t_s,torque_nm",
+        "t_s,torque_nm,extra": "header must be t_s,torque_nm",
+    }
+    for header, says in cases.items():
+        bad = tmp_path / "schedule.csv"
+        bad.write_text("\n".join([header, *good[1:]]) + "\n")
+        with pytest.raises(Exception) as err:
+            B.read_schedule(bad)
+        assert str(bad) in str(err.value) and says in str(err.value)
+    bad.write_text("t_s,torque_nm\n0.00,0.001\n0.10,0.001\n")
+    with pytest.raises(Exception, match=r"line 3: t_s must be 0.05"):
+        B.read_schedule(bad)
+    bad.write_text("t_s,torque_nm\n0.00,0.001\n0.05,10\n")
+    with pytest.raises(Exception, match=r"line 3: torque_nm must lie in \[0, 0.2\]"):
+        B.read_schedule(bad)
+    bad.write_text("t_s,tension_n\n0,0.5\n1,0\n")
+    out = tmp_path / "r.json"
+    argv = ["--baseline", "open-loop", "--open-loop-csv", str(bad), "--mismatch", "nominal", "--json", str(out)]
+    assert truss_eval.main(argv) == 2
+    assert str(bad) in one_line_error(capsys) and not out.exists()
+    np.testing.assert_array_equal(B.read_schedule(B.OPEN_LOOP_FILE)[:3], [float(r.split(",")[1]) for r in good[1:4]])

@@ -684,3 +684,153 @@ def test_shared_readers_name_the_file(tmp_path):
     with pytest.raises(ValueError, match="comma-separated numbers"):
         parse_float_list("0.001,1_0", "--x")
     assert parse_int_list("4096, 65536", "--sizes", 1, 10**6) == [4096, 65536]
+
+
+def test_a_config_file_that_is_not_utf8_is_named(tmp_path):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text(), encoding="utf-16")
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--ring-file", str(ring_file), "--tension-csv", str(tmp_path / "ten.csv")]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
+    assert_one_line_error(code, err, f"{ring_file}: not a UTF-8 text file")
+    assert "codec" not in err
+
+
+def ring_constant_policy(folder: Path, **meta) -> Path:
+    """A TorchScript policy of a 4-section ring commanding 0.5 at its one motor, with its
+    policy.json (and `meta` over it)."""
+
+    class Constant(torch.nn.Module):
+        def forward(self, obs):
+            return torch.full((obs.shape[0], 1), 0.5) + 0.0 * obs[:, :1]
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(Constant()).save(str(folder / "policy.pt"))
+    inputs = [name for k in range(4) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
+    doc = {"structure": "ring", "sections": 4, "motor_layout": "one", "inputs": inputs, "case": 3}
+    (folder / "policy.json").write_text(json.dumps({**doc, **meta}))
+    return folder / "policy.pt"
+
+
+@pytest.mark.parametrize(
+    "meta, says",
+    [
+        ({"ring_params": {"tension_max_n": 1e308}}, "tension_max_n must be <= 1000"),
+        ({"ring_params": {"tension_max_n": 100.0}}, "hinge torque of 1 N m, above the 0.2 N m"),
+        ({"ring_params": {"capstan_mu": 5.0}}, "capstan_mu must lie in [0, 1]"),
+        ({"ring_params": {"substeps": 10**5}}, "substeps must lie in [1, 64]"),
+        ({"sections": None}, "policy.json sections must be the ring's number of sections"),
+        # the action's tensions: a ring-control file's [policy] bounds, for a policy.json's keys too
+        ({"nominal_tension_n": 1e308}, "nominal_tension_n must lie in [0.001, 100] N"),
+        ({"governor_residual_n": 1e308}, "governor_residual_n must lie in (0, 100] N"),
+    ],
+)
+def test_a_ring_policy_json_past_the_integrators_bounds_is_named_not_evaluated(tmp_path, meta, says):
+    """A ring policy's own design (policy.json ring_params) meets the bounds of a ring file: a
+    tension of 1e308 N gave a table of NaN with exit status 0."""
+    policy = ring_constant_policy(tmp_path / "p", **meta)
+    js = tmp_path / "e.json"
+    argv = ["--structure", "ring", "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001"]
+    code, out, err = run(truss_eval.main, [*argv, "--json", str(js)])
+    assert_one_line_error(code, err, str(policy.with_name("policy.json")), says)
+    assert not js.exists() and "nan" not in out
+
+
+def test_a_plain_ring_policy_json_evaluates(tmp_path):
+    policy = ring_constant_policy(tmp_path / "p", ring_params={"tension_max_n": 5.0})
+    js = tmp_path / "e.json"
+    argv = ["--structure", "ring", "--sections", "4", "--policy", str(policy), "--friction-nms", "0.001"]
+    code, _, err = run(truss_eval.main, [*argv, "--json", str(js)])
+    assert code == 0, err
+    assert all(math.isfinite(d["t_latch_s"]) for d in json.loads(js.read_text())["deployments"])
+
+
+@pytest.mark.parametrize(
+    "edit, says",
+    [
+        (("substeps = 1 ", "substeps = 100000 "), "integration.substeps must be <= 64"),
+        (("capstan_mu = 0.01", "capstan_mu = 50.0"), "cable.capstan_mu must be <= 1"),
+        (("phi_min_deg = 5.0", "phi_min_deg = 60.0"), "hinges.phi_min_deg = 60 deg must be below the section's phi0"),
+        (("friction_nms = 0.001 ", "friction_nms = 0.05 "), "hinges.friction_nms"),
+    ],
+)
+def test_a_ring_file_past_the_bounds_is_named_by_the_rollout_before_any_output(tmp_path, edit, says):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text().replace(*edit))
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--ring-file", str(ring_file), "--tension-csv", str(tmp_path / "ten.csv")]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv"), "--mcap", str(tmp_path / "o.mcap")])
+    assert_one_line_error(code, err, str(ring_file), says)
+    assert files_in(tmp_path) == ["ring.toml", "ten.csv"]
+
+
+def test_ring_rollout_names_the_phi0_flag_against_the_fold_stop(tmp_path):
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    argv = ["--structure", "ring", "--sections", "4", "--tension-csv", str(tmp_path / "ten.csv"), "--phi0-deg", "3"]
+    code, _, err = run(rollout.main, [*argv, "--out", str(tmp_path / "o.csv")])
+    assert_one_line_error(code, err, "--phi0-deg", "hinges.phi_min_deg", "got 3 deg")
+
+
+def test_ring_rollout_out_never_overwrites_its_ring_file(tmp_path):
+    ring_file = tmp_path / "ring.toml"
+    ring_file.write_text((REPO / "assets" / "ring.toml").read_text())
+    (tmp_path / "ten.csv").write_text(TENSION_CSV)
+    before = ring_file.read_text()
+    base = ["--structure", "ring", "--sections", "4", "--ring-file", str(ring_file), "--tension-csv"]
+    for flag in ("--out", "--mcap"):
+        argv = [*base, str(tmp_path / "ten.csv"), "--out", str(tmp_path / "o.csv"), flag, str(ring_file)]
+        code, _, err = run(rollout.main, argv)
+        assert_one_line_error(code, err, flag, "is the input --ring-file")
+    assert ring_file.read_text() == before and not (tmp_path / "o.csv").exists()
+
+
+def test_bench_json_never_overwrites_its_ring_control_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench, "bench_training", lambda *a, **k: pytest.fail("timed despite a bad --json"))
+    design = tmp_path / "design.toml"
+    design.write_text((REPO / "assets" / "ring-control" / "m4-capstan.toml").read_text())
+    before = design.read_text()
+    code, _, err = run(bench.main, ["--structure", "training", "--ring-control", str(design), "--json", str(design)])
+    assert_one_line_error(code, err, "--json", "is the input --ring-control")
+    assert design.read_text() == before
+
+
+def test_cpu_runs_of_search_mcap_and_the_mismatch_evaluation_print_no_cuda_line(tmp_path, torque_csv):
+    """Warp's 'Could not find or load the NVIDIA CUDA driver' (no GPU) is hidden on every command
+    that runs the kernels (train.cli.init_warp), not on some: a fresh process each."""
+    done = run_quietly(
+        ["-m", "train.commands.truss_rollout", "--torque-csv", str(torque_csv), "--out", str(tmp_path / "o.csv")]
+        + ["--mcap", str(tmp_path / "o.mcap")],
+        tmp_path,
+    )
+    assert done.returncode == 0, done.stderr
+    runs = {
+        "truss-search": [
+            "-m",
+            "train.commands.truss_search",
+            "--csv",
+            str(tmp_path / "s.csv"),
+            "--json",
+            str(tmp_path / "s.json"),
+            *("--sections", "6", "--knots", "4", "--popsize", "4", "--ensemble", "1", "--generations", "1"),
+        ],
+        "truss-mcap": ["-m", "train.commands.truss_mcap", "summary", str(tmp_path / "o.mcap")],
+        "truss-eval --baseline": [
+            "-m",
+            "train.commands.truss_eval",
+            *("--baseline", "open-loop", "--mismatch", "nominal", "--draws", "1"),
+        ],
+    }
+    for name, argv in runs.items():
+        done = run_quietly(argv, tmp_path)
+        assert done.returncode == 0, (name, done.stderr)
+        assert done.stderr == "", (name, done.stderr)
+
+
+def test_an_evaluation_that_cannot_fit_in_memory_is_refused_before_allocating(tmp_path):
+    frictions = ",".join(["0.001"] * 2000)
+    argv = ["--structure", "ring", "--policy", str(tmp_path / "p.pt"), "--friction-nms", frictions]
+    code, _, err = run(truss_eval.main, [*argv, "--rings-per-friction", "4096", "--json", str(tmp_path / "e.json")])
+    assert_one_line_error(code, err, "--friction-nms: 2000 friction(s) x --rings-per-friction 4096 rings", "need about")
+    assert files_in(tmp_path) == []

@@ -263,12 +263,28 @@ BAD = {
         "--deadline-s is not read with --shortest-deadline",
     ),
     "a bisection tolerance without one": (["--deadline-tol-s", "0.2"], "--deadline-tol-s is not read"),
+    "a negative seed": (["--seed", "-5"], "--seed must lie in [0,"),
+    # the rings of one generation and CMA-ES's state are checked against the memory there is,
+    # before numpy is asked for 77 GB of first guesses
+    "a population that cannot fit": (["--popsize", "100000000"], "--popsize 100000000 x --ensemble 2 rings"),
+    "the ring file's friction past the bound": (["--ring-file", "FRICTION"], "hinges.friction_nms times"),
+    "the ring file's cable past the capstan bound": (["--ring-file", "MU", "--mu-spread", "0.5"], "--mu-spread"),
+}
+RING_EDITS = {
+    # 0.0055 N m s is within the bound (0.0056), times the 5 % friction spread it is not
+    "FRICTION": ("friction_nms = 0.001 ", "friction_nms = 0.0055 "),
+    "MU": ("capstan_mu = 0.01", "capstan_mu = 0.9"),
 }
 
 
 @pytest.mark.parametrize("case", list(BAD))
 def test_bad_input_is_one_line_error_and_no_output(tmp_path, capsys, case):
     extra, message = BAD[case]
+    for i, a in enumerate(extra):
+        if a in RING_EDITS:  # a ring file of its own, edited
+            design = tmp_path / "ring.toml"
+            design.write_text((ROOT / "assets" / "ring.toml").read_text().replace(*RING_EDITS[a]))
+            extra = [*extra[:i], str(design), *extra[i + 1 :]]
     capsys.readouterr()
     rc, csv, js = run_search(tmp_path, *extra)
     err = capsys.readouterr().err.strip().splitlines()
@@ -358,3 +374,90 @@ def test_shortest_deadline_mode_bisects_on_a_ring_that_can_succeed(tmp_path):
     nominal = summary["nominal_float64"]
     assert abs(nominal["last_latch_s"] - shortest) <= 0.5 and abs(nominal["first_latch_s"] - shortest) <= 0.5
     assert nominal["worst_latch_velocity_rad_s"] <= 0.1
+
+
+def test_outputs_never_overwrite_the_ring_file_or_each_other(tmp_path, capsys):
+    design = tmp_path / "ring.toml"
+    design.write_text((ROOT / "assets" / "ring.toml").read_text())
+    before = design.read_text()
+    for argv, says in (
+        (["--csv", str(design), "--json", str(tmp_path / "s.json"), "--ring-file", str(design)], "--csv"),
+        (["--csv", str(tmp_path / "s.csv"), "--json", str(design), "--ring-file", str(design)], "--json"),
+    ):
+        assert search_ring.main([*argv, *SMALL]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {says} {design} is the input --ring-file") and "\n" not in err
+    same = tmp_path / "s.json"
+    assert search_ring.main(["--csv", str(same), "--json", str(same), *SMALL]) == 2
+    assert capsys.readouterr().err.strip() == f"error: --json {same} is the same file as --csv"
+    assert design.read_text() == before and sorted(p.name for p in tmp_path.iterdir()) == ["ring.toml"]
+
+
+def search_process(csv, js, *extra):
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(ROOT / ".warp_cache")),
+    }
+    argv = ["--csv", str(csv), "--json", str(js), *SMALL, "--generations", "100000", *extra]
+    return subprocess.Popen(
+        [sys.executable, "-m", "train.commands.truss_search", *argv],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_for_generation(proc, n: int = 2) -> None:
+    for line in proc.stdout:
+        if line.startswith(f"gen {n:>5}/"):
+            return
+    pytest.fail(f"the search ended before generation {n}: {proc.stderr.read()[-2000:]}")
+
+
+def test_a_second_search_writing_the_same_csv_refuses_while_the_first_runs(tmp_path, capsys):
+    """Two searches with one --csv would leave one's table beside the other's JSON (its replay
+    command replaying the wrong profile): the second refuses in one line, before any work."""
+    csv = tmp_path / "best.csv"
+    first = search_process(csv, tmp_path / "first.json")
+    try:
+        wait_for_generation(first)
+        capsys.readouterr()
+        assert search_ring.main(["--csv", str(csv), "--json", str(tmp_path / "second.json"), *SMALL]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: --csv {csv} is being written by another truss-search (process {first.pid})")
+        assert "\n" not in err and not (tmp_path / "second.json").exists()
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 130
+    summary = json.loads((tmp_path / "first.json").read_text())
+    assert summary["replay"].endswith(f"--tension-csv {csv} --out ROLLOUT.csv")
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".lock")], "the claims are given back"
+    # once the first is done the path is free again
+    assert (
+        search_ring.main(["--csv", str(csv), "--json", str(tmp_path / "second.json"), *SMALL, "--generations", "1"])
+        == 0
+    )
+
+
+def test_sigterm_stops_the_search_as_ctrl_c_does_with_the_best_profile_so_far(tmp_path):
+    """SIGTERM (a scheduler's stop, `kill`) is not a silent death with nothing written: the best
+    profile so far is written as on Ctrl-C, and the exit status is 143."""
+    csv, js = tmp_path / "best.csv", tmp_path / "best.json"
+    proc = search_process(csv, js)
+    try:
+        wait_for_generation(proc)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "interrupted by SIGTERM"
+    summary = json.loads(js.read_text())
+    assert summary["stop"] == "interrupted" and 2 <= summary["generations"] < 100000
+    assert csv.read_text().splitlines()[0] == "t_s,tension_n" and "wrote" in out

@@ -29,11 +29,15 @@ from train.cli import (
     check_flags_apply,
     check_output_dir,
     check_writable,
+    claim_outputs,
+    default_input,
     parse_env_ids,
     parse_float_list,
     run_main,
 )
 from train.structures import get_structure
+
+RING_DRAWS_MAX = 100_000  # rings per axis of the ring's --mismatch
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -140,19 +144,46 @@ _MODE_NAMES = {
 }
 
 
+def inputs_of(args) -> dict:
+    """{label: path} of every file the evaluation reads: the policies and their policy.json, the
+    ring-control file, the open-loop schedule, the mismatch ranges, the section and ring files."""
+    from kernels.configfile import ASSETS_DIR, RING_FILE
+    from kernels.geometry import SECTION_FILE
+
+    inputs = {"--policy": args.policy, "--ring-policy": args.ring_policy, "--ring-control": args.ring_control}
+    for flag in ("--policy", "--ring-policy"):
+        if inputs[flag]:
+            inputs[f"{flag}'s policy.json"] = Path(inputs[flag]).with_name("policy.json")
+    if args.baseline == "open-loop" or args.open_loop_csv:
+        inputs.update(
+            default_input("--open-loop-csv", args.open_loop_csv, ASSETS_DIR / "baselines" / "open_loop_nominal.csv")
+        )
+    for name in str(args.mismatch or "").split(","):
+        if name.strip().endswith(".toml"):
+            inputs[f"--mismatch {name.strip()}"] = name.strip()
+    inputs["the section file"] = SECTION_FILE
+    if args.structure == "ring":
+        inputs["the ring file"] = RING_FILE
+    return inputs
+
+
+def outputs_of(args) -> dict:
+    return {"--json": args.json, "--mcap": args.mcap}
+
+
 def check_outputs(args) -> None:
-    """--json, --mcap and --plots, checked before any work (nothing is created)."""
+    """--json, --mcap and --plots, checked before any work (nothing is created): writable, and
+    none of them an input or another output."""
     if args.json:
         check_writable(args.json, "--json")
     if args.mcap:
         check_writable(args.mcap, "--mcap")
     if args.plots:
         check_output_dir(args.plots, "--plots")
-    inputs = {"--policy": args.policy, "--ring-policy": args.ring_policy}
-    for flag, p in list(inputs.items()):
-        if p:
-            inputs[f"{flag}'s policy.json"] = Path(p).with_name("policy.json")
-    check_distinct({"--json": args.json, "--mcap": args.mcap, "--plots": args.plots}, inputs)
+    check_distinct({**outputs_of(args), "--plots": args.plots}, inputs_of(args))
+
+
+SEED_MAX = 2**63 - 1  # torch's and numpy's generators take it; the ring ensemble's and the draws' seed
 
 
 def _body(argv):
@@ -161,8 +192,14 @@ def _body(argv):
     ring_mismatch = args.structure == "ring" and args.mismatch is not None
     mode = "ring-mismatch" if ring_mismatch else "mismatch" if robustness.wanted(args) else args.structure
     check_flags_apply(parser, args, _READS, mode, _MODE_NAMES)
+    if not 0 <= args.seed <= SEED_MAX:
+        raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
     if robustness.wanted(args) and not ring_mismatch:
-        return robustness.main_robustness(args)
+        check_outputs(args)
+        with claim_outputs(outputs_of(args), "truss-eval"):
+            return robustness.main_robustness(args)
+    if ring_mismatch and not 1 <= args.draws <= RING_DRAWS_MAX:
+        raise UsageError(f"--draws must lie in [1, {RING_DRAWS_MAX}] for the ring, got {args.draws}")
     if args.governor:  # with --structure ring only (check_flags_apply)
         if args.policy or args.ring_policy:
             raise UsageError("--governor replaces --policy and --ring-policy: give one or the other")
@@ -172,13 +209,29 @@ def _body(argv):
         raise UsageError("--policy is required")
     elif args.ring_control or args.governor_told or args.deploy_time_s is not None:
         raise UsageError("--ring-control, --governor-told and --deploy-time-s go with --governor")
-    check_device(args.device)
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")
     args.sections = int(args.sections)
     frictions = parse_float_list(args.friction_nms, "--friction-nms")
     if min(frictions) < 0:
         raise UsageError(f"--friction-nms must be >= 0, got {min(frictions)!r}")
+    structure = get_structure(args.structure)
+    structure.check_eval_args(args, frictions)  # the structure's own flags, before torch and Warp load
+    from kernels.geometry import load_section
+    from train.ppo.memory import check_evaluation_memory
+
+    rings = (
+        args.draws if ring_mismatch else len(frictions) * (args.rings_per_friction if args.structure == "ring" else 1)
+    )
+    sections = args.sections if args.structure == "ring" else 1
+    what = f"--friction-nms: {len(frictions)} friction(s)" + (
+        f" x --rings-per-friction {args.rings_per_friction} rings of {sections} sections"
+        if args.structure == "ring"
+        else ""
+    )
+    if ring_mismatch:
+        what = f"--draws {args.draws} rings of {sections} sections"
+    check_evaluation_memory(rings, load_section().episode_steps, sections, what)
     check_outputs(args)
     mcap_envs = [0]
     if args.mcap:
@@ -188,12 +241,17 @@ def _body(argv):
             "--mcap-envs",
             what=f"{len(frictions)} env(s), one per friction, indices 0..{len(frictions) - 1}",
         )
-    if ring_mismatch:
-        from train import ring_robustness
+    for flag in ("policy", "ring_policy", "ring_control"):
+        path = getattr(args, flag)
+        if path is not None and not Path(path).is_file():
+            raise UsageError(f"--{flag.replace('_', '-')} file not found: {path}")
+    check_device(args.device)  # the last check: it loads Warp and, for cuda, torch
+    with claim_outputs(outputs_of(args), "truss-eval"):
+        if ring_mismatch:
+            from train import ring_robustness
 
-        args.capstan_mu_scale = ring_robustness.parse_scale(args.capstan_mu_scale)
-        return ring_robustness.main(args, frictions)
-    get_structure(args.structure).evaluate_command(args, frictions, mcap_envs)
+            return ring_robustness.main(args, frictions)
+        structure.evaluate_command(args, frictions, mcap_envs)
 
 
 def main(argv=None) -> int:

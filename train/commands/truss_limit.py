@@ -25,7 +25,19 @@ import math
 from pathlib import Path
 
 from envs.score import SUCCESS_TIME_TOL_S, SUCCESS_VELOCITY_RAD_S
-from train.cli import UsageError, atomic_write, check_writable, parse_float, parse_float_list, run_main
+from kernels.configfile import RING_FILE
+from kernels.geometry import SECTION_FILE
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_distinct,
+    check_writable,
+    claim_outputs,
+    default_input,
+    parse_float,
+    parse_float_list,
+    run_main,
+)
 from train.schedule import MAX_SECTIONS
 
 
@@ -67,19 +79,34 @@ def _body(argv):
         sections = int(args.sections)
     if args.json:
         check_writable(args.json, "--json")
+    inputs = default_input("--ring-file", args.ring_file, RING_FILE)
+    check_distinct({"--json": args.json}, {**inputs, "the section file": SECTION_FILE})
+    with claim_outputs({"--json": args.json}, "truss-limit"):
+        _limit(args, frictions, v_end, deadline, sections)
 
+
+def _limit(args, frictions, v_end, deadline, sections) -> None:
     from train.cli import init_warp
 
     init_warp()
     from envs.controllers.symmetric_limit import fastest_gentle_deployment, lowest_friction_on_time
     from kernels.geometry import load_section
-    from kernels.ring import RING_FILE, load_ring
+    from kernels.ring import load_ring
     from kernels.ring.symmetric import symmetric_mode
 
     geometry = load_section()
     params = load_ring(args.ring_file or RING_FILE)
     if sections is not None:
-        params = dataclasses.replace(params, sections=sections)
+        from kernels.ring import check_design
+
+        ring_file = args.ring_file or RING_FILE
+        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
+            params = dataclasses.replace(params, sections=sections)
+            check_design(params, geometry, f"--sections {sections} with {ring_file}")
+        except ValueError as err:
+            raise UsageError(
+                f"--sections {sections} with {ring_file}: {err}" if "--sections" not in str(err) else str(err)
+            ) from None
     mode = symmetric_mode(geometry, params)
     damper = params.hinge_damper_nms  # beside every hinge's friction: the mode is braked by both
     print(

@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from train.cli import UsageError, atomic_write, check_distinct, check_writable, run_main
+from train.cli import UsageError, atomic_write, check_distinct, check_writable, init_warp, run_main
 from train.mcap.reader import format_summary, read_attached_layout, read_log, recompute_latches, short_error
 
 
@@ -59,6 +59,7 @@ def _body(argv):
     if args.command == "layout":
         return _layout(args)
     log = read_log(args.file)
+    init_warp()  # the latches are re-run by the kernels: Warp without its CUDA-driver line on a CPU machine
     try:
         text = format_summary(log, recompute_latches(log))
     except UsageError:

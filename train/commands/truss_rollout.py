@@ -17,12 +17,16 @@ import argparse
 import math
 from pathlib import Path
 
+from kernels.configfile import RING_FILE
+from kernels.geometry import SECTION_FILE
 from train.cli import (
     UsageError,
     check_device,
     check_distinct,
     check_flags_apply,
     check_writable,
+    claim_outputs,
+    default_input,
     parse_env_ids,
     parse_float,
     run_main,
@@ -59,8 +63,8 @@ _MODE_NAMES = {s: f"--structure {s}" for s in _READS}
 
 
 def check_args(args) -> None:
-    """Every check that needs no simulation, before any output exists; numbers parsed in place."""
-    check_device(args.device, need_torch=False)
+    """Every check that needs no simulation, before any output exists; numbers parsed in place.
+    The device last: probing it loads Warp (a bad flag is refused without it)."""
     check_writable(args.out, "--out")
     if args.mcap:
         check_writable(args.mcap, "--mcap")
@@ -69,11 +73,22 @@ def check_args(args) -> None:
     if args.ring_file is not None:
         if not Path(args.ring_file).is_file():
             raise UsageError(f"--ring-file not found: {args.ring_file}")
-    check_distinct({"--out": args.out, "--mcap": args.mcap}, {table[0]: table[1]})
+    inputs = {table[0]: table[1], "the section file": SECTION_FILE}
+    if args.structure == "ring":
+        inputs.update(default_input("--ring-file", args.ring_file, RING_FILE))
+    check_distinct({"--out": args.out, "--mcap": args.mcap}, inputs)
     if args.friction_nms is not None:
         args.friction_nms = parse_float(args.friction_nms, "--friction-nms")
         if not (math.isfinite(args.friction_nms) and args.friction_nms >= 0):
             raise UsageError(f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}")
+        if args.structure == "section":  # the ring's bound takes its ring file's substeps and damper
+            from kernels.bounds import check_friction
+            from kernels.geometry import load_section
+
+            try:
+                check_friction(args.friction_nms, load_section(), "--friction-nms")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
     if args.phi0_deg is not None:
         args.phi0_deg = parse_float(args.phi0_deg, "--phi0-deg")
         if not (math.isfinite(args.phi0_deg) and 0.0 < args.phi0_deg < 180.0):
@@ -85,6 +100,7 @@ def check_args(args) -> None:
         args.sections = int(text)
         if not 3 <= args.sections <= MAX_SECTIONS:
             raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+    check_device(args.device, need_torch=False)
 
 
 def _body(argv):
@@ -92,7 +108,8 @@ def _body(argv):
     args = parser.parse_args(argv)
     check_flags_apply(parser, args, _READS, args.structure, _MODE_NAMES)
     check_args(args)
-    get_structure(args.structure).rollout_command(args, Path(args.out))
+    with claim_outputs({"--out": args.out, "--mcap": args.mcap}, "truss-rollout"):
+        get_structure(args.structure).rollout_command(args, Path(args.out))
 
 
 def main(argv=None) -> int:

@@ -74,8 +74,24 @@ from envs.controllers.ring_search import (
 )
 from envs.score import SUCCESS_TIME_TOL_S as TIME_TOL_S  # the paper's success criterion
 from envs.score import UNLATCHED_SCORE
-from train.cli import UsageError, atomic_write, check_flags_apply, check_writable, parse_float_list, run_main
+from kernels.configfile import RING_FILE
+from kernels.geometry import SECTION_FILE, load_section
+from train.cli import (
+    UsageError,
+    atomic_write,
+    check_device,
+    check_device_name,
+    check_distinct,
+    check_flags_apply,
+    check_writable,
+    claim_outputs,
+    default_input,
+    parse_float_list,
+    run_main,
+)
 from train.schedule import MAX_ROLLOUT_S, MAX_SECTIONS, tension_columns
+
+SEED_MAX = 2**32 - 1 - 10**6  # numpy's seeds, less the fresh rings' offset (--eval-rings: seed + 10^6)
 
 
 def write_profile_csv(path: Path, res: SearchResult) -> None:
@@ -201,19 +217,25 @@ _READS = {"search": {"deadline_s"}, "bisection": {"shortest_deadline", "deadline
 _MODE_NAMES = {"search": "a search at one deadline", "bisection": "--shortest-deadline"}
 
 
-def _check(args, geometry, params) -> None:
+def _check(args, geometry) -> None:
+    """The flags on their own and with the section file (no ring file, no Warp yet)."""
+
     def need(ok, msg):
         if not ok:
             raise UsageError(msg)
 
     fin = lambda v: v is not None and math.isfinite(v)  # noqa: E731
-    need(params.sections <= MAX_SECTIONS, f"--sections must lie in [3, {MAX_SECTIONS}], got {params.sections}")
+    need(
+        args.sections is None or 3 <= args.sections <= MAX_SECTIONS,
+        f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}",
+    )
     need(2 <= args.knots <= MAX_KNOTS, f"--knots must lie in [2, {MAX_KNOTS}], got {args.knots}")
     need(args.generations >= 1, f"--generations must be >= 1, got {args.generations}")
     need(args.popsize is None or args.popsize >= 2, f"--popsize must be >= 2, got {args.popsize}")
     need(args.ensemble >= 1, f"--ensemble must be >= 1, got {args.ensemble}")
     need(args.eval_rings >= 0, f"--eval-rings must be >= 0, got {args.eval_rings}")
     need(args.print_every >= 0, f"--print-every must be >= 0, got {args.print_every}")
+    need(0 <= args.seed <= SEED_MAX, f"--seed must lie in [0, {SEED_MAX}], got {args.seed}")
     need(fin(args.sigma0) and 0 < args.sigma0 <= 1, f"--sigma0 must lie in (0, 1], got {args.sigma0!r}")
     for name in ("friction_spread", "hinge_scatter", "mu_spread"):
         v = getattr(args, name)
@@ -222,13 +244,6 @@ def _check(args, geometry, params) -> None:
         args.friction_nms is None or (fin(args.friction_nms) and args.friction_nms >= 0),
         f"--friction-nms must be finite and >= 0, got {args.friction_nms!r}",
     )
-    if args.friction_nms is not None or params.hinge_damper_nms > 0:
-        from kernels.ring import check_braking
-
-        # the stiffest hinge a draw can give
-        nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
-        highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
-        check_braking(params, geometry, highest, "--friction-nms times (1 + --friction-spread) (1 + --hinge-scatter)")
     need(
         fin(args.deadline_tol_s) and args.deadline_tol_s > 0,
         f"--deadline-tol-s must be > 0, got {args.deadline_tol_s!r}",
@@ -241,6 +256,63 @@ def _check(args, geometry, params) -> None:
             f"--episode-s must lie in [t_d + {TIME_TOL_S:g}, {MAX_ROLLOUT_S:g}] s, got {ep!r} (t_d {td:g} s)",
         )
         need(ep >= 2 * geometry.control_dt_s, f"--episode-s must hold two control steps, got {ep!r}")
+
+
+def _check_design(args, geometry, params) -> None:
+    """The ring the search runs on (--ring-file with --sections) and every ring it draws, against
+    the integrator's bounds (kernels.bounds): the stiffest hinge a draw can give, whether the
+    friction is the flag's or the ring file's, and the real cable's mu_p."""
+    from kernels.bounds import check_capstan_mu
+    from kernels.ring import check_braking, check_design
+
+    ring_file = args.ring_file or RING_FILE
+    if args.sections is not None:
+        try:  # RingParams' own checks (the motors must divide the sections), the design's on its section
+            params = dataclasses.replace(params, sections=args.sections)
+            check_design(params, geometry, f"--sections {args.sections} with {ring_file}")
+        except ValueError as err:
+            raise UsageError(
+                f"--sections {args.sections} with {ring_file}: {err}" if "--sections" not in str(err) else str(err)
+            ) from None
+    nominal = params.friction_nms if args.friction_nms is None else args.friction_nms
+    where = "--friction-nms" if args.friction_nms is not None else f"{ring_file} hinges.friction_nms"
+    highest = nominal * (1 + args.friction_spread) * (1 + args.hinge_scatter)
+    try:
+        check_braking(params, geometry, highest, f"{where} times (1 + --friction-spread) (1 + --hinge-scatter)")
+        check_capstan_mu(
+            params.capstan_mu * (1 + args.mu_spread), f"{ring_file} cable.capstan_mu times (1 + --mu-spread)"
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return params
+
+
+# Host bytes per ring of a generation's batch (peak RSS of 24-section searches, popsize 1024 to 4096:
+# 9.1 kB a ring at 300 steps and one motor): its tension table and the copies made of it per
+# step and motor (kernels.ring, RingBatch.run), and its per-section state.
+BYTES_PER_RING_STEP_MOTOR = 32
+BYTES_PER_RING_SECTION = 64
+
+
+def check_search_memory(args, params, geometry) -> None:
+    """Refuse, before allocating, a search whose rings (popsize x ensemble per generation, the
+    fresh --eval-rings) and CMA-ES state (its covariance: dim^2, the population: popsize x dim)
+    cannot fit in the memory available (train.ppo.memory.check_fits)."""
+    from train.ppo.memory import check_fits
+
+    dim = (1 if args.profiles == "shared" else params.num_motors) * args.knots
+    popsize = args.popsize or 4 + int(3 * math.log(dim))
+    episode = max(args.deadlines) + TAIL_S if args.episode_s is None else args.episode_s
+    steps = int(episode / geometry.control_dt_s) + 1
+    per_ring = BYTES_PER_RING_STEP_MOTOR * steps * params.num_motors + BYTES_PER_RING_SECTION * params.sections
+    rings = popsize * args.ensemble + args.eval_rings + 1
+    need = rings * per_ring + 8 * (4 * dim * dim + 4 * popsize * dim)
+    check_fits(
+        need,
+        "cpu",  # the batch's tables are built on the host whatever --device is
+        f"--popsize {popsize} x --ensemble {args.ensemble} rings of {params.sections} sections"
+        f"{f' and --eval-rings {args.eval_rings}' if args.eval_rings else ''}, {dim} knot values (--knots x motors)",
+    )
 
 
 def _settings(args, deadline_s: float, dim: int) -> SearchSettings:
@@ -271,17 +343,13 @@ def _body(argv):
         if plots.exists() and not plots.is_dir():
             raise UsageError(f"--plots is not a directory: {plots}")
         check_writable(plots / "x.png" if plots.is_dir() else plots, "--plots")
-    from kernels.geometry import load_section
-    from kernels.ring import RING_FILE, load_ring
-
+    check_distinct(
+        {"--csv": csv_path, "--json": json_path, "--plots": args.plots},
+        {**default_input("--ring-file", args.ring_file, RING_FILE), "the section file": SECTION_FILE},
+    )
     if args.ring_file is not None and not Path(args.ring_file).is_file():
         raise UsageError(f"--ring-file not found: {args.ring_file}")
     geometry = load_section()
-    params = load_ring(args.ring_file or RING_FILE)
-    if args.sections is not None:
-        if not 3 <= args.sections:
-            raise UsageError(f"--sections must be >= 3, got {args.sections}")
-        params = dataclasses.replace(params, sections=args.sections)
     if args.shortest_deadline is not None:
         lohi = parse_float_list(args.shortest_deadline, "--shortest-deadline")
         if len(lohi) != 2 or not lohi[0] < lohi[1]:
@@ -289,16 +357,20 @@ def _body(argv):
         args.deadlines = lohi
     else:
         args.deadlines = [geometry.deploy_time_s if args.deadline_s is None else args.deadline_s]
-    _check(args, geometry, params)
+    _check(args, geometry)
+    check_device_name(args.device)
+    from kernels.ring import load_ring  # Warp: after every flag was checked
+
+    params = _check_design(args, geometry, load_ring(args.ring_file or RING_FILE))
+    check_search_memory(args, params, geometry)
+    args.device = check_device(args.device, need_torch=False)  # Warp initialized without its CUDA-driver line
+    with claim_outputs({"--csv": csv_path, "--json": json_path}, "truss-search"):
+        return _search(args, geometry, params, csv_path, json_path)
+
+
+def _search(args, geometry, params, csv_path, json_path):
     import warp as wp
 
-    wp.config.quiet = True
-    try:
-        wp.get_device(args.device)
-    except (RuntimeError, ValueError) as err:
-        raise UsageError(f"--device {args.device!r} is not available ({err})") from None
-    if not wp.get_device(args.device).is_cpu and not args.device.startswith("cuda"):
-        raise UsageError(f"--device must be cpu or cuda[:N], got {args.device!r}")
     dtype = wp.float32 if args.dtype == "float32" else wp.float64
     friction = params.friction_nms if args.friction_nms is None else args.friction_nms
     rng = np.random.default_rng(args.seed)
@@ -413,8 +485,8 @@ def _body(argv):
         if args.plots:
             written = plot_search(res, nominal, friction, Path(args.plots))
             print("plots: " + ", ".join(str(p) for p in written))
-        if res.stop == "interrupted":
-            raise KeyboardInterrupt
+        if res.stop == "interrupted":  # the outputs written, the command ends as the signal says (130, 143)
+            raise res.interruption or KeyboardInterrupt()
 
     if args.shortest_deadline is None:
         res = run_search(geometry, params, draws, _settings(args, args.deadlines[0], dim), dtype, args.device)
@@ -454,7 +526,7 @@ def _body(argv):
     interrupted = r.stop == "interrupted"
     chosen = results.get(best_ok) or results.get(args.deadlines[1]) or r
     if interrupted:
-        chosen.stop = "interrupted"
+        chosen.stop, chosen.interruption = "interrupted", r.interruption
     return finish(
         chosen,
         {

@@ -51,26 +51,36 @@ import numpy as np
 from kernels.configfile import ConfigError
 from train.cli import UsageError, atomic_write, parse_env_ids, parse_float_list, removed_on_error
 from train.ppo.checkpoints import check_init_from, first_line, load_checkpoint
-from train.ppo.run_config import parse_overrides, rsl_rl_config, validate_args
+from train.ppo.run_config import check_run_numbers, parse_overrides, rsl_rl_config, validate_args
 from train.schedule import MAX_SECTIONS, read_schedule, tension_headers
 from train.structures import ring_eval
 from train.structures.base import Structure, Training
 
 
-def ring_params(args):
-    """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
-    from kernels.ring import MOTOR_LAYOUTS, load_ring
-
-    params = load_ring()
+def check_ring_flags(args) -> None:
+    """--sections on its own (before the kernels load)."""
     if args.sections is not None and not 3 <= args.sections <= MAX_SECTIONS:
         raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections}")
+
+
+def ring_params(args):
+    """The ring of assets/ring.toml with --sections and --motor-layout applied, checked."""
+    check_ring_flags(args)
+    from kernels.geometry import load_section
+    from kernels.ring import MOTOR_LAYOUTS, check_design, load_ring
+
     if args.motor_layout is not None and args.motor_layout not in MOTOR_LAYOUTS:
         raise UsageError(f"--motor-layout must be one of {', '.join(MOTOR_LAYOUTS)}, got {args.motor_layout!r}")
+    params = load_ring()
     changes = {k: v for k, v in (("sections", args.sections), ("motor_layout", args.motor_layout)) if v is not None}
     try:
-        return dataclasses.replace(params, **changes)
+        params = dataclasses.replace(params, **changes)
+        check_design(params, load_section(), "--sections/--motor-layout with assets/ring.toml")
     except ConfigError as err:  # RingParams' own checks (e.g. two motors need an even ring)
         raise UsageError(f"--sections/--motor-layout: {err}") from None
+    except ValueError as err:  # the design on its section (check_design names the flags)
+        raise UsageError(str(err)) from None
+    return params
 
 
 def check_ring_control_init(path, sections: int) -> None:
@@ -93,7 +103,8 @@ class RingTraining(Training):
         from kernels.geometry import load_section
 
         self.geometry = load_section()
-        self.params = self.make_params(args)
+        recorded = (run_settings or {}).get("_ring_params")  # a resumed run's own ring (run.json)
+        self.params = recorded if recorded is not None else self.make_params(args)
         self.init_kind = run_settings.get("init_kind") if run_settings else None
 
     def make_params(self, args):
@@ -258,7 +269,8 @@ class RingControlTraining(RingTraining):
     def __init__(self, args, run_settings: dict | None = None):
         from envs.ring_control import ensemble_rings, load_ring_control
 
-        self.control = load_ring_control(args.ring_control)
+        recorded = (run_settings or {}).get("_ring_control")  # a resumed run's own file (run.json)
+        self.control = recorded if recorded is not None else load_ring_control(args.ring_control)
         super().__init__(args, run_settings)
         c = self.control
         self.ensemble = ensemble_rings(
@@ -585,6 +597,10 @@ class RingStructure(Structure):
     name = "ring"
 
     def check_training_args(self, args) -> None:
+        check_run_numbers(args)  # the flags alone, before the ring-control file and the kernels load
+        check_ring_flags(args)
+        if args.ring_control is not None and not Path(args.ring_control).is_file():
+            raise UsageError(f"--ring-control file not found: {args.ring_control}")
         if args.ring_control is not None:
             from envs.ring_control import load_ring_control
 
@@ -613,20 +629,35 @@ class RingStructure(Structure):
             return RingControlTraining(args, run_settings)
         return RingTraining(args, run_settings)
 
-    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
+    def check_eval_args(self, args, frictions: list[float]) -> None:
+        if not 3 <= args.sections <= MAX_SECTIONS:
+            raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {args.sections!r}")
         if not 1 <= args.rings_per_friction <= 4096:
             raise UsageError(f"--rings-per-friction must lie in [1, 4096], got {args.rings_per_friction}")
         scale = parse_float_list(args.capstan_mu_scale, "--capstan-mu-scale")
         if len(scale) != 2:
             raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
         args.capstan_mu_scale = scale
-        if not 0 <= args.seed < 2**63:
-            raise UsageError(f"--seed must lie in [0, 2^63), got {args.seed}")
+        from envs.limits import check_ring_draws  # torch-free: the ensemble's bounds before the envs load
+
+        try:
+            check_ring_draws(
+                (min(frictions), max(frictions)),
+                args.hinge_scatter,
+                scale,
+                ("--friction-nms", "--hinge-scatter", "--capstan-mu-scale"),
+            )
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
+        if args.deploy_time_s is not None:
+            ring_eval.check_deploy_time(args.deploy_time_s)
+
+    def evaluate_command(self, args, frictions: list[float], mcap_envs: list[int]) -> None:
         ring_eval.main_ring(args, frictions, mcap_envs)
 
     def rollout_command(self, args, out: Path) -> None:
         from kernels.geometry import load_section
-        from kernels.ring import RING_FILE, check_braking, load_ring
+        from kernels.ring import RING_FILE, check_braking, check_design, load_ring
 
         if not args.tension_csv:
             raise UsageError("--tension-csv is required for --structure ring")
@@ -638,6 +669,10 @@ class RingStructure(Structure):
                 params = dataclasses.replace(params, sections=args.sections)
             except ConfigError as err:  # RingParams' own checks (the motors must divide the sections)
                 raise UsageError(f"--sections {args.sections} with {ring_file}: {err}") from None
+            try:
+                check_design(params, geometry, f"--sections {args.sections} with {ring_file}")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
         friction = params.friction_nms if args.friction_nms is None else args.friction_nms
         # the ring's hinge friction has the same unsplit RK4 step; its instability shows between 0.007 and
         # 0.01 N m s (a 6-section ring coasting after a push speeds up from 0.38 to 4.2 rad/s at 0.01), so
@@ -649,16 +684,21 @@ class RingStructure(Structure):
             (params.tension_max_n, f"tension_max_n in {ring_file}"),
         )
         phi0 = None if args.phi0_deg is None else math.radians(args.phi0_deg)
+        if phi0 is not None:
+            from kernels.ring import check_phi0
+
+            try:
+                check_phi0(params, geometry, phi0, f"--phi0-deg (with {ring_file} hinges.phi_min_deg)")
+            except ValueError as err:
+                raise UsageError(str(err)) from None
         logger = None
         if args.mcap:  # opened before simulating and closed whatever happens: a run cut short keeps its log
-            from kernels.ring import check_phi0, tension_per_step
+            from kernels.ring import tension_per_step
             from train.mcap.logger import RingLogger
 
             mcap_envs = parse_env_ids(args.mcap_envs, 1, what="a rollout has env 0 only")
             # what ring_rollout would refuse is refused before the file exists: no partial log
             tension_per_step(times, tension, geometry.control_dt_s, params.tension_max_n, params.num_motors)
-            if phi0 is not None:
-                check_phi0(params, geometry, phi0)
             logger = RingLogger(
                 args.mcap,
                 geometry,

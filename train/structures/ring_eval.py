@@ -199,23 +199,20 @@ def ensemble_figures(deployments: list, cost: int, deploy_time_s: float) -> dict
 def evaluation_ensemble(args, frictions, params):
     """truss-eval's --rings-per-friction, --hinge-scatter, --capstan-mu-scale and --seed as a
     RingEnsemble (None where they ask for one plain ring per friction)."""
-    from envs.ring_control import RingRandomization, ensemble_rings
+    from envs.ring_control import RingRandomization, design_capstan_mu, ensemble_rings
+    from kernels.bounds import check_capstan_mu
     from kernels.geometry import load_section
     from kernels.ring import check_braking
 
     k, scatter, scale = args.rings_per_friction, args.hinge_scatter, tuple(args.capstan_mu_scale)
+    randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)  # checked: check_eval_args
     try:
-        randomization = RingRandomization((min(frictions), max(frictions)), scatter, scale)
-    except ConfigError as err:
-        raise UsageError(
-            str(err)
-            .replace("rings.hinge_scatter", "--hinge-scatter")
-            .replace("rings.capstan_mu_scale", "--capstan-mu-scale")
-            .replace("rings.friction_nms", "--friction-nms")
-        ) from None
-    check_braking(
-        params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
-    )
+        check_braking(
+            params, load_section(), randomization.highest_friction_nms, "--friction-nms times 1 + --hinge-scatter"
+        )
+        check_capstan_mu(design_capstan_mu(params) * scale[1], "the design's mu_p times --capstan-mu-scale's HIGH")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if k == 1 and scatter == 0.0 and scale == (1.0, 1.0):
         return None  # one plain ring per friction
     return ensemble_rings(randomization, frictions, k, params, args.seed)
@@ -323,14 +320,23 @@ def ring_params_of(sections):
 
     if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
         raise UsageError(f"--sections must lie in [3, {MAX_SECTIONS}], got {sections!r}")
-    return dataclasses.replace(load_ring(), sections=sections)
+    from kernels.geometry import load_section
+    from kernels.ring import check_design
+
+    try:
+        params = dataclasses.replace(load_ring(), sections=sections)
+        check_design(params, load_section(), f"--sections {sections} with assets/ring.toml")
+    except ValueError as err:  # RingParams' own checks (ConfigError), the design's on its section
+        raise UsageError(f"--sections {sections}: {err}" if "--sections" not in str(err) else str(err)) from None
+    return params
 
 
 def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
     """(module, policy.json, kind "ring" | "section", ring params the policy runs on); checked
     before any simulation: inputs, u_max, and a ring policy's sections and motor layout."""
-    from envs.ring_control import check_governor_residual
-    from kernels.ring import motors_of_layout
+    from envs.ring_control import check_governor_residual, check_nominal_tension
+    from kernels.geometry import load_section
+    from kernels.ring import check_design, motors_of_layout
 
     if not Path(path).is_file():
         raise UsageError(f"{flag} file not found: {path}")
@@ -344,10 +350,16 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             raise UsageError(
                 f"{flag}: unknown motor layout {layout!r} in policy.json (known: one, two or a number of motors)"
             ) from None
-        if meta.get("sections") != params.sections:
+        sections = meta.get("sections")
+        if isinstance(sections, bool) or not isinstance(sections, int) or not 3 <= sections <= MAX_SECTIONS:
             raise UsageError(
-                f"--sections {params.sections} does not match {flag}'s ring of {meta.get('sections')!r} "
-                f"sections ({path})"
+                f"{meta_path}: policy.json sections must be the ring's number of sections, a whole number in "
+                f"[3, {MAX_SECTIONS}], got {sections!r}"
+            )
+        if sections != params.sections:
+            raise UsageError(
+                f"--sections {params.sections} does not match {flag}'s ring of {sections} sections "
+                f"({meta_path}: sections)"
             )
         try:
             if isinstance(meta.get("ring_params"), dict):  # a whole-ring controller: its own design
@@ -358,6 +370,10 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
                 ring_params = dataclasses.replace(params, motors=motors)
         except (ConfigError, TypeError) as err:
             raise UsageError(f"{meta_path}: {err}") from None
+        try:  # the design it was trained on, against the integrator's bounds (a tension of 1e308: NaN)
+            check_design(ring_params, load_section(), f"{meta_path}: policy.json ring_params")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         expected = [name for k in range(params.sections) for name in (f"phi_{k}_rad", f"phidot_{k}_rad_s")]
         if meta["inputs"] not in (expected, expected + ["t_s"]):
             raise UsageError(
@@ -366,6 +382,7 @@ def load_ring_or_section_policy(path, flag: str, params, device: str = "cpu"):
             )
         outputs = meta.get("residual_outputs") or "per-motor"
         try:  # the checks the ring env makes of these, before any work
+            check_nominal_tension(meta.get("nominal_tension_n"))
             check_governor_residual(meta.get("governor_residual_n"), meta.get("governor_residual_fraction"), outputs)
         except ValueError as err:
             raise UsageError(f"{meta_path}: policy.json {err}") from None
@@ -447,6 +464,14 @@ def ring_logger(args, geometry, params, mcap_envs, rings, case, controller: dict
     )
 
 
+def check_deploy_time(text) -> float:
+    """--deploy-time-s: the governor's deadline [s], in [1, 60]."""
+    t_d = parse_float(text, "--deploy-time-s")
+    if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
+        raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {text!r}")
+    return t_d
+
+
 def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     """truss-eval --structure ring --governor: the model-based controller (envs/controllers/governor.py)
     on the design of --ring-control, over the rings the ensemble flags ask for (frictions
@@ -454,18 +479,18 @@ def main_governor(args, frictions, base, geometry, mcap_envs) -> None:
     from envs.cases import load_case
     from envs.controllers.governor import RingGovernor
     from envs.ring_control import load_ring_control
+    from kernels.ring import check_design
 
     if not Path(args.ring_control).is_file():
         raise UsageError(f"--ring-control file not found: {args.ring_control}")
     control = load_ring_control(args.ring_control)
     try:
         params = dataclasses.replace(base, **{**control.design, "sections": base.sections})
-    except (ConfigError, TypeError) as err:
+        check_design(params, geometry, f"--ring-control {args.ring_control} on --sections {base.sections}")
+    except (ConfigError, TypeError, ValueError) as err:
         raise UsageError(f"--ring-control {args.ring_control}: design: {err}") from None
-    if args.deploy_time_s is not None:
-        t_d = parse_float(args.deploy_time_s, "--deploy-time-s")
-        if not (math.isfinite(t_d) and 1.0 <= t_d <= 60.0):
-            raise UsageError(f"--deploy-time-s must lie in [1, 60] s, got {args.deploy_time_s!r}")
+    if args.deploy_time_s is not None:  # checked by check_deploy_time
+        t_d = check_deploy_time(args.deploy_time_s)
         geometry = dataclasses.replace(geometry, deploy_time_s=t_d, episode_s=max(geometry.episode_s, t_d + 5.0))
     _, rings, ring_kw = evaluation_rings(args, frictions, params)
     told = rings if args.governor_told else None
