@@ -29,6 +29,20 @@ def friction_limit_nms() -> float:
     return float(max_friction_nms(load_section()))
 
 
+def ring_substeps() -> int:
+    """assets/ring.toml's RK4 substeps per control period, read without kernels.ring (which loads
+    Warp), so that a ring command checks its frictions (kernels.bounds.check_friction) first."""
+    from kernels.bounds import check_substeps
+    from kernels.configfile import RING_FILE, ConfigError, read_toml
+
+    substeps = read_toml(RING_FILE).get("integration", {}).get("substeps")
+    try:
+        check_substeps(substeps, "integration.substeps")
+    except ValueError as err:
+        raise ConfigError(f"{RING_FILE}: {err}") from None
+    return substeps
+
+
 # What differs from ring to ring (envs.ring_control.RingRandomization, truss-eval's ensemble flags):
 # a friction per ring up to 0.1 N m s (the integrator's bound, with the ring's substeps and damper,
 # is checked beside it), a factor per hinge 1 +- s with s < 1 (the factor stays > 0), the real

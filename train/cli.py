@@ -73,7 +73,9 @@ def check_flags_apply(parser, args, reads: dict[str, set[str]], mode: str, mode_
         if dest in reads[mode] or not any(dest in r for r in reads.values()):
             continue
         if value != parser.get_default(dest):
-            where = " or ".join(mode_names[m] for m in reads if dest in reads[m])
+            names = [mode_names[m] for m in reads if dest in reads[m]]
+            # "--structure ring" already says "--structure ring --mismatch"
+            where = " or ".join(n for n in names if not any(n != o and n.startswith(o + " ") for o in names))
             flag = "--" + dest.replace("_", "-")
             raise UsageError(f"{flag} is not read with {mode_names[mode]} (it goes with {where})")
 

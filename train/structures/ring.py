@@ -638,16 +638,19 @@ class RingStructure(Structure):
         if len(scale) != 2:
             raise UsageError(f"--capstan-mu-scale must be LOW,HIGH, got {args.capstan_mu_scale!r}")
         args.capstan_mu_scale = scale
-        from envs.limits import check_ring_draws  # torch-free: the ensemble's bounds before the envs load
+        from envs.limits import check_ring_draws, ring_substeps  # torch- and Warp-free
+        from kernels.bounds import check_friction
+        from kernels.geometry import load_section
 
-        try:
+        try:  # the integrator's bound first: it is the tighter one (ring_eval.main_ring says why)
+            check_friction(frictions, load_section(), "--friction-nms", substeps=ring_substeps())
             check_ring_draws(
                 (min(frictions), max(frictions)),
                 args.hinge_scatter,
                 scale,
                 ("--friction-nms", "--hinge-scatter", "--capstan-mu-scale"),
             )
-        except ConfigError as err:
+        except ValueError as err:  # ConfigError too
             raise UsageError(str(err)) from None
         if args.deploy_time_s is not None:
             ring_eval.check_deploy_time(args.deploy_time_s)
