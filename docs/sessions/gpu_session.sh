@@ -5,6 +5,7 @@
 #   bash docs/sessions/gpu_session.sh bench   # CUDA tests; section, ring and training throughput
 #   bash docs/sessions/gpu_session.sh train   # case 3 time to first success (4096 and 65536 envs), curriculum
 #   bash docs/sessions/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
+#   bash docs/sessions/gpu_session.sh learner # the device learner: its CUDA tests, the training bench, case 3's first success
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 OUT=${OUT:-out}
@@ -36,6 +37,26 @@ if [ "$part" = train ]; then
   tar -cf "$OUT/train.tar" runs/gpu-curriculum/eval.json runs/gpu-*/summary.json runs/gpu-*/history.csv runs/gpu-*/exported
   tail -n 6 "$OUT"/case3_until_success_*.txt "$OUT/curriculum.txt"
   cat "$OUT/curriculum_eval.txt"
+fi
+
+if [ "$part" = learner ]; then
+  # docs/results/h100-2026-12-25/: the bench reports the device learner beside rsl-rl's loop and a
+  # zero-cost env; case 3's log stamps every line with the seconds since the command started
+  python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py 2>&1 | tail -3
+  python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 --iterations 10 --repeats 3 \
+      --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
+  mkdir -p runs
+  python3 - python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 400 --until-success \
+      --out runs/gpu-case3-device > "$OUT/case3-4096-device-learner.log" 2>&1 <<'PY'
+import subprocess, sys, time
+t0 = time.time()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+for line in p.stdout:
+    print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
+print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
+PY
+  cp runs/gpu-case3-device/summary.json "$OUT/case3-4096-device-learner-summary.json"
+  tail -n 4 "$OUT/bench_training.txt"; grep -m1 "first success" "$OUT/case3-4096-device-learner.log"
 fi
 
 if [ "$part" = cases ]; then
