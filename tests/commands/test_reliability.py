@@ -66,7 +66,8 @@ def wait_for_iteration(proc, n, timeout_s=120):
     raise AssertionError("training ended before the iteration was reached")
 
 
-@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+# SIGTERM's own stop (143, what it saves) is checked in test_train_robustness and test_fuzz_train
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)])
 def test_signal_then_resume_ends_with_the_uninterrupted_policy(uninterrupted, tmp_path, sig, code):
     out = tmp_path / "run"
     proc = subprocess.Popen(

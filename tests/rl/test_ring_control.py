@@ -433,7 +433,8 @@ def test_a_shared_residual_adds_one_tension_to_every_motor():
         RingDeployEnv(load_case(3), 2, params=params, residual_outputs="shared")
 
 
-@pytest.mark.parametrize("form", ["added", "scaling"])
+# the shipped form end to end; the scaling form's arithmetic is checked in-process above
+@pytest.mark.parametrize("form", ["added", pytest.param("scaling", marks=pytest.mark.slow)])
 def test_a_residual_controller_trains_from_the_governor_and_is_judged(tmp_path, form):
     design = tmp_path / "m6.toml"
     text = (
