@@ -298,6 +298,24 @@ class SectionDeployEnv(DeploymentEpisodes):
             self._draw_noise()
         return self.get_observations(), reward, time_outs.to(torch.float32), extras
 
+    def episode_rewards(self, phi, phidot, u_n, latched) -> torch.Tensor:
+        """The unscaled rewards (steps, envs) that `step` gives over one episode from the start,
+        from its records: phi and phidot (steps + 1, envs), the applied command u_n and the latch
+        flag (steps, envs), for an episode run in one kernel (kernels/section_episode.py)."""
+        steps = u_n.shape[0]
+        t = torch.arange(1, steps + 1, device=self.device).to(torch.float32)[:, None] * self.dt
+        latched = latched != 0
+        reward = self.reward_fn(
+            t_s=t, latched=latched, u_n=u_n, phi=phi[1:], phidot=phidot[1:], phi0_rad=self.phi0, **self.reward_args
+        )
+        if self.latch_velocity_weight:
+            before = torch.cat([torch.zeros_like(latched[:1]), latched[:-1]])
+            at_end = torch.zeros_like(latched)
+            if steps >= self.max_episode_length:  # a full episode's end
+                at_end[-1] = ~latched[-1]
+            reward = reward + self._latch_terms(latched & ~before, self.v_latch.expand_as(u_n), at_end)
+        return reward
+
     def _residual_command(self, a: torch.Tensor) -> torch.Tensor:
         """The tracking law's command from what the sensors give, moved by the actor's residual; the
         law aims its profile from the measured phi at each episode's first step."""

@@ -69,6 +69,9 @@ class SectionKernels(NamedTuple):
     step: object
     reset: object
     inertia: object
+    # the functions a kernel of another module builds on (kernels/section_episode.py)
+    env_params: object  # (Params, env, m_0, m_1, m_2, dc_diag) -> env's Params
+    control_step: object  # (Params, torque, friction, phi, phidot, t0) -> one control period's end
 
 
 @functools.cache
@@ -189,6 +192,28 @@ def make_kernels(dtype) -> SectionKernels:
         q.dc_diag = dc_diag[wp.min(i, dc_diag.shape[0] - 1)]
         return q
 
+    @wp.func
+    def control_step(p: Params, torque: dtype, c: dtype, x: dtype, v: dtype, t0: dtype):
+        """One control period of an unlatched section from (x, v) at t0 under `torque` [N m]
+        (negative: none, a cable can only pull) and friction c: (phi, phidot, latched, t_latch,
+        phidot at the latch) at its end; latched, phi is phi_d and phidot 0."""
+        u = wp.max(torque, dtype(0.0))
+        for s in range(p.substeps):
+            # A fast substep is split so that no RK4 step turns the fold by more than max_dphi; near
+            # straight the diagonal V's geometry changes over ~sqrt(k_diag)/a = 0.03 rad, so there
+            # the steps are finer still. Slow deployments (the controlled ones) take one step.
+            n_fine = split_of(x, v, p)
+            h = p.dt_sub / dtype(n_fine)
+            for j in range(n_fine):
+                xn, vn = rk4(x, v, u, c, h, p)
+                if xn >= p.phi_latch:
+                    # the crossing lies inside this step: the latch, perfectly plastic, ends the motion
+                    tau, vt = latch_in_step(x, v, xn, u, c, h, p)
+                    return p.phi_latch, dtype(0.0), 1, t0 + dtype(s) * p.dt_sub + dtype(j) * h + tau, vt
+                x = xn
+                v = vn
+        return x, v, 0, dtype(-1.0), dtype(0.0)
+
     @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def step_kernel(
         p_shared: Params,
@@ -212,32 +237,15 @@ def make_kernels(dtype) -> SectionKernels:
             return
         # env i's constants (its rod masses and diagonal hinge), torque and friction
         p = env_params(p_shared, i, m_0, m_1, m_2, dc_diag_nms)
-        u = wp.max(torque_nm[i], dtype(0.0))  # a cable can only pull
-        c = friction_nms[i]
-        x = phi_rad[i]
-        v = phidot_rad_s[i]
-        t0 = dtype(k) * p.control_dt
-        for s in range(p.substeps):
-            # A fast substep is split so that no RK4 step turns the fold by more than max_dphi; near
-            # straight the diagonal V's geometry changes over ~sqrt(k_diag)/a = 0.03 rad, so there
-            # the steps are finer still. Slow deployments (the controlled ones) take one step.
-            n_fine = split_of(x, v, p)
-            h = p.dt_sub / dtype(n_fine)
-            for j in range(n_fine):
-                xn, vn = rk4(x, v, u, c, h, p)
-                if xn >= p.phi_latch:
-                    # the crossing lies inside this step: the latch, perfectly plastic, ends the motion
-                    tau, vt = latch_in_step(x, v, xn, u, c, h, p)
-                    latched[i] = 1
-                    t_latch_s[i] = t0 + dtype(s) * p.dt_sub + dtype(j) * h + tau
-                    phidot_latch_rad_s[i] = vt
-                    phi_rad[i] = p.phi_latch
-                    phidot_rad_s[i] = dtype(0.0)
-                    return
-                x = xn
-                v = vn
+        x, v, did_latch, t_latch, v_latch = control_step(
+            p, torque_nm[i], friction_nms[i], phi_rad[i], phidot_rad_s[i], dtype(k) * p.control_dt
+        )
         phi_rad[i] = x
         phidot_rad_s[i] = v
+        if did_latch != 0:
+            latched[i] = 1
+            t_latch_s[i] = t_latch
+            phidot_latch_rad_s[i] = v_latch
 
     @wp.kernel(module="unique", module_options=_KERNEL_OPTIONS)
     def reset_kernel(
@@ -277,7 +285,7 @@ def make_kernels(dtype) -> SectionKernels:
         out[i, 1] = dm
         out[i, 2] = dpsi
 
-    return SectionKernels(Params, step_kernel, reset_kernel, inertia_kernel)
+    return SectionKernels(Params, step_kernel, reset_kernel, inertia_kernel, env_params, control_step)
 
 
 @dataclass

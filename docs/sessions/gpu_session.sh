@@ -6,6 +6,7 @@
 #   bash docs/sessions/gpu_session.sh train   # case 3 time to first success (4096 and 65536 envs), curriculum
 #   bash docs/sessions/gpu_session.sh cases   # every case of Table 4 (both forms), curriculum, fine-tuning
 #   bash docs/sessions/gpu_session.sh learner # the device learner: its CUDA tests, the training bench, case 3's first success
+#   bash docs/sessions/gpu_session.sh ring-learner # the ring under the device learner: m24-damped's 150 iterations, its population
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 OUT=${OUT:-out}
@@ -40,14 +41,17 @@ if [ "$part" = train ]; then
 fi
 
 if [ "$part" = learner ]; then
-  # docs/results/h100-2026-12-25/: the bench reports the device learner beside rsl-rl's loop and a
-  # zero-cost env; case 3's log stamps every line with the seconds since the command started
-  python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py 2>&1 | tail -3
+  # docs/results/h100-2026-12-25/: the device learner's CUDA tests, the bench beside rsl-rl's loop
+  # and a zero-cost env, case 3 at two seeds with every log line stamped with the seconds since the
+  # command started (the second also profiled: case3-seed1.prof)
+  python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py tests/physics/test_section_cuda.py 2>&1 | tail -3
   python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 --iterations 10 --repeats 3 \
-      --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
+      --learners rsl-rl,device --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
   mkdir -p runs
-  python3 - python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 400 --until-success \
-      --out runs/gpu-case3-device > "$OUT/case3-4096-device-learner.log" 2>&1 <<'PY'
+  for seed in 0 1; do
+    prof=(); [ $seed = 1 ] && prof=(-m cProfile -o "$OUT/case3-seed1.prof")
+    python3 - python3 "${prof[@]}" -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
+        --until-success --seed $seed --out runs/gpu-case3-seed$seed > "$OUT/case3-4096-seed$seed.log" 2>&1 <<'PY'
 import subprocess, sys, time
 t0 = time.time()
 p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -55,8 +59,33 @@ for line in p.stdout:
     print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
 print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
 PY
-  cp runs/gpu-case3-device/summary.json "$OUT/case3-4096-device-learner-summary.json"
-  tail -n 4 "$OUT/bench_training.txt"; grep -m1 "first success" "$OUT/case3-4096-device-learner.log"
+    cp runs/gpu-case3-seed$seed/summary.json "$OUT/case3-4096-seed$seed-summary.json"
+    cp runs/gpu-case3-seed$seed/history.csv "$OUT/case3-4096-seed$seed-history.csv"
+  done
+  python3 -c "import pstats; pstats.Stats('$OUT/case3-seed1.prof').sort_stats('tottime').print_stats(25)" > "$OUT/case3-seed1-profile.txt" 2>&1
+  tail -n 5 "$OUT/bench_training.txt"
+  for seed in 0 1; do head -n 3 "$OUT/case3-4096-seed$seed.log" | tail -n 2; grep -m1 "first success" "$OUT/case3-4096-seed$seed.log"; done
+fi
+
+if [ "$part" = ring-learner ]; then
+  # the ring under the device learner: m24-damped at 4096 rings for 150 iterations, stamped, then
+  # judged on the target's population (110 rings: 11 frictions x 10, hinge scatter, capstan mu)
+  mkdir -p runs
+  python3 - python3 -m train.commands.truss_train --structure ring --ring-control assets/ring-control/m24-damped.toml \
+      --num-envs 4096 --device cuda --iterations 150 --out runs/gpu-m24-damped > "$OUT/m24-damped-4096.log" 2>&1 <<'PY'
+import subprocess, sys, time
+t0 = time.time()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+for line in p.stdout:
+    print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
+print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
+PY
+  python3 -m train.commands.truss_eval --structure ring --policy runs/gpu-m24-damped/exported/policy.pt2 --device cuda \
+      --friction-nms 0.0005,0.0006,0.0007,0.0008,0.0009,0.001,0.0011,0.0012,0.0013,0.0014,0.0015 --rings-per-friction 10 \
+      --hinge-scatter 0.1 --capstan-mu-scale 0.7,1.3 --json "$OUT/m24-damped-4096-population.json" > "$OUT/m24-damped-4096-population.txt" 2>&1
+  cp runs/gpu-m24-damped/summary.json "$OUT/m24-damped-4096-summary.json"
+  cp runs/gpu-m24-damped/history.csv "$OUT/m24-damped-4096-history.csv"
+  head -n 3 "$OUT/m24-damped-4096.log" | tail -n 2; tail -n 3 "$OUT/m24-damped-4096.log"; tail -n 6 "$OUT/m24-damped-4096-population.txt"
 fi
 
 if [ "$part" = cases ]; then

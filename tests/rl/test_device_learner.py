@@ -20,10 +20,10 @@ from train.ppo.trainer import Trainer
 CUDA = torch.cuda.is_available()
 
 
-def trainer(tmp_path, name, learner, *extra, device="cpu", structure="section"):
+def trainer(tmp_path, name, learner, *extra, device="cpu", structure="section", case=("--case", "3")):
     args = ["--num-envs", "32", "--steps-per-env", "8", "--out", str(tmp_path / name), "--quiet"]
     args += ["--device", device, "--set", f'runner.learner="{learner}"', *extra]
-    args += ["--case", "3"]
+    args += list(case)
     parsed = truss_train.build_parser().parse_args(args)
     s = truss_train.get_structure(structure)
     s.check_training_args(parsed)
@@ -258,6 +258,7 @@ def test_the_device_evaluation_gives_the_cpu_evaluations_verdict(tmp_path):
     with released(t):
         t.runner.learn(2)
         evaluation = DeviceEvaluation(t, t.spec.evaluation_env(t, "cpu"), stream=None)
+        evaluation.kernel = None  # the stepped episode (the section's own kernel is checked below)
         ours, theirs = evaluation.verdict(), t.evaluate_current()
         assert ours == theirs
         assert evaluation.verdict() == theirs  # a second episode from the start again
@@ -274,10 +275,65 @@ def test_a_ring_controllers_device_evaluation_gives_the_cpu_evaluations_verdict(
         env = t.spec.evaluation_env(t, "cpu")
         assert env.num_envs == len(t.eval_frictions)
         evaluation = DeviceEvaluation(t, env, stream=None)
+        assert evaluation.kernel is None  # a ring's episode is the graph's
         ours, theirs = evaluation.verdict(), t.evaluate_current()
         assert ours["score"] == theirs["score"] and ours["ensemble"] == theirs["ensemble"]
         with no_host_reads():
             evaluation.episode()
+
+
+TIMED_CASE = "[variant.observation]\nactor_time = true\n"
+
+
+@pytest.mark.parametrize("case", ["3", "8", "timed"])
+def test_the_section_episode_kernel_deploys_as_the_stepped_episode_to_float32_rounding(tmp_path, case):
+    """The evaluation's episode in one launch (kernels/section_episode.py: the actor's layers and
+    the section in one thread per friction) against the stepped episode a CUDA graph holds: the same
+    commands, trajectory, latch and rewards to float32 rounding, and the same verdict. Case 8's
+    outputs are softplus; "timed" is case 3 with t in the actor's observation."""
+    check_section_episode_kernel(tmp_path, case, "cpu")
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA GPU")
+@pytest.mark.parametrize("case", ["3", "8"])
+def test_the_section_episode_kernel_on_cuda_deploys_as_the_stepped_episode(tmp_path, case):
+    check_section_episode_kernel(tmp_path, case, "cuda")
+
+
+def check_section_episode_kernel(tmp_path, case, device):
+    from train.ppo.device_eval import DeviceEvaluation
+
+    flags = ("--case", case)
+    if case == "timed":
+        path = tmp_path / "timed.toml"
+        path.write_text(open(load_case(3).source).read() + "\n" + TIMED_CASE)
+        flags = ("--case-file", str(path))
+    t = trainer(tmp_path, "kernel", "device", device=device, case=flags)
+    with released(t):
+        t.runner.learn(2)  # a trained normalizer and weights
+        evaluation = DeviceEvaluation(t, t.spec.evaluation_env(t, device), stream=None)
+        assert evaluation.kernel is not None
+        fused = evaluation.verdict()
+        records = [x.clone() for x in (evaluation.phi, evaluation.phidot, evaluation.command, evaluation.reward)]
+        evaluation.kernel = None
+        stepped = evaluation.verdict()
+        phi, phidot, command, reward = records
+        assert torch.allclose(phi, evaluation.phi, atol=1e-5) and torch.allclose(phidot, evaluation.phidot, atol=1e-4)
+        assert torch.allclose(command, evaluation.command, rtol=1e-5, atol=1e-9)
+        assert torch.allclose(reward, evaluation.reward / evaluation.env.reward_scale, rtol=1e-5, atol=1e-4)
+        for ours, theirs in zip(fused["deployments"], stepped["deployments"]):
+            assert ours["latched"] == theirs["latched"]
+            for key in ("t_latch_s", "latch_velocity_rad_s", "episode_return", "control_energy_j"):
+                assert ours[key] == pytest.approx(theirs[key], rel=1e-4, abs=1e-6), key
+        assert (fused["success"], fused["deadline_met"]) == (stepped["success"], stepped["deadline_met"])
+        assert fused["score"] == pytest.approx(stepped["score"], rel=1e-4)
+
+
+def test_the_section_episode_kernel_leaves_what_it_cannot_run_to_the_graph():
+    from train.ppo.device_eval import SectionEpisodeKernel
+
+    env = SectionDeployEnv(load_case(3), 2, auto_reset=False)
+    assert SectionEpisodeKernel.for_(env, torch.nn.Linear(2, 1)) is None  # not the paper's actor
 
 
 # --- the graph-safe resets ------------------------------------------------------------------------
@@ -337,6 +393,6 @@ def test_the_graphed_iteration_does_not_synchronize_the_gpu(tmp_path):
         try:
             learner.rollout_graph.replay()
             learner.update_graph.replay()
-            t.device_evaluation.graph.replay()
+            t.device_evaluation.kernel.run(t.device_evaluation)  # the section's episode: one launch
         finally:
             torch.cuda.set_sync_debug_mode("default")

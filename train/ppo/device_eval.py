@@ -13,12 +13,18 @@ rounding.
 Only an evaluation that is one fixed episode can be captured: the structure's `evaluation_env`
 gives none where the evaluation draws anything (a case's [mismatch] draws, a [selection] table),
 and the trainer then evaluates on the CPU as before.
+
+A section episode under the paper's actor needs no graph at all: `SectionEpisodeKernel` runs the
+whole episode, the actor's layers included, in one Warp launch (kernels/section_episode.py), one
+thread per friction, and the rewards follow from its records. The graph holds everything else (a
+section under a tracking law, the ring).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import nn
 
 
 class DeviceEvaluation:
@@ -41,6 +47,7 @@ class DeviceEvaluation:
         self.reward = torch.zeros(steps, r, device=dev)
         self.graph = None
         self.runs = 0
+        self.kernel = SectionEpisodeKernel.for_(env, self.policy)  # None: the graph's episode
 
     def episode(self) -> None:
         """The evaluation's episode (what the graph holds): the env from its start, every step recorded."""
@@ -66,20 +73,132 @@ class DeviceEvaluation:
         from envs.evaluate import deployments_of
         from train.ppo.device_loop import EAGER
 
-        if self.stream is not None and self.runs > 0 and self.graph is None:  # the first runs eagerly
-            graph = self.stream.capture_or_none(self.episode, "evaluation", generators=(self.env.generator,))
-            self.graph = EAGER if graph is None else graph
-        if self.graph is None or self.graph is EAGER:
-            self.episode()
+        if self.kernel is not None:
+            self.kernel.run(self)
+            reward = self.reward.cpu().numpy().astype(np.float64)  # unscaled already
         else:
-            self.graph.replay()
+            if self.stream is not None and self.runs > 0 and self.graph is None:  # the first runs eagerly
+                graph = self.stream.capture_or_none(self.episode, "evaluation", generators=(self.env.generator,))
+                self.graph = EAGER if graph is None else graph
+            if self.graph is None or self.graph is EAGER:
+                self.episode()
+            else:
+                self.graph.replay()
+            reward = (self.reward.cpu().numpy() / self.env.reward_scale).astype(np.float64)  # as run_episodes rounds it
         self.runs += 1
         phi, phidot, command, tension = (
             x.cpu().numpy().astype(np.float64) for x in (self.phi, self.phidot, self.command, self.tension)
         )
-        reward = (self.reward.cpu().numpy() / self.env.reward_scale).astype(np.float64)  # as run_episodes rounds it
         t_d = self.env.geometry.deploy_time_s
         deployments = deployments_of(
             self.env, self.frictions, self.ctx.case.cost, t_d, phi, phidot, command, tension, reward
         )
         return self.t.spec.judge(self.ctx, deployments)
+
+
+class SectionEpisodeKernel:
+    """The evaluation's episode of a section under the paper's actor (envs.actor.PaperActor) as
+    one launch of kernels/section_episode.py, its weights read from the live network."""
+
+    @classmethod
+    def for_(cls, env, policy):
+        """The kernel's episode for this env and policy, or None where it does not apply: another
+        structure or actor, a tracking law, sensor noise or any other draw."""
+        from envs.section_env import SectionDeployEnv
+        from kernels.section_episode import ACTIVATIONS
+
+        fits = (
+            isinstance(env, SectionDeployEnv)
+            and env.tracking_law is None
+            and env.draws is None
+            and getattr(policy, "obs_groups", None) == ["policy"]
+            and _two_head_layout(policy) is not None
+            and _activation_name(policy.mlp.shared[1]) in ACTIVATIONS
+        )
+        return cls(env, policy) if fits else None
+
+    def __init__(self, env, policy):
+        import warp as wp
+
+        self.env, self.policy = env, policy
+        steps, r, dev = env.max_episode_length, env.num_envs, env.wp_device
+        self.command = torch.zeros(steps, r, device=env.device)
+        self.latched = torch.zeros(steps, r, dtype=torch.int32, device=env.device)
+        self.records = {
+            "command": wp.from_torch(self.command),
+            "latched": wp.from_torch(self.latched),
+            "hidden": wp.zeros((r, policy.mlp.shared[0].out_features), dtype=wp.float32, device=dev),
+        }
+
+    def run(self, evaluation) -> None:
+        """The episode into `evaluation`'s records (phi, phidot, command [N m], reward unscaled)."""
+        import warp as wp
+
+        from kernels.section_episode import run_episode
+
+        env = self.env
+        with torch.inference_mode():
+            records = dict(self.records, phi=wp.from_torch(evaluation.phi[:, :, 0]))
+            records["phidot"] = wp.from_torch(evaluation.phidot[:, :, 0])
+            run_episode(env.model, env.state, env.phi0_wp, self.weights(), env.actor_time, records)
+            evaluation.command[:, :, 0].copy_(self.command * env.geometry.u_max_nm)  # as the env's step applies it
+            evaluation.reward.copy_(
+                env.episode_rewards(evaluation.phi[:, :, 0], evaluation.phidot[:, :, 0], self.command, self.latched)
+            )
+
+    def weights(self):
+        """The live actor as the kernel's TwoHeadPolicy (views of its tensors, no copy)."""
+        import warp as wp
+
+        from kernels.section_episode import ACTIVATIONS, OUTPUTS, TwoHeadPolicy
+
+        a, net = self.policy, self.policy.mlp
+        view = lambda t: wp.from_torch(t.detach().contiguous())  # noqa: E731
+        pol = TwoHeadPolicy()
+        norm = a.obs_normalizer
+        pol.normalize = int(hasattr(norm, "_mean"))
+        if pol.normalize:
+            pol.obs_mean, pol.obs_std, pol.obs_eps = view(norm._mean[0]), view(norm._std[0]), float(norm.eps)
+        else:  # read by nothing: any array of the right type
+            pol.obs_mean = pol.obs_std = view(net.shared[0].bias)
+            pol.obs_eps = 0.0
+        pol.w_shared, pol.b_shared = view(net.shared[0].weight), view(net.shared[0].bias)
+        pol.w_mean1, pol.b_mean1 = view(net.mean_head[0].weight), view(net.mean_head[0].bias)
+        pol.w_mean2, pol.b_mean2 = view(net.mean_head[2].weight), view(net.mean_head[2].bias)
+        pol.w_std1, pol.b_std1 = view(net.std_head[0].weight), view(net.std_head[0].bias)
+        pol.w_std2, pol.b_std2 = view(net.std_head[2].weight), view(net.std_head[2].bias)
+        pol.activation = ACTIVATIONS[_activation_name(net.shared[1])]
+        (mean_kind, mean_scale), (std_kind, std_scale) = _two_head_layout(a)
+        pol.mean_output, pol.mean_scale = OUTPUTS[mean_kind], mean_scale
+        pol.std_output, pol.std_scale = OUTPUTS[std_kind], std_scale
+        pol.std_min, pol.std_max = (float(v) for v in a.distribution.std_range)
+        return pol
+
+
+def _activation_name(module) -> str | None:
+    return {nn.Tanh: "tanh", nn.ELU: "elu", nn.ReLU: "relu"}.get(type(module))
+
+
+def _two_head_layout(policy):
+    """((mean output, scale), (std output, scale)) of a PaperActor's TwoHeadNet, else None."""
+    from envs.actor import ScaledTanh, TwoHeadNet
+
+    net = getattr(policy, "mlp", None)
+    if not isinstance(net, TwoHeadNet) or not hasattr(getattr(policy, "distribution", None), "std_range"):
+        return None
+    if isinstance(policy.obs_normalizer, nn.Identity):
+        pass
+    elif not hasattr(policy.obs_normalizer, "_mean"):
+        return None
+    out = []
+    for head in (net.mean_head, net.std_head):
+        act = head[3]
+        if isinstance(act, ScaledTanh):
+            out.append(("tanh_scaled", act.scale))
+        elif isinstance(act, nn.Softplus) and act.beta == 1.0 and act.threshold == 20.0:
+            out.append(("softplus", 1.0))
+        else:
+            return None
+    if type(net.mean_head[1]) is not type(net.shared[1]) or type(net.std_head[1]) is not type(net.shared[1]):
+        return None
+    return tuple(out)
