@@ -18,8 +18,6 @@ arithmetic is float32, as torch's, summed in another order: an episode matches t
 float32 rounding, not bit for bit.
 """
 
-from __future__ import annotations
-
 import functools
 
 import warp as wp
@@ -29,7 +27,6 @@ from kernels import section
 # activations and output activations, as the struct's ints
 ACTIVATIONS = {"tanh": 0, "elu": 1, "relu": 2}
 OUTPUTS = {"tanh_scaled": 0, "softplus": 1}
-MAX_OBS = 3  # phi, phidot and t
 
 
 @wp.struct
@@ -102,53 +99,68 @@ def expected_clipped(mean: wp.float32, std_in: wp.float32) -> wp.float32:
     )
 
 
-@wp.func
-def head(
-    pol: TwoHeadPolicy,
-    w1: wp.array2d(dtype=wp.float32),
-    b1: wp.array(dtype=wp.float32),
-    w2: wp.array2d(dtype=wp.float32),
-    b2: wp.array(dtype=wp.float32),
-    hidden: wp.array2d(dtype=wp.float32),
-    i: int,
-) -> wp.float32:
-    """One head's pre-activation output from the shared layer's (hidden[i])."""
-    out = b2[0]
-    for h in range(w1.shape[0]):
-        acc = b1[h]
-        for s in range(w1.shape[1]):
-            acc += w1[h, s] * hidden[i, s]
-        out += w2[0, h] * activate(acc, pol.activation)
-    return out
-
-
-@wp.func
-def command(pol: TwoHeadPolicy, obs: wp.vec3f, n_obs: int, hidden: wp.array2d(dtype=wp.float32), i: int):
-    """The policy's deterministic command for one observation (hidden[i]: the thread's scratch row)."""
-    x = obs
-    if pol.normalize != 0:
-        for j in range(n_obs):
-            x[j] = (obs[j] - pol.obs_mean[j]) / (pol.obs_std[j] + pol.obs_eps)
-    for s in range(pol.w_shared.shape[0]):
-        acc = pol.b_shared[s]
-        for j in range(n_obs):
-            acc += pol.w_shared[s, j] * x[j]
-        hidden[i, s] = activate(acc, pol.activation)
-    mean = output_activation(
-        head(pol, pol.w_mean1, pol.b_mean1, pol.w_mean2, pol.b_mean2, hidden, i), pol.mean_output, pol.mean_scale
-    )
-    std = output_activation(
-        head(pol, pol.w_std1, pol.b_std1, pol.w_std2, pol.b_std2, hidden, i), pol.std_output, pol.std_scale
-    )
-    return expected_clipped(mean, wp.clamp(std, pol.std_min, pol.std_max))
-
-
 @functools.cache
-def make_episode_kernel(dtype):
-    """The episode kernel for the section's scalar type (the policy is float32)."""
+def make_episode_kernel(dtype, n_obs: int, shared_dim: int, head_dim: int):
+    """The episode kernel for the section's scalar type and the actor's widths (the policy is
+    float32). The widths are compile-time constants: every layer's loop is unrolled and the
+    shared layer's output stays in registers (a GPU thread runs the episode's 300 steps in
+    sequence, so each step's latency is the kernel's time)."""
     k = section.make_kernels(dtype)
+    obs_vec = wp.types.vector(length=n_obs, dtype=wp.float32)
+    hidden_vec = wp.types.vector(length=shared_dim, dtype=wp.float32)
 
-    @wp.kernel(module="unique", module_options=section._KERNEL_OPTIONS)
+    if n_obs == 3:  # the actor sees t (the env's t_s: float32 steps times the period)
+
+        @wp.func
+        def observe(phi: wp.float32, phidot: wp.float32, t: wp.float32) -> obs_vec:
+            return obs_vec(phi, phidot, t)
+
+    else:
+
+        @wp.func
+        def observe(phi: wp.float32, phidot: wp.float32, t: wp.float32) -> obs_vec:
+            return obs_vec(phi, phidot)
+
+    @wp.func
+    def head(
+        pol: TwoHeadPolicy,
+        w1: wp.array2d(dtype=wp.float32),
+        b1: wp.array(dtype=wp.float32),
+        w2: wp.array2d(dtype=wp.float32),
+        b2: wp.array(dtype=wp.float32),
+        z: hidden_vec,
+    ) -> wp.float32:
+        """One head's pre-activation output from the shared layer's z."""
+        out = b2[0]
+        for h in range(head_dim):
+            acc = b1[h]
+            for s in range(shared_dim):
+                acc += w1[h, s] * z[s]
+            out += w2[0, h] * activate(acc, pol.activation)
+        return out
+
+    @wp.func
+    def command(pol: TwoHeadPolicy, obs: obs_vec) -> wp.float32:
+        """The policy's deterministic command for one observation."""
+        x = obs
+        if pol.normalize != 0:
+            for j in range(n_obs):
+                x[j] = (obs[j] - pol.obs_mean[j]) / (pol.obs_std[j] + pol.obs_eps)
+        z = hidden_vec()
+        for s in range(shared_dim):
+            acc = pol.b_shared[s]
+            for j in range(n_obs):
+                acc += pol.w_shared[s, j] * x[j]
+            z[s] = activate(acc, pol.activation)
+        mean = output_activation(
+            head(pol, pol.w_mean1, pol.b_mean1, pol.w_mean2, pol.b_mean2, z), pol.mean_output, pol.mean_scale
+        )
+        std = output_activation(
+            head(pol, pol.w_std1, pol.b_std1, pol.w_std2, pol.b_std2, z), pol.std_output, pol.std_scale
+        )
+        return expected_clipped(mean, wp.clamp(std, pol.std_min, pol.std_max))
+
+    @wp.kernel(module="unique", module_options={**section._KERNEL_OPTIONS, "max_unroll": max(64, shared_dim)})
     def episode_kernel(
         p_shared: k.Params,
         friction_nms: wp.array(dtype=dtype),
@@ -158,9 +170,7 @@ def make_episode_kernel(dtype):
         dc_diag_nms: wp.array(dtype=dtype),
         phi0_rad: wp.array(dtype=dtype),
         u_max_nm: dtype,
-        observe_time: int,
         pol: TwoHeadPolicy,
-        hidden: wp.array2d(dtype=wp.float32),
         # records: phi, phidot (steps + 1, envs), the command u/u_max and the latch flag (steps, envs)
         phi_out: wp.array2d(dtype=dtype),
         phidot_out: wp.array2d(dtype=dtype),
@@ -185,11 +195,10 @@ def make_episode_kernel(dtype):
         phi_out[0, i] = x
         phidot_out[0, i] = v
         steps = command_out.shape[0]
-        n_obs = 2 + observe_time
         control_dt = wp.float32(p.control_dt)
         for s in range(steps):
-            obs = wp.vec3f(wp.float32(x), wp.float32(v), wp.float32(s) * control_dt)
-            u_n = wp.clamp(command(pol, obs, n_obs, hidden, i), wp.float32(0.0), wp.float32(1.0))
+            obs = observe(wp.float32(x), wp.float32(v), wp.float32(s) * control_dt)
+            u_n = wp.clamp(command(pol, obs), wp.float32(0.0), wp.float32(1.0))
             command_out[s, i] = u_n
             if done == 0:
                 x, v, done, t_latch, v_latch = k.control_step(
@@ -208,12 +217,12 @@ def make_episode_kernel(dtype):
     return episode_kernel
 
 
-def run_episode(model, state, phi0_rad: wp.array, policy: TwoHeadPolicy, observe_time: bool, records: dict) -> None:
+def run_episode(model, state, phi0_rad: wp.array, policy: TwoHeadPolicy, widths, records: dict) -> None:
     """One episode of every env of `model` from rest at phi0_rad, `state` left at its end.
-    records: phi, phidot (steps + 1, envs), command, latched (steps, envs) and hidden
-    (envs, the shared layer's width), Warp arrays of the kernel's types."""
+    widths: the actor's (observation, shared layer, head); records: phi, phidot (steps + 1,
+    envs), command, latched (steps, envs), Warp arrays of the kernel's types."""
     wp.launch(
-        make_episode_kernel(model.dtype),
+        make_episode_kernel(model.dtype, *widths),
         dim=model.num_envs,
         inputs=[
             model.params(),
@@ -221,9 +230,7 @@ def run_episode(model, state, phi0_rad: wp.array, policy: TwoHeadPolicy, observe
             *model.env_arrays(),
             phi0_rad,
             model.geometry.u_max_nm,
-            int(bool(observe_time)),
             policy,
-            records["hidden"],
             records["phi"],
             records["phidot"],
             records["command"],

@@ -8,7 +8,7 @@
 #   bash docs/sessions/gpu_session.sh learner # the device learner: its CUDA tests, the training bench, case 3's first success
 #   bash docs/sessions/gpu_session.sh ring-learner # the ring under the device learner: m24-damped's 150 iterations, its population
 set -uo pipefail
-export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
+export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-$HOME/.warp_cache}
 OUT=${OUT:-out}
 mkdir -p "$OUT"
 part=${1:-bench}
@@ -43,14 +43,13 @@ fi
 if [ "$part" = learner ]; then
   # docs/results/h100-2026-12-25/: the device learner's CUDA tests, the bench beside rsl-rl's loop
   # and a zero-cost env, case 3 at two seeds with every log line stamped with the seconds since the
-  # command started (the second also profiled: case3-seed1.prof)
+  # command started
   python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py tests/physics/test_section_cuda.py 2>&1 | tail -3
   python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 --iterations 10 --repeats 3 \
       --learners rsl-rl,device --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
   mkdir -p runs
   for seed in 0 1; do
-    prof=(); [ $seed = 1 ] && prof=(-m cProfile -o "$OUT/case3-seed1.prof")
-    python3 - python3 "${prof[@]}" -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
+    python3 - python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
         --until-success --seed $seed --out runs/gpu-case3-seed$seed > "$OUT/case3-4096-seed$seed.log" 2>&1 <<'PY'
 import subprocess, sys, time
 t0 = time.time()
@@ -62,7 +61,6 @@ PY
     cp runs/gpu-case3-seed$seed/summary.json "$OUT/case3-4096-seed$seed-summary.json"
     cp runs/gpu-case3-seed$seed/history.csv "$OUT/case3-4096-seed$seed-history.csv"
   done
-  python3 -c "import pstats; pstats.Stats('$OUT/case3-seed1.prof').sort_stats('tottime').print_stats(25)" > "$OUT/case3-seed1-profile.txt" 2>&1
   tail -n 5 "$OUT/bench_training.txt"
   for seed in 0 1; do head -n 3 "$OUT/case3-4096-seed$seed.log" | tail -n 2; grep -m1 "first success" "$OUT/case3-4096-seed$seed.log"; done
 fi

@@ -64,7 +64,10 @@ def learn_both(a, b, iterations: int) -> None:
 
 
 def assert_same_state(a, b, exact=True):
-    compare = torch.equal if exact else (lambda x, y: torch.allclose(x, y, rtol=1e-4, atol=1e-6))
+    # float32 rounding, not bitwise: a gradient that nearly cancels in its sum can take another sign
+    # in another summation order, and Adam then moves that entry by up to a step the other way, so
+    # each entry is held to 1e-3 of its tensor's largest
+    compare = torch.equal if exact else (lambda x, y: torch.allclose(x, y, rtol=1e-3, atol=1e-3 * float(y.abs().max())))
     for name in ("actor", "critic"):
         sa, sb = getattr(a.runner.alg, name).state_dict(), getattr(b.runner.alg, name).state_dict()
         assert sa.keys() == sb.keys()
@@ -312,7 +315,8 @@ def check_section_episode_kernel(tmp_path, case, device):
     with released(t):
         t.runner.learn(2)  # a trained normalizer and weights
         evaluation = DeviceEvaluation(t, t.spec.evaluation_env(t, device), stream=None)
-        assert evaluation.kernel is not None
+        kernel = evaluation.kernel
+        assert kernel is not None
         fused = evaluation.verdict()
         records = [x.clone() for x in (evaluation.phi, evaluation.phidot, evaluation.command, evaluation.reward)]
         evaluation.kernel = None
@@ -327,6 +331,13 @@ def check_section_episode_kernel(tmp_path, case, device):
                 assert ours[key] == pytest.approx(theirs[key], rel=1e-4, abs=1e-6), key
         assert (fused["success"], fused["deadline_met"]) == (stepped["success"], stepped["deadline_met"])
         assert fused["score"] == pytest.approx(stepped["score"], rel=1e-4)
+        t.runner.learn(1)  # the weights move in place, the normalizer's std is a new tensor
+        evaluation.kernel = kernel
+        evaluation.verdict()
+        command = evaluation.command.clone()
+        evaluation.kernel = None
+        evaluation.verdict()
+        assert torch.allclose(command, evaluation.command, rtol=1e-5, atol=1e-9)
 
 
 def test_the_section_episode_kernel_leaves_what_it_cannot_run_to_the_graph():

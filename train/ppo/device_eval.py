@@ -121,14 +121,13 @@ class SectionEpisodeKernel:
         import warp as wp
 
         self.env, self.policy = env, policy
-        steps, r, dev = env.max_episode_length, env.num_envs, env.wp_device
+        steps, r = env.max_episode_length, env.num_envs
         self.command = torch.zeros(steps, r, device=env.device)
         self.latched = torch.zeros(steps, r, dtype=torch.int32, device=env.device)
-        self.records = {
-            "command": wp.from_torch(self.command),
-            "latched": wp.from_torch(self.latched),
-            "hidden": wp.zeros((r, policy.mlp.shared[0].out_features), dtype=wp.float32, device=dev),
-        }
+        self.records = {"command": wp.from_torch(self.command), "latched": wp.from_torch(self.latched)}
+        self._policy, self._views_of = None, None  # the weights' views, and the addresses they view
+        net = policy.mlp
+        self.widths = (net.shared[0].in_features, net.shared[0].out_features, net.mean_head[0].out_features)
 
     def run(self, evaluation) -> None:
         """The episode into `evaluation`'s records (phi, phidot, command [N m], reward unscaled)."""
@@ -140,38 +139,39 @@ class SectionEpisodeKernel:
         with torch.inference_mode():
             records = dict(self.records, phi=wp.from_torch(evaluation.phi[:, :, 0]))
             records["phidot"] = wp.from_torch(evaluation.phidot[:, :, 0])
-            run_episode(env.model, env.state, env.phi0_wp, self.weights(), env.actor_time, records)
+            run_episode(env.model, env.state, env.phi0_wp, self.weights(), self.widths, records)
             evaluation.command[:, :, 0].copy_(self.command * env.geometry.u_max_nm)  # as the env's step applies it
             evaluation.reward.copy_(
                 env.episode_rewards(evaluation.phi[:, :, 0], evaluation.phidot[:, :, 0], self.command, self.latched)
             )
 
     def weights(self):
-        """The live actor as the kernel's TwoHeadPolicy (views of its tensors, no copy)."""
+        """The live actor as the kernel's TwoHeadPolicy: views of its tensors, no copy, made again
+        only where a tensor has moved (the normalizer's std is a new tensor at each eager update)."""
         import warp as wp
 
         from kernels.section_episode import ACTIVATIONS, OUTPUTS, TwoHeadPolicy
 
         a, net = self.policy, self.policy.mlp
-        view = lambda t: wp.from_torch(t.detach().contiguous())  # noqa: E731
-        pol = TwoHeadPolicy()
         norm = a.obs_normalizer
-        pol.normalize = int(hasattr(norm, "_mean"))
-        if pol.normalize:
-            pol.obs_mean, pol.obs_std, pol.obs_eps = view(norm._mean[0]), view(norm._std[0]), float(norm.eps)
-        else:  # read by nothing: any array of the right type
-            pol.obs_mean = pol.obs_std = view(net.shared[0].bias)
-            pol.obs_eps = 0.0
-        pol.w_shared, pol.b_shared = view(net.shared[0].weight), view(net.shared[0].bias)
-        pol.w_mean1, pol.b_mean1 = view(net.mean_head[0].weight), view(net.mean_head[0].bias)
-        pol.w_mean2, pol.b_mean2 = view(net.mean_head[2].weight), view(net.mean_head[2].bias)
-        pol.w_std1, pol.b_std1 = view(net.std_head[0].weight), view(net.std_head[0].bias)
-        pol.w_std2, pol.b_std2 = view(net.std_head[2].weight), view(net.std_head[2].bias)
+        layers = [net.shared[0], net.mean_head[0], net.mean_head[2], net.std_head[0], net.std_head[2]]
+        tensors = [norm._mean[0], norm._std[0]] if hasattr(norm, "_mean") else [layers[0].bias] * 2
+        tensors += [t for layer in layers for t in (layer.weight, layer.bias)]
+        key = tuple(t.data_ptr() for t in tensors)
+        if key == self._views_of:
+            return self._policy
+        views = [wp.from_torch(t.detach()) for t in tensors]
+        pol = TwoHeadPolicy()
+        pol.normalize = int(hasattr(norm, "_mean"))  # else the first two are read by nothing
+        pol.obs_mean, pol.obs_std, pol.obs_eps = views[0], views[1], float(getattr(norm, "eps", 0.0))
+        pol.w_shared, pol.b_shared, pol.w_mean1, pol.b_mean1, pol.w_mean2, pol.b_mean2 = views[2:8]
+        pol.w_std1, pol.b_std1, pol.w_std2, pol.b_std2 = views[8:12]
         pol.activation = ACTIVATIONS[_activation_name(net.shared[1])]
         (mean_kind, mean_scale), (std_kind, std_scale) = _two_head_layout(a)
         pol.mean_output, pol.mean_scale = OUTPUTS[mean_kind], mean_scale
         pol.std_output, pol.std_scale = OUTPUTS[std_kind], std_scale
         pol.std_min, pol.std_max = (float(v) for v in a.distribution.std_range)
+        self._policy, self._views_of = pol, key
         return pol
 
 
