@@ -45,8 +45,8 @@ if [ "$part" = learner ]; then
   # and a zero-cost env, case 3 at two seeds with every log line stamped with the seconds since the
   # command started
   python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py tests/physics/test_section_cuda.py 2>&1 | tail -3
-  python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 --iterations 10 --repeats 3 \
-      --learners rsl-rl,device --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
+  [ "${BENCH:-1}" = 1 ] && python3 -m train.commands.truss_bench --device cuda --structure training --sizes 4096,65536 \
+      --iterations 10 --repeats 3 --learners rsl-rl,device --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
   mkdir -p runs
   for seed in 0 1; do
     python3 - python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
@@ -61,7 +61,7 @@ PY
     cp runs/gpu-case3-seed$seed/summary.json "$OUT/case3-4096-seed$seed-summary.json"
     cp runs/gpu-case3-seed$seed/history.csv "$OUT/case3-4096-seed$seed-history.csv"
   done
-  tail -n 5 "$OUT/bench_training.txt"
+  [ "${BENCH:-1}" = 1 ] && tail -n 5 "$OUT/bench_training.txt"
   for seed in 0 1; do head -n 3 "$OUT/case3-4096-seed$seed.log" | tail -n 2; grep -m1 "first success" "$OUT/case3-4096-seed$seed.log"; done
 fi
 
