@@ -160,7 +160,7 @@ def make_episode_kernel(dtype, n_obs: int, shared_dim: int, head_dim: int):
         )
         return expected_clipped(mean, wp.clamp(std, pol.std_min, pol.std_max))
 
-    @wp.kernel(module="unique", module_options={**section._KERNEL_OPTIONS, "max_unroll": max(64, shared_dim)})
+    @wp.kernel(module="unique", module_options={**section._KERNEL_OPTIONS, "max_unroll": max(64, shared_dim, head_dim)})
     def episode_kernel(
         p_shared: k.Params,
         friction_nms: wp.array(dtype=dtype),

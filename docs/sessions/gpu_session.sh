@@ -12,6 +12,17 @@ export PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD PYTHONUNBUFFERED=1 WARP_CACHE_
 OUT=${OUT:-out}
 mkdir -p "$OUT"
 part=${1:-bench}
+
+stamped() {  # run "$@", every line of its output stamped with the seconds since it started
+  python3 - "$@" <<'PY'
+import subprocess, sys, time
+t0 = time.time()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+for line in p.stdout:
+    print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
+print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
+PY
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 
 if [ "$part" = bench ]; then
@@ -41,7 +52,7 @@ if [ "$part" = train ]; then
 fi
 
 if [ "$part" = learner ]; then
-  # docs/results/h100-2026-12-25/: the device learner's CUDA tests, the bench beside rsl-rl's loop
+  # docs/results/h200-2026-12-25/ (and h100-2026-12-25/): the device learner's CUDA tests, the bench beside rsl-rl's loop
   # and a zero-cost env, case 3 at two seeds with every log line stamped with the seconds since the
   # command started
   python3 -m pytest -q -p no:cacheprovider tests/rl/test_device_learner.py tests/physics/test_section_cuda.py 2>&1 | tail -3
@@ -49,15 +60,8 @@ if [ "$part" = learner ]; then
       --iterations 10 --repeats 3 --learners rsl-rl,device --json "$OUT/bench_training.json" > "$OUT/bench_training.txt" 2>&1
   mkdir -p runs
   for seed in 0 1; do
-    python3 - python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
-        --until-success --seed $seed --out runs/gpu-case3-seed$seed > "$OUT/case3-4096-seed$seed.log" 2>&1 <<'PY'
-import subprocess, sys, time
-t0 = time.time()
-p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-for line in p.stdout:
-    print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
-print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
-PY
+    stamped python3 -m train.commands.truss_train --case 3 --num-envs 4096 --device cuda --iterations 600 \
+        --until-success --seed $seed --out runs/gpu-case3-seed$seed > "$OUT/case3-4096-seed$seed.log" 2>&1
     cp runs/gpu-case3-seed$seed/summary.json "$OUT/case3-4096-seed$seed-summary.json"
     cp runs/gpu-case3-seed$seed/history.csv "$OUT/case3-4096-seed$seed-history.csv"
   done
@@ -69,15 +73,8 @@ if [ "$part" = ring-learner ]; then
   # the ring under the device learner: m24-damped at 4096 rings for 150 iterations, stamped, then
   # judged on the target's population (110 rings: 11 frictions x 10, hinge scatter, capstan mu)
   mkdir -p runs
-  python3 - python3 -m train.commands.truss_train --structure ring --ring-control assets/ring-control/m24-damped.toml \
-      --num-envs 4096 --device cuda --iterations 150 --out runs/gpu-m24-damped > "$OUT/m24-damped-4096.log" 2>&1 <<'PY'
-import subprocess, sys, time
-t0 = time.time()
-p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-for line in p.stdout:
-    print(f"{time.time() - t0:7.2f} s | {line.rstrip()}", flush=True)
-print(f"{time.time() - t0:7.2f} s | exit {p.wait()}", flush=True)
-PY
+  stamped python3 -m train.commands.truss_train --structure ring --ring-control assets/ring-control/m24-damped.toml \
+      --num-envs 4096 --device cuda --iterations 150 --out runs/gpu-m24-damped > "$OUT/m24-damped-4096.log" 2>&1
   python3 -m train.commands.truss_eval --structure ring --policy runs/gpu-m24-damped/exported/policy.pt2 --device cuda \
       --friction-nms 0.0005,0.0006,0.0007,0.0008,0.0009,0.001,0.0011,0.0012,0.0013,0.0014,0.0015 --rings-per-friction 10 \
       --hinge-scatter 0.1 --capstan-mu-scale 0.7,1.3 --json "$OUT/m24-damped-4096-population.json" > "$OUT/m24-damped-4096-population.txt" 2>&1

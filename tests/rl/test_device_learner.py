@@ -340,11 +340,18 @@ def check_section_episode_kernel(tmp_path, case, device):
         assert torch.allclose(command, evaluation.command, rtol=1e-5, atol=1e-9)
 
 
-def test_the_section_episode_kernel_leaves_what_it_cannot_run_to_the_graph():
+def test_the_section_episode_kernel_leaves_what_it_cannot_run_to_the_graph(tmp_path):
+    from rsl_rl.modules.distribution import HeteroscedasticGaussianDistribution
+
     from train.ppo.device_eval import SectionEpisodeKernel
 
-    env = SectionDeployEnv(load_case(3), 2, auto_reset=False)
-    assert SectionEpisodeKernel.for_(env, torch.nn.Linear(2, 1)) is None  # not the paper's actor
+    t = trainer(tmp_path, "fits", "device")
+    with released(t):
+        env, policy = SectionDeployEnv(load_case(3), 2, auto_reset=False), t.runner.alg.get_policy()
+        assert SectionEpisodeKernel.for_(env, policy) is not None
+        assert SectionEpisodeKernel.for_(env, torch.nn.Linear(2, 1)) is None  # not the paper's actor
+        policy.distribution.__class__ = HeteroscedasticGaussianDistribution  # its command: the bare mean
+        assert SectionEpisodeKernel.for_(env, policy) is None
 
 
 # --- the graph-safe resets ------------------------------------------------------------------------

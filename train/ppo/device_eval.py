@@ -180,15 +180,14 @@ def _activation_name(module) -> str | None:
 
 
 def _two_head_layout(policy):
-    """((mean output, scale), (std output, scale)) of a PaperActor's TwoHeadNet, else None."""
-    from envs.actor import ScaledTanh, TwoHeadNet
+    """((mean output, scale), (std output, scale)) of a PaperActor's TwoHeadNet whose deterministic
+    command is the expected clipped one, with rsl-rl's normalizer or none; else None."""
+    from envs.actor import ClippedCommandGaussian, ScaledTanh, TwoHeadNet
 
-    net = getattr(policy, "mlp", None)
-    if not isinstance(net, TwoHeadNet) or not hasattr(getattr(policy, "distribution", None), "std_range"):
+    net, norm = getattr(policy, "mlp", None), getattr(policy, "obs_normalizer", None)
+    if not isinstance(net, TwoHeadNet) or not isinstance(getattr(policy, "distribution", None), ClippedCommandGaussian):
         return None
-    if isinstance(policy.obs_normalizer, nn.Identity):
-        pass
-    elif not hasattr(policy.obs_normalizer, "_mean"):
+    if not (isinstance(norm, nn.Identity) or hasattr(norm, "_mean")):
         return None
     out = []
     for head in (net.mean_head, net.std_head):

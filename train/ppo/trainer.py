@@ -526,8 +526,7 @@ class Trainer:
             self.start_iteration = self.runner.current_learning_iteration
             self.resume_time = time.time()
             print(
-                f"case {self.case.number}{' (paper form)' if self.case.paper_form else ''}: {self.env.num_envs} envs"
-                f"{f' per process x {self.world}' if self.world > 1 else ''} on "
+                f"{self.spec.run_label(self)}{f' per process x {self.world}' if self.world > 1 else ''} on "
                 f"{self.args.device}, iterations {self.start_iteration + 1}..{iterations_total}, "
                 f"run dir {self.rundir}",
                 flush=True,

@@ -66,6 +66,10 @@ class Training:
     def default_rundir(self, t) -> Path:
         raise NotImplementedError
 
+    def run_label(self, t) -> str:
+        """What the run's first line names: its case and envs."""
+        return f"case {t.case.number}{' (paper form)' if t.case.paper_form else ''}: {t.env.num_envs} envs"
+
     def make_env(self, t):
         raise NotImplementedError
 

@@ -113,6 +113,9 @@ class RingTraining(Training):
     def default_rundir(self, t) -> Path:
         return Path(f"runs/ring{self.params.sections}-case{t.args.case}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
 
+    def run_label(self, t) -> str:
+        return f"ring of {self.params.sections} sections, case {t.case.number}: {t.env.num_envs} rings"
+
     def make_env(self, t):
         from envs.ring_env import RingDeployEnv
 
@@ -296,6 +299,10 @@ class RingControlTraining(RingTraining):
 
     def eval_frictions(self, t, default: list[float]) -> list[float]:
         return self.ensemble.friction_nms
+
+    def run_label(self, t) -> str:
+        p, name = self.params, Path(t.args.ring_control).name
+        return f"ring control {name} ({p.sections} sections, {p.num_motors} motors): {t.env.num_envs} rings"
 
     def default_rundir(self, t) -> Path:
         return Path(
