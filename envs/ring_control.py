@@ -14,6 +14,10 @@ explores in proportion to the tension, and never reaches a zero tension where a 
 leave it no gradient (with T = T_nom (1 + a), PPO drove one motor's tension into the clip at
 zero and the ring stopped deploying for good: docs/results/ring-2026-12.md).
 
+A top-level `base = "other.toml"` starts the file from another ring-control file's tables (its
+path relative to this file's folder), which this file's keys then replace one by one: a design
+varied from another (more sections, another damper) keeps one copy of what it shares.
+
 A `[ppo]` table replaces keys of assets/train.toml's for this controller (its horizon is the
 whole 300-step episode: the charges for a section left unlatched come at its end).
 A `[governor]` table sets the model-based controller's settings for this design
@@ -37,8 +41,8 @@ from envs.cases import TRAIN_SCHEMA
 from envs.controllers.governor import GovernorSettings
 from envs.limits import check_ring_draws
 from envs.ring_mismatch import RING_MISMATCH_SCHEMA, RingMismatch, ring_mismatch_from_table
-from kernels.bounds import MAX_CAPSTAN_MU, MAX_TENSION_N
-from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml, validate
+from kernels.bounds import MAX_CAPSTAN_MU, MAX_SUBSTEPS, MAX_TENSION_N
+from kernels.configfile import ASSETS_DIR, ConfigError, Field, read_toml_with_base, validate
 from kernels.ring import friction_scatter_nms
 
 RING_CONTROL_DIR = ASSETS_DIR / "ring-control"
@@ -62,6 +66,8 @@ SCHEMA = {
         "tension_max_n": Field(float, low=0.0, low_open=True, high=MAX_TENSION_N, **_OPT, default=None),
         "hinge_damper_nms": Field(float, low=0.0, high=0.1, **_OPT, default=None),
         "tension_slew_n_per_s": Field(float, low=0.0, low_open=True, **_OPT, default=None),
+        # RK4 substeps per control period: a heavier damper needs more (kernels/bounds.py)
+        "substeps": Field(int, low=1, high=MAX_SUBSTEPS, **_OPT, default=None),
     },
     "rings": {
         "friction_nms": Field(list),
@@ -288,7 +294,7 @@ def _range(values, where: str) -> tuple[float, float]:
 
 def load_ring_control(path: str | Path) -> RingControlConfig:
     """Read and check a ring-control file (every key, before any work)."""
-    return ring_control_from_table(read_toml(path), str(path), path)
+    return ring_control_from_table(read_toml_with_base(Path(path)), str(path), path)
 
 
 def ring_control_from_record(raw, source: str, path) -> RingControlConfig:

@@ -85,6 +85,30 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError(f"{path}: not valid TOML (nested too deeply)") from None
 
 
+def read_toml_with_base(path: Path, seen: tuple = ()) -> dict:
+    """read_toml's tables over those of the file its top-level `base` names (a path relative to
+    the file's folder, itself read so), key by key: a ring-control design varied from another
+    keeps one copy of everything it shares (envs/ring_control.py)."""
+    data = read_toml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError(f"{path}: base must be the path of a file of the same kind, got {base!r}")
+    base_path = (path.parent / base).resolve()
+    if base_path in seen or base_path == path.resolve():
+        raise ConfigError(f"{path}: base = {base!r} leads back to {path.name} (a cycle of bases)")
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: base = {base!r}: file not found ({base_path})")
+    merged = read_toml_with_base(base_path, (*seen, path.resolve()))
+    for name, table in data.items():
+        if isinstance(table, dict) and isinstance(merged.get(name), dict):
+            merged[name] = {**merged[name], **table}
+        else:
+            merged[name] = table
+    return merged
+
+
 def validate(data: dict, schema: dict, source: str) -> dict:
     """Check a parsed TOML table against `schema`; return {section: {key: value}} with defaults."""
     out = {}

@@ -61,14 +61,14 @@ def axes_of(text: str, known: list[str]) -> list[str]:
 
 def axis_mismatch(name: str, axes: dict):
     from envs.ring_mismatch import RingMismatch, ring_mismatch_from_table
-    from kernels.configfile import ConfigError, read_toml
+    from kernels.configfile import ConfigError, read_toml_with_base
 
     if name == "nominal":
         return RingMismatch()
     if not name.endswith(".toml"):
         return axes[name]
     try:
-        table = read_toml(name).get("mismatch")
+        table = read_toml_with_base(Path(name)).get("mismatch")  # a ring-control file's, its base's included
         if not isinstance(table, dict):
             raise ConfigError(f"--mismatch: {name} has no [mismatch] table")
         return ring_mismatch_from_table(table, name)

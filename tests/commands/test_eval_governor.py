@@ -22,6 +22,19 @@ def test_governor_on_an_ensemble(tmp_path, capsys):
     assert doc["deploy_time_s"] == 10.0
 
 
+def test_a_ring_control_files_ring_is_judged_without_sections(tmp_path):
+    """m48-damped.toml's 48 sections (set over its base, m24-damped.toml) are the ring judged when
+    --sections is left out; a --sections given still wins."""
+    out = tmp_path / "gov.json"
+    argv = ["--structure", "ring", "--governor", "--ring-control", "assets/ring-control/m48-damped.toml"]
+    argv += ["--friction-nms", "0.001", "--rings-per-friction", "1", "--json", str(out)]
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert (doc["ring_params"]["sections"], doc["ring_params"]["motors"]) == (48, 48)
+    assert doc["results"]["0.001"]["all_latched_share"] == 1.0
+    assert main([*argv[:5], "--sections", "24", "--friction-nms", "0.001"]) == 2  # 48 motors on 24 sections
+
+
 def test_governor_rollouts_are_logged_to_mcap(tmp_path):
     from mcap.reader import make_reader
 

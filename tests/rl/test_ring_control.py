@@ -118,6 +118,41 @@ def test_a_ring_control_file_that_is_not_utf8_is_named(tmp_path):
     assert str(err.value).startswith(f"{path}: not a UTF-8 text file") and "codec" not in str(err.value)
 
 
+def test_a_file_can_start_from_another_and_replace_its_keys(tmp_path):
+    (tmp_path / "base.toml").write_text(MINIMAL + "hinge_scatter = 0.1\n\n[design]\nmotors = 4\n")
+    c = load_ring_control(
+        write(tmp_path, 'base = "base.toml"\n\n[design]\nsections = 12\n\n[rings]\nhinge_scatter = 0.2\n')
+    )
+    assert c.design == {"motors": 4, "sections": 12}  # the base's key kept, the file's added
+    assert c.randomization.friction_nms == (0.0005, 0.0015) and c.randomization.hinge_scatter == 0.2
+
+
+@pytest.mark.parametrize(
+    "text, says",
+    [
+        ("base = 3\n", "base must be the path of a file of the same kind, got 3"),
+        ('base = "missing.toml"\n', "base = 'missing.toml': file not found"),
+        ('base = "design.toml"\n', "a cycle of bases"),
+    ],
+)
+def test_a_bad_base_is_named_in_one_line(tmp_path, text, says):
+    with pytest.raises(ConfigError) as err:
+        load_ring_control(write(tmp_path, text + MINIMAL))
+    assert str(err.value).startswith(str(tmp_path / "design.toml")) and says in str(err.value)
+
+
+@pytest.mark.parametrize("sections", [48, 96])
+def test_the_bigger_reflectors_are_the_chosen_design_on_more_sections(sections):
+    chosen = load_ring_control(RING_CONTROL_DIR / "m24-damped.toml")
+    bigger = load_ring_control(RING_CONTROL_DIR / f"m{sections}-damped.toml")
+    assert bigger.design["sections"] == bigger.design["motors"] == sections  # a motor per section
+    assert bigger.design["grading"] == chosen.design["grading"]
+    # the bigger ring's stronger whip takes heavier dampers (the file says why)
+    assert bigger.design["hinge_damper_nms"] > chosen.design["hinge_damper_nms"]
+    for same in ("randomization", "reward", "case_reward", "hidden_dims", "ppo", "governor", "governor_residual_n"):
+        assert getattr(bigger, same) == getattr(chosen, same), same
+
+
 # --- the rings ---------------------------------------------------------------------------------
 def test_friction_draws_stay_in_their_ranges_and_repeat_with_the_seed():
     rnd = RingRandomization((0.0005, 0.0015), 0.1)

@@ -50,7 +50,9 @@ def _parser() -> argparse.ArgumentParser:
         help="exported policy: policy.pt2 (torch.export) or policy.pt (TorchScript), policy.json beside it",
     )
     p.add_argument("--structure", choices=("section", "ring"), default="section")
-    p.add_argument("--sections", default="24", help="ring: number of sections")
+    p.add_argument(
+        "--sections", default=None, help="ring: number of sections (default: the --ring-control file's, else 24)"
+    )
     p.add_argument("--friction-nms", default="0.0005,0.001,0.0015", help="comma-separated frictions [N m s]")
     p.add_argument("--device", default="cpu")
     p.add_argument("--plots", default=None, help="write PNG plots into this directory")
@@ -101,6 +103,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     robustness.add_arguments(p)
     return p
+
+
+DEFAULT_SECTIONS = 24  # assets/ring.toml's ring
+
+
+def design_sections(ring_control) -> int | None:
+    """The sections a ring-control file's [design] sets (its base's included), if it is readable
+    and sets a whole number; else None (loading the file later names what is wrong with it)."""
+    from kernels.configfile import ConfigError, read_toml_with_base
+
+    if not ring_control or not Path(ring_control).is_file():
+        return None
+    try:
+        sections = read_toml_with_base(Path(ring_control)).get("design", {}).get("sections")
+    except (ConfigError, AttributeError):
+        return None
+    return sections if isinstance(sections, int) and not isinstance(sections, bool) else None
 
 
 # The flags each kind of evaluation reads, beyond --policy, --structure, --device and --json. A flag
@@ -209,6 +228,8 @@ def _body(argv):
         raise UsageError("--policy is required")
     elif args.ring_control or args.governor_told or args.deploy_time_s is not None:
         raise UsageError("--ring-control, --governor-told and --deploy-time-s go with --governor")
+    if args.sections is None:
+        args.sections = design_sections(args.ring_control) or DEFAULT_SECTIONS
     if not str(args.sections).strip().isdigit() or not str(args.sections).isascii():
         raise UsageError(f"--sections must be a whole number, got {args.sections!r}")
     args.sections = int(args.sections)
