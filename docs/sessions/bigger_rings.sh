@@ -11,8 +11,10 @@ SIZES=${SIZES:-24 48 96}
 mkdir -p "$OUT"
 population="--friction-nms 0.0005,0.0006,0.0007,0.0008,0.0009,0.001,0.0011,0.0012,0.0013,0.0014,0.0015"
 spread="--rings-per-friction 10 --hinge-scatter 0.1 --capstan-mu-scale 0.7,1.3"
+declare -A designs=([24]=assets/ring-control/m24-damped.toml [48]=assets/ring-control/m48-damped.toml
+                    [96]=assets/ring-control/m96-damped.toml)
 for n in $SIZES; do
-  design=assets/ring-control/m$n-damped.toml
+  design=${designs[$n]}
   /usr/bin/time -f "%e s" -o "$OUT/governor-m$n-population.time" python3 -m train.commands.truss_eval --structure ring \
       --governor --ring-control "$design" $population $spread --json "$OUT/governor-m$n-population.json" \
       > "$OUT/governor-m$n-population.txt" 2>&1
