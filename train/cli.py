@@ -347,21 +347,26 @@ def claim_outputs(outputs: dict, command: str):
             os.close(fd)
 
 
-def _lock_output(path: Path, flag: str, command: str) -> tuple[Path, int]:
-    lock = path.with_name(f".{path.name}.lock")
+class LockHeld(Exception):
+    """Another process holds the lock; `holder` is the pid it wrote there (or "?")."""
+
+    def __init__(self, holder: str):
+        super().__init__(holder)
+        self.holder = holder
+
+
+def lock_exclusively(lock: Path) -> int | None:
+    """An exclusive flock on the file `lock` (created if absent), this process's pid written in
+    it: its fd; None where the file kept being replaced under us. OSError where it cannot be
+    opened, LockHeld where another process holds it (the output locks, the run directory's)."""
     for _ in range(10):
-        try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            raise UsageError(f"{flag}: cannot write in {path.parent} ({err.strerror})") from None
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
             os.close(fd)
-            raise UsageError(
-                f"{flag} {path} is being written by another {command} (process {holder}): give another path"
-            ) from None
+            raise LockHeld(holder) from None
         try:  # the holder before us may have removed the file: lock the one at the path
             same = os.fstat(fd).st_ino == os.stat(lock).st_ino
         except FileNotFoundError:
@@ -369,9 +374,24 @@ def _lock_output(path: Path, flag: str, command: str) -> tuple[Path, int]:
         if same:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
-            return lock, fd
+            return fd
         os.close(fd)
-    raise UsageError(f"{flag} {path}: could not lock the output")
+    return None
+
+
+def _lock_output(path: Path, flag: str, command: str) -> tuple[Path, int]:
+    lock = path.with_name(f".{path.name}.lock")
+    try:
+        fd = lock_exclusively(lock)
+    except LockHeld as held:
+        raise UsageError(
+            f"{flag} {path} is being written by another {command} (process {held.holder}): give another path"
+        ) from None
+    except OSError as err:
+        raise UsageError(f"{flag}: cannot write in {path.parent} ({err.strerror})") from None
+    if fd is None:
+        raise UsageError(f"{flag} {path}: could not lock the output")
+    return lock, fd
 
 
 # --- reading -----------------------------------------------------------------------------------

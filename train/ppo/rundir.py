@@ -9,7 +9,7 @@ import os
 import shutil
 from pathlib import Path
 
-from train.cli import UsageError
+from train.cli import LockHeld, UsageError, lock_exclusively
 
 
 class RunDir:
@@ -65,30 +65,17 @@ class RunDir:
 
     @classmethod
     def _lock(cls, path: Path, flag: str) -> int:
-        lock = path / cls.LOCK
-        for _ in range(10):
-            try:
-                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-            except OSError as err:
-                raise UsageError(f"{flag} {path}: cannot write in the run directory: {err.strerror}") from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
-                os.close(fd)
-                raise UsageError(
-                    f"{flag} {path}: the run directory is in use by another truss-train (process {holder})"
-                ) from None
-            try:  # the holder before us may have removed the file: lock the one at the path
-                same = os.fstat(fd).st_ino == os.stat(lock).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                os.ftruncate(fd, 0)
-                os.write(fd, f"{os.getpid()}\n".encode())
-                return fd
-            os.close(fd)
-        raise UsageError(f"{flag} {path}: could not lock the run directory")
+        try:
+            fd = lock_exclusively(path / cls.LOCK)
+        except LockHeld as held:
+            raise UsageError(
+                f"{flag} {path}: the run directory is in use by another truss-train (process {held.holder})"
+            ) from None
+        except OSError as err:
+            raise UsageError(f"{flag} {path}: cannot write in the run directory: {err.strerror}") from None
+        if fd is None:
+            raise UsageError(f"{flag} {path}: could not lock the run directory")
+        return fd
 
     @classmethod
     def holder(cls, path: Path) -> str | None:
