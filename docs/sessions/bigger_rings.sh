@@ -24,6 +24,19 @@ for n in $SIZES; do
   done
   echo "m$n done"
 done
+# the 48-section governor's probes at three frictions: told the friction; without the hinges' scatter
+# and mu_p's; with a lower aim (v_end_rad_s, over m48-damped.toml by its base key)
+probe() {  # name, then truss-eval's flags
+  local name=$1; shift
+  python3 -m train.commands.truss_eval --structure ring --governor --friction-nms 0.0005,0.001,0.0015 \
+      --rings-per-friction 10 "$@" --json "$OUT/probe-m48-$name.json" > "$OUT/probe-m48-$name.txt" 2>&1
+}
+probe told --ring-control assets/ring-control/m48-damped.toml --governor-told $spread
+probe no-scatter --ring-control assets/ring-control/m48-damped.toml
+for v in 0.02 0.01; do
+  printf 'base = "%s"\n\n[governor]\nv_end_rad_s = %s\n' "$PWD/assets/ring-control/m48-damped.toml" $v > "$OUT/m48-v-end-$v.toml"
+  probe v-end-$v --ring-control "$OUT/m48-v-end-$v.toml" $spread
+done
 # the symmetric limit (truss-limit) of each ring with its design's dampers, and with m24's: assets/ring.toml
 # with [hinges] damper_nms (and, for 96 sections, [integration] substeps) set as the design sets them
 limit() {  # sections damper substeps
